@@ -1,0 +1,135 @@
+"""Static solves K u = f with prescribed DOFs, factorising once and reusing the factorisation.
+
+With the constrained DOFs c (prescribed values g) and the free DOFs f, the solve is the condensation
+``K_ff u_f = f_f - K_fc g``; the reactions are ``r_c = K_cf u_f + K_cc g - f_c``.  Extra prescribed DOFs p
+that vary from query to query reuse the same factorisation through a small Schur complement:
+``u = A^-1 (f + E lam)`` with ``E^T A^-1 E lam = g_p - E^T A^-1 f`` (A = K_ff, E selects p).
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+log = logging.getLogger(__name__)
+
+
+class SolveError(RuntimeError):
+    """A system that cannot be solved (singular, not positive definite, non-finite result)."""
+
+
+def factorize(A: sp.spmatrix, ordering: str = "MMD_AT_PLUS_A"):
+    """Sparse LU of a symmetric positive definite matrix; returns a callable ``solve(b)``.
+
+    Symmetric mode with no pivoting keeps the fill of a Cholesky-like factorisation; a zero or
+    non-finite pivot raises :class:`SolveError`.
+    """
+    if A.shape[0] == 0:
+        return lambda b: np.zeros_like(b, dtype=float)
+    try:
+        lu = spla.splu(sp.csc_matrix(A), permc_spec=ordering, diag_pivot_thresh=0.0,
+                       options={"SymmetricMode": True})
+    except RuntimeError as exc:                  # "Factor is exactly singular"
+        raise SolveError(f"stiffness matrix is singular ({exc}); is the model held against rigid motion?") from exc
+    d = lu.U.diagonal()
+    if not np.all(np.isfinite(d)) or np.any(d <= 0):
+        raise SolveError("stiffness matrix is not positive definite (a non-positive pivot); "
+                         "is the model held against rigid motion?")
+    return lu.solve
+
+
+class LinearSolver:
+    """Factorise K once with a fixed set of constrained DOFs and solve for many loads.
+
+    K: (n, n) sparse stiffness; fixed_dofs: DOF indices whose displacement is prescribed in every
+    solve (value 0 unless given to :meth:`solve`).
+    """
+
+    def __init__(self, K: sp.spmatrix, fixed_dofs=()):
+        K = sp.csr_matrix(K)
+        n = K.shape[0]
+        self.K = K
+        self.fixed = np.unique(np.asarray(fixed_dofs, dtype=np.int64))
+        if self.fixed.size and (self.fixed[0] < 0 or self.fixed[-1] >= n):
+            raise ValueError(f"fixed DOFs must lie in [0, {n})")
+        mask = np.ones(n, bool)
+        mask[self.fixed] = False
+        self.free = np.flatnonzero(mask)
+        self._free_pos = np.full(n, -1)
+        self._free_pos[self.free] = np.arange(self.free.size)
+        self._Kff = K[self.free][:, self.free]
+        self._Kfc = K[self.free][:, self.fixed]
+        self._solve = factorize(self._Kff)
+
+    @property
+    def n(self) -> int:
+        """Number of DOFs."""
+        return self.K.shape[0]
+
+    def _full(self, f, k):
+        if f is None:
+            return np.zeros((self.n, k))
+        f = np.asarray(f, dtype=float).reshape(self.n, -1)
+        _check_finite(f, "force")
+        return np.broadcast_to(f, (self.n, k)) if f.shape[1] == 1 else f
+
+    def solve(self, f=None, prescribed=None, extra_dofs=None, extra_values=None):
+        """Displacements and reactions for nodal forces ``f`` (n,) or (n, k).
+
+        prescribed: values of the fixed DOFs ((n_fixed,) or (n_fixed, k); default 0).
+        extra_dofs / extra_values: further DOFs prescribed for this solve only (Schur complement on the
+        stored factorisation).  Returns ``(u, r)`` with r the reaction forces on all constrained DOFs
+        (zero elsewhere), both shaped like the load.
+        """
+        shapes = [np.shape(a) for a in (f, prescribed, extra_values) if a is not None]
+        k = max([s[1] if len(s) == 2 else 1 for s in shapes], default=1)
+        vec = all(len(s) < 2 for s in shapes)
+        F = np.array(self._full(f, k))
+        g = np.zeros((self.fixed.size, k)) if prescribed is None else \
+            np.broadcast_to(np.asarray(prescribed, float).reshape(self.fixed.size, -1), (self.fixed.size, k))
+        _check_finite(g, "prescribed displacement")
+        rhs = F[self.free] - self._Kfc @ g
+        uf = self._solve(rhs)
+        if extra_dofs is not None and len(extra_dofs):
+            uf = self._extra(uf, np.asarray(extra_dofs, np.int64), extra_values, k)
+        u = np.zeros((self.n, k))
+        u[self.free] = uf
+        u[self.fixed] = g
+        r = self.K @ u - F
+        r[self.free] = 0.0
+        if extra_dofs is not None and len(extra_dofs):
+            r[extra_dofs] = (self.K @ u - F)[extra_dofs]
+        if not np.all(np.isfinite(u)):
+            raise SolveError("solve produced non-finite displacements")
+        return (u[:, 0], r[:, 0]) if vec else (u, r)
+
+    def _extra(self, uf, dofs, values, k):
+        pos = self._free_pos[dofs]
+        if np.any(pos < 0):
+            raise ValueError(f"extra prescribed DOF(s) {dofs[pos < 0].tolist()} are already fixed")
+        if len(np.unique(pos)) != len(pos):
+            raise ValueError("extra prescribed DOFs repeat")
+        vals = np.zeros((len(dofs), k)) if values is None else \
+            np.broadcast_to(np.asarray(values, float).reshape(len(dofs), -1), (len(dofs), k))
+        _check_finite(vals, "prescribed displacement")
+        E = np.zeros((self.free.size, len(dofs)))
+        E[pos, np.arange(len(dofs))] = 1.0
+        AE = self._solve(E)                       # A^-1 E, one column per extra DOF
+        S = AE[pos]                               # E^T A^-1 E, SPD
+        lam = np.linalg.solve(S, vals - uf[pos])
+        return uf + AE @ lam
+
+
+def _check_finite(a, name):
+    bad = np.flatnonzero(~np.isfinite(np.asarray(a)).all(axis=-1) if np.ndim(a) > 1 else ~np.isfinite(a))
+    if bad.size:
+        raise ValueError(f"{name} is not finite at DOF {bad[0]} (of {bad.size} such entries)")
+
+
+def node_dofs(nodes, dim: int, components=None) -> np.ndarray:
+    """DOF indices of ``nodes`` (all components, or the given component indices), node-major."""
+    nodes = np.asarray(nodes, dtype=np.int64).ravel()
+    comps = np.arange(dim) if components is None else np.asarray(components, dtype=np.int64)
+    return (nodes[:, None] * dim + comps[None, :]).ravel()
