@@ -1,0 +1,33 @@
+"""Build script for the ament_python package cbc_ros (used by colcon)."""
+
+import os
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = 'cbc_ros'
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
+        ('share/' + PACKAGE, ['package.xml']),
+        ('share/' + PACKAGE + '/config', sorted(glob('config/*.yaml'))),
+        ('share/' + PACKAGE + '/meshes', [p for p in sorted(glob('meshes/*')) if os.path.isfile(p)]),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='cbc_ros developers',
+    maintainer_email='cbc-ros-dev@example.com',
+    description='Compliance boundary conditions for ROI soft-tissue FEM, with ROS 2 Jazzy nodes.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'compliance_estimator = cbc_ros.ros.compliance_estimator:main',
+            'deformation_server = cbc_ros.ros.deformation_server:main',
+            'phantom_scanner = cbc_ros.ros.phantom_scanner:main',
+        ],
+    },
+)
