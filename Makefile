@@ -8,23 +8,23 @@ VENV := .venv
 ENV := scripts/with_env.sh
 .DEFAULT_GOAL := test
 
-# ROS 2 Jazzy already sourced (and importable)? Then the venv sits on top of it instead of the wheels.
+# ROS 2 Jazzy already sourced (and importable)? Then the venv sits on top of it instead of the wheels,
+# and gets its own copy of every other pin (so that colcon, run from the venv, builds with its python).
 ROS_SOURCE := $(shell [ "$$ROS_DISTRO" = jazzy ] && $(PYTHON) -c 'import rclpy' >/dev/null 2>&1 \
                 && echo system || echo wheels)
 ifeq ($(ROS_SOURCE),system)
   VENV_FLAGS := --system-site-packages
-  REQUIREMENTS := requirements-dev.txt
+  PIP_FLAGS := --ignore-installed -r requirements-dev.txt
 else
   VENV_FLAGS :=
-  REQUIREMENTS := requirements-ros.txt requirements-dev.txt
+  PIP_FLAGS := -r requirements-ros.txt -r requirements-dev.txt
 endif
 
-hash = $(shell cat $(1) | sha1sum | cut -c1-12)
 REQ_FILES := requirements.txt requirements-dev.txt requirements-ros.txt constraints.txt
 SRC_FILES := package.xml setup.py setup.cfg resource/cbc_ros \
              $(shell find cbc_ros config meshes -type f ! -name '*.pyc' | LC_ALL=C sort)
 VENV_KEY := $(ROS_SOURCE) $(shell command -v $(PYTHON)) $(VENV_FLAGS)
-VENV_STAMP := $(VENV)/cbc_ros-requirements-$(call hash,$(REQ_FILES))-$(ROS_SOURCE)
+VENV_STAMP := $(VENV)/cbc_ros-requirements-$(shell (echo $(PIP_FLAGS); cat $(REQ_FILES)) | sha1sum | cut -c1-12)
 # Names and contents of the package's files: adding, removing or editing one rebuilds.
 BUILD_STAMP := install/cbc_ros-build-$(shell (echo $(SRC_FILES); cat $(SRC_FILES)) | sha1sum | cut -c1-12)
 
@@ -48,7 +48,7 @@ $(VENV_STAMP): $(REQ_FILES)
 	    echo "$(VENV_KEY)" > $(VENV)/cbc_ros-venv-key && \
 	    echo "$(ROS_SOURCE)" > $(VENV)/cbc_ros-ros-source; \
 	fi
-	$(VENV)/bin/python -m pip install -q -c constraints.txt $(addprefix -r ,$(REQUIREMENTS))
+	$(VENV)/bin/python -m pip install -q -c constraints.txt $(PIP_FLAGS)
 	rm -f $(VENV)/cbc_ros-requirements-*
 	touch $@
 
