@@ -28,7 +28,7 @@ VENV_STAMP := $(VENV)/cbc_ros-requirements-$(shell (echo $(PIP_FLAGS); cat $(REQ
 # Names and contents of the package's files: adding, removing or editing one rebuilds.
 BUILD_STAMP := install/cbc_ros-build-$(shell (echo $(SRC_FILES); cat $(SRC_FILES)) | sha1sum | cut -c1-12)
 
-.PHONY: test demo setup build clean constraints
+.PHONY: test demo setup clean constraints
 
 test: $(BUILD_STAMP)
 	$(ENV) python -m pytest -q test
@@ -37,8 +37,6 @@ demo: $(BUILD_STAMP)
 	$(ENV) python -m cbc_ros.demo
 
 setup: $(BUILD_STAMP)
-
-build: $(BUILD_STAMP)
 
 $(VENV_STAMP): $(REQ_FILES)
 	@if [ "$$(cat $(VENV)/cbc_ros-venv-key 2>/dev/null)" != "$(VENV_KEY)" ]; then \
