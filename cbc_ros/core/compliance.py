@@ -1,0 +1,102 @@
+"""Node-wise compliance: one symmetric d x d spring block per interface node, and its file format.
+
+File format (JSON, UTF-8)::
+
+    {"format": "cbc_ros.compliance", "version": 1, "dim": 3, "model": "diag",
+     "nodes": [i, ...],                  # ROI node indices
+     "blocks": [[[kxx, kxy, kxz], ...], ...],  # N/m, one symmetric d x d block per node
+     "meta": {...}}                      # free-form: estimator state, observation count
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+FORMAT = "cbc_ros.compliance"
+
+
+@dataclass
+class Compliance:
+    """Spring blocks ``blocks[k]`` (N/m, symmetric d x d) at ROI node ``nodes[k]``."""
+
+    nodes: np.ndarray
+    blocks: np.ndarray
+    model: str = "block"
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.nodes = np.asarray(self.nodes, dtype=np.int64).ravel()
+        self.blocks = np.asarray(self.blocks, dtype=float)
+        if self.blocks.ndim != 3 or self.blocks.shape[0] != self.nodes.size or \
+                self.blocks.shape[1] != self.blocks.shape[2]:
+            raise ValueError(f"blocks must be ({self.nodes.size}, d, d), got {self.blocks.shape}")
+        bad = np.flatnonzero(~np.isfinite(self.blocks).all(axis=(1, 2)))
+        if bad.size:
+            raise ValueError(f"compliance block of node {self.nodes[bad[0]]} is not finite")
+
+    @property
+    def dim(self) -> int:
+        """Spatial dimension."""
+        return self.blocks.shape[1]
+
+    def matrix(self, n_nodes: int) -> sp.csr_matrix:
+        """The block-diagonal compliance as a sparse (n_nodes d, n_nodes d) matrix."""
+        d = self.dim
+        dofs = self.nodes[:, None] * d + np.arange(d)
+        rows = np.repeat(dofs, d, axis=1).ravel()
+        cols = np.tile(dofs, (1, d)).ravel()
+        return sp.csr_matrix((self.blocks.ravel(), (rows, cols)), shape=(n_nodes * d, n_nodes * d))
+
+    def min_eigenvalue(self) -> float:
+        """Smallest eigenvalue over all blocks (>= 0 for a physical, PSD compliance)."""
+        return float(np.linalg.eigvalsh(_sym(self.blocks)).min()) if self.nodes.size else 0.0
+
+    def to_dict(self) -> dict:
+        """JSON-ready dictionary in the documented file format."""
+        return {"format": FORMAT, "version": 1, "dim": self.dim, "model": self.model,
+                "nodes": self.nodes.tolist(), "blocks": self.blocks.tolist(), "meta": self.meta}
+
+    def save(self, path) -> None:
+        """Write the documented JSON file (atomically: a temporary file renamed into place)."""
+        import os
+        tmp = f"{path}.tmp"
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(self.to_dict(), fh)
+        os.replace(tmp, path)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Compliance":
+        """Parse the documented format; raises ValueError naming the bad field."""
+        if data.get("format") != FORMAT or data.get("version") != 1:
+            raise ValueError(f"not a {FORMAT} version 1 file (format={data.get('format')!r}, "
+                             f"version={data.get('version')!r})")
+        d = int(data["dim"])
+        blocks = np.asarray(data["blocks"], float).reshape(-1, d, d)
+        return cls(np.asarray(data["nodes"], np.int64), blocks, str(data.get("model", "block")),
+                   dict(data.get("meta", {})))
+
+    @classmethod
+    def load(cls, path) -> "Compliance":
+        """Read a file written by :meth:`save`."""
+        with open(path, encoding="utf-8") as fh:
+            return cls.from_dict(json.load(fh))
+
+
+def _sym(a: np.ndarray) -> np.ndarray:
+    return 0.5 * (a + np.swapaxes(a, -1, -2))
+
+
+def project_psd(blocks: np.ndarray) -> np.ndarray:
+    """Nearest symmetric PSD blocks in the Frobenius norm (negative eigenvalues clipped to 0)."""
+    w, v = np.linalg.eigh(_sym(blocks))
+    return np.einsum("...ij,...j,...kj->...ik", v, np.clip(w, 0.0, None), v)
+
+
+def blocks_from_matrix(C, nodes, dim: int) -> np.ndarray:
+    """The node-diagonal d x d blocks of a (sparse or dense) matrix at ``nodes``."""
+    dofs = np.asarray(nodes)[:, None] * dim + np.arange(dim)
+    C = C.toarray() if sp.issparse(C) else np.asarray(C)
+    return C[dofs[:, :, None], dofs[:, None, :]]

@@ -1,0 +1,145 @@
+"""The ROI solve ``(K + C) u = f`` under compliance and/or conventional boundary conditions.
+
+Conventional conditions: zero displacement on node sets (``fixed``) and zero normal displacement on node
+sets (``normal``: an axis per set, or per-node unit normals).  Normal constraints are imposed exactly by
+the change of variables ``u = T v`` (tangent bases at constrained nodes), so the reduced system
+``T^T (K + C) T`` stays symmetric positive definite.  One factorisation serves every query; a palpation
+(prescribed displacement at a few nodes) reuses it through the solver's Schur complement.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from .compliance import Compliance
+from .scene import RoiModel
+from .solve import LinearSolver, SolveError
+
+
+def rigid_modes(points: np.ndarray) -> np.ndarray:
+    """Rigid-body modes as columns, shape (n d, 3) in 2D or (n d, 6) in 3D (centred rotations)."""
+    n, d = points.shape
+    x = points - points.mean(axis=0)
+    modes = []
+    for a in range(d):
+        m = np.zeros((n, d))
+        m[:, a] = 1.0
+        modes.append(m)
+    for a, b in ([(0, 1)] if d == 2 else [(0, 1), (1, 2), (0, 2)]):
+        m = np.zeros((n, d))
+        m[:, a], m[:, b] = -x[:, b], x[:, a]
+        modes.append(m)
+    return np.stack([m.ravel() for m in modes], axis=1)
+
+
+def _tangent_basis(normals: np.ndarray) -> np.ndarray:
+    """Orthonormal basis (d x (d - r)) of the directions orthogonal to all rows of ``normals`` (r x d)."""
+    _, s, vt = np.linalg.svd(np.atleast_2d(normals))
+    rank = int(np.sum(s > 1e-12 * s.max()))
+    return vt[rank:].T
+
+
+class RoiSolver:
+    """Factorised ROI model with compliance C and conventional boundary conditions.
+
+    roi: the ROI model (its own fixed nodes are always held); compliance: a :class:`Compliance`, a
+    sparse/dense matrix over all ROI DOFs, or None; fixed: extra node sets held at zero; normal:
+    list of ``(nodes, axis_or_normals)`` with zero normal displacement.
+    """
+
+    def __init__(self, roi: RoiModel, compliance=None, fixed=(), normal=()):
+        self.roi = roi
+        n, d = roi.mesh.n_nodes, roi.dim
+        A = roi.K
+        if isinstance(compliance, Compliance):
+            A = A + compliance.matrix(n)
+        elif compliance is not None:
+            A = A + sp.csr_matrix(compliance)
+        held = np.unique(np.concatenate([roi.fixed] + [np.asarray(f, np.int64) for f in fixed]))
+        self.T, self.node_cols = self._transform(n, d, held, normal)
+        Ar = (self.T.T @ A @ self.T).tocsr()
+        if held.size == 0 and not normal:
+            self._check_held(A)
+        self._solver = LinearSolver(Ar, ())
+        self.A = A
+
+    def _transform(self, n, d, held, normal):
+        normals = {}
+        for nodes, direction in normal:
+            nodes = np.asarray(nodes, np.int64).ravel()
+            dirs = np.asarray(direction, float)
+            if dirs.ndim == 0:
+                dirs = np.eye(d)[int(dirs)]
+            dirs = np.broadcast_to(dirs, (nodes.size, d))
+            for node, nv in zip(nodes.tolist(), dirs):
+                normals.setdefault(node, []).append(nv)
+        held_set = set(held.tolist())
+        rows, cols, vals, node_cols = [], [], [], {}
+        c = 0
+        for node in range(n):
+            if node in held_set:
+                continue
+            B = _tangent_basis(np.array(normals[node])) if node in normals else np.eye(d)
+            r, k = np.indices(B.shape).reshape(2, -1)
+            rows.append(node * d + r)
+            cols.append(c + k)
+            vals.append(B[r, k])
+            if B.shape[1] == d:
+                node_cols[node] = c
+            c += B.shape[1]
+        T = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n * d, c))
+        return T, node_cols
+
+    def _check_held(self, A):
+        R = rigid_modes(self.roi.mesh.points)
+        E = R.T @ (A @ R)
+        scale = abs(self.roi.K.diagonal()).max() * self.roi.mesh.n_nodes
+        if np.linalg.eigvalsh(0.5 * (E + E.T)).min() <= 1e-10 * scale:
+            raise SolveError("the ROI is not held: it has no fixed nodes and its compliance does not resist "
+                             "every rigid-body motion (K + C is singular)")
+
+    def solve(self, forces=None, nodes=None, values=None) -> np.ndarray:
+        """ROI displacements (m), shape (n, d) or (q, n, d) for q stacked queries.
+
+        forces: nodal forces (N), (n, d) or (q, n, d); nodes / values: prescribed displacement (m) of
+        ``nodes`` (k,), values (k, d) or (q, k, d).  Prescribed nodes must not be held or normal-constrained.
+        """
+        n, d = self.roi.mesh.n_nodes, self.roi.dim
+        q = _batch(forces, 3) or _batch(values, 3)
+        F = np.zeros((q or 1, n, d)) if forces is None else np.asarray(forces, float).reshape(-1, n, d)
+        rhs = self.T.T @ F.reshape(F.shape[0], -1).T                   # (n_red, q)
+        extra = vals = None
+        if nodes is not None and len(nodes):
+            nodes = np.asarray(nodes, np.int64).ravel()
+            missing = [int(i) for i in nodes if int(i) not in self.node_cols]
+            if missing:
+                raise ValueError(f"cannot prescribe displacement at held or constrained node(s) {missing}")
+            extra = np.concatenate([self.node_cols[int(i)] + np.arange(d) for i in nodes])
+            vals = np.asarray(values, float).reshape(-1, nodes.size * d).T  # (k d, q)
+            if vals.shape[1] != rhs.shape[1]:
+                rhs = np.broadcast_to(rhs, (rhs.shape[0], vals.shape[1]))
+        v, _ = self._solver.solve(rhs, extra_dofs=extra, extra_values=vals)
+        u = (self.T @ v).T.reshape(-1, n, d)
+        return u if q else u[0]
+
+    def reactions(self, u: np.ndarray, forces=None) -> np.ndarray:
+        """Nodal forces ``(K + C) u - f`` (N), nonzero where displacement is held or prescribed."""
+        n, d = self.roi.mesh.n_nodes, self.roi.dim
+        f = 0.0 if forces is None else np.asarray(forces, float).reshape(-1)
+        return (self.A @ np.asarray(u, float).reshape(-1) - f).reshape(n, d)
+
+
+def _batch(a, nd):
+    return None if a is None or np.ndim(a) < nd else np.shape(a)[0]
+
+
+def delta(u, d, d0: float) -> float:
+    """The paper's error: mean Euclidean nodal error over all nodes divided by d0 (a fraction)."""
+    u, d = np.asarray(u, float), np.asarray(d, float)
+    return float(np.linalg.norm(u - d, axis=-1).mean() / d0)
+
+
+def normal_constraints(roi: RoiModel, sets) -> list:
+    """Conventional ``(nodes, axis)`` pairs from ``{node_set_name: axis}`` on the ROI mesh."""
+    return [(roi.mesh.node_sets[name], axis) for name, axis in sets.items()]
+
