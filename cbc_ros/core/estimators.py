@@ -1,0 +1,165 @@
+"""The paper's equation-error estimators of node-wise compliance (``diag`` and ``block``), streaming.
+
+With no load on unmanipulated nodes, ``(K + C) u = 0`` on their rows, so at interface node i
+``C_i u_i = b_i`` with ``b = -K u`` (paper, eq. 5-7).  C_i is parametrised as ``sum_q theta_q E_q`` with
+symmetric basis matrices E_q: ``diag`` (d unknowns) or ``block`` (d (d + 1) / 2 unknowns: the diagonal, then
+the off-diagonal pairs (0,1) in 2D; (0,1), (0,2), (1,2) in 3D).  The least-squares problem of one node depends
+on the observations only through ``M = sum u u^T`` and ``Q = sum u b^T``: its normal matrix is
+``N_qr = tr(E_q E_r M)`` and right-hand side ``h_q = tr(E_q Q)``.  Accumulating M and Q makes the estimator
+streaming, and ``theta = pinv(N) h`` is exactly the paper's pseudo-inverse (minimum-norm) answer.
+
+The estimate is kept PSD, as the true C is: ``diag`` clips negative springs (exact: its problem separates),
+``block`` minimises the same objective over PSD blocks by accelerated projected gradient.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from .compliance import Compliance, project_psd
+from .scene import RoiModel
+
+log = logging.getLogger(__name__)
+
+
+class ObservationError(ValueError):
+    """An observation that cannot be used; the estimate is left unchanged."""
+
+
+@dataclass
+class Observation:
+    """Displacement ``u`` (n, d) in m of every ROI node and the manipulated ROI nodes."""
+
+    u: np.ndarray
+    manipulated: np.ndarray
+
+
+def check_observation(roi: RoiModel, u, manipulated) -> Observation:
+    """Validate and normalise an observation; raises :class:`ObservationError` naming the problem."""
+    n, d = roi.mesh.n_nodes, roi.dim
+    u = np.asarray(u, dtype=float)
+    if u.shape != (n, d):
+        raise ObservationError(f"displacement must have shape ({n}, {d}) for this ROI, got {u.shape}")
+    bad = np.flatnonzero(~np.isfinite(u).all(axis=1))
+    if bad.size:
+        raise ObservationError(f"displacement of node {bad[0]} is not finite: {u[bad[0]].tolist()} "
+                               f"({bad.size} such nodes)")
+    m = np.asarray(manipulated).ravel()
+    if m.size and (m.dtype.kind not in "iu" or m.min() < 0 or m.max() >= n):
+        raise ObservationError(f"manipulated nodes must be integers in [0, {n}), got {m[:10].tolist()}")
+    m = m.astype(np.int64)
+    if np.unique(m).size != m.size:
+        raise ObservationError("manipulated nodes repeat")
+    if m.size >= n:
+        raise ObservationError("every node is manipulated: nothing constrains the compliance")
+    return Observation(u, np.sort(m))
+
+
+def basis(model: str, d: int) -> np.ndarray:
+    """Symmetric basis matrices E_q of a node's compliance block, shape (p, d, d)."""
+    mats = []
+    for a in range(d):
+        e = np.zeros((d, d))
+        e[a, a] = 1.0
+        mats.append(e)
+    if model == "block":
+        for a in range(d):
+            for b in range(a + 1, d):
+                e = np.zeros((d, d))
+                e[a, b] = e[b, a] = 1.0
+                mats.append(e)
+    elif model != "diag":
+        raise ValueError(f"model must be 'diag' or 'block', got {model!r}")
+    return np.stack(mats)
+
+
+class EquationErrorEstimator:
+    """Streaming least-squares estimate of node-wise compliance on ``roi.interface`` (paper II-B).
+
+    model: 'diag' or 'block'; psd: keep every block PSD (recommended: the true C is PSD).
+    """
+
+    def __init__(self, roi: RoiModel, model: str = "diag", psd: bool = True, rcond: float = 1e-10):
+        self.roi, self.model, self.psd, self.rcond = roi, model, psd, rcond
+        self.E = basis(model, roi.dim)
+        self.nodes = roi.interface
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every observation."""
+        n, d = self.nodes.size, self.roi.dim
+        self.M = np.zeros((n, d, d))
+        self.Q = np.zeros((n, d, d))
+        self.n_observations = 0
+
+    def update(self, u, manipulated=()) -> None:
+        """Add one observation (validated first: a rejected one changes nothing)."""
+        obs = check_observation(self.roi, u, manipulated)
+        b = -(self.roi.K @ obs.u.ravel()).reshape(obs.u.shape)
+        keep = ~np.isin(self.nodes, obs.manipulated)
+        ui, bi = obs.u[self.nodes], b[self.nodes]
+        self.M += keep[:, None, None] * np.einsum("na,nb->nab", ui, ui)
+        self.Q += keep[:, None, None] * np.einsum("na,nb->nab", ui, bi)
+        self.n_observations += 1
+
+    def normal_equations(self):
+        """Per-node normal matrices N (n, p, p) and right-hand sides h (n, p)."""
+        N = np.einsum("qab,rbc,nca->nqr", self.E, self.E, self.M)
+        h = np.einsum("qab,nba->nq", self.E, self.Q)
+        return N, h
+
+    def estimate(self) -> Compliance:
+        """The current compliance; ``meta`` reports rank-deficient and PSD-clipped nodes."""
+        N, h = self.normal_equations()
+        p = self.E.shape[0]
+        scale = np.abs(N).max(axis=(1, 2), initial=0.0)
+        sv = np.linalg.svd(N, compute_uv=False) if len(N) else np.zeros((0, p))
+        rank = np.sum(sv > self.rcond * np.maximum(scale, 1e-300)[:, None], axis=1)
+        theta = np.einsum("nqr,nr->nq", np.linalg.pinv(N, rcond=self.rcond), h) if len(N) else np.zeros((0, p))
+        blocks = np.einsum("nq,qab->nab", theta, self.E)
+        clipped = np.zeros(len(blocks), bool)
+        if self.psd and len(blocks):
+            neg = np.linalg.eigvalsh(blocks).min(axis=1) < 0
+            clipped = neg
+            if neg.any():
+                blocks[neg] = self._psd_fit(blocks[neg], neg)
+        deficient = self.nodes[rank < p]
+        if deficient.size:
+            log.info("%d of %d interface nodes are rank-deficient", deficient.size, self.nodes.size)
+        meta = {"estimator": "equation_error", "n_observations": self.n_observations,
+                "rank_deficient_nodes": deficient.tolist(), "psd_clipped_nodes": self.nodes[clipped].tolist()}
+        return Compliance(self.nodes, blocks, self.model, meta)
+
+    def _psd_fit(self, start, which, iters: int = 300):
+        """Minimise tr(C C M) - 2 tr(C Q) over PSD C (diag: clip; block: FISTA with eigen projection)."""
+        if self.model == "diag":
+            return np.clip(start, 0.0, None)
+        M, Q = self.M[which], self.Q[which]
+        Qs = Q + np.swapaxes(Q, 1, 2)
+        L = 2 * np.linalg.eigvalsh(M)[:, -1][:, None, None]
+        L = np.where(L > 0, L, 1.0)
+        x = y = project_psd(start)
+        t = 1.0
+        for _ in range(iters):
+            grad = y @ M + M @ y - Qs
+            x_new = project_psd(y - grad / L)
+            t_new = 0.5 * (1 + np.sqrt(1 + 4 * t * t))
+            y = x_new + (t - 1) / t_new * (x_new - x)
+            x, t = x_new, t_new
+        return x
+
+    def state(self) -> dict:
+        """Sufficient statistics for saving; :meth:`load_state` restores them."""
+        return {"M": self.M.tolist(), "Q": self.Q.tolist(), "n_observations": self.n_observations,
+                "model": self.model, "nodes": self.nodes.tolist()}
+
+    def load_state(self, state: dict) -> None:
+        """Restore :meth:`state` output (raises ValueError when it does not match this ROI)."""
+        nodes = np.asarray(state["nodes"], np.int64)
+        if state["model"] != self.model or not np.array_equal(nodes, self.nodes):
+            raise ValueError("saved estimator state is for another model or interface node set")
+        shape = self.M.shape
+        M, Q = np.asarray(state["M"], float).reshape(shape), np.asarray(state["Q"], float).reshape(shape)
+        self.M, self.Q, self.n_observations = M, Q, int(state["n_observations"])
