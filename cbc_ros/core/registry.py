@@ -1,0 +1,27 @@
+"""Named estimators, so experiments, benchmarks and nodes pick one by a string.
+
+``paper_diag`` / ``paper_block``: the paper's equation-error fit (PSD-constrained);
+``oe_diag`` / ``oe_block``: the output-error (displacement-space) fit.  ``DEFAULT`` is the package's
+default estimator (see README, "Choosing an estimator").
+"""
+from __future__ import annotations
+
+from .estimators import EquationErrorEstimator
+from .output_error import OutputErrorEstimator
+
+ESTIMATORS = {
+    "paper_diag": lambda roi, **kw: EquationErrorEstimator(roi, "diag", **kw),
+    "paper_block": lambda roi, **kw: EquationErrorEstimator(roi, "block", **kw),
+    "oe_diag": lambda roi, **kw: OutputErrorEstimator(roi, "diag", **kw),
+    "oe_block": lambda roi, **kw: OutputErrorEstimator(roi, "block", **kw),
+}
+DEFAULT = "oe_diag"
+
+
+def make_estimator(name: str, roi, **kwargs):
+    """A new streaming estimator by name (see ``ESTIMATORS``); raises ValueError for an unknown name."""
+    try:
+        factory = ESTIMATORS[name]
+    except KeyError:
+        raise ValueError(f"unknown estimator {name!r}; choose one of {sorted(ESTIMATORS)}") from None
+    return factory(roi, **kwargs)
