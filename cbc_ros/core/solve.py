@@ -37,7 +37,26 @@ def factorize(A: sp.spmatrix, ordering: str = "MMD_AT_PLUS_A"):
     if not np.all(np.isfinite(d)) or np.any(d <= 0):
         raise SolveError("stiffness matrix is not positive definite (a non-positive pivot); "
                          "is the model held against rigid motion?")
+    energy = _lowest_energy(A, lu.solve)
+    if not energy > _SINGULAR_RTOL:
+        raise SolveError(f"stiffness matrix is singular to working precision (a deformation mode with energy "
+                         f"{energy:.3g} x its largest diagonal entry); is the model held against rigid motion?")
     return lu.solve
+
+
+# Rigid modes left free give a Rayleigh quotient of about 1e-18 (round-off); legitimate but badly conditioned
+# models (1000:1 cantilevers, 1e8 stiffness contrasts) stay above about 1e-12.  Pivot signs or sizes alone do
+# not tell them apart: round-off pivots of a free rotation reach 1e-7 of the largest on 100k-DOF meshes.
+_SINGULAR_RTOL = 1e-14
+
+
+def _lowest_energy(A, solve) -> float:
+    """Rayleigh quotient, relative to max(diag A), after two inverse iterations from a fixed random start."""
+    x = np.random.default_rng(0).standard_normal(A.shape[0])
+    for _ in range(2):
+        x = solve(x)
+        x /= np.linalg.norm(x)
+    return float(x @ (A @ x)) / float(A.diagonal().max())
 
 
 class LinearSolver:
