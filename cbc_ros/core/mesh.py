@@ -14,7 +14,7 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 _SIMPLEX = {"triangle": 2, "tetra": 3}
-_LOWER = {"vertex", "line", "triangle"}
+_LOWER = {"vertex": 0, "line": 1, "triangle": 2}           # lower-dimensional cell type -> dim
 
 
 class MeshError(ValueError):
@@ -152,7 +152,7 @@ def load_mesh(path, scale: float = 1.0, label_key: str | None = None, orient: bo
     vol = types & set(_SIMPLEX)
     if "tetra" in vol:
         vol = {"tetra"}
-    unsupported = types - set(_SIMPLEX) - _LOWER
+    unsupported = types - set(_SIMPLEX) - set(_LOWER)
     if not vol or unsupported:
         raise MeshError(f"{path}: unsupported cell types {sorted(unsupported or types)}; "
                         "need first-order 'triangle' or 'tetra'")
@@ -184,14 +184,15 @@ def _node_sets(m, ctype: str) -> dict:
         arr = np.asarray(arr)
         if arr.ndim == 1 and (arr.dtype.kind in "biu"):
             sets[name] = np.flatnonzero(arr)
-    names = {int(v[0]): k for k, v in m.field_data.items() if len(v) >= 2}
+    # gmsh physical tags are unique per dimension only: look names up by (tag, dim).
+    names = {(int(v[0]), int(v[1])): k for k, v in m.field_data.items() if len(v) >= 2}
     phys = m.cell_data.get("gmsh:physical")
     if phys is not None:
         for i, block in enumerate(m.cells):
             if block.type == ctype:
                 continue
             for tag in np.unique(phys[i]):
-                name = names.get(int(tag), f"physical_{int(tag)}")
+                name = names.get((int(tag), _LOWER[block.type]), f"physical_{int(tag)}")
                 nodes = np.unique(block.data[np.asarray(phys[i]) == tag])
                 sets[name] = np.union1d(sets.get(name, np.empty(0, np.int64)), nodes)
     return sets
