@@ -90,9 +90,9 @@ class LinearSolver:
     def _full(self, f, k):
         if f is None:
             return np.zeros((self.n, k))
-        f = np.asarray(f, dtype=float).reshape(self.n, -1)
+        f = _columns(f, self.n, k, "force")
         _check_finite(f, "force")
-        return np.broadcast_to(f, (self.n, k)) if f.shape[1] == 1 else f
+        return f
 
     def solve(self, f=None, prescribed=None, extra_dofs=None, extra_values=None):
         """Displacements and reactions for nodal forces ``f`` (n,) or (n, k).
@@ -107,8 +107,8 @@ class LinearSolver:
         vec = all(len(s) < 2 for s in shapes)
         F = np.array(self._full(f, k))
         g = np.zeros((self.fixed.size, k)) if prescribed is None else \
-            np.broadcast_to(np.asarray(prescribed, float).reshape(self.fixed.size, -1), (self.fixed.size, k))
-        _check_finite(g, "prescribed displacement")
+            _columns(prescribed, self.fixed.size, k, "prescribed")
+        _check_finite(g, "prescribed displacement", self.fixed)
         rhs = F[self.free] - self._Kfc @ g
         uf = self._solve(rhs)
         if extra_dofs is not None and len(extra_dofs):
@@ -125,14 +125,16 @@ class LinearSolver:
         return (u[:, 0], r[:, 0]) if vec else (u, r)
 
     def _extra(self, uf, dofs, values, k):
+        if np.any((dofs < 0) | (dofs >= self.n)):
+            raise ValueError(f"extra prescribed DOF(s) {dofs[(dofs < 0) | (dofs >= self.n)].tolist()} "
+                             f"outside [0, {self.n})")
         pos = self._free_pos[dofs]
         if np.any(pos < 0):
             raise ValueError(f"extra prescribed DOF(s) {dofs[pos < 0].tolist()} are already fixed")
         if len(np.unique(pos)) != len(pos):
             raise ValueError("extra prescribed DOFs repeat")
-        vals = np.zeros((len(dofs), k)) if values is None else \
-            np.broadcast_to(np.asarray(values, float).reshape(len(dofs), -1), (len(dofs), k))
-        _check_finite(vals, "prescribed displacement")
+        vals = np.zeros((len(dofs), k)) if values is None else _columns(values, len(dofs), k, "extra_values")
+        _check_finite(vals, "prescribed displacement", dofs)
         E = np.zeros((self.free.size, len(dofs)))
         E[pos, np.arange(len(dofs))] = 1.0
         AE = self._solve(E)                       # A^-1 E, one column per extra DOF
@@ -141,10 +143,19 @@ class LinearSolver:
         return uf + AE @ lam
 
 
-def _check_finite(a, name):
+def _columns(a, rows: int, k: int, name: str) -> np.ndarray:
+    """``a`` as a (rows, k) float array; (rows,) and (rows, 1) broadcast over the k load cases."""
+    a = np.asarray(a, dtype=float)
+    if a.ndim not in (1, 2) or a.shape[0] != rows or (a.ndim == 2 and a.shape[1] not in (1, k)):
+        raise ValueError(f"{name} must have shape ({rows},) or ({rows}, {k}), got {a.shape}")
+    return np.broadcast_to(a.reshape(rows, -1), (rows, k))
+
+
+def _check_finite(a, name, dofs=None):
     bad = np.flatnonzero(~np.isfinite(np.asarray(a)).all(axis=-1) if np.ndim(a) > 1 else ~np.isfinite(a))
     if bad.size:
-        raise ValueError(f"{name} is not finite at DOF {bad[0]} (of {bad.size} such entries)")
+        dof = bad[0] if dofs is None else dofs[bad[0]]
+        raise ValueError(f"{name} is not finite at DOF {dof} (of {bad.size} such entries)")
 
 
 def node_dofs(nodes, dim: int, components=None) -> np.ndarray:
