@@ -1,0 +1,41 @@
+"""Benchmark dispatcher: ``python -m cbc_ros.bench <name> [options]``; ``<name> --help`` lists its options.
+
+Each benchmark is a module with ``main(argv) -> int``, imported only when chosen (so a ROS benchmark's
+imports never load for the numerical ones).  Adding a benchmark is one line in ``SUBCOMMANDS``.
+"""
+from __future__ import annotations
+
+import importlib
+import sys
+
+# name: (module with main(argv), one-line description)
+SUBCOMMANDS = {
+    "assembly": ("cbc_ros.bench.assembly", "stiffness assembly of a ~100k-tetrahedron box"),
+}
+
+
+def usage() -> str:
+    """The list of benchmarks, as printed by ``--help``."""
+    width = max(map(len, SUBCOMMANDS))
+    lines = ["usage: python -m cbc_ros.bench <name> [options]   (<name> --help for its options)", "",
+             "benchmarks:"]
+    lines += [f"  {name:<{width}}  {text}" for name, (_, text) in SUBCOMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """Run the benchmark named by the first argument with the remaining arguments."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in SUBCOMMANDS:
+        print(f"unknown benchmark {name!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(SUBCOMMANDS[name][0])
+    return int(module.main(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
