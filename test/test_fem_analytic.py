@@ -130,7 +130,8 @@ def test_manufactured_solution_derivatives_are_consistent(dim):
         eps = 0.5 * (g + np.swapaxes(g, -1, -2))
         return lam * np.trace(eps, axis1=-2, axis2=-1)[..., None, None] * np.eye(dim) + 2 * mu * eps
 
-    div = sum((stress(x + h * e)[..., :, j] - stress(x - h * e)[..., :, j]) / (2 * h) for j, e in enumerate(np.eye(dim)))
+    div = sum((stress(x + h * e)[..., :, j] - stress(x - h * e)[..., :, j]) / (2 * h)
+              for j, e in enumerate(np.eye(dim)))
     assert np.allclose(ms.body(x), -div, rtol=0, atol=1e-6 * np.abs(div).max())
 
 

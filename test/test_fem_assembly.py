@@ -117,12 +117,13 @@ def test_displacement_patch_test(mesh, seed):
     assert np.abs(r.reshape(-1, mesh.dim).sum(axis=0)).max() <= 1e-10 * np.abs(r).max()
 
 
-@pytest.mark.parametrize("plane", ["strain", "stress"])
-def test_force_patch_test(mesh, plane):
+def test_force_patch_test(mesh):
     """Tractions sigma n of a constant stress as nodal forces, only rigid modes held: constant strain back."""
-    if mesh.dim == 3 and plane == "stress":
-        pytest.skip("plane stress is 2D only")
-    mesh = homogeneous(mesh)
+    for plane in (["strain", "stress"] if mesh.dim == 2 else ["strain"]):   # plane only matters in 2D
+        check_force_patch(homogeneous(mesh), plane)
+
+
+def check_force_patch(mesh, plane):
     E, nu = 2.0e3, 0.35
     rng = np.random.default_rng(7)
     S = rng.standard_normal((mesh.dim, mesh.dim))

@@ -70,8 +70,10 @@ def report(res: dict) -> str:
 
 def main(argv=None) -> int:
     """Command-line entry: parse options, run, print."""
-    parser = argparse.ArgumentParser(prog="python -m cbc_ros.bench assembly", description="Time stiffness assembly (element matrices, sparse summation, total) on a box of "
-                                     "about N linear tetrahedra.")
+    parser = argparse.ArgumentParser(
+        prog="python -m cbc_ros.bench assembly",
+        description="Time stiffness assembly (element matrices, sparse summation, total) on a box of about N "
+                    "linear tetrahedra.")
     parser.add_argument("--cells", type=int, default=100_000, help="target number of tetrahedra (default 100000)")
     parser.add_argument("--repeat", type=int, default=5, help="timed runs per stage after one warm-up (default 5)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the node perturbation")
