@@ -261,3 +261,10 @@ def test_surface_triangles_in_3d_are_not_a_volume_mesh(tmp_path):
     meshio.write(path, meshio.Mesh(UNIT_TET[:4], [("triangle", np.array([[0, 1, 2], [0, 1, 3]]))]))
     with pytest.raises(MeshError, match=re.escape("3D mesh needs cells with 4 nodes, got shape (2, 3)")):
         load_mesh(path)
+
+
+def test_assembly_refuses_non_finite_coordinates_instead_of_returning_nan():
+    mesh = two_tets()
+    mesh.points[4, 0] = np.nan
+    with pytest.raises(MeshError, match=r"node 4 has non-finite coordinates \[nan, 1\.0, 1\.0\]"):
+        stiffness(mesh, {1: (1.0, 0.3)})

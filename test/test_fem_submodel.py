@@ -128,3 +128,12 @@ def test_empty_selection_is_rejected():
     mesh = box_mesh((1.0, 1.0), (2, 2))
     with pytest.raises(ValueError, match="sub-model selection contains no cells"):
         extract_submodel(mesh, np.zeros(len(mesh.cells), bool))
+
+
+def test_bad_selections_are_rejected():
+    mesh = box_mesh((1.0, 1.0), (2, 2))                           # 8 cells, 9 nodes
+    with pytest.raises(ValueError, match=r"cell mask must have shape \(8,\) \(one entry per cell\), got \(9,\)"):
+        extract_submodel(mesh, np.ones(mesh.n_nodes, bool))       # a node mask is not a cell mask
+    for bad in (-1, 8):
+        with pytest.raises(ValueError, match=rf"cell indices must lie in \[0, 8\), got {bad}"):
+            extract_submodel(mesh, [0, bad])

@@ -58,6 +58,9 @@ def element_elasticity(mesh: Mesh, materials, plane: str = "strain") -> np.ndarr
 
 def element_stiffness(mesh: Mesh, materials, plane: str = "strain", thickness: float = 1.0) -> np.ndarray:
     """Element stiffness matrices, shape (m, (dim + 1) * dim, (dim + 1) * dim)."""
+    nan = np.flatnonzero(~np.isfinite(mesh.points).all(axis=1))
+    if nan.size:
+        raise MeshError(f"node {nan[0]} has non-finite coordinates {mesh.points[nan[0]].tolist()}")
     vol = signed_volumes(mesh.points, mesh.cells)
     bad = np.flatnonzero(vol <= 0)
     if bad.size:

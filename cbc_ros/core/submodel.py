@@ -43,7 +43,13 @@ def extract_submodel(mesh: Mesh, cell_mask) -> SubModel:
     Node sets are restricted to the sub-model's nodes and renumbered.
     """
     cell_mask = np.asarray(cell_mask)
+    m = len(mesh.cells)
+    if cell_mask.dtype == bool and cell_mask.shape != (m,):
+        raise ValueError(f"cell mask must have shape ({m},) (one entry per cell), got {cell_mask.shape}")
     cells_idx = np.flatnonzero(cell_mask) if cell_mask.dtype == bool else np.unique(cell_mask.astype(np.int64))
+    if cells_idx.size and (cells_idx[0] < 0 or cells_idx[-1] >= m):
+        bad = cells_idx[0] if cells_idx[0] < 0 else cells_idx[-1]
+        raise ValueError(f"cell indices must lie in [0, {m}), got {bad}")
     if cells_idx.size == 0:
         raise ValueError("sub-model selection contains no cells")
     cells = mesh.cells[cells_idx]
