@@ -1,0 +1,126 @@
+"""``python -m cbc_ros.experiments {table1,fig3,all} --out DIR [options]``: the paper's experiments.
+
+Prints markdown tables (the paper's figures in brackets), writes ``table1.json/.md/.png`` and
+``fig3.json/.md/.png`` into DIR, and shows progress on stderr.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from ..core.registry import DEFAULT, ESTIMATORS
+from . import report, scenes
+from .fig3 import DEFAULT_MS, fig3
+from .plots import plot_fig3, plot_table1
+from .table1 import pelvis_table, phantom_table
+
+
+def _ints(text: str) -> tuple:
+    return tuple(int(v) for v in text.split(","))
+
+
+def _floats(text: str) -> tuple:
+    return tuple(float(v) for v in text.split(","))
+
+
+def _box(text: str):
+    v = _floats(text)
+    if len(v) % 2:
+        raise argparse.ArgumentTypeError(f"a box needs 2 x dim numbers (lo..., hi...), got {text!r}")
+    return v[:len(v) // 2], v[len(v) // 2:]
+
+
+def parser() -> argparse.ArgumentParser:
+    """The command-line options (lengths in m)."""
+    p = argparse.ArgumentParser(prog="python -m cbc_ros.experiments", description=__doc__.splitlines()[0])
+    p.add_argument("what", choices=("table1", "fig3", "all"))
+    p.add_argument("--out", type=Path, default=Path("results"), help="output directory")
+    p.add_argument("--estimators", type=lambda s: s.split(","), default=None,
+                   help=f"comma-separated subset of {','.join(ESTIMATORS)} (default: all registered)")
+    p.add_argument("--scenes", type=lambda s: s.split(","), default=["2D", "3D", "pelvis"],
+                   help="Table I scenes: 2D,3D,pelvis")
+    p.add_argument("--snr", type=float, default=20.0)
+    p.add_argument("--trials", type=int, default=10, help="noise draws per noisy figure")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
+    p.add_argument("--nu", type=float, default=0.49, help="Poisson's ratio (all scenes)")
+    p.add_argument("--mesh2d", default=None, help="2D phantom mesh file (mm) or 'box' (default meshes/phantom2d.vtu)")
+    p.add_argument("--div2d", type=_ints, default=(21, 24), help="2D box_mesh divisions (with --mesh2d box)")
+    p.add_argument("--roi2d", type=_box, default=((0.04, 0.08), (0.10, 0.16)), help="2D ROI box (with box mesh)")
+    p.add_argument("--plane", choices=("stress", "strain"), default="stress", help="2D plane model")
+    p.add_argument("--div3d", type=_ints, default=(14, 14, 16), help="3D phantom divisions")
+    p.add_argument("--roi3d", type=_box, default=((0.04, 0.04, 0.08), (0.10, 0.10, 0.16)), help="3D ROI box")
+    p.add_argument("--pelvis-mesh", default=None, help="pelvis mesh file (mm; default meshes/pelvis.vtu)")
+    p.add_argument("--M", type=int, default=3, help="2D observation directions for Table I")
+    p.add_argument("--eval2d", type=int, default=7, help="2D evaluation directions")
+    p.add_argument("--mn3d", type=_ints, default=(3, 3), help="3D observation/evaluation grid m,n")
+    p.add_argument("--fig3-M", type=_ints, default=DEFAULT_MS, help="Fig. 3 values of M")
+    return p
+
+
+def run_table1(a, est) -> dict:
+    """Table I(A) on the chosen phantoms and Table I(B) on the pelvis; returns the JSON document."""
+    tables, pelvis = {}, None
+    if "2D" in a.scenes:
+        exp = scenes.phantom2d(a.mesh2d, divisions=a.div2d, roi_box=a.roi2d, nu=a.nu, plane=a.plane)
+        tables["2D"] = phantom_table(exp, est, a.snr, a.trials, a.seed, a.jobs, (a.M,), (a.eval2d,))
+    if "3D" in a.scenes:
+        exp = scenes.phantom3d(divisions=a.div3d, roi_box=a.roi3d, nu=a.nu)
+        tables["3D"] = phantom_table(exp, est, a.snr, a.trials, a.seed, a.jobs, a.mn3d, a.mn3d)
+    if "pelvis" in a.scenes:
+        pelvis = pelvis_table(scenes.pelvis(a.pelvis_mesh, nu=a.nu), est, jobs=a.jobs)
+    checks = report.acceptance(tables, pelvis)
+    md = []
+    if tables:
+        md += ["### Table I(A): average error delta (%), ours (paper)", "", report.table_a_markdown(tables), ""]
+    if pelvis:
+        md += ["### Table I(B): synthetic male pelvis, ours (paper)", "", report.table_b_markdown(pelvis), ""]
+    md += [f"### Acceptance (default estimator: {DEFAULT})", "", report.acceptance_markdown(checks), ""]
+    text = "\n".join(md)
+    print(text, flush=True)
+    (a.out / "table1.md").write_text(text, encoding="utf-8")
+    doc = {"A": tables, "B": pelvis, "acceptance": checks, "default_estimator": DEFAULT}
+    report.write_json(a.out / "table1.json", doc)
+    plot_table1(tables, pelvis, a.out / "table1.png")
+    return doc
+
+
+def run_fig3(a, est) -> dict:
+    """Fig. 3 on the 2D phantom; returns the JSON document."""
+    exp = scenes.phantom2d(a.mesh2d, divisions=a.div2d, roi_box=a.roi2d, nu=a.nu, plane=a.plane)
+    res = fig3(exp, a.fig3_M, est, a.snr, a.trials, a.seed, a.jobs, (a.eval2d,))
+    text = "### Fig. 3: 2D error delta (%) against the number of observations M\n\n" + report.fig3_markdown(res)
+    print(text, flush=True)
+    (a.out / "fig3.md").write_text(text, encoding="utf-8")
+    report.write_json(a.out / "fig3.json", res)
+    plot_fig3(res, a.out / "fig3.png")
+    return res
+
+
+def main(argv=None) -> int:
+    """Run the chosen experiments; returns the process exit code."""
+    a = parser().parse_args(argv)
+    est = a.estimators
+    if est is not None:
+        unknown = sorted(set(est) - set(ESTIMATORS))
+        if unknown:
+            print(f"unknown estimator(s) {unknown}; choose from {sorted(ESTIMATORS)}", file=sys.stderr)
+            return 2
+    a.out.mkdir(parents=True, exist_ok=True)
+    timings = {}
+    for name, fn in (("table1", run_table1), ("fig3", run_fig3)):
+        if a.what in (name, "all"):
+            start = time.perf_counter()
+            print(f"{name}: running ...", file=sys.stderr, flush=True)
+            fn(a, est)
+            timings[name] = time.perf_counter() - start
+            print(f"{name}: done in {timings[name]:.1f} s", file=sys.stderr, flush=True)
+    report.write_json(a.out / "timings.json", {"seconds": timings, "jobs": a.jobs, "argv": sys.argv[1:]})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,101 @@
+"""Shared experiment machinery: palpation rows with their ground truth, fitting an estimator from
+(optionally noisy) observations, the paper's error, and a task map over worker processes.
+
+Noise draws are seeded by (seed, experiment, row, trial) only, so every estimator sees the same noisy
+observations and results do not depend on the number of worker processes.
+"""
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import sys
+import time
+import zlib
+
+import numpy as np
+
+from ..core.registry import make_estimator
+from ..core.roi import RoiSolver, delta
+from . import interactions as ia
+
+log = logging.getLogger(__name__)
+
+
+def palpation_rows(exp, obs_counts, eval_counts, rows=("same", "diff1", "diff2")) -> dict:
+    """Ground truth per row: ``{row: {"obs": [(node, D, U)], "eval": (node, D, U)}}`` with probe node
+    (ROI numbering), palpations D (q, d) and full-model ROI displacements U (q, n_roi, d)."""
+    pts, layout = exp.roi.mesh.points, ia.LAYOUTS[exp.dim]
+    D_obs = ia.directions(exp.dim, obs_counts, exp.d0)
+    D_eval = ia.directions(exp.dim, eval_counts, exp.d0)
+    cache = {}
+
+    def truth(node, D):
+        key = (node, D.tobytes())
+        if key not in cache:
+            cache[key] = exp.palpate([node], D[:, None, :])
+        return cache[key]
+
+    out = {}
+    for row in rows:
+        obs_f, eval_f = layout[row]
+        obs = [ia.probe_node(pts, exp.probe_surface, f) for f in obs_f]
+        ev = ia.probe_node(pts, exp.probe_surface, eval_f)
+        out[row] = {"obs": [(n, D_obs, truth(n, D_obs)) for n in obs], "eval": (ev, D_eval, truth(ev, D_eval))}
+    return out
+
+
+def fit(exp, name: str, observations, snr=None, rng=None):
+    """An estimator ``name`` fed every observation ``(node, D, U)``; noise U(-a, a), a = max|u|/snr, when
+    snr is given.  Returns the estimated Compliance."""
+    est = make_estimator(name, exp.roi)
+    for node, _, U in observations:
+        known = np.append(exp.roi.fixed, node)
+        for u in U:
+            est.update(u if snr is None else ia.add_noise(u, known, snr, rng), [node])
+    return est.estimate()
+
+
+def palpation_error(solver: RoiSolver, evaluation, d0: float) -> float:
+    """Mean of the paper's delta (fraction) over the evaluation palpations ``(node, D, U)``."""
+    node, D, U = evaluation
+    u = solver.solve(nodes=[node], values=D[:, None, :])
+    return float(np.mean([delta(u[k], U[k], d0) for k in range(len(D))]))
+
+
+def noise_rng(seed: int, *keys) -> np.random.Generator:
+    """A generator seeded by the seed and string/int keys (stable across processes and runs)."""
+    return np.random.default_rng([seed] + [zlib.crc32(str(k).encode()) for k in keys])
+
+
+# -- a task map over forked workers ----------------------------------------------------------------
+_STATE: dict = {}
+
+
+def map_tasks(fn, tasks: list, state: dict, jobs: int = 1, label: str = "") -> list:
+    """``[fn(state, t) for t in tasks]``, in ``jobs`` forked processes when jobs > 1; prints progress.
+
+    fn must be a module-level function; ``state`` (scenes, factorisations) reaches the workers by fork.
+    """
+    _STATE.clear()
+    _STATE.update(state, _fn=fn)
+    start, results, n = time.perf_counter(), [], len(tasks)
+    step = max(1, n // 10)
+    if jobs > 1 and n > 1 and "fork" in mp.get_all_start_methods():
+        with mp.get_context("fork").Pool(min(jobs, n)) as pool:
+            for i, r in enumerate(pool.imap(_call, tasks), 1):
+                results.append(r)
+                _progress(label, i, n, step, start)
+    else:
+        for i, t in enumerate(tasks, 1):
+            results.append(_call(t))
+            _progress(label, i, n, step, start)
+    return results
+
+
+def _call(task):
+    return _STATE["_fn"](_STATE, task)
+
+
+def _progress(label, i, n, step, start):
+    if i % step == 0 or i == n:
+        print(f"  [{label}] {i}/{n} tasks, {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)

@@ -1,0 +1,184 @@
+"""The experiments' models: 2D phantom, 3D phantom and synthetic pelvis, with ROI faces and baselines.
+
+An :class:`ExperimentScene` wraps a core :class:`~cbc_ros.core.scene.Scene` with what the experiments
+need besides: the conventional boundary conditions of the paper (NOTES item 9) as keyword arguments of
+:class:`~cbc_ros.core.roi.RoiSolver`, the probe surface, and ground truth from the full model through one
+factorisation of ``K_full`` (palpation: prescribed displacement of a probe node via the solver's extra
+DOFs; needle: nodal forces).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from ..core.materials import Material
+from ..core.mesh import box_mesh, load_mesh
+from ..core.scene import Scene
+from ..core.solve import LinearSolver, node_dofs
+from ..core.submodel import cells_in_box
+
+log = logging.getLogger(__name__)
+
+MESH_DIR = Path(__file__).resolve().parents[2] / "meshes"
+PHANTOM_STRAIN = 0.003                     # palpation magnitude: 0.3 % of the full depth (NOTES item 6)
+
+
+@dataclass
+class ExperimentScene:
+    """A full model with its ROI, the probe surface and the conventional baselines.
+
+    baselines: name -> RoiSolver keyword arguments (``fixed``, ``normal``); probe_surface: ROI nodes
+    where palpations may be applied (free skin, not interface); d0: palpation magnitude (m).
+    """
+
+    name: str
+    scene: Scene
+    baselines: dict
+    probe_surface: np.ndarray
+    d0: float
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def roi(self):
+        """The ROI model (ROI node numbering)."""
+        return self.scene.roi
+
+    @property
+    def dim(self) -> int:
+        """Spatial dimension."""
+        return self.scene.dim
+
+    @cached_property
+    def full_solver(self) -> LinearSolver:
+        """The full model, factorised once with its fixed nodes held."""
+        return LinearSolver(self.scene.K_full, node_dofs(self.scene.fixed, self.dim))
+
+    def palpate(self, roi_nodes, values) -> np.ndarray:
+        """Full-model ROI displacements (q, n_roi, d) for prescribed displacements ``values`` (q, k, d)
+        of the ROI nodes ``roi_nodes`` (k,)."""
+        roi_nodes = np.asarray(roi_nodes, np.int64).ravel()
+        values = np.asarray(values, float).reshape(-1, roi_nodes.size * self.dim)
+        dofs = node_dofs(self.scene.sub.node_map[roi_nodes], self.dim)
+        u, _ = self.full_solver.solve(extra_dofs=dofs, extra_values=values.T)
+        return self.roi_part(u.T)
+
+    def load(self, forces_full) -> np.ndarray:
+        """Full-model displacements (q, n_full, d) for full-model nodal forces (q, n_full, d)."""
+        n, d = self.scene.full.n_nodes, self.dim
+        F = np.asarray(forces_full, float).reshape(-1, n * d)
+        u, _ = self.full_solver.solve(F.T)
+        return u.T.reshape(-1, n, d)
+
+    def roi_part(self, u_full) -> np.ndarray:
+        """The ROI nodes' rows of full-model displacements (..., n_full d or n_full, d) -> (..., n_roi, d)."""
+        u = np.asarray(u_full).reshape(*np.shape(u_full)[:-1], -1, self.dim) if np.shape(u_full)[-1] != self.dim \
+            else np.asarray(u_full)
+        return u[..., self.scene.sub.node_map, :]
+
+
+def box_faces(points: np.ndarray, rel_tol: float = 1e-6) -> dict:
+    """ROI node sets on the faces of the ROI's bounding box: ``min{a}`` / ``max{a}`` per axis a."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    tol = rel_tol * float(np.max(hi - lo))
+    faces = {}
+    for a in range(points.shape[1]):
+        faces[f"min{a}"] = np.flatnonzero(np.abs(points[:, a] - lo[a]) <= tol)
+        faces[f"max{a}"] = np.flatnonzero(np.abs(points[:, a] - hi[a]) <= tol)
+    return faces
+
+
+def phantom_baselines(points: np.ndarray) -> dict:
+    """NOTES item 9: ``bottom`` (ROI bottom face held in all directions) and ``all fix`` (also every
+    side face held in its normal direction).  The last axis is vertical."""
+    faces = box_faces(points)
+    up = points.shape[1] - 1
+    bottom = faces[f"min{up}"]
+    sides = [(faces[f"{end}{a}"], a) for a in range(up) for end in ("min", "max")]
+    return {"bottom": {"fixed": [bottom]}, "all fix": {"fixed": [bottom], "normal": sides}}
+
+
+def _phantom(name, full, roi_cells, fixed, materials, plane, thickness, meta) -> ExperimentScene:
+    scene = Scene(full, materials, fixed, roi_cells, plane, thickness)
+    pts = scene.roi.mesh.points
+    up = scene.dim - 1
+    top = box_faces(pts)[f"max{up}"]
+    probe = np.intersect1d(top, scene.roi.classes["surface"])
+    depth = float(np.ptp(full.points[:, up]))
+    meta = dict(meta, full_nodes=full.n_nodes, roi_nodes=scene.roi.mesh.n_nodes,
+                interface_nodes=int(scene.roi.interface.size), depth_m=depth)
+    return ExperimentScene(name, scene, phantom_baselines(pts), probe, PHANTOM_STRAIN * depth, meta)
+
+
+def phantom3d(lengths=(0.14, 0.14, 0.16), divisions=(14, 14, 16), roi_box=((0.04, 0.04, 0.08), (0.10, 0.10, 0.16)),
+              E: float = 10e3, nu: float = 0.49) -> ExperimentScene:
+    """The paper's 3D phantom: box of Kuhn-split tetrahedra, bottom (z = 0) fixed, ROI = cells in ``roi_box``."""
+    full = box_mesh(lengths, divisions)
+    mask = cells_in_box(full, *roi_box)
+    meta = {"mesh": f"box_mesh {list(lengths)} m, {list(divisions)} divisions", "roi_box_m": np.asarray(roi_box).tolist(),
+            "E_Pa": E, "nu": nu}
+    return _phantom("3D", full, mask, full.node_sets["min2"], {1: Material(E, nu)}, "strain", 1.0, meta)
+
+
+def phantom2d(mesh_path=None, lengths=(0.14, 0.16), divisions=(21, 24), roi_box=((0.04, 0.08), (0.10, 0.16)),
+              E: float = 10e3, nu: float = 0.49, plane: str = "stress", thickness: float = 0.01) -> ExperimentScene:
+    """The paper's 2D phantom: 140 x 160 mm, 10 mm thick, bottom fixed, 60 x 80 mm ROI at the top centre.
+
+    mesh_path: a mesh file in mm with cell data ``roi`` and point data ``bottom`` (default
+    ``meshes/phantom2d.vtu`` when it exists; ``"box"`` or a missing file: a structured ``box_mesh`` with
+    ``divisions`` and ``roi_box``).  plane: 'stress' (default: a 10 mm slab loaded in its plane) or 'strain'.
+    """
+    path = MESH_DIR / "phantom2d.vtu" if mesh_path is None else mesh_path
+    if path != "box" and Path(path).is_file():
+        full = load_mesh(path, scale=1e-3, label_key="material")
+        roi_cells = load_mesh(path, scale=1e-3, label_key="roi").labels == 1
+        fixed = full.node_sets["bottom"]
+        desc = str(path)
+    else:
+        if mesh_path not in (None, "box"):
+            raise FileNotFoundError(f"2D phantom mesh {mesh_path} not found")
+        full = box_mesh(lengths, divisions)
+        roi_cells = cells_in_box(full, *roi_box)
+        fixed = full.node_sets["min1"]
+        desc = f"box_mesh {list(lengths)} m, {list(divisions)} divisions, ROI box {np.asarray(roi_box).tolist()} m"
+    materials = {int(k): Material(E, nu) for k in np.unique(full.labels)}
+    meta = {"mesh": desc, "E_Pa": E, "nu": nu, "plane": plane, "thickness_m": thickness}
+    return _phantom("2D", full, roi_cells, fixed, materials, plane, thickness, meta)
+
+
+# Synthetic pelvis (meshes/README.md): Young's moduli per material label, and the suggested needle (mm).
+PELVIS_MODULI = {1: 15e3, 2: 20e3, 3: 10e3}          # soft tissue, prostate, bladder (Pa)
+NEEDLE_MM = ((65.5, 85.0, 0.0), (65.5, 85.0, 60.0))  # skin entry, tip inside the prostate
+
+
+def pelvis(mesh_path=None, nu: float = 0.49, moduli=None, needle_mm=NEEDLE_MM) -> ExperimentScene:
+    """The synthetic male pelvis (``meshes/pelvis.vtu``): bone fixed, ROI from the perineal skin to the prostate.
+
+    Baselines (NOTES item 9): ``only bone`` (the ROI's bone nodes, always held) and ``all`` (every ROI
+    boundary node held except the inferior skin).  Probe surface: ROI skin nodes off the interface.
+    """
+    path = MESH_DIR / "pelvis.vtu" if mesh_path is None else Path(mesh_path)
+    if not path.is_file():
+        raise FileNotFoundError(f"pelvis mesh {path} not found (scripts/make_meshes.py writes it)")
+    full = load_mesh(path, scale=1e-3, label_key="material")
+    roi_cells = load_mesh(path, scale=1e-3, label_key="roi").labels == 1
+    moduli = dict(PELVIS_MODULI if moduli is None else moduli)
+    missing = sorted(set(np.unique(full.labels).tolist()) - set(moduli))
+    if missing:
+        raise ValueError(f"pelvis material label(s) {missing} have no Young's modulus")
+    materials = {int(k): Material(float(E), nu) for k, E in moduli.items()}
+    scene = Scene(full, materials, full.node_sets["bone"], roi_cells)
+    roi = scene.roi
+    skin = roi.mesh.node_sets["skin"]
+    held = np.setdiff1d(roi.mesh.boundary_nodes(), skin)
+    baselines = {"only bone": {}, "all": {"fixed": [held]}}
+    probe = np.intersect1d(skin, roi.classes["surface"])
+    depth = float(np.ptp(full.points[:, 2]))
+    meta = {"mesh": str(path), "nu": nu, "E_Pa": {int(k): float(v) for k, v in moduli.items()},
+            "full_nodes": full.n_nodes, "roi_nodes": roi.mesh.n_nodes, "interface_nodes": int(roi.interface.size),
+            "roi_bone_nodes": int(roi.fixed.size), "roi_skin_nodes": int(skin.size), "depth_m": depth,
+            "needle_m": (np.asarray(needle_mm, float) * 1e-3).tolist()}
+    return ExperimentScene("pelvis", scene, baselines, probe, PHANTOM_STRAIN * depth, meta)
