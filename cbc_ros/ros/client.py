@@ -1,0 +1,137 @@
+"""DeformationClient: query the deformation server from a planner's own node, without blocking it.
+
+    client = DeformationClient(node)                    # topics relative to the node's namespace
+    future = client.query_force(forces, nodes=[12, 40], timeout=1.0)
+    future.add_done_callback(on_answer)                 # or: await future in an async callback
+    ...
+    answer = future.result()                            # Deformation(nodes, u, stamp)
+
+The future is an ``rclpy.task.Future`` completed from the answer subscription's callback (answers are
+matched to questions by header stamp; every query gets a fresh one), or failed with
+``QueryTimeout`` by a timer, or with ``QueryRejected`` when the server answers with an empty cloud.
+Nothing here waits inside a callback; :func:`wait` is for scripts whose executor spins elsewhere.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from rclpy.task import Future
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Header
+
+from .messages import deformation_from_cloud, query_to_cloud
+from .point_cloud import CloudError
+from .runtime import RELIABLE
+
+
+class QueryTimeout(TimeoutError):
+    """No answer within the query's timeout."""
+
+
+class QueryRejected(RuntimeError):
+    """The server could not answer (its log says why)."""
+
+
+@dataclass
+class Deformation:
+    """An answer: ROI nodes, their displacements (q, 3) in m, and the query's stamp (sec, nanosec)."""
+
+    nodes: np.ndarray
+    u: np.ndarray
+    stamp: tuple
+
+
+class DeformationClient:
+    """Sends force/displacement queries and completes one Future per query from the answer topic."""
+
+    def __init__(self, node, frame_id: str = "roi", force_topic: str = "force_query",
+                 displacement_topic: str = "displacement_query", answer_topic: str = "deformation",
+                 check_period: float = 0.02):
+        self.node, self.frame_id = node, frame_id
+        self._force = node.create_publisher(PointCloud2, force_topic, RELIABLE)
+        self._disp = node.create_publisher(PointCloud2, displacement_topic, RELIABLE)
+        self._sub = node.create_subscription(PointCloud2, answer_topic, self._on_answer, RELIABLE)
+        self._timer = node.create_timer(check_period, self._expire)
+        self._lock = threading.Lock()
+        self._pending = {}                    # stamp -> (future, deadline)
+
+    def new_stamp(self):
+        """A stamp from the node's clock, strictly later than any this process handed out before."""
+        with _STAMP_LOCK:
+            now = max(self.node.get_clock().now().nanoseconds, _LAST[0] + 1)
+            _LAST[0] = now
+        return now // 10**9, now % 10**9
+
+    def expect(self, stamp, timeout: float = 1.0) -> Future:
+        """A Future for the answer with ``stamp`` (for a query another publisher sends)."""
+        future = Future()
+        with self._lock:
+            self._pending[tuple(stamp)] = (future, time.monotonic() + timeout)
+        return future
+
+    def query_force(self, forces, nodes=None, points=None, timeout: float = 1.0, stamp=None) -> Future:
+        """Apply ``forces`` (k, d) N at ROI ``nodes`` (k,) or at ``points`` (k, d) m; Future of the answer."""
+        return self._send(self._force, "force", forces, nodes, points, timeout, stamp)
+
+    def query_displacement(self, values, nodes=None, points=None, timeout: float = 1.0, stamp=None) -> Future:
+        """Prescribe displacements ``values`` (k, d) m at ``nodes`` or ``points``; Future of the answer."""
+        return self._send(self._disp, "displacement", values, nodes, points, timeout, stamp)
+
+    def _send(self, pub, kind, vectors, nodes, points, timeout, stamp):
+        stamp = tuple(stamp) if stamp is not None else self.new_stamp()
+        header = Header(frame_id=self.frame_id)
+        header.stamp.sec, header.stamp.nanosec = int(stamp[0]), int(stamp[1])
+        msg = query_to_cloud(header, kind, vectors, nodes, points)
+        future = self.expect(stamp, timeout)
+        pub.publish(msg)
+        return future
+
+    def _on_answer(self, msg):
+        stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+        with self._lock:
+            entry = self._pending.pop(stamp, None)
+        if entry is None or entry[0].done():
+            return                                # not ours, or already timed out
+        try:
+            nodes, u = deformation_from_cloud(msg)
+        except CloudError as exc:
+            entry[0].set_exception(QueryRejected(f"malformed answer: {exc}"))
+            return
+        if nodes.size == 0:
+            entry[0].set_exception(QueryRejected("the server could not answer this query (see its log)"))
+        else:
+            entry[0].set_result(Deformation(nodes, u, stamp))
+
+    def _expire(self):
+        now = time.monotonic()
+        with self._lock:
+            late = [s for s, (_, deadline) in self._pending.items() if deadline < now]
+            expired = [self._pending.pop(s)[0] for s in late]
+        for future in expired:
+            if not future.done():
+                future.set_exception(QueryTimeout("no answer within the timeout"))
+
+    def destroy(self) -> None:
+        """Remove the client's publishers, subscription and timer from the node."""
+        for entity, destroy in ((self._force, self.node.destroy_publisher), (self._disp, self.node.destroy_publisher),
+                                (self._sub, self.node.destroy_subscription), (self._timer, self.node.destroy_timer)):
+            destroy(entity)
+
+
+_LAST = [0]                                   # newest stamp handed out (ns), per process
+_STAMP_LOCK = threading.Lock()
+
+
+def wait(future: Future, timeout: float | None = None):
+    """Block until ``future`` is done and return its result (re-raising its exception).
+
+    Only for code whose executor spins in another thread; never call it from a callback.
+    """
+    done = threading.Event()
+    future.add_done_callback(lambda _: done.set())
+    if not done.wait(timeout):
+        raise QueryTimeout("future not done within the wait timeout")
+    return future.result()

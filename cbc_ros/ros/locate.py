@@ -1,0 +1,77 @@
+"""Point location in a simplex mesh: containing element and barycentric weights, vectorised.
+
+The barycentric weights are the values of the element's linear shape functions at the point, so a
+point force ``f`` at ``p`` is the nodal load ``w_k f`` on the element's nodes ``k`` (consistent: it
+does the same work as ``f`` on every displacement field the mesh can represent).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+class OutsideMeshError(ValueError):
+    """A point that lies in no element of the mesh."""
+
+
+class Locator:
+    """Find, for points (q, d), the element containing each and its barycentric weights (q, d + 1).
+
+    Candidates are the elements with the ``k`` nearest centroids; points that none of them contains
+    are checked against every element, so the answer does not depend on ``k``.
+    """
+
+    def __init__(self, mesh, k: int = 16):
+        X = mesh.points[mesh.cells]                           # (m, d+1, d)
+        self.cells = mesh.cells
+        self._x0 = X[:, 0, :]
+        self._inv = np.linalg.inv(X[:, 1:, :] - X[:, :1, :])  # p - x0 = lam @ J  ->  lam = (p - x0) @ J^-1
+        self._tree = cKDTree(X.mean(axis=1))
+        self._k = min(k, len(mesh.cells))
+        self.nodes = cKDTree(mesh.points)
+        self.size = float(np.ptp(mesh.points, axis=0).max())
+
+    def weights(self, cells: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Barycentric weights (..., d + 1) of ``points`` in ``cells`` (broadcast together)."""
+        lam = np.einsum("...d,...de->...e", points - self._x0[cells], self._inv[cells])
+        return np.concatenate([1.0 - lam.sum(axis=-1, keepdims=True), lam], axis=-1)
+
+    def locate(self, points, rel_tol: float = 1e-9):
+        """Containing element (q,) and weights (q, d + 1); raises OutsideMeshError for the first outside point."""
+        points = np.atleast_2d(np.asarray(points, float))
+        _, cand = self._tree.query(points, k=self._k)
+        cand = cand.reshape(len(points), -1)
+        cell, best = self._best(cand, points)
+        miss = np.flatnonzero(best < -rel_tol)
+        for i in miss:                                         # rare: a point far from any centroid
+            every = np.arange(len(self.cells))[None, :]
+            c, b = self._best(every, points[i:i + 1])
+            cell[i], best[i] = c[0], b[0]
+        outside = np.flatnonzero(best < -rel_tol)
+        if outside.size:
+            i = int(outside[0])
+            raise OutsideMeshError(f"point {i} at {points[i].tolist()} m lies outside the ROI mesh "
+                                   f"({outside.size} such points)")
+        return cell, np.clip(self.weights(cell, points), 0.0, None)
+
+    def _best(self, cand, points):
+        w = self.weights(cand, points[:, None, :])            # (q, k, d+1)
+        score = w.min(axis=-1)
+        j = score.argmax(axis=1)
+        rows = np.arange(len(points))
+        return cand[rows, j].copy(), score[rows, j]
+
+    def spread(self, points, vectors, n_nodes: int) -> np.ndarray:
+        """Nodal loads (n_nodes, d) equivalent to point loads ``vectors`` (q, d) at ``points``."""
+        cell, w = self.locate(points)
+        w = w / w.sum(axis=1, keepdims=True)
+        out = np.zeros((n_nodes, np.shape(vectors)[1]))
+        np.add.at(out, self.cells[cell], w[:, :, None] * np.asarray(vectors, float)[:, None, :])
+        return out
+
+    def nearest_vertex(self, points):
+        """For each point: its element's vertex with the largest weight, and the distance to it (m)."""
+        points = np.atleast_2d(np.asarray(points, float))
+        cell, w = self.locate(points)
+        node = self.cells[cell, w.argmax(axis=1)]
+        return node, np.linalg.norm(points - self.nodes.data[node], axis=1)

@@ -1,0 +1,245 @@
+"""PointCloud2 messages of the cbc_ros interfaces <-> core arrays; plain functions, no Node.
+
+Every cloud carries x, y, z (m) in the ROI frame; 2D scenes use z = 0 and need zero out-of-plane
+components.  ``node`` fields are ROI node indices.  Without a ``node`` field, points are matched to
+ROI nodes by position within ``tol`` (observations, compliance) or located in the ROI mesh (queries).
+Every problem raises :class:`MessageError` (a :class:`CloudError`) naming it; nothing is half-applied.
+
+Layouts (what the nodes send):
+
+- observation: x y z (rest) ux uy uz float64, node uint32, manipulated uint8 (1 = probe applied here)
+- compliance: x y z float32, node uint32, kxx kyy kzz kxy kxz kyz float64 (N/m), one point per
+  interface node
+- force_query: x y z or node; fx fy fz (N).  Loads between nodes are spread by the shape functions.
+- displacement_query: x y z or node; dx dy dz (m).  Prescribed at the nearest vertex of the element
+  holding the point, if within ``snap`` (m): the ROI solver prescribes nodal DOFs only, and a
+  multi-point constraint ``sum_k w_k u_k = d`` is not supported.
+- deformation: x y z (deformed) float32, ux uy uz float64, node uint32, one point per ROI node
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..core.compliance import Compliance
+from ..core.estimators import ObservationError, check_observation
+from .locate import OutsideMeshError
+from .point_cloud import CloudError, cloud_to_arrays, create_cloud
+
+XYZ = ("x", "y", "z")
+FLOAT, INT = "float", {"uint", "int"}
+_PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+K_NAMES = ("kxx", "kyy", "kzz", "kxy", "kxz", "kyz")
+
+
+class MessageError(CloudError):
+    """A message that is well-formed PointCloud2 but does not fit this ROI or interface."""
+
+
+def check_frame(msg, frame_id: str) -> None:
+    """Raise MessageError when the message's frame is not ``frame_id``."""
+    if msg.header.frame_id != frame_id:
+        raise MessageError(f"frame_id {msg.header.frame_id!r} is not the ROI frame {frame_id!r}")
+
+
+def _vectors(cols, names, d, what):
+    v = np.stack([cols[k] for k in names], axis=1)
+    if d == 2 and np.any(v[:, 2] != 0):
+        i = int(np.flatnonzero(v[:, 2])[0])
+        raise MessageError(f"{what} of point {i} has out-of-plane component {names[2]} = {v[i, 2]} in a 2D scene")
+    return v[:, :d]
+
+
+def _nodes_from_field(cols, n):
+    node = cols["node"]
+    bad = np.flatnonzero((node < 0) | (node >= n))
+    if bad.size:
+        raise MessageError(f"unknown node {node[bad[0]]} at point {bad[0]}: the ROI has nodes 0..{n - 1}")
+    return node
+
+
+def match_nodes(cols, points, tree, tol: float, require_xyz: bool = True) -> np.ndarray:
+    """ROI node of every point, from the ``node`` field (checked against x, y, z) or by position."""
+    n, d = points.shape
+    has_xyz = all(k in cols for k in XYZ)
+    if "node" not in cols and not has_xyz:
+        raise MessageError("points need a 'node' field or x, y, z")
+    if require_xyz and not has_xyz:
+        raise MessageError("missing position field(s) x, y, z")
+    xyz = _vectors(cols, XYZ, d, "position") if has_xyz else None
+    if "node" in cols:
+        node = _nodes_from_field(cols, n)
+        if xyz is not None:
+            off = np.linalg.norm(xyz - points[node], axis=1)
+            if off.size and off.max() > tol:
+                i = int(off.argmax())
+                raise MessageError(f"point {i} names node {node[i]} at {points[node[i]].tolist()} m but lies at "
+                                   f"{xyz[i].tolist()} m ({off[i]:.3g} m > tolerance {tol} m)")
+        return node
+    dist, node = tree.query(xyz)
+    if dist.max() > tol:
+        i = int(dist.argmax())
+        raise MessageError(f"point {i} at {xyz[i].tolist()} m is {dist[i]:.3g} m from the nearest ROI node "
+                           f"(tolerance {tol} m): unknown node")
+    return node.astype(np.int64)
+
+
+def _unique(node, what):
+    vals, counts = np.unique(node, return_counts=True)
+    if np.any(counts > 1):
+        raise MessageError(f"duplicate node {vals[counts > 1][0]} in {what} ({int((counts > 1).sum())} repeated)")
+
+
+def observation_from_cloud(msg, roi, tree, frame_id: str, tol: float):
+    """Validated :class:`Observation` (u (n, d), manipulated ROI nodes) from an observation cloud."""
+    check_frame(msg, frame_id)
+    required = dict.fromkeys(XYZ + ("ux", "uy", "uz"), FLOAT)
+    cols = cloud_to_arrays(msg, required, {"node": INT, "manipulated": INT})
+    pts = roi.mesh.points
+    n, d = pts.shape
+    q = len(cols["x"])
+    if q != n:
+        raise MessageError(f"observation has {q} points; the ROI has {n} nodes and every node must be observed")
+    node = match_nodes(cols, pts, tree, tol)
+    _unique(node, "observation")
+    u = np.empty((n, d))
+    u[node] = _vectors(cols, ("ux", "uy", "uz"), d, "displacement")
+    flags = cols.get("manipulated", np.zeros(q, np.int64))
+    if np.any((flags != 0) & (flags != 1)):
+        raise MessageError(f"field 'manipulated' must be 0 or 1, got {sorted(set(flags.tolist()) - {0, 1})[:5]}")
+    try:
+        return check_observation(roi, u, node[flags == 1])
+    except ObservationError as exc:
+        raise MessageError(str(exc)) from exc
+
+
+def compliance_to_cloud(header, comp: Compliance, points) -> object:
+    """Compliance cloud: one point per interface node with its spring block (N/m)."""
+    d = comp.dim
+    xyz = np.zeros((comp.nodes.size, 3))
+    xyz[:, :d] = points[comp.nodes]
+    fields = {k: xyz[:, a] for a, k in enumerate(XYZ)}
+    fields["node"] = comp.nodes
+    for name, (a, b) in zip(K_NAMES, _PAIRS):
+        fields[name] = comp.blocks[:, a, b] if max(a, b) < d else np.zeros(comp.nodes.size)
+    types = dict.fromkeys(XYZ, np.float32)
+    types["node"] = np.uint32
+    return create_cloud(header, fields, dtypes=types)
+
+
+def compliance_from_cloud(msg, roi, tree, frame_id: str, tol: float, model: str = "block") -> Compliance:
+    """Validated PSD :class:`Compliance` on exactly the ROI's interface nodes."""
+    check_frame(msg, frame_id)
+    cols = cloud_to_arrays(msg, dict.fromkeys(K_NAMES, FLOAT), {"node": INT, **dict.fromkeys(XYZ, FLOAT)})
+    node = match_nodes(cols, roi.mesh.points, tree, tol, require_xyz=False)
+    _unique(node, "compliance")
+    if not np.array_equal(np.sort(node), roi.interface):
+        extra, lack = np.setdiff1d(node, roi.interface), np.setdiff1d(roi.interface, node)
+        raise MessageError(f"compliance must cover the {roi.interface.size} interface nodes exactly, got "
+                           f"{node.size} points (not interface: {extra[:5].tolist()}, missing: {lack[:5].tolist()})")
+    d = roi.dim
+    blocks = np.zeros((node.size, d, d))
+    for name, (a, b) in zip(K_NAMES, _PAIRS):
+        if max(a, b) < d:
+            blocks[:, a, b] = blocks[:, b, a] = cols[name]
+        elif np.any(cols[name] != 0):
+            raise MessageError(f"field {name!r} must be 0 in a 2D scene")
+    low = np.linalg.eigvalsh(blocks).min(axis=1) if node.size else np.zeros(0)
+    scale = np.abs(blocks).max(initial=0.0)
+    if low.size and low.min() < -1e-9 * scale:
+        i = int(low.argmin())
+        raise MessageError(f"compliance block of node {node[i]} is not positive semi-definite "
+                           f"(eigenvalue {low[i]:.4g} N/m)")
+    order = np.argsort(node)
+    return Compliance(node[order], blocks[order], model, {"stamp": _stamp(msg.header)})
+
+
+def _stamp(header):
+    return [int(header.stamp.sec), int(header.stamp.nanosec)]
+
+
+def deformation_to_cloud(header, points, u) -> object:
+    """Deformation cloud: every ROI node at its deformed position, with its displacement."""
+    n, d = points.shape
+    U = np.zeros((n, 3))
+    U[:, :d] = u
+    X = np.zeros((n, 3))
+    X[:, :d] = points
+    fields = {k: X[:, a] + U[:, a] for a, k in enumerate(XYZ)}
+    fields.update({k: U[:, a] for a, k in enumerate(("ux", "uy", "uz"))})
+    fields["node"] = np.arange(n)
+    types = dict.fromkeys(XYZ, np.float32)
+    types["node"] = np.uint32
+    return create_cloud(header, fields, dtypes=types)
+
+
+def deformation_from_cloud(msg):
+    """``(node (q,), u (q, 3))`` from a deformation cloud (an empty cloud: a rejected query)."""
+    cols = cloud_to_arrays(msg, {"node": INT, "ux": FLOAT, "uy": FLOAT, "uz": FLOAT}, allow_empty=True)
+    return cols["node"], np.stack([cols[k] for k in ("ux", "uy", "uz")], axis=1)
+
+
+def _query_cols(msg, frame_id, names):
+    check_frame(msg, frame_id)
+    return cloud_to_arrays(msg, dict.fromkeys(names, FLOAT), {"node": INT, **dict.fromkeys(XYZ, FLOAT)})
+
+
+def forces_from_cloud(msg, roi, locator, frame_id: str, tol: float) -> np.ndarray:
+    """Nodal forces (n, d) in N of a force query; point loads between nodes spread by shape functions."""
+    cols = _query_cols(msg, frame_id, ("fx", "fy", "fz"))
+    n, d = roi.mesh.points.shape
+    f = _vectors(cols, ("fx", "fy", "fz"), d, "force")
+    if "node" in cols:
+        node = match_nodes(cols, roi.mesh.points, locator.nodes, tol, require_xyz=False)
+        out = np.zeros((n, d))
+        np.add.at(out, node, f)
+        return out
+    if not all(k in cols for k in XYZ):
+        raise MessageError("a query needs a 'node' field or x, y, z")
+    try:
+        return locator.spread(_vectors(cols, XYZ, d, "position"), f, n)
+    except OutsideMeshError as exc:
+        raise MessageError(str(exc)) from exc
+
+
+def displacements_from_cloud(msg, roi, locator, frame_id: str, tol: float, snap: float):
+    """``(nodes (k,), values (k, d))`` of a displacement query; see the module docstring for points."""
+    cols = _query_cols(msg, frame_id, ("dx", "dy", "dz"))
+    d = roi.dim
+    v = _vectors(cols, ("dx", "dy", "dz"), d, "displacement")
+    if "node" in cols:
+        node = match_nodes(cols, roi.mesh.points, locator.nodes, tol, require_xyz=False)
+    elif all(k in cols for k in XYZ):
+        try:
+            node, dist = locator.nearest_vertex(_vectors(cols, XYZ, d, "position"))
+        except OutsideMeshError as exc:
+            raise MessageError(str(exc)) from exc
+        if dist.max() > snap:
+            i = int(dist.argmax())
+            raise MessageError(f"point {i} is {dist[i]:.3g} m from the nearest node of its element (snap distance "
+                               f"{snap} m): displacement is prescribed at nodes only")
+    else:
+        raise MessageError("a query needs a 'node' field or x, y, z")
+    _unique(node, "displacement query")
+    return node, v
+
+
+def query_to_cloud(header, kind: str, vectors, nodes=None, points=None) -> object:
+    """A force ('force') or displacement ('displacement') query cloud at ROI nodes or at points."""
+    names = ("fx", "fy", "fz") if kind == "force" else ("dx", "dy", "dz")
+    v = np.atleast_2d(np.asarray(vectors, float))
+    V = np.zeros((len(v), 3))
+    V[:, :v.shape[1]] = v
+    fields = {}
+    types = {}
+    if points is not None:
+        p = np.atleast_2d(np.asarray(points, float))
+        P = np.zeros((len(p), 3))
+        P[:, :p.shape[1]] = p
+        fields.update({k: P[:, a] for a, k in enumerate(XYZ)})
+    if nodes is not None:
+        fields["node"] = np.asarray(nodes, np.int64).ravel()
+        types["node"] = np.uint32
+    if not fields:
+        raise ValueError("a query needs nodes or points")
+    fields.update({k: V[:, a] for a, k in enumerate(names)})
+    return create_cloud(header, fields, dtypes=types)

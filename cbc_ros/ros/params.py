@@ -1,0 +1,111 @@
+"""Parameter declaration with descriptors, shared by the nodes; scene parameters -> core config."""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.parameter import Parameter
+
+PACKAGE = "cbc_ros"
+_T = Parameter.Type
+
+
+@dataclass(frozen=True)
+class Spec:
+    """One parameter: name, default (or a Parameter.Type for 'no default'), description, limits."""
+
+    name: str
+    default: object
+    description: str
+    low: float | None = None
+    high: float | None = None
+    read_only: bool = True
+
+
+def _descriptor(spec: Spec) -> ParameterDescriptor:
+    desc = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
+    if spec.low is not None:
+        if isinstance(spec.default, int) and not isinstance(spec.default, bool):
+            desc.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=0)]
+        else:
+            desc.floating_point_range = [FloatingPointRange(from_value=float(spec.low),
+                                                            to_value=float(spec.high), step=0.0)]
+    return desc
+
+
+def declare(node, specs) -> dict:
+    """Declare every spec on ``node``; returns name -> value (None where unset and without default)."""
+    values = {}
+    for spec in specs:
+        p = node.declare_parameter(spec.name, spec.default, _descriptor(spec))
+        values[spec.name] = p.value
+    return values
+
+
+SCENE = [
+    Spec("scene.mesh_file", "", "mesh file (meshio): absolute, or relative to the working directory or to "
+         "share/cbc_ros/meshes; empty: a structured box (scene.box_*)"),
+    Spec("scene.mesh_scale", 1.0, "factor from mesh file units to metres (1e-3 for mm)", 1e-9, 1e9),
+    Spec("scene.box_lengths", [0.14, 0.14, 0.16], "box edge lengths (m) when no mesh file is given"),
+    Spec("scene.box_divisions", [14, 14, 16], "box cells per axis when no mesh file is given"),
+    Spec("scene.material_labels", [1], "cell labels with a material (same order as the moduli)"),
+    Spec("scene.youngs_modulus", [1e4], "Young's modulus per label (Pa)"),
+    Spec("scene.poisson_ratio", [0.49], "Poisson's ratio per label"),
+    Spec("scene.fixed_sets", ["min2"], "node sets held at zero displacement in the full model"),
+    Spec("scene.roi_field", "", "integer cell-data field marking ROI cells (nonzero); empty: scene.roi_box"),
+    Spec("scene.roi_box", [0.04, 0.04, 0.08, 0.10, 0.10, 0.16], "ROI box lo..., hi... (m)"),
+    Spec("scene.plane", "strain", "2D only: 'strain' or 'stress'"),
+    Spec("scene.thickness", 1.0, "2D only: thickness (m)", 1e-9, 1e9),
+    Spec("frame_id", "roi", "frame of every cloud (incoming ones are checked against it)"),
+    Spec("position_tolerance", 1e-6, "distance (m) within which a point matches a node", 0.0, 1.0),
+]
+
+
+def scene_config(values: dict) -> dict:
+    """The core scene configuration (see cbc_ros.core.scenes) from declared ``scene.*`` values."""
+    cfg = {k[len("scene."):]: v for k, v in values.items() if k.startswith("scene.")}
+    cfg = {k: (list(v) if isinstance(v, (list, tuple)) or hasattr(v, "tolist") else v) for k, v in cfg.items()}
+    if cfg.get("mesh_file"):
+        cfg["mesh_file"] = str(resolve_mesh(cfg["mesh_file"]))
+    return cfg
+
+
+def share_dir() -> Path | None:
+    """share/cbc_ros of the installed package, or None when it is not on AMENT_PREFIX_PATH."""
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+    except ImportError:
+        return None
+    try:
+        return Path(get_package_share_directory(PACKAGE))
+    except PackageNotFoundError:
+        return None
+
+
+def resolve_mesh(name: str) -> Path:
+    """A mesh path: as given if it exists, else in share/cbc_ros/meshes, else in the source tree."""
+    candidates = [Path(name)]
+    share = share_dir()
+    if share is not None:
+        candidates.append(share / "meshes" / name)
+    candidates.append(Path(__file__).resolve().parents[2] / "meshes" / name)
+    for path in candidates:
+        if path.is_file():
+            return path
+    raise FileNotFoundError(f"mesh {name!r} not found (looked in {[str(p) for p in candidates]})")
+
+
+def config_file(name: str) -> Path:
+    """A parameter file of the package (share/cbc_ros/config, else the source tree)."""
+    share = share_dir()
+    for base in ([share / "config"] if share else []) + [Path(__file__).resolve().parents[2] / "config"]:
+        if (base / name).is_file():
+            return base / name
+    raise FileNotFoundError(f"config {name!r} not found")
+
+
+def expand(path: str) -> str:
+    """``~`` and environment variables expanded."""
+    return os.path.expandvars(os.path.expanduser(path))

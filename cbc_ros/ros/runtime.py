@@ -1,0 +1,89 @@
+"""Node plumbing shared by the executables: a background batch worker, QoS profiles and ``main``."""
+from __future__ import annotations
+
+import queue
+import threading
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+#: The latest compliance estimate, kept for late joiners.
+LATCHED = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: Observations, queries and answers: reliable, a short queue.
+RELIABLE = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+
+_STOP = object()
+
+
+class BatchWorker:
+    """A thread that hands every item put since its last run to ``handle(items)``, in order.
+
+    Callbacks put items and return at once; long work (fits, factorisations) never blocks the
+    executor.  ``handle`` exceptions go to ``on_error(exc)`` and the worker keeps running.
+    """
+
+    def __init__(self, handle, on_error, name: str = "cbc_ros-worker"):
+        self._handle, self._on_error = handle, on_error
+        self._queue = queue.Queue()
+        self._idle = threading.Condition()
+        self._busy = 0
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def put(self, item) -> None:
+        """Queue ``item`` for the next batch."""
+        with self._idle:
+            self._busy += 1
+        self._queue.put(item)
+
+    def _run(self):
+        while True:
+            items = [self._queue.get()]
+            while True:
+                try:
+                    items.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            stop = any(i is _STOP for i in items)
+            items = [i for i in items if i is not _STOP]
+            try:
+                if items:
+                    self._handle(items)
+            except Exception as exc:  # noqa: BLE001  (reported, worker stays alive)
+                self._on_error(exc)
+            with self._idle:
+                self._busy -= len(items)
+                self._idle.notify_all()
+            if stop:
+                return
+
+    def wait_idle(self, timeout: float | None = None) -> bool:
+        """Block until every queued item is handled (for tests and scripts, never from a callback)."""
+        with self._idle:
+            return self._idle.wait_for(lambda: self._busy == 0, timeout)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Finish the current batch and end the thread."""
+        self._queue.put(_STOP)
+        self._thread.join(timeout)
+
+
+def run(node_class, args=None) -> None:
+    """Init rclpy, spin ``node_class()`` until SIGINT/SIGTERM or shutdown, then clean up (exit code 0).
+
+    rclpy installs handlers for SIGINT and SIGTERM that shut the context down, which ends ``spin`` with
+    ExternalShutdownException; a SIGINT during start-up raises KeyboardInterrupt instead.
+    """
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = node_class()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()

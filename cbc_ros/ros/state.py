@@ -1,0 +1,90 @@
+"""Estimator persistence: the estimate plus the estimator's sufficient statistics in one JSON file.
+
+The file is the :class:`Compliance` format (``cbc_ros.core.compliance``) with two more ``meta`` keys:
+``estimator_state`` (the statistics, below) and ``stamp`` ([sec, nanosec] of the newest observation in
+it).  Equation-error state is the core's ``state()``; output-error state is its equation-error prior's
+plus, per manipulated node set, the streamed ``G``, ``H``, squared-norm total and count.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..core.compliance import Compliance
+from ..core.estimators import EquationErrorEstimator
+from ..core.output_error import OutputErrorEstimator
+
+ESTIMATORS = ("output_error", "equation_error")
+
+
+def make_estimator(kind: str, roi, model: str, alpha: float):
+    """The core estimator ``kind`` ('output_error' or 'equation_error') for ``roi``."""
+    if kind == "output_error":
+        return OutputErrorEstimator(roi, model, alpha=alpha)
+    if kind == "equation_error":
+        return EquationErrorEstimator(roi, model, psd=True)
+    raise ValueError(f"estimator must be one of {ESTIMATORS}, got {kind!r}")
+
+
+def estimator_state(est) -> dict:
+    """JSON-ready statistics of an estimator (restored by :func:`load_estimator_state`)."""
+    if isinstance(est, EquationErrorEstimator):
+        return {"kind": "equation_error", **est.state()}
+    sets = [{"nodes": list(key), "G": G.tolist(), "H": H.tolist(), "total": float(t), "count": int(c)}
+            for key, (G, H, t, c) in est.sets.items()]
+    return {"kind": "output_error", "model": est.model, "n_observations": est.n_observations,
+            "prior": est._prior.state(), "sets": sets}
+
+
+def load_estimator_state(est, state: dict) -> None:
+    """Restore :func:`estimator_state` output into ``est``; ValueError (est unchanged) on a mismatch."""
+    kind = "equation_error" if isinstance(est, EquationErrorEstimator) else "output_error"
+    if state.get("kind") != kind:
+        raise ValueError(f"saved state is for estimator {state.get('kind')!r}, this one is {kind!r}")
+    if kind == "equation_error":
+        est.load_state(state)
+        return
+    if state["model"] != est.model:
+        raise ValueError(f"saved state is for model {state['model']!r}, this one is {est.model!r}")
+    n, d = est.roi.mesh.n_nodes, est.roi.dim
+    sets = {}
+    for s in state["sets"]:
+        key = tuple(int(i) for i in s["nodes"])
+        k = len(key) * d
+        G, H = np.asarray(s["G"], float), np.asarray(s["H"], float)
+        if G.shape != (k, k) or H.shape != (n * d, k) or min(key, default=0) < 0 or max(key, default=0) >= n:
+            raise ValueError(f"saved statistics for probe nodes {key[:5]} do not fit this ROI")
+        sets[key] = (G, H, float(s["total"]), int(s["count"]))
+    prior = EquationErrorEstimator(est.roi, est.model)
+    prior.load_state(state["prior"])
+    est.reset()
+    est._prior.load_state(state["prior"])
+    est.sets, est.n_observations = sets, int(state["n_observations"])
+
+
+def save(path: str, comp: Compliance, est, stamp) -> None:
+    """Write the estimate and the estimator state atomically (parent directories created)."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    meta = dict(comp.meta, estimator_state=estimator_state(est), stamp=list(stamp))
+    Compliance(comp.nodes, comp.blocks, comp.model, meta).save(path)
+
+
+def load(path: str, est) -> Compliance | None:
+    """The saved estimate (its state loaded into ``est``), None without a file; ValueError if unusable."""
+    if not os.path.exists(path):
+        return None
+    comp = Compliance.load(path)
+    if comp.dim != est.roi.dim or not np.array_equal(comp.nodes, est.nodes):
+        raise ValueError("it holds springs for another interface node set")
+    load_estimator_state(est, comp.meta.get("estimator_state", {}))
+    return comp
+
+
+def remove(path: str) -> None:
+    """Delete the state file if there is one."""
+    try:
+        os.remove(path)
+    except FileNotFoundError:
+        pass
