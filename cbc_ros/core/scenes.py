@@ -123,25 +123,20 @@ def conventional_boundary(roi: RoiModel, name: str, free_set: str = "skin", rel_
 
 
 def palpation_directions(dim: int, grid) -> np.ndarray:
-    """Unit palpation directions (NOTES item 6), shape (k, dim).
+    """Unit palpation directions (NOTES item 6), shape (k, dim), as the experiments use them.
 
-    2D: ``(cos(pi i/M), sin(pi i/M))`` for i < M = grid[0].  3D: ``theta_i = pi i/m``, ``phi_j = pi j/n``
-    for i < m, j < n, direction ``(sin t cos p, sin t sin p, cos t)``; the repeats at the pole
-    (theta = 0 for every phi) are dropped.
+    2D: ``(cos(pi i/M), sin(pi i/M))`` for i = 1..M, M = grid[0].  3D: ``theta_i = pi i/m``,
+    ``phi_j = pi j/n`` for i = 1..m, j = 1..n (i-major), direction ``(sin t cos p, sin t sin p, cos t)``.
     """
     grid = [int(g) for g in np.atleast_1d(grid)]
-    if min(grid, default=0) < 1:
-        raise ValueError(f"palpation grid {grid} needs positive counts")
+    if len(grid) != dim - 1 or min(grid) < 1:
+        raise ValueError(f"palpation grid must be {'[M]' if dim == 2 else '[m, n]'} of positive counts, got {grid}")
     if dim == 2:
-        t = np.pi * np.arange(grid[0]) / grid[0]
+        t = np.pi * np.arange(1, grid[0] + 1) / grid[0]
         return np.stack([np.cos(t), np.sin(t)], axis=1)
-    if len(grid) != 2:
-        raise ValueError(f"3D palpation grid needs [m, n], got {grid}")
-    t, p = np.meshgrid(np.pi * np.arange(grid[0]) / grid[0], np.pi * np.arange(grid[1]) / grid[1], indexing="ij")
-    t, p = t.ravel(), p.ravel()
-    dirs = np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], axis=1)
-    keep = np.r_[True, t[1:] > 0]                        # one pole direction only
-    return dirs[keep]
+    t = np.repeat(np.pi * np.arange(1, grid[0] + 1) / grid[0], grid[1])
+    p = np.tile(np.pi * np.arange(1, grid[1] + 1) / grid[1], grid[0])
+    return np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], axis=1)
 
 
 def needle_forces(points: np.ndarray, entry, tip, radius: float, total: float) -> np.ndarray:

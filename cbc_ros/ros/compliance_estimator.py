@@ -45,7 +45,7 @@ class ComplianceEstimator(Node):
         self.estimator = state.make_estimator(p["estimator"], self.roi, p["model"], p["alpha"])
         self._kind = p["estimator"]
         self._tree = cKDTree(self.roi.mesh.points)
-        self.n_rejected = 0
+        self.n_received = self.n_rejected = 0
         self.latest = None                      # (Compliance, stamp) last published
         self._pub = self.create_publisher(PointCloud2, "compliance", LATCHED)
         self._restore()
@@ -71,6 +71,7 @@ class ComplianceEstimator(Node):
             self.get_logger().info(f"restored {self.estimator.n_observations} observations from {self._path}")
 
     def _on_observation(self, msg):
+        self.n_received += 1
         try:
             obs = observation_from_cloud(msg, self.roi, self._tree, self._frame, self._tol)
         except CloudError as exc:
@@ -87,7 +88,8 @@ class ComplianceEstimator(Node):
     def _on_status(self, request, response):
         latest = self.latest[1] if self.latest else None
         response.success = True
-        response.message = json.dumps({"n_observations": self.estimator.n_observations, "rejected": self.n_rejected,
+        response.message = json.dumps({"n_observations": self.estimator.n_observations,
+                                       "received": self.n_received, "rejected": self.n_rejected,
                                        "estimator": self._kind, "model": self.estimator.model,
                                        "stamp": latest, "interface_nodes": int(self.roi.interface.size)})
         return response

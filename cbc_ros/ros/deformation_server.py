@@ -58,7 +58,7 @@ class DeformationServer(Node):
         self.boundary = p["boundary"]
         self.locator = Locator(self.roi.mesh)
         self.model = None                        # replaced whole, never mutated
-        self.n_rejected = 0
+        self.n_received = self.n_rejected = 0
         self._pub = self.create_publisher(PointCloud2, "deformation", RELIABLE)
         self._worker = BatchWorker(self._build, self._on_error, "model-build")
         if self.boundary == "cbc":
@@ -72,6 +72,7 @@ class DeformationServer(Node):
         self.get_logger().info(f"ROI of {self.roi.mesh.n_nodes} nodes, boundary {self.boundary!r}")
 
     def _on_compliance(self, msg):
+        self.n_received += 1
         try:
             comp = compliance_from_cloud(msg, self.roi, self.locator.nodes, self._frame, self._tol, self._model_name)
         except CloudError as exc:
@@ -100,6 +101,7 @@ class DeformationServer(Node):
         self._answer(msg, solve)
 
     def _answer(self, msg, solve):
+        self.n_received += 1
         model = self.model                        # one reference for the whole answer
         try:
             if model is None:
@@ -119,7 +121,8 @@ class DeformationServer(Node):
         model = self.model
         response.success = model is not None
         response.message = json.dumps({"boundary": self.boundary, "version": model.version if model else 0,
-                                       "stamp": list(model.stamp) if model else None, "rejected": self.n_rejected})
+                                       "stamp": list(model.stamp) if model else None,
+                                       "received": self.n_received, "rejected": self.n_rejected})
         return response
 
     def wait_idle(self, timeout=None) -> bool:

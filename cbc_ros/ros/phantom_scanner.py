@@ -2,7 +2,7 @@
 
 Service ``scan`` (Trigger): apply the next palpation of the configured list to the full model and
 publish the ROI's displacements on ``observations`` (noise per NOTES item 8 when ``snr`` > 0; the probe
-node's own displacement is exact and flagged ``manipulated``).  Ground truth: subscribes
+node, flagged ``manipulated``, and the fixed nodes stay exact).  Ground truth: subscribes
 ``force_query`` and ``displacement_query`` (ROI nodes or points, as the server reads them) and publishes
 the full model's ROI displacements on ``ground_truth`` with the query's stamp.
 """
@@ -40,11 +40,11 @@ def probe_nodes(scene, points) -> np.ndarray:
     return roi_nodes[dist.argmin(axis=1)]
 
 
-def add_noise(u, probe_roi, snr, rng):
-    """``u`` plus U(-a, a) per component, a = max|u| / snr; the probe row stays exact."""
-    a = np.abs(u).max() / snr
+def add_noise(u, known, snr, rng):
+    """``u`` plus U(-a, a) per component, a = max nodal |u| / snr; rows ``known`` (probe, fixed) exact."""
+    a = float(np.linalg.norm(u, axis=1).max()) / snr
     noisy = u + rng.uniform(-a, a, u.shape)
-    noisy[probe_roi] = u[probe_roi]
+    noisy[known] = u[known]
     return noisy
 
 
@@ -63,7 +63,7 @@ class PhantomScanner(Node):
         self.directions = palpation_directions(d, p["palpation_grid"])
         self._d0, self._snr = p["palpation_magnitude"], p["snr"]
         self._rng = np.random.default_rng(p["seed"])
-        self.n_scans = 0
+        self.n_scans = self.n_received = 0
         self._obs = self.create_publisher(PointCloud2, "observations", RELIABLE)
         self._truth = self.create_publisher(PointCloud2, "ground_truth", RELIABLE)
         self.create_service(Trigger, "scan", self._on_scan)
@@ -82,7 +82,7 @@ class PhantomScanner(Node):
         u_roi = u.reshape(-1, self.scene.dim)[self.scene.sub.node_map]
         probe = int(self.scene.sub.full_to_sub[node])
         if self._snr > 0:
-            u_roi = add_noise(u_roi, probe, self._snr, self._rng)
+            u_roi = add_noise(u_roi, np.r_[probe, self.scene.roi.fixed], self._snr, self._rng)
         header = Header(stamp=self.get_clock().now().to_msg(), frame_id=self._frame)
         self._obs.publish(observation_cloud(header, self.scene.roi.mesh.points, u_roi, [probe]))
         self.n_scans += 1
@@ -107,6 +107,7 @@ class PhantomScanner(Node):
         self._answer(msg, solve)
 
     def _answer(self, msg, solve):
+        self.n_received += 1
         header = Header(stamp=msg.header.stamp, frame_id=self._frame)
         pts = self.scene.roi.mesh.points
         try:

@@ -14,18 +14,20 @@ import numpy as np
 
 from ..core.compliance import Compliance
 from ..core.estimators import EquationErrorEstimator
-from ..core.output_error import OutputErrorEstimator
+from ..core import registry
 
 ESTIMATORS = ("output_error", "equation_error")
 
 
 def make_estimator(kind: str, roi, model: str, alpha: float):
     """The core estimator ``kind`` ('output_error' or 'equation_error') for ``roi``."""
+    if kind not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {kind!r}")
+    if model not in ("diag", "block"):
+        raise ValueError(f"model must be 'diag' or 'block', got {model!r}")
     if kind == "output_error":
-        return OutputErrorEstimator(roi, model, alpha=alpha)
-    if kind == "equation_error":
-        return EquationErrorEstimator(roi, model, psd=True)
-    raise ValueError(f"estimator must be one of {ESTIMATORS}, got {kind!r}")
+        return registry.make_estimator(f"oe_{model}", roi, alpha=alpha)
+    return registry.make_estimator(f"paper_{model}", roi)
 
 
 def estimator_state(est) -> dict:
