@@ -9,32 +9,14 @@ observations.
 import numpy as np
 import pytest
 
-from cbc_ros.core.compliance import Compliance
 from cbc_ros.core.estimators import EquationErrorEstimator
 from cbc_ros.core.output_error import OutputErrorEstimator
 from cbc_ros.core.roi import RoiSolver
-from cbc_ros.core.scene import RoiModel
-from test_cbc_helpers import (MATS, batch_min_norm, palpations, random_spd_blocks, rel_err, scene,
+from test_cbc_helpers import (batch_min_norm, fitted, normal_equation_tol, palpations, rel_err, spring_roi,
                               spring_scale, stacked_system, top_nodes)
 
 ROIS = [(2, "top"), (2, "bottom"), (3, "top"), (3, "bottom")]
 ROI_IDS = ["2d-floating", "2d-column", "3d-floating", "3d-column"]
-
-
-def spring_roi(dim, where, model, seed=5):
-    """A stand-alone ROI model held by known springs ``truth`` at its interface, and its solver."""
-    sc = scene(dim, where)
-    roi = RoiModel(sc.roi.mesh, MATS, sc.roi.fixed, sc.roi.interface)
-    rng = np.random.default_rng(seed)
-    truth = Compliance(roi.interface, random_spd_blocks(rng, roi.interface.size, dim, spring_scale(roi), model),
-                       model)
-    return roi, truth, RoiSolver(roi, truth), rng
-
-
-def fitted(estimator, observations):
-    for u, m in observations:
-        estimator.update(u, m)
-    return estimator.estimate()
 
 
 def rich_observations(roi, solver, rng):
@@ -106,15 +88,6 @@ def min_norm_case(name):
 
 MIN_NORM_CASES = ["2d-block-one-palpation", "2d-block-two-probed-interface-nodes", "3d-block-two-palpations",
                   "3d-block-three-probed-interface-nodes", "2d-diag-planted-zeros"]
-
-
-def normal_equation_tol(A) -> float:
-    """Round-off bound of a fit through the normal equations (A^T A): eps times cond(A)^2 on A's range."""
-    sv = np.linalg.svd(A, compute_uv=False) if A.size else np.zeros(1)
-    sv = sv[sv > sv.max() * 1e-12]
-    if sv.size == 0:
-        return 1e-10
-    return max(1e-10, 1e3 * np.finfo(float).eps * (sv.max() / sv.min()) ** 2)
 
 
 @pytest.mark.parametrize("name", MIN_NORM_CASES)

@@ -13,6 +13,7 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
+from cbc_ros.core.compliance import Compliance
 from cbc_ros.core.mesh import Mesh, box_mesh
 from cbc_ros.core.roi import RoiSolver
 from cbc_ros.core.scene import RoiModel, Scene
@@ -85,6 +86,23 @@ def random_spd_blocks(rng, n: int, d: int, scale: float, model: str) -> np.ndarr
 def spring_scale(roi: RoiModel) -> float:
     """A spring stiffness of the order of the ROI's own nodal stiffness (N/m)."""
     return float(np.median(roi.K.diagonal()))
+
+
+def spring_roi(dim, where, model, seed=5):
+    """A stand-alone ROI model held by known springs ``truth`` at its interface, and its solver."""
+    sc = scene(dim, where)
+    roi = RoiModel(sc.roi.mesh, MATS, sc.roi.fixed, sc.roi.interface)
+    rng = np.random.default_rng(seed)
+    truth = Compliance(roi.interface, random_spd_blocks(rng, roi.interface.size, dim, spring_scale(roi), model),
+                       model)
+    return roi, truth, RoiSolver(roi, truth), rng
+
+
+def fitted(estimator, observations):
+    """Feed ``(u, manipulated)`` observations to a streaming estimator and return its estimate."""
+    for u, m in observations:
+        estimator.update(u, m)
+    return estimator.estimate()
 
 
 def palpations(rng, solver: RoiSolver, nodes, per_node: int, d0: float = 1e-3):
@@ -161,6 +179,15 @@ def batch_min_norm(roi: RoiModel, observations, model: str) -> tuple[np.ndarray,
             deficient.append(int(node))
         blocks.append(params_to_block(theta, d))
     return np.array(blocks), deficient
+
+
+def normal_equation_tol(A) -> float:
+    """Round-off bound of a fit through the normal equations (A^T A): eps times cond(A)^2 on A's range."""
+    sv = np.linalg.svd(A, compute_uv=False) if A.size else np.zeros(1)
+    sv = sv[sv > sv.max() * 1e-12]
+    if sv.size == 0:
+        return 1e-10
+    return max(1e-10, 1e3 * np.finfo(float).eps * (sv.max() / sv.min()) ** 2)
 
 
 def rel_err(a, b) -> float:

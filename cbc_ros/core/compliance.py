@@ -70,13 +70,31 @@ class Compliance:
     @classmethod
     def from_dict(cls, data: dict) -> "Compliance":
         """Parse the documented format; raises ValueError naming the bad field."""
+        if not isinstance(data, dict):
+            raise ValueError(f"compliance data must be a JSON object, got {type(data).__name__}")
         if data.get("format") != FORMAT or data.get("version") != 1:
             raise ValueError(f"not a {FORMAT} version 1 file (format={data.get('format')!r}, "
                              f"version={data.get('version')!r})")
-        d = int(data["dim"])
-        blocks = np.asarray(data["blocks"], float).reshape(-1, d, d)
-        return cls(np.asarray(data["nodes"], np.int64), blocks, str(data.get("model", "block")),
-                   dict(data.get("meta", {})))
+        missing = [k for k in ("dim", "nodes", "blocks") if k not in data]
+        if missing:
+            raise ValueError(f"compliance file lacks field(s) {missing}")
+        d = data["dim"]
+        if d not in (2, 3):
+            raise ValueError(f"field 'dim' must be 2 or 3, got {d!r}")
+        try:
+            nodes = np.asarray(data["nodes"], float)
+            blocks = np.asarray(data["blocks"], float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"fields 'nodes' and 'blocks' must be numeric arrays ({exc})") from None
+        if nodes.ndim != 1 or np.any(nodes != np.round(nodes)) or np.any(nodes < 0):
+            raise ValueError(f"field 'nodes' must be a list of non-negative integers, got shape {nodes.shape}")
+        if blocks.shape != (nodes.size, d, d):
+            raise ValueError(f"field 'blocks' must have shape ({nodes.size}, {d}, {d}) for {nodes.size} nodes "
+                             f"in {d}D, got {blocks.shape}")
+        model = data.get("model", "block")
+        if model not in ("diag", "block"):
+            raise ValueError(f"field 'model' must be 'diag' or 'block', got {model!r}")
+        return cls(nodes.astype(np.int64), blocks, model, dict(data.get("meta", {})))
 
     @classmethod
     def load(cls, path) -> "Compliance":

@@ -50,8 +50,9 @@ def check_observation(roi: RoiModel, u, manipulated) -> Observation:
     if m.size and (m.dtype.kind not in "iu" or m.min() < 0 or m.max() >= n):
         raise ObservationError(f"manipulated nodes must be integers in [0, {n}), got {m[:10].tolist()}")
     m = m.astype(np.int64)
-    if np.unique(m).size != m.size:
-        raise ObservationError("manipulated nodes repeat")
+    uniq, counts = np.unique(m, return_counts=True)
+    if uniq.size != m.size:
+        raise ObservationError(f"manipulated node(s) {uniq[counts > 1][:10].tolist()} repeat")
     if m.size >= n:
         raise ObservationError("every node is manipulated: nothing constrains the compliance")
     return Observation(u, np.sort(m))
@@ -157,9 +158,18 @@ class EquationErrorEstimator:
 
     def load_state(self, state: dict) -> None:
         """Restore :meth:`state` output (raises ValueError when it does not match this ROI)."""
+        missing = [k for k in ("M", "Q", "n_observations", "model", "nodes") if k not in state]
+        if missing:
+            raise ValueError(f"saved estimator state lacks field(s) {missing}")
         nodes = np.asarray(state["nodes"], np.int64)
         if state["model"] != self.model or not np.array_equal(nodes, self.nodes):
             raise ValueError("saved estimator state is for another model or interface node set")
         shape = self.M.shape
-        M, Q = np.asarray(state["M"], float).reshape(shape), np.asarray(state["Q"], float).reshape(shape)
-        self.M, self.Q, self.n_observations = M, Q, int(state["n_observations"])
+        arrays = {}
+        for name in ("M", "Q"):
+            a = np.asarray(state[name], float)
+            if a.shape != shape or not np.all(np.isfinite(a)):
+                raise ValueError(f"field {name!r} of the saved estimator state must be finite with shape {shape}, "
+                                 f"got {a.shape}")
+            arrays[name] = a
+        self.M, self.Q, self.n_observations = arrays["M"], arrays["Q"], int(state["n_observations"])
