@@ -58,6 +58,10 @@ class DeformationClient:
         self._lock = threading.Lock()
         self._pending = {}                    # stamp -> (future, deadline)
 
+    def server_ready(self) -> bool:
+        """True once a server subscribes to the force queries and publishes answers (discovery done)."""
+        return self._force.get_subscription_count() > 0 and self._sub.get_publisher_count() > 0
+
     def new_stamp(self):
         """A stamp from the node's clock, strictly later than any this process handed out before."""
         with _STAMP_LOCK:

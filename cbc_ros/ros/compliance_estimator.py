@@ -26,7 +26,7 @@ from .runtime import LATCHED, RELIABLE, BatchWorker, run
 PARAMS = [
     Spec("estimator", "output_error", "'output_error' (noise-robust) or 'equation_error' (the paper's)"),
     Spec("model", "diag", "spring block per interface node: 'diag' or 'block'"),
-    Spec("alpha", 1e-3, "output_error: relative ridge weight towards the equation-error prior", 0.0, 1e6),
+    Spec("alpha", 0.0, "output_error: relative ridge weight towards the equation-error prior", 0.0, 1e6),
     Spec("state_file", "$ROS_HOME/cbc_ros/compliance.json",
          "estimate + statistics, reloaded at start-up ($ROS_HOME defaults to ~/.ros); empty: not kept"),
 ]

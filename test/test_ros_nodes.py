@@ -1,0 +1,197 @@
+"""The three nodes in process (private Context, one executor): estimates and answers against the core."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Header
+from std_srvs.srv import Trigger
+
+from cbc_ros.core.compliance import Compliance
+from cbc_ros.core.estimators import EquationErrorEstimator
+from cbc_ros.core.output_error import OutputErrorEstimator
+from cbc_ros.core.roi import RoiSolver
+from cbc_ros.core.scenes import conventional_boundary
+from cbc_ros.core.solve import LinearSolver, node_dofs
+from cbc_ros.ros.client import DeformationClient, QueryRejected, QueryTimeout
+from cbc_ros.ros.compliance_estimator import ComplianceEstimator
+from cbc_ros.ros.deformation_server import DeformationServer
+from cbc_ros.ros.messages import compliance_from_cloud, compliance_to_cloud, observation_from_cloud
+from cbc_ros.ros.phantom_scanner import PhantomScanner
+from cbc_ros.ros.runtime import LATCHED, RELIABLE
+from ros_harness import SMALL, TINY, Harness
+
+
+@pytest.fixture
+def h():
+    harness = Harness()
+    yield harness
+    harness.close()
+
+
+class Rig:
+    """Scanner, estimator, server and a test node with a deformation client, on one harness."""
+
+    def __init__(self, h, scene, state_file, **estimator):
+        self.h = h
+        self.scanner = h.add(PhantomScanner, scene)
+        self.estimator = h.add(ComplianceEstimator, scene, {"state_file": str(state_file)}, estimator)
+        self.server = h.add(DeformationServer, scene)
+        self.node = h.plain_node("tester")
+        self.observed = []
+        self.node.create_subscription(PointCloud2, "observations", self.observed.append, RELIABLE)
+        self.compliance = []
+        self.node.create_subscription(PointCloud2, "compliance", self.compliance.append, LATCHED)
+        self.client = DeformationClient(self.node)
+        self.truth = DeformationClient(self.node, answer_topic="ground_truth")
+        self.scan_client = self.node.create_client(Trigger, "scan")
+
+    def scan(self):
+        """One palpation; waits until the estimator took it in and the server swapped the model."""
+        n = len(self.observed)
+        assert self.h.call(self.scan_client, Trigger.Request()).success
+        stamp = lambda m: (m.header.stamp.sec, m.header.stamp.nanosec)  # noqa: E731
+        assert self.h.spin_until(lambda: len(self.observed) > n)
+        want = stamp(self.observed[-1])
+        assert self.h.spin_until(lambda: self.server.model is not None and self.server.model.stamp == want, 30)
+
+    def observations(self, roi):
+        tree = cKDTree(roi.mesh.points)
+        return [observation_from_cloud(m, roi, tree, "roi", 1e-6) for m in self.observed]
+
+    def ask(self, *futures):
+        assert self.h.spin_until(lambda: all(f.done() for f in futures))
+        return [f.result() for f in futures]
+
+
+def test_estimate_and_answers_match_the_core(h, tmp_path):
+    rig = Rig(h, SMALL, tmp_path / "state.json")
+    for _ in range(3):
+        rig.scan()
+    roi = rig.estimator.roi
+    core = EquationErrorEstimator(roi, "diag")
+    for obs in rig.observations(roi):
+        core.update(obs.u, obs.manipulated)
+    expected = core.estimate()
+    got = compliance_from_cloud(rig.compliance[-1], roi, cKDTree(roi.mesh.points), "roi", 1e-6)
+    np.testing.assert_allclose(got.blocks, expected.blocks, rtol=1e-12, atol=1e-12 * np.abs(expected.blocks).max())
+
+    solver = RoiSolver(roi, expected)
+    forces = np.array([[0.0, 0.0, -0.02], [0.01, 0.0, 0.0]])
+    points = np.array([[0.031, 0.029, 0.055], [0.024, 0.036, 0.043]])            # between nodes
+    stamp = rig.client.new_stamp()
+    truth, answer = rig.ask(rig.truth.expect(stamp), rig.client.query_force(forces, points=points, stamp=stamp))
+    assert answer.stamp == truth.stamp == stamp
+    f_nodal = rig.server.locator.spread(points, forces, roi.mesh.n_nodes)
+    np.testing.assert_allclose(answer.u, solver.solve(forces=f_nodal), rtol=1e-9, atol=1e-15)
+    scene = rig.scanner.scene                                         # ground truth: the full model
+    f_full = np.zeros((scene.full.n_nodes, 3))
+    f_full[scene.sub.node_map] = f_nodal
+    u_full = LinearSolver(scene.K_full, node_dofs(scene.fixed, 3)).solve(f_full.ravel())[0].reshape(-1, 3)
+    np.testing.assert_allclose(truth.u, u_full[scene.sub.node_map], rtol=1e-9, atol=1e-15)
+    (disp,) = rig.ask(rig.client.query_displacement([[0.0, 0.0, -1e-3]], nodes=[51]))
+    np.testing.assert_allclose(disp.u, solver.solve(nodes=[51], values=[[0.0, 0.0, -1e-3]]), rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(disp.u[51], [0.0, 0.0, -1e-3], atol=1e-15)
+
+
+def test_output_error_estimator_node_matches_the_core(h, tmp_path):
+    rig = Rig(h, TINY, tmp_path / "state.json", estimator="output_error", model="block")
+    roi = rig.estimator.roi
+    core = OutputErrorEstimator(roi, "block", alpha=rig.estimator.get_parameter("alpha").value)
+    for k in range(2):                                # one estimate per scan, as the node did
+        rig.scan()
+        obs = rig.observations(roi)[-1]
+        core.update(obs.u, obs.manipulated)
+        expected = core.estimate()
+    got = rig.estimator.latest[0]
+    np.testing.assert_allclose(got.blocks, expected.blocks, rtol=1e-10, atol=1e-10 * np.abs(expected.blocks).max())
+
+
+def test_restart_restores_the_estimate_and_late_joiners_get_it(h, tmp_path):
+    path = tmp_path / "state.json"
+    rig = Rig(h, SMALL, path)
+    rig.scan()
+    rig.scan()
+    before = rig.estimator.latest[0]
+    assert path.exists()
+    h.remove(rig.estimator)
+    h.remove(rig.server)
+    again = h.add(ComplianceEstimator, SMALL, state_file=str(path))
+    assert again.estimator.n_observations == 2
+    np.testing.assert_array_equal(again.latest[0].blocks, before.blocks)
+    late = h.add(DeformationServer, SMALL)                       # transient local: gets it on joining
+    assert h.spin_until(lambda: late.model is not None and late.wait_idle(0))
+    np.testing.assert_array_equal(late.model.solver.A.toarray(), RoiSolver(again.roi, before).A.toarray())
+    rig.estimator, rig.server = again, late
+    rig.scan()                                                   # the restored statistics carry on
+    core = EquationErrorEstimator(again.roi, "diag")
+    for o in rig.observations(again.roi):
+        core.update(o.u, o.manipulated)
+    np.testing.assert_allclose(again.latest[0].blocks, core.estimate().blocks, rtol=1e-12,
+                               atol=1e-12 * np.abs(before.blocks).max())
+    reset = h.call(rig.node.create_client(Trigger, "reset"), Trigger.Request())
+    assert reset.success and h.spin_until(lambda: again.wait_idle(0) and again.estimator.n_observations == 0)
+    assert not path.exists() and again.latest is None
+
+
+def test_conventional_server_matches_core_baseline(h):
+    server = h.add(DeformationServer, SMALL, boundary="all_fix")
+    node = h.plain_node("tester")
+    client = DeformationClient(node)
+    assert h.spin_until(client.server_ready)
+    fut = client.query_force([[0.0, 0.0, -0.05]], nodes=[60])
+    assert h.spin_until(fut.done)
+    expected = RoiSolver(server.roi, **conventional_boundary(server.roi, "all_fix"))
+    f = np.zeros((server.roi.mesh.n_nodes, 3))
+    f[60] = [0.0, 0.0, -0.05]
+    np.testing.assert_allclose(fut.result().u, expected.solve(forces=f), rtol=1e-9, atol=1e-15)
+    bottom = conventional_boundary(server.roi, "bottom")["fixed"][0]
+    assert np.abs(fut.result().u[bottom]).max() == 0.0
+
+
+def test_unanswerable_queries_are_rejected_and_unheard_ones_time_out(h):
+    server = h.add(DeformationServer, SMALL)                    # cbc, but no estimate yet
+    node = h.plain_node("tester")
+    client = DeformationClient(node)
+    assert h.spin_until(client.server_ready)
+    fut = client.query_force([[0.0, 0.0, 1.0]], nodes=[3])
+    assert h.spin_until(fut.done)
+    with pytest.raises(QueryRejected):
+        fut.result()
+    status = json.loads(h.call(node.create_client(Trigger, "status"), Trigger.Request()).message)
+    assert status["version"] == 0 and status["rejected"] == 1 and server.model is None
+    lost = DeformationClient(node, force_topic="nobody_listens", answer_topic="nobody_answers")
+    fut = lost.query_force([[0.0, 0.0, 1.0]], nodes=[3], timeout=0.2)
+    assert h.spin_until(fut.done, 5)
+    with pytest.raises(QueryTimeout):
+        fut.result()
+
+
+def test_model_swap_is_atomic(h):
+    """Queries answered while new estimates are built get the old model or the new one, never a mix."""
+    server = h.add(DeformationServer, SMALL)
+    node = h.plain_node("tester")
+    pub = node.create_publisher(PointCloud2, "compliance", LATCHED)
+    client = DeformationClient(node)
+    roi = server.roi
+    comps = [Compliance(roi.interface, np.eye(3) * k * np.ones((roi.interface.size, 1, 1))) for k in (50.0, 400.0)]
+    h.wait_matched(pub)
+    pub.publish(compliance_to_cloud(Header(frame_id="roi"), comps[0], roi.mesh.points))
+    assert h.spin_until(lambda: server.model is not None and server.wait_idle(0))
+    f = np.zeros((roi.mesh.n_nodes, 3))
+    f[60] = [0.0, 0.0, -0.05]
+    candidates = [RoiSolver(roi, c).solve(forces=f) for c in comps]
+    assert h.spin_until(client.server_ready)
+    futures = []
+    pub.publish(compliance_to_cloud(Header(frame_id="roi"), comps[1], roi.mesh.points))
+    for _ in range(30):
+        futures.append(client.query_force([[0.0, 0.0, -0.05]], nodes=[60]))
+        h.executor.spin_once(timeout_sec=0.001)
+    assert h.spin_until(lambda: all(x.done() for x in futures) and server.wait_idle(0))
+    for fut in futures:
+        u = fut.result().u
+        assert min(np.abs(u - c).max() for c in candidates) <= 1e-12 * np.abs(candidates[0]).max()
+    assert server.model.version == 2
