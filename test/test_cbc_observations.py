@@ -80,7 +80,7 @@ def test_rejected_updates_are_as_if_never_offered(setting, cls, model):
     (The output-error estimate warm-starts from the previous fit, so both twins call estimate() alike.)"""
     roi, obs = setting
     est, twin = fed(cls, roi, model, obs[:3]), fed(cls, roi, model, obs[:3])
-    for name, (u, m, _) in bad_inputs(roi, obs[0][0]).items():
+    for u, m, _ in bad_inputs(roi, obs[0][0]).values():
         with pytest.raises(ObservationError):
             est.update(u, m)
     assert est.n_observations == twin.n_observations == 3

@@ -106,7 +106,7 @@ class RoiSolver:
         """
         n, d = self.roi.mesh.n_nodes, self.roi.dim
         q = _batch(forces, 3) or _batch(values, 3)
-        F = np.zeros((q or 1, n, d)) if forces is None else np.asarray(forces, float).reshape(-1, n, d)
+        F = np.zeros((q or 1, n, d)) if forces is None else _queries(forces, n, d, "forces")
         rhs = self.T.T @ F.reshape(F.shape[0], -1).T                   # (n_red, q)
         extra = vals = None
         if nodes is not None and len(nodes):
@@ -115,9 +115,13 @@ class RoiSolver:
             if missing:
                 raise ValueError(f"cannot prescribe displacement at held or constrained node(s) {missing}")
             extra = np.concatenate([self.node_cols[int(i)] + np.arange(d) for i in nodes])
-            vals = np.asarray(values, float).reshape(-1, nodes.size * d).T  # (k d, q)
+            vals = _queries(values, nodes.size, d, "values").reshape(-1, nodes.size * d).T  # (k d, q)
             if vals.shape[1] != rhs.shape[1]:
-                rhs = np.broadcast_to(rhs, (rhs.shape[0], vals.shape[1]))
+                if min(vals.shape[1], rhs.shape[1]) != 1:
+                    raise ValueError(f"{rhs.shape[1]} force queries but {vals.shape[1]} displacement queries")
+                width = max(vals.shape[1], rhs.shape[1])
+                rhs = np.broadcast_to(rhs, (rhs.shape[0], width))
+                vals = np.broadcast_to(vals, (vals.shape[0], width))
         v, _ = self._solver.solve(rhs, extra_dofs=extra, extra_values=vals)
         u = (self.T @ v).T.reshape(-1, n, d)
         return u if q else u[0]
@@ -131,6 +135,16 @@ class RoiSolver:
 
 def _batch(a, nd):
     return None if a is None or np.ndim(a) < nd else np.shape(a)[0]
+
+
+def _queries(a, k: int, d: int, name: str) -> np.ndarray:
+    """``a`` as (q, k, d): accepts (k, d), (k d,) or (q, k, d); raises ValueError naming ``name`` otherwise."""
+    a = np.asarray(a, float)
+    if a.shape in ((k, d), (k * d,)):
+        return a.reshape(1, k, d)
+    if a.ndim == 3 and a.shape[1:] == (k, d):
+        return a
+    raise ValueError(f"{name} must have shape ({k}, {d}) or (q, {k}, {d}), got {a.shape}")
 
 
 def delta(u, d, d0: float) -> float:
