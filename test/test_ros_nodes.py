@@ -161,7 +161,7 @@ def test_unanswerable_queries_are_rejected_and_unheard_ones_time_out(h):
     assert h.spin_until(fut.done)
     with pytest.raises(QueryRejected):
         fut.result()
-    status = json.loads(h.call(node.create_client(Trigger, "status"), Trigger.Request()).message)
+    status = json.loads(h.call(node.create_client(Trigger, "deformation_server/status"), Trigger.Request()).message)
     assert status["version"] == 0 and status["rejected"] == 1 and server.model is None
     lost = DeformationClient(node, force_topic="nobody_listens", answer_topic="nobody_answers")
     fut = lost.query_force([[0.0, 0.0, 1.0]], nodes=[3], timeout=0.2)

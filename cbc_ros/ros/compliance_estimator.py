@@ -2,7 +2,7 @@
 
 Topics: ``observations`` (sub, PointCloud2), ``compliance`` (pub, transient local, depth 1; header stamp
 = the newest observation taken in).  Services (std_srvs/Trigger): ``reset`` (forget every observation
-and delete the state file), ``status`` (JSON: observation count, rejected messages, estimator).
+and delete the state file), ``~/status`` (JSON: observation count, rejected messages, estimator).
 Validation runs in the callback; updates and fits run on a worker thread, in arrival order.
 """
 from __future__ import annotations
@@ -52,7 +52,7 @@ class ComplianceEstimator(Node):
         self._worker = BatchWorker(self._handle, self._on_error, "compliance-fit")
         self.create_subscription(PointCloud2, "observations", self._on_observation, RELIABLE)
         self.create_service(Trigger, "reset", self._on_reset)
-        self.create_service(Trigger, "status", self._on_status)
+        self.create_service(Trigger, "~/status", self._on_status)
         self.get_logger().info(f"estimating {p['model']} compliance ({self._kind}) on {self.roi.interface.size} "
                                f"interface nodes of a {self.roi.mesh.n_nodes}-node ROI")
 

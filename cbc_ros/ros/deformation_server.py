@@ -3,7 +3,7 @@
 Topics: ``compliance`` (sub, transient local; only with boundary 'cbc'), ``force_query`` and
 ``displacement_query`` (sub), ``deformation`` (pub; header stamp copied from the query).  A query that
 cannot be answered gets one warning naming the reason and an empty deformation cloud with its stamp.
-Service ``status`` (Trigger, JSON): boundary, model version, stamp of the compliance in use.
+Service ``~/status`` (Trigger, JSON): boundary, model version, stamp of the compliance in use.
 
 New estimates are factorised on a worker thread; the finished solver replaces the old one by a single
 reference assignment, so every query is answered by one whole model, old or new.
@@ -68,7 +68,7 @@ class DeformationServer(Node):
             self.model = Model(RoiSolver(self.roi, **kw), 1, self.boundary)
         self.create_subscription(PointCloud2, "force_query", self._on_force, RELIABLE)
         self.create_subscription(PointCloud2, "displacement_query", self._on_displacement, RELIABLE)
-        self.create_service(Trigger, "status", self._on_status)
+        self.create_service(Trigger, "~/status", self._on_status)
         self.get_logger().info(f"ROI of {self.roi.mesh.n_nodes} nodes, boundary {self.boundary!r}")
 
     def _on_compliance(self, msg):

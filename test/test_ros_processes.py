@@ -1,0 +1,134 @@
+"""The installed executables as processes, over DDS on loopback: answers, restart, SIGINT and SIGTERM.
+
+Runs ``install/cbc_ros/lib/cbc_ros/<exe>`` (where ``ros2 run`` finds them) with a parameter file; the
+environment (loopback discovery, the run's own domain id) comes from conftest / scripts/with_env.sh.
+"""
+from __future__ import annotations
+
+import filecmp
+import json
+import os
+import signal
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from sensor_msgs.msg import PointCloud2
+from std_srvs.srv import Trigger
+
+from cbc_ros.core.roi import RoiSolver
+from cbc_ros.core.scenes import scene_from_config
+from cbc_ros.core.solve import LinearSolver, node_dofs
+from cbc_ros.ros.client import DeformationClient
+from cbc_ros.ros.messages import compliance_from_cloud
+from cbc_ros.ros.runtime import LATCHED, RELIABLE
+from ros_harness import SMALL, Harness
+
+ROOT = Path(__file__).resolve().parents[1]
+LIB = ROOT / "install" / "cbc_ros" / "lib" / "cbc_ros"
+SITE = next((ROOT / "install" / "cbc_ros" / "lib").glob("python*/site-packages/cbc_ros"), None)
+
+
+def _stale() -> str:
+    if not (LIB / "deformation_server").exists() or SITE is None:
+        return "no colcon install space: run `make setup`"
+    for src in (ROOT / "cbc_ros").rglob("*.py"):
+        if not filecmp.cmp(src, SITE / src.relative_to(ROOT / "cbc_ros"), shallow=False):
+            return f"install/ is older than {src.relative_to(ROOT)}: run `make setup` (make test does)"
+    return ""
+
+
+pytestmark = pytest.mark.skipif(bool(_stale()), reason=_stale() or "ok")
+
+
+def write_params(path: Path, state_file: Path) -> Path:
+    values = dict(SMALL, state_file=str(state_file))
+    lines = ["/**:", "  ros__parameters:"] + [f"    {k}: {json.dumps(v)}" for k, v in values.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+class Proc:
+    """One executable with its stderr in a file."""
+
+    def __init__(self, name, params, tmp, *ros_args):
+        self.name, self.err_path = name, tmp / f"{name}.{len(list(tmp.glob(name + '*')))}.err"
+        self.popen = subprocess.Popen([str(LIB / name), "--ros-args", "--params-file", str(params), *ros_args],
+                                      stdout=subprocess.DEVNULL, stderr=open(self.err_path, "w"), env=os.environ)
+
+    def stop(self, sig) -> tuple[int, str]:
+        """Send ``sig``, wait for the exit, return (exit code, stderr)."""
+        if self.popen.poll() is None:
+            self.popen.send_signal(sig)
+        try:
+            code = self.popen.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            code = self.popen.wait()
+        return code, self.err_path.read_text()
+
+
+@pytest.fixture
+def h():
+    harness = Harness()
+    yield harness
+    harness.close()
+
+
+def test_executables_answer_restart_and_exit_cleanly(h, tmp_path):
+    params = write_params(tmp_path / "params.yaml", tmp_path / "state.json")
+    procs = {n: Proc(n, params, tmp_path) for n in ("phantom_scanner", "compliance_estimator", "deformation_server")}
+    try:
+        node = h.plain_node("tester")
+        observed, latched = [], []
+        node.create_subscription(PointCloud2, "observations", observed.append, RELIABLE)
+        node.create_subscription(PointCloud2, "compliance", latched.append, LATCHED)
+        client, truth = DeformationClient(node), DeformationClient(node, answer_topic="ground_truth")
+        status = node.create_client(Trigger, "deformation_server/status")
+        scan = node.create_client(Trigger, "scan")
+        assert h.spin_until(lambda: scan.service_is_ready() and status.service_is_ready()
+                            and client.server_ready() and truth.server_ready(), 30), _dump(procs)
+        for _ in range(2):
+            assert h.call(scan, Trigger.Request()).success
+        assert h.spin_until(lambda: len(observed) == 2)
+        last = [observed[-1].header.stamp.sec, observed[-1].header.stamp.nanosec]
+        served = lambda: json.loads(h.call(status, Trigger.Request()).message)["stamp"] == last  # noqa: E731
+        assert h.spin_until(served, 30), _dump(procs)
+
+        scene = scene_from_config({k[6:]: v for k, v in SMALL.items() if k.startswith("scene.")})
+        roi = scene.roi
+        assert h.spin_until(lambda: latched and latched[-1].header.stamp.nanosec == last[1])
+        comp = compliance_from_cloud(latched[-1], roi, cKDTree(roi.mesh.points), "roi", 1e-6)
+        stamp = client.new_stamp()
+        f_gt, f_cbc = truth.expect(stamp), client.query_force([[0.0, 0.0, -0.02]], nodes=[51], stamp=stamp)
+        assert h.spin_until(lambda: f_gt.done() and f_cbc.done())
+        f = np.zeros((roi.mesh.n_nodes, 3))
+        f[51] = [0.0, 0.0, -0.02]
+        np.testing.assert_allclose(f_cbc.result().u, RoiSolver(roi, comp).solve(forces=f), rtol=1e-9, atol=1e-15)
+        full = np.zeros((scene.full.n_nodes, 3))
+        full[scene.sub.node_map] = f
+        u = LinearSolver(scene.K_full, node_dofs(scene.fixed, 3)).solve(full.ravel())[0].reshape(-1, 3)
+        np.testing.assert_allclose(f_gt.result().u, u[scene.sub.node_map], rtol=1e-9, atol=1e-15)
+
+        for name, sig in (("compliance_estimator", signal.SIGINT), ("deformation_server", signal.SIGTERM),
+                          ("phantom_scanner", signal.SIGINT)):
+            code, err = procs.pop(name).stop(sig)
+            assert code == 0 and "Traceback" not in err, f"{name} after {sig.name}: exit {code}\n{err}"
+
+        before = len(latched)                                     # a restart publishes the saved estimate
+        procs["compliance_estimator"] = Proc("compliance_estimator", params, tmp_path)
+        assert h.spin_until(lambda: len(latched) > before, 30), _dump(procs)
+        again = compliance_from_cloud(latched[-1], roi, cKDTree(roi.mesh.points), "roi", 1e-6)
+        np.testing.assert_array_equal(again.blocks, comp.blocks)
+        assert [latched[-1].header.stamp.sec, latched[-1].header.stamp.nanosec] == last
+        code, err = procs.pop("compliance_estimator").stop(signal.SIGTERM)
+        assert code == 0 and "Traceback" not in err, err
+    finally:
+        for p in procs.values():
+            p.stop(signal.SIGKILL)
+
+
+def _dump(procs) -> str:
+    return "\n".join(f"--- {p.name} (exit {p.popen.poll()}):\n{p.err_path.read_text()}" for p in procs.values())
