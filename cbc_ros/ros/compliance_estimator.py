@@ -134,3 +134,7 @@ class ComplianceEstimator(Node):
 def main(args=None):
     """Entry point of ``ros2 run cbc_ros compliance_estimator``."""
     run(ComplianceEstimator, args)
+
+
+if __name__ == "__main__":
+    main()

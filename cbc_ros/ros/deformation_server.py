@@ -138,3 +138,7 @@ class DeformationServer(Node):
 def main(args=None):
     """Entry point of ``ros2 run cbc_ros deformation_server``."""
     run(DeformationServer, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -134,3 +134,7 @@ def observation_cloud(header, points, u, manipulated) -> PointCloud2:
 def main(args=None):
     """Entry point of ``ros2 run cbc_ros phantom_scanner``."""
     run(PhantomScanner, args)
+
+
+if __name__ == "__main__":
+    main()

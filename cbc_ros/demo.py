@@ -1,0 +1,265 @@
+"""``make demo``: palpate, estimate, insert a needle, and compare every model with the ground truth.
+
+Starts the nodes as processes on loopback DDS: ``phantom_scanner`` (the full model), two
+``compliance_estimator`` s (the default output-error fit; the paper's equation-error fit in namespace
+/paper) and one ``deformation_server`` per boundary condition (CBC with each estimate; each conventional
+baseline in a namespace of its own).  It triggers three palpation scans, waits until both CBC servers
+run on an estimate holding all three, sends needle-insertion force queries to every server and to the
+scanner (same stamp), prints the errors and the query round-trip latency and writes a PNG of the
+deformed ROI.  The needle (issue 4, scenes/needle_forces): friction on the ROI nodes within 10 mm of the
+shaft, weighted 1/distance, along the shaft, scaled so that the true tip displacement is 4.5 mm.
+
+    python -m cbc_ros.demo [--scene pelvis|phantom3d] [--snr 20] [--out build/demo]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+import yaml
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from sensor_msgs.msg import PointCloud2
+from std_srvs.srv import Trigger
+
+from .core.roi import delta
+from .core.scenes import needle_forces, scene_from_config
+from .demo_plot import plot
+from .ros.client import DeformationClient, wait
+from .ros.params import config_file, scene_config
+from .ros.runtime import RELIABLE
+
+TARGET = 4.5e-3                       # m, true displacement of the needle tip (paper III-D)
+SCENES = {
+    "pelvis": {"config": "pelvis.yaml", "baselines": ("only_bone", "all"), "mesh": "pelvis.vtu",
+               "entry": (0.0655, 0.085, 0.0), "tip": (0.0655, 0.085, 0.060)},
+    "phantom3d": {"config": "phantom3d.yaml", "baselines": ("bottom", "all_fix"), "mesh": None,
+                  "entry": (0.07, 0.07, 0.16), "tip": (0.07, 0.07, 0.10)},
+}
+
+
+def executable(name: str) -> list:
+    """The installed executable (as ``ros2 run`` finds it), else the module from the source tree."""
+    try:
+        from ament_index_python.packages import get_package_prefix
+        exe = Path(get_package_prefix("cbc_ros")) / "lib" / "cbc_ros" / name
+        if exe.exists():
+            return [str(exe)]
+    except (ImportError, LookupError, ValueError):
+        pass
+    return [sys.executable, "-m", f"cbc_ros.ros.{name}"]
+
+
+class Proc:
+    """A node process; stderr goes to ``logs/<label>.err``."""
+
+    def __init__(self, label, name, params, logs, *args):
+        self.label, self.err = label, logs / f"{label}.err"
+        cmd = executable(name) + ["--ros-args", "--params-file", str(params), *args]
+        self.popen = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(self.err, "w"))
+
+    def stop(self) -> int:
+        """SIGINT, then the exit code (killed after 10 s)."""
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGINT)
+        try:
+            return self.popen.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            return self.popen.wait()
+
+
+def poll(condition, timeout: float, what: str, period: float = 0.05):
+    """Wait (the executor spins in its own thread) until ``condition()``; RuntimeError naming ``what``."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"timed out waiting for {what}")
+        time.sleep(period)
+
+
+def start(scene: dict, params: Path, tmp: Path, logs: Path, snr: float) -> list:
+    """The node processes; returns them (scanner first)."""
+    procs = [Proc("phantom_scanner", "phantom_scanner", params, logs, "-p", f"snr:={snr}"),
+             Proc("estimator_oe", "compliance_estimator", params, logs, "-p", f"state_file:={tmp / 'oe.json'}"),
+             Proc("estimator_paper", "compliance_estimator", params, logs, "-r", "__ns:=/paper", "-r",
+                  "observations:=/observations", "-p", "estimator:=equation_error",
+                  "-p", f"state_file:={tmp / 'paper.json'}"),
+             Proc("server_cbc", "deformation_server", params, logs),
+             Proc("server_paper", "deformation_server", params, logs, "-r", "__ns:=/paper")]
+    for b in scene["baselines"]:
+        procs.append(Proc(f"server_{b}", "deformation_server", params, logs, "-r", f"__ns:=/{b}",
+                          "-p", f"boundary:={b}"))
+    return procs
+
+
+def load_scene(params: Path):
+    """The scene of a parameter file (the same one the nodes build)."""
+    values = yaml.safe_load(params.read_text())["/**"]["ros__parameters"]
+    flat = {f"scene.{k}": v for k, v in values.pop("scene").items()}
+    return scene_from_config(scene_config(flat)), values["frame_id"]
+
+
+class Demo:
+    """The demo's own node, spun in a background thread; methods block the main thread only."""
+
+    def __init__(self, frame_id: str, setups: dict):
+        rclpy.init()
+        self.node = Node("cbc_demo")
+        self.truth = DeformationClient(self.node, frame_id, answer_topic="ground_truth")
+        self.clients = {label: DeformationClient(self.node, frame_id, f"{ns}/force_query",
+                                                 f"{ns}/displacement_query", f"{ns}/deformation")
+                        for label, ns in setups.items()}
+        self.status = {label: self.node.create_client(Trigger, f"{ns}/deformation_server/status")
+                       for label, ns in setups.items()}
+        self.scan_client = self.node.create_client(Trigger, "scan")
+        self.stamps = []
+        self.node.create_subscription(PointCloud2, "observations",
+                                      lambda m: self.stamps.append([m.header.stamp.sec, m.header.stamp.nanosec]),
+                                      RELIABLE)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        threading.Thread(target=self.executor.spin, daemon=True).start()
+
+    def call(self, client, timeout=10.0):
+        """Blocking Trigger call."""
+        return wait(client.call_async(Trigger.Request()), timeout)
+
+    def wait_ready(self, timeout=40.0):
+        """Every server, the scanner and their services discovered."""
+        poll(lambda: all(c.server_ready() for c in self.clients.values()) and self.truth.server_ready()
+             and all(s.service_is_ready() for s in self.status.values()) and self.scan_client.service_is_ready(),
+             timeout, "the nodes to start")
+
+    def served_stamp(self, label):
+        """Stamp of the compliance the server ``label`` runs on (None: none or conventional)."""
+        return json.loads(self.call(self.status[label]).message)["stamp"]
+
+    def query_all(self, forces: np.ndarray, timeout=5.0) -> dict:
+        """One force query to every server and to the scanner, same stamp; label -> u (n, 3)."""
+        nodes = np.flatnonzero(np.abs(forces).sum(axis=1))
+        stamp = self.truth.new_stamp()
+        futures = {"truth": self.truth.expect(stamp, timeout)}
+        for label, client in self.clients.items():
+            futures[label] = client.query_force(forces[nodes], nodes=nodes, timeout=timeout, stamp=stamp)
+        return {label: _dense(wait(f, timeout + 1)) for label, f in futures.items()}
+
+    def latency(self, label, forces, n=200) -> np.ndarray:
+        """Round-trip times (s) of ``n`` sequential force queries to one server."""
+        nodes = np.flatnonzero(np.abs(forces).sum(axis=1))
+        times = []
+        for _ in range(n):
+            done = threading.Event()
+            t0 = time.perf_counter()
+            fut = self.clients[label].query_force(forces[nodes], nodes=nodes, timeout=2.0)
+            fut.add_done_callback(lambda _, t=times: (t.append(time.perf_counter()), done.set()))
+            done.wait(3.0)
+            fut.result()
+            times[-1] -= t0
+        return np.array(times)
+
+    def close(self):
+        """Stop spinning and shut rclpy down."""
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def _dense(answer):
+    u = np.zeros((int(answer.nodes.max()) + 1, 3))
+    u[answer.nodes] = answer.u
+    return u
+
+
+def run(args) -> int:
+    """The whole demo; returns the exit code."""
+    t_start = time.monotonic()
+    scene_def = SCENES[args.scene]
+    params = config_file(scene_def["config"])
+    scene, frame_id = load_scene(params)
+    roi = scene.roi
+    out = Path(args.out)
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    setups = {"CBC output-error diag": "", "CBC paper diag": "/paper"}
+    setups.update({f"conventional {b}": f"/{b}" for b in scene_def["baselines"]})
+    with tempfile.TemporaryDirectory(prefix="cbc_demo_") as tmp:
+        procs = start(scene_def, params, Path(tmp), out / "logs", args.snr)
+        demo = Demo(frame_id, setups)
+        try:
+            return report(demo, scene_def, roi, procs, out, args, t_start)
+        finally:
+            demo.close()
+            for p in procs:
+                p.stop()
+
+
+def report(demo, scene_def, roi, procs, out, args, t_start) -> int:
+    """Scan, estimate, query, print; returns the exit code."""
+    demo.wait_ready()
+    print(f"{len(procs)} nodes up after {time.monotonic() - t_start:.1f} s ({args.scene}: ROI {roi.mesh.n_nodes} "
+          f"nodes, {roi.interface.size} on the interface; SNR {args.snr or 'none'})")
+    for _ in range(3):
+        print("  " + demo.call(demo.scan_client).message)
+    poll(lambda: len(demo.stamps) == 3, 10, "the observations")
+    for label in ("CBC output-error diag", "CBC paper diag"):
+        poll(lambda: demo.served_stamp(label) == demo.stamps[-1], 180, f"{label} to take in all three", 0.2)
+    print(f"estimates in use after {time.monotonic() - t_start:.1f} s")
+    entry, tip = np.array(scene_def["entry"]), np.array(scene_def["tip"])
+    tip_node = int(np.linalg.norm(roi.mesh.points - tip, axis=1).argmin())
+    unit = needle_forces(roi.mesh.points, entry, tip, 0.010, 1.0)
+    scale = TARGET / np.linalg.norm(demo.query_all(unit)["truth"][tip_node])
+    rows, depths = {}, (0.25, 0.5, 0.75, 1.0)
+    for depth in depths:
+        answers = demo.query_all(scale * needle_forces(roi.mesh.points, entry, entry + depth * (tip - entry),
+                                                       0.010, 1.0))
+        truth = answers.pop("truth")
+        for label, u in answers.items():
+            rows.setdefault(label, []).append((delta(u, truth, TARGET), np.linalg.norm(u - truth, axis=1).mean(),
+                                               np.linalg.norm(u[tip_node] - truth[tip_node])))
+    print(f"\nneedle from {1e3 * entry} to {1e3 * tip} mm, {scale:.3g} N total friction at full depth, "
+          f"d0 = true tip displacement {1e3 * TARGET} mm; errors at full depth (mean over {len(depths)} depths)")
+    print(f"| {'model':24} | {'all nodes, % of d0':>20} | {'all nodes, mm':>16} | {'tip, mm':>16} |")
+    print(f"|{'-' * 26}|{'-' * 22}|{'-' * 18}|{'-' * 18}|")
+    for label, r in rows.items():
+        r = np.array(r)
+        cells = [f"{100 * r[-1, 0]:.2f} ({100 * r[:, 0].mean():.2f})"] + \
+                [f"{1e3 * r[-1, k]:.3f} ({1e3 * r[:, k].mean():.3f})" for k in (1, 2)]
+        print(f"| {label:24} | {cells[0]:>20} | {cells[1]:>16} | {cells[2]:>16} |")
+    times = demo.latency("CBC paper diag", scale * unit)            # a server the scanner does not shadow
+    print(f"\nquery round trip to a CBC server (needle force query -> {roi.mesh.n_nodes}-point deformation), "
+          f"{times.size} sequential queries: "
+          f"median {1e3 * np.median(times):.2f} ms, p99 {1e3 * np.percentile(times, 99):.2f} ms")
+    final = demo.query_all(scale * unit)
+    best = min((k for k in rows if k.startswith("conventional")), key=lambda k: rows[k][-1][0])
+    png = plot(roi, entry, tip, final, best, out / "deformation.png")
+    codes = {p.label: p.stop() for p in procs}
+    bad = {k: c for k, c in codes.items() if c != 0 or "Traceback" in (out / "logs" / f"{k}.err").read_text()}
+    print(f"wrote {png}; nodes stopped with SIGINT: {'all exit 0' if not bad else bad}; "
+          f"total {time.monotonic() - t_start:.1f} s")
+    return 1 if bad else 0
+
+
+def main(argv=None) -> int:
+    """Command line entry point (``make demo``)."""
+    pelvis_here = Path(__file__).resolve().parents[1].joinpath("meshes", "pelvis.vtu").exists()
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scene", choices=sorted(SCENES), default="pelvis" if pelvis_here else "phantom3d")
+    ap.add_argument("--snr", type=float, default=0.0, help="observation noise SNR (0: none)")
+    ap.add_argument("--out", default="build/demo", help="directory for the PNG and the node logs")
+    try:
+        return run(ap.parse_args(argv))
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
