@@ -10,6 +10,7 @@ import scipy.sparse as sp
 from cbc_ros.core.condensation import (condensed_stiffness, exact_compliance, exact_compliance_matrix,
                                        schur_complement)
 from cbc_ros.core.roi import RoiSolver
+from cbc_ros.core.scene import Scene
 from cbc_ros.core.solve import LinearSolver, node_dofs
 from test_cbc_helpers import grid_classes, rel_err, scene
 
@@ -143,3 +144,34 @@ def test_schur_complement_matches_dense_formula():
                                                                            Ed[np.ix_(elim, keep)])
     assert rel_err(schur_complement(E, keep, elim), ref) <= 1e-12
     assert np.array_equal(schur_complement(E, keep, np.array([], np.int64)), Ed[np.ix_(keep, keep)])
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_ragged_roi_is_reproduced_exactly(dim):
+    """An irregular ROI (a ball of cells plus scattered cells, pinched at vertices, even disconnected):
+    the definition-based classes and the exact reproduction do not depend on a box shape."""
+    base = scene(dim, "top")
+    mesh = base.full
+    rng = np.random.default_rng(7)
+    centroid = mesh.points[mesh.cells].mean(axis=1)
+    centre = np.r_[np.full(dim - 1, 0.5), 0.8]
+    roi_cells = (np.linalg.norm(centroid - centre, axis=1) < 0.3) | (rng.random(len(mesh.cells)) < 0.05)
+    sc = Scene(mesh, base.materials, base.fixed, roi_cells)
+    cls = sc.roi.classes
+    outside = np.ones(len(mesh.cells), bool)
+    outside[sc.sub.cell_map] = False
+    shared = np.setdiff1d(np.intersect1d(np.unique(mesh.cells[outside]), sc.sub.node_map), sc.fixed)
+    assert np.array_equal(np.sort(sc.sub.node_map[cls["interface"]]), shared)
+    allnodes = np.concatenate([cls[k] for k in ("fixed", "interface", "surface", "interior")])
+    assert np.array_equal(np.sort(allnodes), np.arange(sc.roi.mesh.n_nodes))
+    C_ref, ro = dense_condensed_c(sc)
+    C = exact_compliance_matrix(sc).toarray()
+    assert rel_err(C[np.ix_(ro, ro)], C_ref) <= 1e-10
+    d, n = dim, sc.roi.mesh.n_nodes
+    F = rng.standard_normal((n, d))
+    F[sc.roi.fixed] = 0.0
+    F_full = np.zeros((mesh.n_nodes, d))
+    F_full[sc.sub.node_map] = F
+    u_full, _ = full_solver(sc).solve(F_full.ravel())
+    u = RoiSolver(sc.roi, exact_compliance_matrix(sc)).solve(forces=F)
+    assert rel_err(u, u_full.reshape(-1, d)[sc.sub.node_map]) <= 1e-9

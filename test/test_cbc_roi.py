@@ -5,9 +5,11 @@ import pytest
 
 from cbc_ros.core.compliance import Compliance
 from cbc_ros.core.condensation import exact_compliance_matrix
+from cbc_ros.core.mesh import Mesh
 from cbc_ros.core.roi import RoiSolver, delta, rigid_modes
+from cbc_ros.core.scene import RoiModel
 from cbc_ros.core.solve import SolveError
-from test_cbc_helpers import rel_err, scene, spring_roi, top_nodes
+from test_cbc_helpers import MATS, rel_err, scene, spring_roi, spring_scale, top_nodes
 
 CASES = [(2, "top"), (2, "bottom"), (3, "top"), (3, "bottom")]
 IDS = ["2d-floating", "2d-column", "3d-floating", "3d-column"]
@@ -149,6 +151,25 @@ def test_unheld_roi_raises_a_clear_solve_error(dim):
     bottom = np.flatnonzero(np.isclose(roi.mesh.points[:, -1], roi.mesh.points[:, -1].min()))
     with pytest.raises(SolveError, match="held|singular"):
         RoiSolver(roi, None, normal=[(bottom, dim - 1)])                   # it can still slide sideways
+
+
+@pytest.mark.parametrize("size", [1.0, 1e-2, 1e-3])
+def test_held_check_does_not_depend_on_the_rois_size(size):
+    """Weak springs (1e-6 of the nodal stiffness) hold a 1 m, 1 cm or 1 mm ROI alike; a pivot holds none."""
+    base = scene(3, "top").roi
+    mesh = Mesh(base.mesh.points * size, base.mesh.cells, base.mesh.labels, base.mesh.node_sets)
+    roi = RoiModel(mesh, MATS, base.fixed, base.interface)
+    k = 1e-6 * spring_scale(roi)
+    weak = Compliance(roi.interface, np.repeat(k * np.eye(3)[None], roi.interface.size, axis=0))
+    probe = top_nodes(roi)[:1]
+    u = RoiSolver(roi, weak).solve(nodes=probe, values=np.full((1, 3), 1e-3 * size))
+    A = (roi.K + weak.matrix(roi.mesh.n_nodes)).toarray()
+    free = np.setdiff1d(np.arange(roi.mesh.n_dofs), probe[0] * 3 + np.arange(3))
+    rhs = -A[np.ix_(free, probe[0] * 3 + np.arange(3))] @ np.full(3, 1e-3 * size)
+    assert rel_err(u.ravel()[free], np.linalg.solve(A[np.ix_(free, free)], rhs)) <= 1e-6
+    pivot = Compliance(roi.interface[:1], 1e3 * k * np.eye(3)[None])
+    with pytest.raises(SolveError, match="held|singular"):
+        RoiSolver(roi, pivot)
 
 
 @pytest.mark.parametrize("case", CASES, ids=IDS)

@@ -60,6 +60,7 @@ def test_order_of_observations_does_not_matter(model, psd):
 
 def oe_order_pair(model, noise):
     roi, obs = stream(2, model, noise=noise)
+    obs = obs[::2]                                      # 4 palpations at 4 nodes keep the fit quick
     a = fitted(OutputErrorEstimator(roi, model), obs)
     b = fitted(OutputErrorEstimator(roi, model), obs[::-1])
     probe = top_nodes(roi)[[1]]                         # a palpation that was never observed

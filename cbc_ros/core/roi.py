@@ -91,9 +91,9 @@ class RoiSolver:
         return T, node_cols
 
     def _check_held(self, A):
-        R = rigid_modes(self.roi.mesh.points)
+        R, _ = np.linalg.qr(rigid_modes(self.roi.mesh.points))   # orthonormal: free of the ROI's size and units
         E = R.T @ (A @ R)
-        scale = abs(self.roi.K.diagonal()).max() * self.roi.mesh.n_nodes
+        scale = abs(self.roi.K.diagonal()).max()
         if np.linalg.eigvalsh(0.5 * (E + E.T)).min() <= 1e-10 * scale:
             raise SolveError("the ROI is not held: it has no fixed nodes and its compliance does not resist "
                              "every rigid-body motion (K + C is singular)")
