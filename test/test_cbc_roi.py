@@ -240,3 +240,33 @@ def test_delta_is_the_papers_mean_euclidean_error_over_d0():
         by_hand = sum(np.sqrt(sum((u[i, a] - dd[i, a]) ** 2 for a in range(shape[1]))) for i in range(N)) / (N * d0)
         assert delta(u, dd, d0) == pytest.approx(by_hand, rel=1e-13)
     assert delta(u, u, 1.0) == 0.0
+
+
+def test_bad_boundary_conditions_and_compliance_are_rejected_by_name():
+    sc = scene(2, "bottom")
+    roi, C = sc.roi, exact_compliance_matrix(sc)
+    n, iface = roi.mesh.n_nodes, roi.interface
+    eye = np.repeat(np.eye(2)[None], iface.size, axis=0)
+    bad = [
+        (dict(fixed=[np.array([n])]), f"fixed nodes must be integers in \\[0, {n}\\)"),
+        (dict(fixed=[np.array([-1])]), "fixed nodes"),
+        (dict(normal=[(np.array([n + 3]), 0)]), "normal nodes"),
+        (dict(normal=[(iface[:2], 2)]), "normal axis"),
+        (dict(normal=[(iface[:2], 0.5)]), "normal axis"),
+        (dict(normal=[(iface[:2], np.zeros(2))]), f"normal of node {iface[0]} is zero"),
+        (dict(normal=[(iface[:2], np.array([[1.0, 0.0], [np.nan, 1.0]]))]), f"normal of node {iface[1]}"),
+        (dict(normal=[(iface[:2], np.ones((3, 2)))]), "normals must have shape"),
+        (dict(compliance=Compliance(np.array([n]), np.eye(2)[None])), "outside the ROI"),
+        (dict(compliance=Compliance(iface, np.repeat(np.eye(3)[None], iface.size, axis=0))), "3D blocks"),
+        (dict(compliance=C[:-2, :-2]), "compliance matrix must be"),
+    ]
+    for kw, pattern in bad:
+        kw.setdefault("compliance", C)
+        with pytest.raises(ValueError, match=pattern):
+            RoiSolver(roi, **kw)
+    with pytest.raises(ValueError, match="not symmetric"):
+        Compliance(iface, eye + np.array([[0.0, 1.0], [0.0, 0.0]]))
+    with pytest.raises(ValueError, match="distinct"):
+        Compliance(np.r_[iface[:2], iface[:1]], eye[:3])
+    with pytest.raises(ValueError, match="model"):
+        Compliance(iface, eye, "full")

@@ -36,6 +36,16 @@ class Compliance:
         bad = np.flatnonzero(~np.isfinite(self.blocks).all(axis=(1, 2)))
         if bad.size:
             raise ValueError(f"compliance block of node {self.nodes[bad[0]]} is not finite")
+        asym = np.abs(self.blocks - np.swapaxes(self.blocks, 1, 2)).max(axis=(1, 2), initial=0.0)
+        bad = np.flatnonzero(asym > 1e-9 * np.abs(self.blocks).max(axis=(1, 2), initial=0.0))
+        if bad.size:
+            raise ValueError(f"compliance block of node {self.nodes[bad[0]]} is not symmetric")
+        uniq, counts = np.unique(self.nodes, return_counts=True)
+        if uniq.size != self.nodes.size or (uniq.size and uniq[0] < 0):
+            raise ValueError(f"compliance nodes must be distinct and non-negative; repeated: "
+                             f"{uniq[counts > 1][:10].tolist()}, smallest: {uniq[:1].tolist()}")
+        if self.model not in ("diag", "block"):
+            raise ValueError(f"compliance model must be 'diag' or 'block', got {self.model!r}")
 
     @property
     def dim(self) -> int:

@@ -50,12 +50,8 @@ class RoiSolver:
     def __init__(self, roi: RoiModel, compliance=None, fixed=(), normal=()):
         self.roi = roi
         n, d = roi.mesh.n_nodes, roi.dim
-        A = roi.K
-        if isinstance(compliance, Compliance):
-            A = A + compliance.matrix(n)
-        elif compliance is not None:
-            A = A + sp.csr_matrix(compliance)
-        held = np.unique(np.concatenate([roi.fixed] + [np.asarray(f, np.int64) for f in fixed]))
+        A = roi.K if compliance is None else roi.K + _compliance_matrix(compliance, n, d)
+        held = np.unique(np.concatenate([roi.fixed] + [_nodes(f, n, "fixed") for f in fixed]))
         self.T, self.node_cols = self._transform(n, d, held, normal)
         Ar = (self.T.T @ A @ self.T).tocsr()
         if held.size == 0 and not normal:
@@ -66,11 +62,8 @@ class RoiSolver:
     def _transform(self, n, d, held, normal):
         normals = {}
         for nodes, direction in normal:
-            nodes = np.asarray(nodes, np.int64).ravel()
-            dirs = np.asarray(direction, float)
-            if dirs.ndim == 0:
-                dirs = np.eye(d)[int(dirs)]
-            dirs = np.broadcast_to(dirs, (nodes.size, d))
+            nodes = _nodes(nodes, n, "normal")
+            dirs = _normals(direction, nodes, d)
             for node, nv in zip(nodes.tolist(), dirs):
                 normals.setdefault(node, []).append(nv)
         held_set = set(held.tolist())
@@ -131,6 +124,49 @@ class RoiSolver:
         n, d = self.roi.mesh.n_nodes, self.roi.dim
         f = 0.0 if forces is None else np.asarray(forces, float).reshape(-1)
         return (self.A @ np.asarray(u, float).reshape(-1) - f).reshape(n, d)
+
+
+def _compliance_matrix(compliance, n: int, d: int) -> sp.csr_matrix:
+    """The compliance over all ROI DOFs, checked against the ROI (dimension, node range, shape)."""
+    if isinstance(compliance, Compliance):
+        if compliance.nodes.size and compliance.dim != d:
+            raise ValueError(f"compliance has {compliance.dim}D blocks but the ROI is {d}D")
+        bad = compliance.nodes[compliance.nodes >= n]
+        if bad.size:
+            raise ValueError(f"compliance node(s) {bad[:10].tolist()} outside the ROI's nodes [0, {n})")
+        return compliance.matrix(n)
+    C = sp.csr_matrix(compliance)
+    if C.shape != (n * d, n * d):
+        raise ValueError(f"compliance matrix must be ({n * d}, {n * d}) for this ROI, got {C.shape}")
+    if not np.all(np.isfinite(C.data)):
+        raise ValueError("compliance matrix has non-finite entries")
+    return C
+
+
+def _nodes(nodes, n: int, name: str) -> np.ndarray:
+    """Integer node indices in [0, n); raises ValueError naming the condition ``name``."""
+    a = np.asarray(nodes).ravel()
+    if a.size and (a.dtype.kind not in "iu" or a.min() < 0 or a.max() >= n):
+        raise ValueError(f"{name} nodes must be integers in [0, {n}), got {a[:10].tolist()}")
+    return a.astype(np.int64)
+
+
+def _normals(direction, nodes: np.ndarray, d: int) -> np.ndarray:
+    """Per-node normals (k, d) from an axis index, one vector or one vector per node."""
+    dirs = np.asarray(direction)
+    if dirs.ndim == 0:
+        if dirs.dtype.kind not in "iu" or not 0 <= int(dirs) < d:
+            raise ValueError(f"normal axis must be an integer in [0, {d}), got {direction!r}")
+        dirs = np.eye(d)[int(dirs)]
+    dirs = np.asarray(dirs, float)
+    if dirs.shape not in ((d,), (nodes.size, d)):
+        raise ValueError(f"normals must have shape ({d},) or ({nodes.size}, {d}), got {dirs.shape}")
+    dirs = np.broadcast_to(dirs, (nodes.size, d))
+    length = np.linalg.norm(dirs, axis=1) if nodes.size else np.ones(0)
+    bad = np.flatnonzero(~(np.isfinite(length) & (length > 0)))
+    if bad.size:
+        raise ValueError(f"normal of node {nodes[bad[0]]} is zero or not finite: {dirs[bad[0]].tolist()}")
+    return dirs
 
 
 def _batch(a, nd):
