@@ -137,7 +137,9 @@ class Demo:
     def wait_ready(self, timeout=40.0):
         """Every server, the scanner and their services discovered."""
         poll(lambda: all(c.server_ready() for c in self.clients.values()) and self.truth.server_ready()
-             and all(s.service_is_ready() for s in self.status.values()) and self.scan_client.service_is_ready(),
+             and all(s.service_is_ready() for s in self.status.values()) and self.scan_client.service_is_ready()
+             and self.node.count_subscribers("/observations") >= 3                 # the demo and two estimators
+             and min(self.node.count_subscribers(t) for t in ("/compliance", "/paper/compliance")) >= 1,
              timeout, "the nodes to start")
 
     def served_stamp(self, label):
@@ -208,7 +210,10 @@ def report(demo, scene_def, roi, procs, out, args, t_start) -> int:
     print(f"{len(procs)} nodes up after {time.monotonic() - t_start:.1f} s ({args.scene}: ROI {roi.mesh.n_nodes} "
           f"nodes, {roi.interface.size} on the interface; SNR {args.snr or 'none'})")
     for _ in range(3):
-        print("  " + demo.call(demo.scan_client).message)
+        result = demo.call(demo.scan_client)
+        if not result.success:
+            raise RuntimeError(f"scan failed: {result.message}")
+        print("  " + result.message)
     poll(lambda: len(demo.stamps) == 3, 10, "the observations")
     for label in ("CBC output-error diag", "CBC paper diag"):
         poll(lambda: demo.served_stamp(label) == demo.stamps[-1], 180, f"{label} to take in all three", 0.2)

@@ -88,14 +88,20 @@ def test_executables_answer_restart_and_exit_cleanly(h, tmp_path):
         client, truth = DeformationClient(node), DeformationClient(node, answer_topic="ground_truth")
         status = node.create_client(Trigger, "deformation_server/status")
         scan = node.create_client(Trigger, "scan")
-        assert h.spin_until(lambda: scan.service_is_ready() and status.service_is_ready()
-                            and client.server_ready() and truth.server_ready(), 30), _dump(procs)
+        assert h.spin_until(lambda: scan.service_is_ready() and status.service_is_ready() and client.server_ready()
+                            and truth.server_ready() and node.count_subscribers("observations") >= 2
+                            and node.count_subscribers("compliance") >= 2, 30), _dump(procs)
         for _ in range(2):
             assert h.call(scan, Trigger.Request()).success
         assert h.spin_until(lambda: len(observed) == 2)
         last = [observed[-1].header.stamp.sec, observed[-1].header.stamp.nanosec]
-        served = lambda: json.loads(h.call(status, Trigger.Request()).message)["stamp"] == last  # noqa: E731
-        assert h.spin_until(served, 30), _dump(procs)
+        seen = []
+        served = lambda: seen.append(json.loads(h.call(status, Trigger.Request()).message)) or \
+            seen[-1]["stamp"] == last  # noqa: E731
+        est = node.create_client(Trigger, "compliance_estimator/status")
+        assert h.spin_until(served, 30), (f"last observation {last}, server {seen[-1]}, test got {len(latched)} "
+                                          f"compliance, estimator {h.call(est, Trigger.Request()).message}\n"
+                                          f"{_dump(procs)}")
 
         scene = scene_from_config({k[6:]: v for k, v in SMALL.items() if k.startswith("scene.")})
         roi = scene.roi

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 
 from rclpy.node import Node
 from scipy.spatial import cKDTree
@@ -35,8 +36,10 @@ PARAMS = [
 class ComplianceEstimator(Node):
     """Keeps the compliance estimate of the configured ROI current from observed displacements."""
 
+    NAME = "compliance_estimator"
+
     def __init__(self, **kwargs):
-        super().__init__("compliance_estimator", **kwargs)
+        super().__init__(self.NAME, **kwargs)
         os.environ.setdefault("ROS_HOME", os.path.expanduser("~/.ros"))
         p = declare(self, SCENE + PARAMS)
         self.roi = scene_from_config(scene_config(p)).roi
@@ -132,9 +135,9 @@ class ComplianceEstimator(Node):
 
 
 def main(args=None):
-    """Entry point of ``ros2 run cbc_ros compliance_estimator``."""
-    run(ComplianceEstimator, args)
+    """Entry point of ``ros2 run cbc_ros compliance_estimator``; returns the exit code."""
+    return run(ComplianceEstimator, args)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

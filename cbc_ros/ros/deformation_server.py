@@ -11,6 +11,7 @@ reference assignment, so every query is answered by one whole model, old or new.
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass
 
 from rclpy.node import Node
@@ -49,8 +50,10 @@ class Model:
 class DeformationServer(Node):
     """Answers ROI deformation queries with the current compliance estimate or a conventional BC."""
 
+    NAME = "deformation_server"
+
     def __init__(self, **kwargs):
-        super().__init__("deformation_server", **kwargs)
+        super().__init__(self.NAME, **kwargs)
         p = declare(self, SCENE + PARAMS)
         self.roi = scene_from_config(scene_config(p)).roi
         self._frame, self._tol, self._snap = p["frame_id"], p["position_tolerance"], p["snap_distance"]
@@ -136,9 +139,9 @@ class DeformationServer(Node):
 
 
 def main(args=None):
-    """Entry point of ``ros2 run cbc_ros deformation_server``."""
-    run(DeformationServer, args)
+    """Entry point of ``ros2 run cbc_ros deformation_server``; returns the exit code."""
+    return run(DeformationServer, args)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

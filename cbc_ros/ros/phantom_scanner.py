@@ -8,6 +8,8 @@ the full model's ROI displacements on ``ground_truth`` with the query's stamp.
 """
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
@@ -51,8 +53,10 @@ def add_noise(u, known, snr, rng):
 class PhantomScanner(Node):
     """Full model: palpations on request, ground truth for queries."""
 
+    NAME = "phantom_scanner"
+
     def __init__(self, **kwargs):
-        super().__init__("phantom_scanner", **kwargs)
+        super().__init__(self.NAME, **kwargs)
         p = declare(self, SCENE + PARAMS)
         self.scene = scene = scene_from_config(scene_config(p))
         self._frame, self._tol = p["frame_id"], p["position_tolerance"]
@@ -77,6 +81,10 @@ class PhantomScanner(Node):
         return self.probes[k % len(self.probes)], self._d0 * self.directions[k % len(self.directions)]
 
     def _on_scan(self, request, response):
+        listeners = self._obs.get_subscription_count()
+        if listeners == 0:
+            response.success, response.message = False, "nobody subscribes to observations yet: scan not taken"
+            return response
         node, value = self.palpation(self.n_scans)
         u = self.solver.solve(extra_dofs=node_dofs([node], self.scene.dim), extra_values=value)[0]
         u_roi = u.reshape(-1, self.scene.dim)[self.scene.sub.node_map]
@@ -88,7 +96,8 @@ class PhantomScanner(Node):
         self.n_scans += 1
         response.success = True
         response.message = (f"scan {self.n_scans}: ROI node {probe} (full node {node}) moved by "
-                            f"{np.round(value, 9).tolist()} m; stamp {header.stamp.sec}.{header.stamp.nanosec:09d}")
+                            f"{np.round(value, 9).tolist()} m; stamp {header.stamp.sec}.{header.stamp.nanosec:09d}; "
+                            f"{listeners} subscriber(s)")
         return response
 
     def _on_force(self, msg):
@@ -132,9 +141,9 @@ def observation_cloud(header, points, u, manipulated) -> PointCloud2:
 
 
 def main(args=None):
-    """Entry point of ``ros2 run cbc_ros phantom_scanner``."""
-    run(PhantomScanner, args)
+    """Entry point of ``ros2 run cbc_ros phantom_scanner``; returns the exit code."""
+    return run(PhantomScanner, args)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

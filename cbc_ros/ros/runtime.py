@@ -5,6 +5,7 @@ import queue
 import threading
 
 import rclpy
+import rclpy.logging
 from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -70,20 +71,28 @@ class BatchWorker:
         self._thread.join(timeout)
 
 
-def run(node_class, args=None) -> None:
-    """Init rclpy, spin ``node_class()`` until SIGINT/SIGTERM or shutdown, then clean up (exit code 0).
+def run(node_class, args=None) -> int:
+    """Init rclpy, spin ``node_class()`` until SIGINT/SIGTERM or shutdown, then clean up.
 
-    rclpy installs handlers for SIGINT and SIGTERM that shut the context down, which ends ``spin`` with
-    ExternalShutdownException; a SIGINT during start-up raises KeyboardInterrupt instead.
+    Returns the exit code: 0 after a signal or shutdown, 2 when the node cannot start (bad parameters,
+    missing mesh: the reason is logged, no traceback).  rclpy installs handlers for SIGINT and SIGTERM
+    that shut the context down, which ends ``spin`` with ExternalShutdownException; a SIGINT during
+    start-up raises KeyboardInterrupt instead.
     """
     rclpy.init(args=args)
-    node = None
+    node, code = None, 0
     try:
         node = node_class()
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except (ValueError, OSError, RuntimeError) as exc:
+        if rclpy.ok():                            # not a side effect of a signal during start-up
+            rclpy.logging.get_logger(node_class.NAME).fatal(
+                f"cannot start: {type(exc).__name__}: {exc}")
+            code = 2
     finally:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+    return code
