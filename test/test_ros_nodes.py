@@ -137,6 +137,13 @@ def test_restart_restores_the_estimate_and_late_joiners_get_it(h, tmp_path):
     assert not path.exists() and again.latest is None
 
 
+def test_scan_nobody_hears_is_refused(h):
+    scanner = h.add(PhantomScanner, SMALL)
+    node = h.plain_node("tester")
+    response = h.call(node.create_client(Trigger, "scan"), Trigger.Request())
+    assert not response.success and "nobody subscribes" in response.message and scanner.n_scans == 0
+
+
 def test_conventional_server_matches_core_baseline(h):
     server = h.add(DeformationServer, SMALL, boundary="all_fix")
     node = h.plain_node("tester")

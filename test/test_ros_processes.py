@@ -59,8 +59,8 @@ class Proc:
                                       stdout=subprocess.DEVNULL, stderr=open(self.err_path, "w"), env=os.environ)
 
     def stop(self, sig) -> tuple[int, str]:
-        """Send ``sig``, wait for the exit, return (exit code, stderr)."""
-        if self.popen.poll() is None:
+        """Send ``sig`` (None: none), wait for the exit, return (exit code, stderr)."""
+        if self.popen.poll() is None and sig:
             self.popen.send_signal(sig)
         try:
             code = self.popen.wait(timeout=15)
@@ -138,3 +138,11 @@ def test_executables_answer_restart_and_exit_cleanly(h, tmp_path):
 
 def _dump(procs) -> str:
     return "\n".join(f"--- {p.name} (exit {p.popen.poll()}):\n{p.err_path.read_text()}" for p in procs.values())
+
+
+def test_bad_parameters_exit_2_with_the_reason(tmp_path):
+    params = write_params(tmp_path / "params.yaml", tmp_path / "state.json")
+    proc = Proc("deformation_server", params, tmp_path, "-p", "boundary:=bogus")
+    proc.popen.wait(timeout=30)
+    code, err = proc.stop(None)
+    assert code == 2 and "cannot start" in err and "'bogus'" in err and "Traceback" not in err, err
