@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+from rclpy.parameter import Parameter
 from scipy.spatial import cKDTree
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
@@ -142,6 +143,15 @@ def test_scan_nobody_hears_is_refused(h):
     node = h.plain_node("tester")
     response = h.call(node.create_client(Trigger, "scan"), Trigger.Request())
     assert not response.success and "nobody subscribes" in response.message and scanner.n_scans == 0
+
+
+def test_writable_parameters_follow_and_ranges_hold(h):
+    scanner = h.add(PhantomScanner, SMALL)
+    assert scanner.set_parameters([Parameter("snr", value=20.0)])[0].successful and scanner.snr == 20.0
+    assert not scanner.set_parameters([Parameter("snr", value=-1.0)])[0].successful and scanner.snr == 20.0
+    assert not scanner.set_parameters([Parameter("scene.mesh_scale", value=2.0)])[0].successful   # read-only
+    desc = scanner.describe_parameter("palpation_magnitude")
+    assert desc.floating_point_range[0].to_value == 1.0 and desc.description
 
 
 def test_conventional_server_matches_core_baseline(h):

@@ -24,7 +24,7 @@ from ..core.scenes import CONVENTIONAL, conventional_boundary, scene_from_config
 from ..core.solve import SolveError
 from .locate import Locator
 from .messages import compliance_from_cloud, deformation_to_cloud, displacements_from_cloud, forces_from_cloud
-from .params import SCENE, Spec, declare, scene_config
+from .params import SCENE, Spec, declare, follow, scene_config
 from .point_cloud import CloudError
 from .runtime import LATCHED, RELIABLE, BatchWorker, run
 
@@ -33,7 +33,7 @@ PARAMS = [
     Spec("model", "diag", "label for the compliance model received ('diag' or 'block'; informational)"),
     Spec("free_set", "skin", "boundary 'all': the node set left free (every other ROI surface node is fixed)"),
     Spec("snap_distance", 0.005, "displacement queries at points: farthest distance (m) to the node that "
-         "gets the prescribed displacement", 0.0, 10.0),
+         "gets the prescribed displacement", 0.0, 10.0, read_only=False),
 ]
 
 
@@ -56,7 +56,8 @@ class DeformationServer(Node):
         super().__init__(self.NAME, **kwargs)
         p = declare(self, SCENE + PARAMS)
         self.roi = scene_from_config(scene_config(p)).roi
-        self._frame, self._tol, self._snap = p["frame_id"], p["position_tolerance"], p["snap_distance"]
+        self._frame, self._tol, self.snap = p["frame_id"], p["position_tolerance"], p["snap_distance"]
+        follow(self, {"snap_distance": "snap"})
         self._model_name = p["model"]
         self.boundary = p["boundary"]
         self.locator = Locator(self.roi.mesh)
@@ -99,7 +100,7 @@ class DeformationServer(Node):
 
     def _on_displacement(self, msg):
         def solve(model):
-            nodes, values = displacements_from_cloud(msg, self.roi, self.locator, self._frame, self._tol, self._snap)
+            nodes, values = displacements_from_cloud(msg, self.roi, self.locator, self._frame, self._tol, self.snap)
             return model.solver.solve(nodes=nodes, values=values)
         self._answer(msg, solve)
 

@@ -44,6 +44,15 @@ def declare(node, specs) -> dict:
     return values
 
 
+def follow(node, attributes: dict) -> None:
+    """Keep ``node.<attribute>`` equal to its writable parameter (ranges are checked by rclpy first)."""
+    def update(params):
+        for p in params:
+            if p.name in attributes:
+                setattr(node, attributes[p.name], p.value)
+    node.add_post_set_parameters_callback(update)
+
+
 SCENE = [
     Spec("scene.mesh_file", "", "mesh file (meshio): absolute, or relative to the working directory or to "
          "share/cbc_ros/meshes; empty: a structured box (scene.box_*)"),

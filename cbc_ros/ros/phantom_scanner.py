@@ -20,7 +20,7 @@ from ..core.scenes import palpation_directions, scene_from_config
 from ..core.solve import LinearSolver, SolveError, node_dofs
 from .locate import Locator
 from .messages import deformation_to_cloud, displacements_from_cloud, forces_from_cloud
-from .params import SCENE, Spec, declare, scene_config
+from .params import SCENE, Spec, declare, follow, scene_config
 from .point_cloud import CloudError, create_cloud
 from .runtime import RELIABLE, run
 
@@ -28,8 +28,8 @@ PARAMS = [
     Spec("palpation_points", [0.07, 0.07, 0.16], "probe positions x, y, z... (m); each is snapped to the "
          "nearest ROI node that is not held"),
     Spec("palpation_grid", [2, 2], "palpation directions: [M] in 2D, [m, n] in 3D (NOTES item 6)"),
-    Spec("palpation_magnitude", 4.8e-4, "probe displacement d0 (m)", 0.0, 1.0),
-    Spec("snr", 0.0, "signal-to-noise ratio of uniform observation noise; 0: no noise", 0.0, 1e9),
+    Spec("palpation_magnitude", 4.8e-4, "probe displacement d0 (m)", 0.0, 1.0, read_only=False),
+    Spec("snr", 0.0, "signal-to-noise ratio of uniform observation noise; 0: no noise", 0.0, 1e9, read_only=False),
     Spec("seed", 0, "noise seed", 0, 2**31 - 1),
 ]
 
@@ -65,7 +65,8 @@ class PhantomScanner(Node):
         self.locator = Locator(scene.roi.mesh)
         self.probes = probe_nodes(scene, p["palpation_points"])
         self.directions = palpation_directions(d, p["palpation_grid"])
-        self._d0, self._snr = p["palpation_magnitude"], p["snr"]
+        self.d0, self.snr = p["palpation_magnitude"], p["snr"]
+        follow(self, {"palpation_magnitude": "d0", "snr": "snr"})
         self._rng = np.random.default_rng(p["seed"])
         self.n_scans = self.n_received = 0
         self._obs = self.create_publisher(PointCloud2, "observations", RELIABLE)
@@ -78,7 +79,7 @@ class PhantomScanner(Node):
 
     def palpation(self, k: int):
         """Full-mesh probe node and displacement (m) of palpation ``k`` (cycling through the list)."""
-        return self.probes[k % len(self.probes)], self._d0 * self.directions[k % len(self.directions)]
+        return self.probes[k % len(self.probes)], self.d0 * self.directions[k % len(self.directions)]
 
     def _on_scan(self, request, response):
         listeners = self._obs.get_subscription_count()
@@ -89,8 +90,8 @@ class PhantomScanner(Node):
         u = self.solver.solve(extra_dofs=node_dofs([node], self.scene.dim), extra_values=value)[0]
         u_roi = u.reshape(-1, self.scene.dim)[self.scene.sub.node_map]
         probe = int(self.scene.sub.full_to_sub[node])
-        if self._snr > 0:
-            u_roi = add_noise(u_roi, np.r_[probe, self.scene.roi.fixed], self._snr, self._rng)
+        if self.snr > 0:
+            u_roi = add_noise(u_roi, np.r_[probe, self.scene.roi.fixed], self.snr, self._rng)
         header = Header(stamp=self.get_clock().now().to_msg(), frame_id=self._frame)
         self._obs.publish(observation_cloud(header, self.scene.roi.mesh.points, u_roi, [probe]))
         self.n_scans += 1
