@@ -1,0 +1,85 @@
+"""cbc_ros.core.scenes (used by the nodes; no ROS): config -> Scene, conventional BCs, palpation, needle."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cbc_ros.core.roi import RoiSolver
+from cbc_ros.core.scenes import (conventional_boundary, needle_forces, palpation_directions,
+                                 scene_from_config)
+from cbc_ros.ros.params import resolve_mesh
+
+PELVIS = {"mesh_file": str(resolve_mesh("pelvis.vtu")), "mesh_scale": 1e-3, "material_labels": [1, 2, 3],
+          "youngs_modulus": [15e3, 20e3, 10e3], "poisson_ratio": [0.49] * 3, "fixed_sets": ["bone"],
+          "roi_field": "roi"}
+
+
+def test_roi_field_and_roi_box_select_the_same_cells():
+    by_field = scene_from_config(PELVIS)
+    box = [0.0415, 0.065, 0.0, 0.0895, 0.106, 0.076]                # meshes/README.md: the ROI box
+    by_box = scene_from_config(dict(PELVIS, roi_field="", roi_box=box))
+    np.testing.assert_array_equal(by_field.sub.cell_map, by_box.sub.cell_map)
+    assert by_field.materials[2].E == 20e3 and by_field.full.points.max() < 0.2       # mm scaled to m
+
+
+@pytest.mark.parametrize("change, words", [
+    ({"mesh_sacle": 1.0}, "unknown scene key(s) ['mesh_sacle']"),
+    ({"fixed_sets": ["floor"]}, "fixed_sets ['floor'] are not node sets"),
+    ({"roi_box": [0.0, 0.1]}, "roi_box needs 6 numbers"),
+    ({"youngs_modulus": [1e4, 2e4]}, "must be non-empty and of equal length"),
+    ({"roi_box": [1.0, 1.0, 1.0, 2.0, 2.0, 2.0]}, "contains no cells"),
+])
+def test_bad_configuration_names_the_key(change, words):
+    with pytest.raises(ValueError) as err:
+        scene_from_config(change)
+    assert words in str(err.value)
+
+
+def test_conventional_boundaries_hold_what_they_say():
+    roi = scene_from_config({}).roi                                   # the 3D phantom's ROI
+    pts = roi.mesh.points
+    f = np.zeros_like(pts)
+    f[np.argmax(pts[:, 2] - np.abs(pts[:, 0] - 0.07) - np.abs(pts[:, 1] - 0.07))] = [0.01, 0.02, -0.05]
+    bottom = conventional_boundary(roi, "bottom")
+    assert np.allclose(pts[bottom["fixed"][0], 2], pts[:, 2].min()) and not bottom["normal"]
+    u = RoiSolver(roi, **bottom).solve(forces=f)
+    assert np.abs(u[bottom["fixed"][0]]).max() == 0 and np.abs(u).max() > 0
+    allfix = conventional_boundary(roi, "all_fix")
+    u = RoiSolver(roi, **allfix).solve(forces=f)
+    for nodes, axis in allfix["normal"]:                              # side faces: no normal motion
+        assert nodes.size and np.abs(u[nodes, axis]).max() == 0
+        assert np.abs(u[nodes][:, [a for a in range(3) if a != axis]]).max() > 0
+    pelvis = scene_from_config(PELVIS).roi
+    held = conventional_boundary(pelvis, "all")["fixed"][0]
+    skin = pelvis.mesh.node_sets["skin"]
+    assert np.intersect1d(held, skin).size == 0
+    assert np.array_equal(np.union1d(held, skin), np.union1d(pelvis.mesh.boundary_nodes(), skin))
+    with pytest.raises(ValueError, match="unknown conventional boundary 'cbc'"):
+        conventional_boundary(roi, "cbc")
+
+
+def test_palpation_directions_follow_the_notes():
+    d2 = palpation_directions(2, [4])
+    np.testing.assert_allclose(d2, [[np.cos(np.pi * i / 4), np.sin(np.pi * i / 4)] for i in range(1, 5)])
+    d3 = palpation_directions(3, [2, 3])
+    assert d3.shape == (6, 3) and np.allclose(np.linalg.norm(d3, axis=1), 1.0)
+    t, p = np.pi * 1 / 2, np.pi * 2 / 3                              # i = 1, j = 2 -> row (i-1)*n + (j-1)
+    np.testing.assert_allclose(d3[1], [np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])
+    with pytest.raises(ValueError, match=r"\[m, n\]"):
+        palpation_directions(3, [3])
+
+
+def test_needle_forces_sum_to_the_total_along_the_shaft_inverse_to_distance():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.02, 0.02, size=(400, 3))
+    entry, tip = np.array([0.0, 0.0, -0.02]), np.array([0.0, 0.0, 0.01])
+    f = needle_forces(pts, entry, tip, 0.005, 2.5)
+    mag = np.linalg.norm(f, axis=1)
+    assert np.isclose(mag.sum(), 2.5) and np.allclose(f[:, :2], 0) and np.all(f[:, 2] >= 0)
+    r = np.linalg.norm(pts[:, :2], axis=1)
+    inside = (pts[:, 2] >= entry[2]) & (pts[:, 2] <= tip[2]) & (r <= 0.005) & (r > 0.0005)
+    np.testing.assert_allclose(mag[inside] * r[inside], (mag[inside] * r[inside])[0])   # weight ~ 1/r
+    beyond = np.linalg.norm(pts - np.clip(pts[:, 2:], -0.02, 0.01) * [0, 0, 1], axis=1) > 0.005
+    assert np.all(mag[beyond] == 0)
+    with pytest.raises(ValueError, match="no node within"):
+        needle_forces(pts, [1.0, 1.0, 1.0], [1.0, 1.0, 2.0], 0.001, 1.0)
