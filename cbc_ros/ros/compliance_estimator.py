@@ -3,7 +3,9 @@
 Topics: ``observations`` (sub, PointCloud2), ``compliance`` (pub, transient local, depth 1; header stamp
 = the newest observation taken in).  Services (std_srvs/Trigger): ``reset`` (forget every observation
 and delete the state file), ``~/status`` (JSON: observation count, rejected messages, estimator).
-Validation runs in the callback; updates and fits run on a worker thread, in arrival order.
+Validation runs in the callback; updates and fits run on a worker thread, in arrival order (a burst
+of observations is fitted once).  After a reset nothing is published until the next observation; the
+transient-local history still hands the pre-reset estimate to late joiners until then.
 """
 from __future__ import annotations
 
