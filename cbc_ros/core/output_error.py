@@ -53,7 +53,6 @@ class OutputErrorEstimator:
         self.sets = {}
         self._prior.reset()
         self.n_observations = 0
-        self._last = None
 
     def update(self, u, manipulated=()) -> None:
         """Add one observation (validated first: a rejected one changes nothing)."""
@@ -122,7 +121,7 @@ class OutputErrorEstimator:
 
     # -- fitting -------------------------------------------------------------------------------------
     def estimate(self) -> Compliance:
-        """Fit C to the accumulated statistics, warm-started from the previous fit or the prior."""
+        """Fit C to the accumulated statistics, started from the prior (so the fit is order-independent)."""
         prior = self._prior.estimate()
         if not self.sets:
             prior.meta["estimator"] = "output_error (no manipulated observations: equation-error prior)"
@@ -131,11 +130,10 @@ class OutputErrorEstimator:
         self._tril = np.tril_indices(d)
         self._x0 = self._params(prior.blocks)
         self._norm = sum(s[2] for s in self.sets.values()) or 1.0
-        x_init = self._last if self._last is not None else self._x0
+        x_init = self._x0
         bounds = [(_FLOOR, None)] * x_init.size if self.model == "diag" else None
         res = so.minimize(self._loss, x_init, jac=True, method="L-BFGS-B", bounds=bounds,
                           options={"maxiter": self.max_iter, "ftol": 1e-12, "gtol": 1e-10})
-        self._last = res.x
         meta = {"estimator": "output_error", "n_observations": self.n_observations, "iterations": int(res.nit),
                 "converged": bool(res.success), "loss": float(res.fun),
                 "rank_deficient_nodes": prior.meta["rank_deficient_nodes"]}
@@ -146,5 +144,36 @@ class OutputErrorEstimator:
             diag = blocks[:, np.arange(self.roi.dim), np.arange(self.roi.dim)]
             return np.clip(diag / self._scale, _FLOOR, None).ravel()
         w, v = np.linalg.eigh(blocks / self._scale)
-        psd = np.einsum("nij,nj,nkj->nik", v, np.clip(w, 1e-6, None), v)
+        w = np.clip(w, 2 * _FLOOR, None) - _FLOOR           # _blocks adds _FLOOR I back
+        psd = np.einsum("nij,nj,nkj->nik", v, w, v)
         return np.linalg.cholesky(psd)[:, self._tril[0], self._tril[1]].ravel()
+
+    # -- persistence ---------------------------------------------------------------------------------
+    def state(self) -> dict:
+        """JSON-ready sufficient statistics; :meth:`load_state` restores them exactly."""
+        sets = [{"manipulated": list(k), "G": np.asarray(G).tolist(), "H": np.asarray(H).tolist(),
+                 "uu": float(uu), "count": int(c)} for k, (G, H, uu, c) in self.sets.items()]
+        return {"estimator": "output_error", "model": self.model, "nodes": self.nodes.tolist(),
+                "n_observations": self.n_observations, "sets": sets, "prior": self._prior.state()}
+
+    def load_state(self, state: dict) -> None:
+        """Restore :meth:`state` output; raises ValueError naming the bad field and changes nothing then."""
+        for key in ("estimator", "model", "nodes", "n_observations", "sets", "prior"):
+            if key not in state:
+                raise ValueError(f"output-error state lacks the field '{key}'")
+        if state["estimator"] != "output_error" or state["model"] != self.model or \
+                not np.array_equal(np.asarray(state["nodes"], np.int64), self.nodes):
+            raise ValueError("saved estimator state is for another model or interface node set")
+        n, d = self.roi.mesh.n_dofs, self.roi.dim
+        sets = {}
+        for i, entry in enumerate(state["sets"]):
+            key = tuple(int(j) for j in entry["manipulated"])
+            k = len(key) * d
+            G, H = np.asarray(entry["G"], float), np.asarray(entry["H"], float)
+            if G.shape != (k, k) or H.shape != (n, k) or not (np.isfinite(G).all() and np.isfinite(H).all()):
+                raise ValueError(f"output-error state: 'sets'[{i}] has bad or non-finite G/H "
+                                 f"(shapes {G.shape}, {H.shape}; expected {(k, k)}, {(n, k)})")
+            sets[key] = (G, H, float(entry["uu"]), int(entry["count"]))
+        prior = EquationErrorEstimator(self.roi, self.model)
+        prior.load_state(state["prior"])
+        self.sets, self._prior, self.n_observations = sets, prior, int(state["n_observations"])
