@@ -2,8 +2,9 @@
 
 The file is the :class:`Compliance` format (``cbc_ros.core.compliance``) with two more ``meta`` keys:
 ``estimator_state`` (the statistics, below) and ``stamp`` ([sec, nanosec] of the newest observation in
-it).  Equation-error state is the core's ``state()``; output-error state is its equation-error prior's
-plus, per manipulated node set, the streamed ``G``, ``H``, squared-norm total and count.
+it).  The state is the core estimator's ``state()`` plus ``kind``; for an output-error estimator without
+``state()`` (older core) it is its equation-error prior's state plus, per manipulated node set, the
+streamed ``G``, ``H``, squared-norm total and count.
 """
 from __future__ import annotations
 
@@ -30,10 +31,14 @@ def make_estimator(kind: str, roi, model: str, alpha: float):
     return registry.make_estimator(f"paper_{model}", roi)
 
 
+def _kind(est) -> str:
+    return "equation_error" if isinstance(est, EquationErrorEstimator) else "output_error"
+
+
 def estimator_state(est) -> dict:
     """JSON-ready statistics of an estimator (restored by :func:`load_estimator_state`)."""
-    if isinstance(est, EquationErrorEstimator):
-        return {"kind": "equation_error", **est.state()}
+    if isinstance(est, EquationErrorEstimator) or hasattr(est, "state"):
+        return {"kind": _kind(est), **est.state()}
     sets = [{"nodes": list(key), "G": G.tolist(), "H": H.tolist(), "total": float(t), "count": int(c)}
             for key, (G, H, t, c) in est.sets.items()]
     return {"kind": "output_error", "model": est.model, "n_observations": est.n_observations,
@@ -42,11 +47,11 @@ def estimator_state(est) -> dict:
 
 def load_estimator_state(est, state: dict) -> None:
     """Restore :func:`estimator_state` output into ``est``; ValueError (est unchanged) on a mismatch."""
-    kind = "equation_error" if isinstance(est, EquationErrorEstimator) else "output_error"
+    kind = _kind(est)
     if state.get("kind") != kind:
         raise ValueError(f"saved state is for estimator {state.get('kind')!r}, this one is {kind!r}")
-    if kind == "equation_error":
-        est.load_state(state)
+    if kind == "equation_error" or hasattr(est, "load_state"):
+        est.load_state({k: v for k, v in state.items() if k != "kind"})
         return
     if state["model"] != est.model:
         raise ValueError(f"saved state is for model {state['model']!r}, this one is {est.model!r}")
