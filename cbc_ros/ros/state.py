@@ -2,9 +2,7 @@
 
 The file is the :class:`Compliance` format (``cbc_ros.core.compliance``) with two more ``meta`` keys:
 ``estimator_state`` (the statistics, below) and ``stamp`` ([sec, nanosec] of the newest observation in
-it).  The state is the core estimator's ``state()`` plus ``kind``; for an output-error estimator without
-``state()`` (older core) it is its equation-error prior's state plus, per manipulated node set, the
-streamed ``G``, ``H``, squared-norm total and count.
+it).  The state is the core estimator's ``state()`` plus ``kind`` ('equation_error' or 'output_error').
 """
 from __future__ import annotations
 
@@ -13,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core import registry
 from ..core.compliance import Compliance
 from ..core.estimators import EquationErrorEstimator
-from ..core import registry
 
 ESTIMATORS = ("output_error", "equation_error")
 
@@ -37,12 +35,7 @@ def _kind(est) -> str:
 
 def estimator_state(est) -> dict:
     """JSON-ready statistics of an estimator (restored by :func:`load_estimator_state`)."""
-    if isinstance(est, EquationErrorEstimator) or hasattr(est, "state"):
-        return {"kind": _kind(est), **est.state()}
-    sets = [{"nodes": list(key), "G": G.tolist(), "H": H.tolist(), "total": float(t), "count": int(c)}
-            for key, (G, H, t, c) in est.sets.items()]
-    return {"kind": "output_error", "model": est.model, "n_observations": est.n_observations,
-            "prior": est._prior.state(), "sets": sets}
+    return {"kind": _kind(est), **est.state()}
 
 
 def load_estimator_state(est, state: dict) -> None:
@@ -50,25 +43,7 @@ def load_estimator_state(est, state: dict) -> None:
     kind = _kind(est)
     if state.get("kind") != kind:
         raise ValueError(f"saved state is for estimator {state.get('kind')!r}, this one is {kind!r}")
-    if kind == "equation_error" or hasattr(est, "load_state"):
-        est.load_state({k: v for k, v in state.items() if k != "kind"})
-        return
-    if state["model"] != est.model:
-        raise ValueError(f"saved state is for model {state['model']!r}, this one is {est.model!r}")
-    n, d = est.roi.mesh.n_nodes, est.roi.dim
-    sets = {}
-    for s in state["sets"]:
-        key = tuple(int(i) for i in s["nodes"])
-        k = len(key) * d
-        G, H = np.asarray(s["G"], float), np.asarray(s["H"], float)
-        if G.shape != (k, k) or H.shape != (n * d, k) or min(key, default=0) < 0 or max(key, default=0) >= n:
-            raise ValueError(f"saved statistics for probe nodes {key[:5]} do not fit this ROI")
-        sets[key] = (G, H, float(s["total"]), int(s["count"]))
-    prior = EquationErrorEstimator(est.roi, est.model)
-    prior.load_state(state["prior"])
-    est.reset()
-    est._prior.load_state(state["prior"])
-    est.sets, est.n_observations = sets, int(state["n_observations"])
+    est.load_state({k: v for k, v in state.items() if k != "kind"})
 
 
 def save(path: str, comp: Compliance, est, stamp) -> None:
