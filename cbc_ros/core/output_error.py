@@ -39,7 +39,7 @@ class OutputErrorEstimator:
     model: 'diag' or 'block'; alpha: relative ridge weight towards the prior; max_iter: optimiser cap.
     """
 
-    def __init__(self, roi: RoiModel, model: str = "diag", alpha: float = 0.0, max_iter: int = 200):
+    def __init__(self, roi: RoiModel, model: str = "diag", alpha: float = 0.0, max_iter: int = 60):
         self.roi, self.model, self.alpha, self.max_iter = roi, model, alpha, max_iter
         self.E = basis(model, roi.dim)
         self.nodes = roi.interface
