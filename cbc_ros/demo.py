@@ -207,7 +207,8 @@ def run(args) -> int:
 def report(demo, scene_def, roi, procs, out, args, t_start) -> int:
     """Scan, estimate, query, print; returns the exit code."""
     demo.wait_ready()
-    print(f"{len(procs)} nodes up after {time.monotonic() - t_start:.1f} s ({args.scene}: ROI {roi.mesh.n_nodes} "
+    name = "synthetic pelvis (not patient data: meshes/README.md)" if args.scene == "pelvis" else args.scene
+    print(f"{len(procs)} nodes up after {time.monotonic() - t_start:.1f} s ({name}: ROI {roi.mesh.n_nodes} "
           f"nodes, {roi.interface.size} on the interface; SNR {args.snr or 'none'})")
     for _ in range(3):
         result = demo.call(demo.scan_client)
