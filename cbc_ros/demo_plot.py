@@ -23,7 +23,7 @@ def plot(roi, entry, tip, answers, baseline, path: Path) -> Path:
         ax.scatter(1e3 * p[slab, 1], 1e3 * p[slab, 2], s=6, c="0.75")
         sc = ax.scatter(q[:, 1], q[:, 2], s=14, c=1e3 * np.linalg.norm(u[slab], axis=1), vmin=0, vmax=vmax,
                         cmap="viridis")
-        ax.plot(1e3 * np.array([entry[1], tip[1]]), 1e3 * np.array([entry[2], tip[2]]), "r-", lw=2)
+        ax.plot(1e3 * np.array([entry[1], tip[1]]), 1e3 * np.array([entry[2], tip[2]]), "r-", lw=2, alpha=0.5, zorder=0)
         ax.set_title(title)
         ax.set_xlabel("y (mm)")
         ax.set_aspect("equal")
