@@ -76,8 +76,6 @@ def test_output_error_order_of_noise_free_observations_does_not_matter(model):
     assert oe_order_pair(model, 0.0) <= 1e-6
 
 
-@pytest.mark.xfail(strict=False, reason="known: without a ridge (alpha=0) the output-error fit of noisy data does "
-                   "not converge in max_iter=200 and its answer depends on the arrival order (reported)")
 @pytest.mark.parametrize("model", ["diag", "block"])
 def test_output_error_order_of_noisy_observations_does_not_matter(model):
     # the same statistics summed in another order: the same fit, up to the optimiser's tolerance
@@ -137,8 +135,6 @@ def test_state_for_another_estimator_is_rejected_and_changes_nothing():
         assert np.array_equal(after.blocks, before.blocks) and after.meta == before.meta
 
 
-@pytest.mark.xfail(not hasattr(OutputErrorEstimator, "state"), strict=True,
-                   reason="OutputErrorEstimator has no state()/load_state() yet (the API promises the same interface)")
 def test_output_error_state_round_trips():
     roi, obs = stream(2, "diag")
     est = OutputErrorEstimator(roi, "diag")
