@@ -5,17 +5,24 @@ Prints markdown tables (the paper's figures in brackets), writes ``table1.json/.
 """
 from __future__ import annotations
 
-import argparse
 import os
-import sys
-import time
-from pathlib import Path
 
-from ..core.registry import DEFAULT, ESTIMATORS
-from . import report, scenes
-from .fig3 import DEFAULT_MS, fig3
-from .plots import plot_fig3, plot_table1
-from .table1 import pelvis_table, phantom_table
+# Parallelism is over worker processes (--jobs); multi-threaded BLAS on top of that only oversubscribes
+# the cores (measured: 2-4x slower fits on small matrices).  Must be set before numpy is imported.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from ..core.registry import DEFAULT, ESTIMATORS  # noqa: E402
+from . import interactions as ia  # noqa: E402
+from . import report, scenes  # noqa: E402
+from .fig3 import DEFAULT_MS, fig3  # noqa: E402
+from .plots import plot_fig3, plot_table1  # noqa: E402
+from .table1 import pelvis_table, phantom_table  # noqa: E402
 
 
 def _ints(text: str) -> tuple:
@@ -43,6 +50,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--scenes", type=lambda s: s.split(","), default=["2D", "3D", "pelvis"],
                    help="Table I scenes: 2D,3D,pelvis")
     p.add_argument("--snr", type=float, default=20.0)
+    p.add_argument("--noise", choices=ia.NOISE_MODES, default="max",
+                   help="noise amplitude: max (a = max|u|/SNR, NOTES item 8), rms or node (see interactions)")
     p.add_argument("--trials", type=int, default=10, help="noise draws per noisy figure")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
@@ -66,10 +75,11 @@ def run_table1(a, est) -> dict:
     tables, pelvis = {}, None
     if "2D" in a.scenes:
         exp = scenes.phantom2d(a.mesh2d, divisions=a.div2d, roi_box=a.roi2d, nu=a.nu, plane=a.plane)
-        tables["2D"] = phantom_table(exp, est, a.snr, a.trials, a.seed, a.jobs, (a.M,), (a.eval2d,))
+        tables["2D"] = phantom_table(exp, est, a.snr, a.trials, a.seed, a.jobs, (a.M,), (a.eval2d,),
+                                      noise=a.noise)
     if "3D" in a.scenes:
         exp = scenes.phantom3d(divisions=a.div3d, roi_box=a.roi3d, nu=a.nu)
-        tables["3D"] = phantom_table(exp, est, a.snr, a.trials, a.seed, a.jobs, a.mn3d, a.mn3d)
+        tables["3D"] = phantom_table(exp, est, a.snr, a.trials, a.seed, a.jobs, a.mn3d, a.mn3d, noise=a.noise)
     if "pelvis" in a.scenes:
         pelvis = pelvis_table(scenes.pelvis(a.pelvis_mesh, nu=a.nu), est, jobs=a.jobs)
     checks = report.acceptance(tables, pelvis)
@@ -91,7 +101,7 @@ def run_table1(a, est) -> dict:
 def run_fig3(a, est) -> dict:
     """Fig. 3 on the 2D phantom; returns the JSON document."""
     exp = scenes.phantom2d(a.mesh2d, divisions=a.div2d, roi_box=a.roi2d, nu=a.nu, plane=a.plane)
-    res = fig3(exp, a.fig3_M, est, a.snr, a.trials, a.seed, a.jobs, (a.eval2d,))
+    res = fig3(exp, a.fig3_M, est, a.snr, a.trials, a.seed, a.jobs, (a.eval2d,), noise=a.noise)
     text = "### Fig. 3: 2D error delta (%) against the number of observations M\n\n" + report.fig3_markdown(res)
     print(text, flush=True)
     (a.out / "fig3.md").write_text(text, encoding="utf-8")

@@ -44,14 +44,14 @@ def palpation_rows(exp, obs_counts, eval_counts, rows=("same", "diff1", "diff2")
     return out
 
 
-def fit(exp, name: str, observations, snr=None, rng=None):
-    """An estimator ``name`` fed every observation ``(node, D, U)``; noise U(-a, a), a = max|u|/snr, when
-    snr is given.  Returns the estimated Compliance."""
+def fit(exp, name: str, observations, snr=None, rng=None, noise: str = "max"):
+    """An estimator ``name`` fed every observation ``(node, D, U)``, with noise (:func:`.add_noise`,
+    ``noise`` its mode) when snr is given.  Returns the estimated Compliance."""
     est = make_estimator(name, exp.roi)
     for node, _, U in observations:
         known = np.append(exp.roi.fixed, node)
         for u in U:
-            est.update(u if snr is None else ia.add_noise(u, known, snr, rng), [node])
+            est.update(u if snr is None else ia.add_noise(u, known, snr, rng, noise), [node])
     return est.estimate()
 
 

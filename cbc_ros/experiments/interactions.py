@@ -60,10 +60,26 @@ def probe_node(points: np.ndarray, surface: np.ndarray, fractions) -> int:
     return int(surface[np.argmin(np.linalg.norm(points[surface] - target, axis=1))])
 
 
-def add_noise(u: np.ndarray, known, snr: float, rng: np.random.Generator) -> np.ndarray:
-    """``u`` (n, d) plus U(-a, a) per component, a = max nodal |u| / snr; rows ``known`` unchanged."""
-    a = float(np.linalg.norm(u, axis=1).max()) / snr
-    noisy = u + rng.uniform(-a, a, u.shape)
+NOISE_MODES = ("max", "rms", "node")
+
+
+def add_noise(u: np.ndarray, known, snr: float, rng: np.random.Generator, mode: str = "max") -> np.ndarray:
+    """``u`` (n, d) plus U(-a, a) per component; rows ``known`` unchanged.
+
+    mode 'max' (NOTES item 8, the default): a = max nodal |u| / snr.  Alternatives for sensitivity
+    studies: 'rms', noise RMS = displacement RMS / snr (a = sqrt(3) rms(u) / snr); 'node', a_i = |u_i| / snr
+    per node (relative noise).
+    """
+    norms = np.linalg.norm(u, axis=1)
+    if mode == "max":
+        a = float(norms.max()) / snr
+    elif mode == "rms":
+        a = np.sqrt(3.0) * float(np.sqrt(np.mean(u * u))) / snr
+    elif mode == "node":
+        a = (norms / snr)[:, None]
+    else:
+        raise ValueError(f"noise mode must be one of {NOISE_MODES}, got {mode!r}")
+    noisy = u + rng.uniform(-1.0, 1.0, u.shape) * a
     known = np.asarray(known, np.int64)
     noisy[known] = u[known]
     return noisy

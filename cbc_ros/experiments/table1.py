@@ -23,13 +23,13 @@ NEEDLE_TIP_DISPLACEMENT = 4.5e-3     # m: the full model's displacement at the n
 
 
 def phantom_table(exp, estimators=None, snr: float = 20.0, trials: int = 10, seed: int = 0, jobs: int = 1,
-                  obs_counts=None, eval_counts=None, rows=("same", "diff1", "diff2")) -> dict:
+                  obs_counts=None, eval_counts=None, rows=("same", "diff1", "diff2"), noise: str = "max") -> dict:
     """Table I(A) for one phantom: ``{"rows": {row: {"baselines", "clean", "noisy", "probes"}}, ...}`` (%)."""
     estimators = list(ESTIMATORS) if estimators is None else list(estimators)
     obs_counts = ia.OBS_DIRECTIONS[exp.dim] if obs_counts is None else tuple(obs_counts)
     eval_counts = ia.EVAL_DIRECTIONS[exp.dim] if eval_counts is None else tuple(eval_counts)
     data = palpation_rows(exp, obs_counts, eval_counts, rows)
-    out = {"scene": exp.meta, "d0_m": exp.d0, "snr": snr, "trials": trials, "seed": seed,
+    out = {"scene": exp.meta, "d0_m": exp.d0, "snr": snr, "noise": noise, "trials": trials, "seed": seed,
            "obs_directions": list(obs_counts), "eval_directions": list(eval_counts), "rows": {}}
     pts = exp.roi.mesh.points
     for row, rd in data.items():
@@ -39,7 +39,7 @@ def phantom_table(exp, estimators=None, snr: float = 20.0, trials: int = 10, see
                             "probes": {"obs_m": [pts[n].tolist() for n, _, _ in rd["obs"]],
                                        "eval_m": pts[rd["eval"][0]].tolist()}}
     tasks = [(row, name, t) for name in estimators for row in rows for t in [None] + list(range(trials))]
-    state = {"exp": exp, "data": data, "snr": snr, "seed": seed}
+    state = {"exp": exp, "data": data, "snr": snr, "seed": seed, "noise": noise}
     results = map_tasks(_phantom_task, tasks, state, jobs, f"table1 {exp.name}")
     seconds = dict.fromkeys(estimators, 0.0)
     for (row, name, t), (err, sec) in zip(tasks, results):
@@ -63,7 +63,7 @@ def _phantom_task(state, task):
     if trial is None:
         C = fit(exp, name, rd["obs"])
     else:
-        C = fit(exp, name, rd["obs"], state["snr"], noise_rng(state["seed"], exp.name, row, trial))
+        C = fit(exp, name, rd["obs"], state["snr"], noise_rng(state["seed"], exp.name, row, trial), state["noise"])
     err = 100 * palpation_error(RoiSolver(exp.roi, C), rd["eval"], exp.d0)
     return err, time.perf_counter() - start
 
