@@ -16,7 +16,7 @@ from cbc_ros.ros.client import DeformationClient
 from cbc_ros.ros.compliance_estimator import ComplianceEstimator
 from cbc_ros.ros.deformation_server import DeformationServer
 from cbc_ros.ros.messages import K_NAMES, compliance_from_cloud, compliance_to_cloud, observation_from_cloud
-from cbc_ros.ros.phantom_scanner import PhantomScanner, observation_cloud
+from cbc_ros.ros.phantom_scanner import PhantomScanner
 from cbc_ros.ros.point_cloud import CloudError, create_cloud
 from cbc_ros.ros.runtime import LATCHED, RELIABLE
 from ros_harness import SMALL, Harness

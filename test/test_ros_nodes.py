@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import json
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -17,7 +19,7 @@ from cbc_ros.core.output_error import OutputErrorEstimator
 from cbc_ros.core.roi import RoiSolver
 from cbc_ros.core.scenes import conventional_boundary
 from cbc_ros.core.solve import LinearSolver, node_dofs
-from cbc_ros.ros.client import DeformationClient, QueryRejected, QueryTimeout
+from cbc_ros.ros.client import DeformationClient, QueryRejected, QueryTimeout, wait
 from cbc_ros.ros.compliance_estimator import ComplianceEstimator
 from cbc_ros.ros.deformation_server import DeformationServer
 from cbc_ros.ros.messages import compliance_from_cloud, compliance_to_cloud, observation_from_cloud
@@ -167,6 +169,24 @@ def test_conventional_server_matches_core_baseline(h):
     np.testing.assert_allclose(fut.result().u, expected.solve(forces=f), rtol=1e-9, atol=1e-15)
     bottom = conventional_boundary(server.roi, "bottom")["fixed"][0]
     assert np.abs(fut.result().u[bottom]).max() == 0.0
+
+
+def test_blocking_wait_for_scripts_that_spin_elsewhere(h):
+    server = h.add(DeformationServer, SMALL, boundary="bottom")
+    client = DeformationClient(h.plain_node("script"))
+    spinner = threading.Thread(target=h.executor.spin, daemon=True)
+    spinner.start()
+    deadline = time.monotonic() + 10
+    while not client.server_ready() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    p = server.roi.mesh.points
+    top = int(np.argmax(p[:, 2] - np.abs(p[:, 0] - 0.03) - np.abs(p[:, 1] - 0.03)))     # top centre
+    answer = wait(client.query_displacement([[0.0, 0.0, -1e-3]], nodes=[top]), timeout=5)
+    expected = RoiSolver(server.roi, **conventional_boundary(server.roi, "bottom"))
+    np.testing.assert_allclose(answer.u, expected.solve(nodes=[top], values=[[0.0, 0.0, -1e-3]]), rtol=1e-9,
+                               atol=1e-15)
+    h.executor.shutdown()
+    spinner.join(5)
 
 
 def test_unanswerable_queries_are_rejected_and_unheard_ones_time_out(h):
