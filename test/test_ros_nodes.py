@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+import yaml
 from rclpy.parameter import Parameter
 from scipy.spatial import cKDTree
 from sensor_msgs.msg import PointCloud2
@@ -23,6 +24,7 @@ from cbc_ros.ros.client import DeformationClient, QueryRejected, QueryTimeout, w
 from cbc_ros.ros.compliance_estimator import ComplianceEstimator
 from cbc_ros.ros.deformation_server import DeformationServer
 from cbc_ros.ros.messages import compliance_from_cloud, compliance_to_cloud, observation_from_cloud
+from cbc_ros.ros.params import config_file
 from cbc_ros.ros.phantom_scanner import PhantomScanner
 from cbc_ros.ros.runtime import LATCHED, RELIABLE
 from ros_harness import SMALL, TINY, Harness
@@ -98,6 +100,32 @@ def test_estimate_and_answers_match_the_core(h, tmp_path):
     (disp,) = rig.ask(rig.client.query_displacement([[0.0, 0.0, -1e-3]], nodes=[51]))
     np.testing.assert_allclose(disp.u, solver.solve(nodes=[51], values=[[0.0, 0.0, -1e-3]]), rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(disp.u[51], [0.0, 0.0, -1e-3], atol=1e-15)
+
+
+def config_overrides(name: str) -> dict:
+    """A shipped parameter file as flat overrides (nested keys joined with dots)."""
+    values = yaml.safe_load(config_file(name).read_text())["/**"]["ros__parameters"]
+    flat = {f"scene.{k}": v for k, v in values.pop("scene").items()}
+    return dict(values, **flat)
+
+
+def test_2d_phantom_config_end_to_end(h, tmp_path):
+    cfg = config_overrides("phantom2d.yaml")
+    cfg.update(estimator="equation_error", frame_id="roi")
+    rig = Rig(h, cfg, tmp_path / "state.json")
+    for _ in range(3):
+        rig.scan()
+    roi = rig.server.roi
+    assert roi.dim == 2
+    core = EquationErrorEstimator(roi, "diag")
+    for obs in rig.observations(roi):
+        core.update(obs.u, obs.manipulated)
+    solver = RoiSolver(roi, core.estimate())
+    point = roi.mesh.points.mean(axis=0)
+    (answer,) = rig.ask(rig.client.query_force([[0.0, -0.05]], points=[point]))
+    f = rig.server.locator.spread(point[None], [[0.0, -0.05]], roi.mesh.n_nodes)
+    np.testing.assert_allclose(answer.u[:, :2], solver.solve(forces=f), rtol=1e-9, atol=1e-15)
+    assert np.all(answer.u[:, 2] == 0)
 
 
 def test_output_error_estimator_node_matches_the_core(h, tmp_path):
