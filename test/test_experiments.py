@@ -31,6 +31,13 @@ def small3d():
 
 
 @pytest.fixture(scope="module")
+def phantom3d():
+    """The paper's 3D phantom (10 mm grid, 441 ROI nodes): the orderings are asserted at full size,
+    because the coarse one is easier for the estimators (its ROI has 4 x 4 top nodes)."""
+    return scenes.phantom3d()
+
+
+@pytest.fixture(scope="module")
 def phantom2d():
     return scenes.phantom2d()
 
@@ -100,7 +107,7 @@ def test_needle_load_is_unit_force_along_the_shaft_inversely_weighted(pelvis):
     assert np.allclose(load.at_tip(lin), tip @ np.array([[1.0, 2.0, 3.0], [0.0, 1.0, 0.0], [0.5, 0.0, -1.0]]))
 
 
-# -- small versions of the experiments and the acceptance orderings --------------------------------
+# -- small versions of the experiments (the paper's meshes, 2 noise draws) and the acceptance orderings --
 def _assert_table_a(res):
     for row, r in res["rows"].items():
         best = min(r["baselines"].values())
@@ -113,8 +120,8 @@ def test_table1a_2d_orderings(phantom2d):
     _assert_table_a(phantom_table(phantom2d, SMALL, trials=2, seed=3))
 
 
-def test_table1a_3d_orderings(small3d):
-    _assert_table_a(phantom_table(small3d, SMALL, trials=2, seed=3))
+def test_table1a_3d_orderings(phantom3d):
+    _assert_table_a(phantom_table(phantom3d, SMALL, trials=2, seed=3))
 
 
 def test_table1b_pelvis_orderings(pelvis):

@@ -146,10 +146,14 @@ def needle_load(mesh: Mesh, free: np.ndarray, entry, tip, n_nodes: int = 8) -> N
     return NeedleLoad(free[near], forces, R, direction, tn, tw)
 
 
-def ring_probes(points: np.ndarray, surface: np.ndarray, centre, radius: float, k: int = 3) -> np.ndarray:
-    """k distinct ``surface`` nodes nearest to points on a horizontal circle (radius, around centre),
-    at angles 90 + 360 j / k degrees (the pelvis palpations around the needle entry)."""
+def ring_probes(points: np.ndarray, surface: np.ndarray, centre, radius: float, k: int = 3,
+                exclude=()) -> np.ndarray:
+    """k distinct ``surface`` nodes (not in ``exclude``) nearest to points on a horizontal circle (radius,
+    around centre), at angles 90 + 360 j / k degrees (the pelvis palpations around the needle entry)."""
     angles = np.radians(90.0 + 360.0 * np.arange(k) / k)
+    surface = np.setdiff1d(surface, np.asarray(exclude, np.int64))
+    if surface.size < k:
+        raise ValueError(f"{k} probes requested but only {surface.size} probe-surface nodes are available")
     chosen = []
     for a in angles:
         target = np.asarray(centre, float) + radius * np.array([np.cos(a), np.sin(a), 0.0])

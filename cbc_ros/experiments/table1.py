@@ -3,8 +3,9 @@
 (A) For each row (same / diff1 / diff2) the conventional baselines and every estimator, fitted from
 noise-free observations and from ``trials`` noisy draws (SNR ``snr``), are scored by the paper's delta
 averaged over the evaluation palpations.  (B) Three palpations of the perineal skin (along +z, the
-inward normal, magnitude 0.3 % of the model's height) inside the ROI around the needle entry train each
-estimator; the needle load (see :mod:`.interactions`) is then predicted by the ROI model and compared
+inward normal, magnitude 0.3 % of the model's height) inside the ROI, at the skin nodes nearest to a
+circle of radius 1/3 of the ROI's smaller horizontal extent around the needle entry (skipping the nodes
+the needle loads), train each estimator; the needle load (see :mod:`.interactions`) is then predicted by the ROI model and compared
 with the full model over all ROI nodes and at the tip.  Percentages are relative to d0 = the largest
 nodal displacement of the full model in the ROI (the paper's normalisation).
 """
@@ -83,7 +84,7 @@ def pelvis_table(exp, estimators=None, n_probes: int = 3, jobs: int = 1, tip_dis
     truth = scale * d_unit
     d0 = float(np.linalg.norm(truth, axis=1).max())
     extent = np.ptp(pts[:, :2], axis=0).min()
-    probes = ia.ring_probes(pts, exp.probe_surface, entry, extent / 4, n_probes)
+    probes = ia.ring_probes(pts, exp.probe_surface, entry, extent / 3, n_probes, exclude=load.nodes)
     D = exp.d0 * np.array([[0.0, 0.0, 1.0]])
     obs = [(int(n), D, exp.palpate([n], D[:, None, :])) for n in probes]
     F = load.field(roi.mesh.n_nodes, scale)
