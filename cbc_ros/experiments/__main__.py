@@ -88,11 +88,13 @@ def run_table1(a, est) -> dict:
         md += ["### Table I(A): average error delta (%), ours (paper)", "", report.table_a_markdown(tables), ""]
     if pelvis:
         md += ["### Table I(B): synthetic male pelvis, ours (paper)", "", report.table_b_markdown(pelvis), ""]
+    diffs = report.differences(tables, pelvis)
     md += [f"### Acceptance (default estimator: {DEFAULT})", "", report.acceptance_markdown(checks), ""]
+    md += ["### Differences from the paper larger than a third of its figure", "", report.differences_markdown(diffs), ""]
     text = "\n".join(md)
     print(text, flush=True)
     (a.out / "table1.md").write_text(text, encoding="utf-8")
-    doc = {"A": tables, "B": pelvis, "acceptance": checks, "default_estimator": DEFAULT}
+    doc = {"A": tables, "B": pelvis, "acceptance": checks, "differences": diffs, "default_estimator": DEFAULT}
     report.write_json(a.out / "table1.json", doc)
     plot_table1(tables, pelvis, a.out / "table1.png")
     return doc

@@ -125,3 +125,32 @@ def _jsonable(x):
     if hasattr(x, "tolist"):
         return x.tolist()
     return str(x)
+
+
+def differences(tables: dict, pelvis: dict | None, fraction: float = 1 / 3) -> list:
+    """Figures differing from the paper's by more than ``fraction`` of the paper's figure:
+    ``[{"where", "ours", "paper"}]`` (the README explains each)."""
+    out = []
+
+    def add(where, ours, paper):
+        if ours is not None and paper is not None and abs(ours - paper) > fraction * abs(paper):
+            out.append({"where": where, "ours": float(ours), "paper": paper})
+
+    for dim, res in tables.items():
+        for row, r in res["rows"].items():
+            for b, v in r["baselines"].items():
+                add(f"{dim} {row} {b}", v, PAPER_A_BASELINES.get(dim, {}).get(b))
+            for e, (clean, noisy) in PAPER_A.get(dim, {}).get(row, {}).items():
+                add(f"{dim} {row} {e} clean", r["clean"].get(e), clean)
+                add(f"{dim} {row} {e} noisy", r["noisy"].get(e, {}).get("mean"), noisy)
+    if pelvis:
+        for name, paper in PAPER_B.items():
+            if name in pelvis["methods"]:
+                for key, p in zip(B_KEYS, paper):
+                    add(f"pelvis {name} {key}", pelvis["methods"][name][key], p)
+    return out
+
+
+def differences_markdown(diffs: list) -> str:
+    """A bullet list of :func:`differences`."""
+    return "\n".join(f"- {d['where']}: ours {d['ours']:.1f}, paper {d['paper']:.1f}" for d in diffs) or "- none"
