@@ -7,17 +7,27 @@ thickness (2D) or 1 (3D).  Element blocks are collected as COO triplets; ``tocsr
 """
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import scipy.sparse as sp
 
 from .materials import as_materials, elasticity_matrix
 from .mesh import Mesh, MeshError, signed_volumes
 
+log = logging.getLogger(__name__)
+
 # (strain row, displacement component, gradient axis) entries of B for one node.
 _B_PATTERN = {
     2: [(0, 0, 0), (1, 1, 1), (2, 0, 1), (2, 1, 0)],
     3: [(0, 0, 0), (1, 1, 1), (2, 2, 2), (3, 1, 2), (3, 2, 1), (4, 0, 2), (4, 2, 0), (5, 0, 1), (5, 1, 0)],
 }
+
+
+# Same relative threshold as validate_mesh: below it an element's gradients are dominated by round-off.
+_DEGENERATE_RTOL = 1e-12
+# Above this Poisson's ratio linear elements no longer converge at feasible mesh sizes (volumetric locking).
+_LOCKING_NU = 0.49
 
 
 def shape_gradients(points: np.ndarray, cells: np.ndarray) -> np.ndarray:
@@ -52,6 +62,10 @@ def element_elasticity(mesh: Mesh, materials, plane: str = "strain") -> np.ndarr
     if missing:
         first = int(np.flatnonzero(mesh.labels == missing[0])[0])
         raise MeshError(f"label(s) {missing} have no material (first at element {first})")
+    locked = sorted(int(u) for u in uniq if mats[int(u)].nu > _LOCKING_NU)
+    if locked:
+        log.warning("label(s) %s have nu > %g: linear elements lock volumetrically there and under-predict "
+                    "displacement (see test/test_stability.py)", locked, _LOCKING_NU)
     table = np.stack([elasticity_matrix(mats[int(u)].E, mats[int(u)].nu, mesh.dim, plane) for u in uniq])
     return table[inv.ravel()]
 
@@ -65,6 +79,11 @@ def element_stiffness(mesh: Mesh, materials, plane: str = "strain", thickness: f
     bad = np.flatnonzero(vol <= 0)
     if bad.size:
         raise MeshError(f"element {bad[0]} has non-positive signed volume {vol[bad[0]]:.6g}")
+    tiny = _DEGENERATE_RTOL * np.ptp(mesh.points[mesh.cells.ravel()], axis=0).max() ** mesh.dim
+    bad = np.flatnonzero(vol <= tiny)
+    if bad.size:                                   # as validate_mesh: its stiffness would be round-off
+        raise MeshError(f"element {bad[0]} is degenerate: signed volume {vol[bad[0]]:.6g} "
+                        f"({bad.size} degenerate elements)")
     if mesh.dim == 2:
         if not np.isfinite(thickness) or thickness <= 0:
             raise ValueError(f"thickness must be > 0 m, got {thickness}")

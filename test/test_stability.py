@@ -1,0 +1,281 @@
+"""Stability at the extremes (issue 6): every case gives an accurate answer or a clear error.
+
+Accuracy is checked against exact answers: linear fields that linear simplices reproduce exactly (patch
+tests), the St. Venant pure-bending field, series springs, exact linearity and unit scaling, and the exact
+static condensation.  Every solve also gets a residual check.  Each test records a row (case, outcome,
+error or message); with ``CBC_STABILITY_TABLE=path`` set the module writes them as a markdown table.
+"""
+import os
+
+import numpy as np
+import pytest
+
+from cbc_ros.core.assembly import stiffness
+from cbc_ros.core.mesh import Mesh, MeshError, box_mesh, load_mesh, signed_volumes, validate_mesh
+from cbc_ros.core.scene import RoiModel
+from cbc_ros.core.solve import LinearSolver, node_dofs
+
+EPS = np.finfo(float).eps
+ROWS = {}
+
+
+def record(case, outcome, detail):
+    """One row of the stability table (the last record of a case wins)."""
+    ROWS[case] = (outcome, detail)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def stability_table():
+    yield
+    path = os.environ.get("CBC_STABILITY_TABLE")
+    if path and ROWS:
+        lines = ["| case | outcome | error or message |", "|---|---|---|"]
+        lines += [f"| {c} | {o} | {d} |" for c, (o, d) in ROWS.items()]
+        with open(path, "w", encoding="utf-8") as fh:
+            fh.write("\n".join(lines) + "\n")
+
+
+def residual(K, u, f, free):
+    """Normwise backward error of the free rows: ||K u - f||_inf / (||K||_inf ||u||_inf + ||f||_inf).
+
+    A backward-stable solve gives a small multiple of eps whatever the conditioning."""
+    r = (K @ u - f)[free]
+    knorm = abs(K).sum(axis=1).max()
+    return np.abs(r).max() / max(knorm * np.abs(u).max() + np.abs(f).max(), 1e-300)
+
+
+def end_face_loads(mesh, axis, value, traction):
+    """Consistent nodal forces (n_dofs,) of the normal traction ``traction(points)`` (linear) on the face
+    ``x_axis = value``: for a linear triangle of area A, f_i = A / 12 (t_i + sum_j t_j)."""
+    x = mesh.points
+    fac = mesh.boundary_facets()
+    face = fac[np.all(np.isclose(x[fac][:, :, axis], value), axis=1)]
+    P = x[face]
+    area = 0.5 * np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1)
+    t = traction(x)[face]
+    f = np.zeros(mesh.n_dofs)
+    np.add.at(f, face * 3 + axis, area[:, None] / 12 * (t + t.sum(axis=1, keepdims=True)))
+    return f
+
+
+def uniaxial_supports(mesh):
+    """DOFs of a statically determinate support of the x = min face: u_x = 0 on the face, the corner at
+    the origin fully held, u_z at (0, Ly, 0) and u_y at (0, 0, Lz): uniaxial stress stays exact."""
+    x = mesh.points - mesh.points.min(axis=0)
+    top = x.max(axis=0)
+    face = np.flatnonzero(np.isclose(x[:, 0], 0))
+    corner = lambda p: int(np.flatnonzero(np.all(np.isclose(x, p), axis=1))[0])  # noqa: E731
+    o, yn, zn = corner([0, 0, 0]), corner([0, top[1], 0]), corner([0, 0, top[2]])
+    return np.unique(np.concatenate([face * 3, [3 * o + 1, 3 * o + 2, 3 * yn + 2, 3 * zn + 1]]))
+
+
+# -- Poisson's ratio: volumetric locking ----------------------------------------------------------------
+NUS = [0.0, 0.3, 0.49, 0.499, 0.4999]
+LOCK_MESHES = [(8, 2, 2), (16, 4, 4), (32, 8, 8)]
+
+
+def pure_bending(nu, div, E=1e3, kappa=1e-3, L=(4.0, 1.0, 1.0)):
+    """Cantilever in pure bending: the exact St. Venant field held on x = 0, the exact end traction
+    sigma_xx = E kappa z on x = L.  Returns (relative nodal error, residual)."""
+    mesh = box_mesh(L, div)
+    x, y, z = (mesh.points - [0.0, 0.5, 0.5]).T
+    exact = np.stack([kappa * x * z, -nu * kappa * y * z, -kappa / 2 * (x ** 2 + nu * (z ** 2 - y ** 2))], 1)
+    K = stiffness(mesh, {1: (E, nu)})
+    f = end_face_loads(mesh, 0, L[0], lambda p: E * kappa * (p[:, 2] - 0.5))
+    held = node_dofs(mesh.node_sets["min0"], 3)
+    solver = LinearSolver(K, held)
+    u, _ = solver.solve(f, prescribed=exact.ravel()[held])
+    assert np.all(np.isfinite(u))
+    err = np.linalg.norm(u - exact.ravel()) / np.linalg.norm(exact)
+    return err, residual(K, u, f, solver.free)
+
+
+def test_poisson_ratio_locking_is_measured():
+    errs = np.array([[pure_bending(nu, div)[0] for nu in NUS] for div in LOCK_MESHES])
+    res = max(pure_bending(nu, LOCK_MESHES[1])[1] for nu in NUS)
+    assert res < 1e-10, "every solve is finite with a small residual, locked or not"
+    fine = errs[-1]
+    assert np.all(np.diff(fine) > 0), f"error grows with nu on a fixed mesh: {fine}"
+    rate = errs[-2] / errs[-1]                              # error reduction from one refinement
+    assert fine[0] < 0.08 and rate[0] > 2.5 and rate[1] > 2.5, "compressible: converges at about O(h^1.5)"
+    assert rate[2] > 1.4, "nu = 0.49 still converges, slowly"
+    assert fine[-1] > 0.9 and rate[-1] < 1.1, "nu = 0.4999 is locked: 90 % error and no convergence"
+    for nu, e, r in zip(NUS, fine, rate):
+        verdict = "accurate" if e < 2 * fine[0] else ("degraded (locking)" if r > 1.4 else "locked: wrong")
+        record(f"nu = {nu} (cantilever, 32x8x8 tets)", verdict,
+               f"error {e:.3f} vs exact bending field; x{r:.2f} smaller per refinement; residual < 1e-10")
+
+
+def test_nearly_incompressible_material_is_flagged(caplog):
+    mesh = box_mesh((1.0, 1.0, 1.0), (1, 1, 1))
+    with caplog.at_level("WARNING", logger="cbc_ros.core.assembly"):
+        stiffness(mesh, {1: (1e3, 0.49)})
+    assert not caplog.records
+    with caplog.at_level("WARNING", logger="cbc_ros.core.assembly"):
+        stiffness(mesh, {1: (1e3, 0.499)})
+    assert "lock" in caplog.text
+    record("nu > 0.49", "warning logged", caplog.records[0].getMessage().split(":")[1].strip())
+
+
+# -- Young's modulus and material contrast ---------------------------------------------------------------
+def uniaxial_bar(mesh, materials, sigma=1.0):
+    """Solve the bar under end traction sigma with the determinate support; returns (u, residual)."""
+    K = stiffness(mesh, materials)
+    L = mesh.points[:, 0].max()
+    f = end_face_loads(mesh, 0, L, lambda p: np.full(len(p), sigma))
+    solver = LinearSolver(K, uniaxial_supports(mesh))
+    u, _ = solver.solve(f)
+    return u.reshape(-1, 3), residual(K, u, f, solver.free)
+
+
+@pytest.mark.parametrize("E", [1.0, 1e3, 1e6, 1e9])
+def test_youngs_modulus_from_1_pa_to_1_gpa(E):
+    mesh = box_mesh((2.0, 1.0, 1.0), (4, 2, 2), perturb=0.2, seed=3)
+    nu, sigma = 0.3, 10.0
+    u, res = uniaxial_bar(mesh, {1: (E, nu)}, sigma)
+    exact = sigma / E * mesh.points * [1.0, -nu, -nu]
+    err = np.abs(u - exact).max() / np.abs(exact).max()
+    assert err < 1e-11 and res < 1e-12
+    u1, _ = uniaxial_bar(mesh, {1: (1.0, nu)}, sigma)
+    scaling = np.abs(u * E - u1).max() / np.abs(u1).max()
+    assert scaling < 1e-12, "displacement scales exactly as 1/E"
+    record(f"E = {E:g} Pa (uniaxial bar)", "accurate", f"error {err:.1e}; E u constant to {scaling:.1e}")
+
+
+@pytest.mark.parametrize("contrast", [1e3, 1e6, 1e-6])
+def test_material_contrast_in_one_mesh(contrast):
+    mesh = box_mesh((2.0, 1.0, 1.0), (8, 2, 2))
+    centroid = mesh.points[mesh.cells].mean(axis=1)
+    mesh.labels = np.where(centroid[:, 0] < 1.0, 1, 2)
+    E1, sigma = 1e3, 1.0
+    u, res = uniaxial_bar(mesh, {1: (E1, 0.0), 2: (E1 * contrast, 0.0)}, sigma)
+    tip = u[np.isclose(mesh.points[:, 0], 2.0), 0]
+    exact = sigma * (1.0 / E1 + 1.0 / (E1 * contrast))          # series springs, unit area and lengths
+    err = np.abs(tip / exact - 1).max()
+    assert err < 1e-12 * max(contrast, 1 / contrast) + 1e-12 and res < 1e-12
+    record(f"contrast E2/E1 = {contrast:g} (two-layer bar)", "accurate", f"tip error {err:.1e} vs series springs")
+
+
+# -- load magnitude: exact linearity ------------------------------------------------------------------------
+def test_prescribed_loads_from_1e9_to_0p1_m_scale_exactly():
+    E, nu, L = 5e3, 0.3, 2.0
+    bar = box_mesh((L, 1.0, 1.0), (4, 2, 2), perturb=0.2, seed=4)
+    K = stiffness(bar, {1: (E, nu)})
+    sup = uniaxial_supports(bar)
+    end = node_dofs(np.flatnonzero(np.isclose(bar.points[:, 0], L)), 3, [0])
+    solver = LinearSolver(K, np.union1d(sup, end))
+    beam = box_mesh((1.0, 0.2, 0.2), (10, 2, 2), perturb=0.2, seed=5)  # a bending field, not a patch
+    Kb = stiffness(beam, {1: (E, nu)})
+    tip = int(np.flatnonzero(np.all(np.isclose(beam.points, [1.0, 0.2, 0.2]), axis=1))[0])
+    beam_solver = LinearSolver(Kb, node_dofs(beam.node_sets["min0"], 3))
+    ref = beam_solver.solve(extra_dofs=[3 * tip + 2], extra_values=[1.0])[0]
+    worst = 0.0
+    for s in [1e-9, 1e-6, 1e-3, 1e-1]:
+        g = np.zeros(solver.fixed.size)
+        g[np.isin(solver.fixed, end)] = s
+        u, r = solver.solve(prescribed=g)
+        exact = s / L * bar.points * [1.0, -nu, -nu]
+        err = np.abs(u.reshape(-1, 3) - exact).max() / np.abs(exact).max()
+        force = r[end].sum() / (E * 1.0 * s / L)                 # reaction against E A s / L
+        ub = beam_solver.solve(extra_dofs=[3 * tip + 2], extra_values=[s])[0]
+        lin = np.abs(ub / s - ref).max() / np.abs(ref).max()
+        assert err < 1e-12 and abs(force - 1) < 1e-12 and lin < 1e-13
+        assert residual(K, u, 0 * u, solver.free) < 1e-12
+        worst = max(worst, err, abs(force - 1), lin)
+    record("prescribed load 1e-9 .. 0.1 m", "accurate", f"worst of patch error, reaction, u/s deviation: {worst:.1e}")
+
+
+# -- units and position -------------------------------------------------------------------------------------
+def test_mm_and_m_coordinates_give_the_same_strains(tmp_path):
+    import meshio
+
+    m = box_mesh((40.0, 10.0, 10.0), (8, 2, 2), perturb=0.2, seed=6)      # numbers in mm
+    path = tmp_path / "beam_mm.vtu"
+    held = np.isin(np.arange(m.n_nodes), m.node_sets["min0"]).astype(np.int32)
+    meshio.write(str(path), meshio.Mesh(m.points, [("tetra", m.cells)], point_data={"min0": held}))
+    metres = load_mesh(str(path), scale=1e-3)
+    assert np.allclose(metres.points, m.points * 1e-3, rtol=0, atol=1e-17)
+    E, nu, s_m = 2e4, 0.4, 1e-3                            # Pa; tip displacement in m
+    tip = int(np.flatnonzero(np.all(np.isclose(m.points, [40.0, 10.0, 10.0]), axis=1))[0])
+    out = {}
+    for name, mesh, modulus, s in (("m", metres, E, s_m), ("mm", m, E * 1e-6, s_m * 1e3)):  # mm: N/mm^2
+        K = stiffness(mesh, {1: (modulus, nu)})
+        solver = LinearSolver(K, node_dofs(mesh.node_sets["min0"], 3))
+        u, r = solver.solve(extra_dofs=[3 * tip + 2, 3 * tip], extra_values=[s, 0.0])
+        assert residual(K, u, r, np.arange(K.shape[0])) < 1e-12
+        out[name] = (u, r)
+    du = np.abs(out["mm"][0] * 1e-3 - out["m"][0]).max() / np.abs(out["m"][0]).max()
+    dr = np.abs(out["mm"][1] - out["m"][1]).max() / np.abs(out["m"][1]).max()
+    assert du < 1e-12 and dr < 1e-10, "u in mm = 1e3 u in m (equal strains); forces in N agree"
+    record("coordinates in mm (load_mesh scale=1e-3) vs m", "accurate",
+           f"displacements agree to {du:.1e}, reactions (N) to {dr:.1e}")
+
+
+def test_far_from_origin_matches_the_origin():
+    base = box_mesh((1.0, 0.25, 0.25), (8, 2, 2), perturb=0.2, seed=7)
+    tip = int(np.flatnonzero(np.all(np.isclose(base.points, [1.0, 0.25, 0.25]), axis=1))[0])
+    held = node_dofs(base.node_sets["min0"], 3)
+    results = {}
+    for offset in (0.0, 1e3):
+        mesh = Mesh(base.points + offset, base.cells, None, base.node_sets)
+        validate_mesh(mesh)
+        K = stiffness(mesh, {1: (1e4, 0.3)})
+        solver = LinearSolver(K, held)
+        u, r = solver.solve(extra_dofs=[3 * tip + 2], extra_values=[1e-2])
+        assert residual(K, u, r, np.arange(K.shape[0])) < 1e-11
+        results[offset] = (u, K)
+    (u0, K0), (u1, _) = results[0.0], results[1e3]
+    # Coordinates 1e3 carry an absolute round-off of eps 1e3; relative to the smallest edge (h) that perturbs
+    # K by about eps 1e3 / h, and the solution by at most cond(K_ff) times that.
+    free = np.setdiff1d(np.arange(K0.shape[0]), held)
+    cond = np.linalg.cond(K0[free][:, free].toarray())
+    h = 0.125 * 0.8
+    bound = cond * EPS * 1e3 / h
+    err = np.abs(u1 - u0).max() / np.abs(u0).max()
+    assert err < bound
+    record("offset 1e3 m from the origin", "accurate",
+           f"differs from the origin by {err:.1e} (bound cond * eps * 1e3 / h = {bound:.1e})")
+
+
+# -- slivers and degenerate elements -------------------------------------------------------------------------
+def flattened(t):
+    """A perturbed 3 x 3 x 3 box mesh with one interior node moved to height fraction t above the opposite
+    face of one of its tetrahedra; returns (mesh, element index)."""
+    m = box_mesh((1.0, 1.0, 1.0), (3, 3, 3), perturb=0.1, seed=1)
+    c = np.setdiff1d(np.arange(m.n_nodes), m.boundary_nodes())[0]
+    for e in np.flatnonzero((m.cells == c).any(axis=1)):
+        g = m.points[m.cells[e][m.cells[e] != c]].mean(axis=0)
+        p = m.points.copy()
+        p[c] = g + t * (m.points[c] - g)
+        if np.all(np.delete(signed_volumes(p, m.cells), e) > 1e-6):
+            return Mesh(p, m.cells, None, m.node_sets), int(e)
+    raise AssertionError("no element can be flattened without inverting another")
+
+
+@pytest.mark.parametrize("t", [1e-3, 1e-6, 1e-9])
+def test_valid_sliver_passes_the_patch_test(t):
+    mesh, e = flattened(t)
+    validate_mesh(mesh)
+    vol = signed_volumes(mesh.points, mesh.cells)
+    K = stiffness(mesh, {1: (1e3, 0.3)})
+    A = np.array([[1e-3, 2e-3, 0.0], [0.0, -1e-3, 5e-4], [3e-4, 0.0, 2e-3]])
+    exact = mesh.points @ A.T + [1e-4, 0.0, -2e-4]
+    held = node_dofs(mesh.boundary_nodes(), 3)
+    solver = LinearSolver(K, held)
+    u, r = solver.solve(prescribed=exact.ravel()[held])
+    err = np.abs(u - exact.ravel()).max() / np.abs(exact).max()
+    # The sliver's stiffness grows as 1 / its volume: round-off is amplified by about v_max / v_sliver.
+    bound = 10 * EPS * vol.max() / vol[e]
+    assert err < bound and residual(K, u, r, np.arange(K.shape[0])) < 1e-12
+    record(f"sliver, volume {vol[e] / vol.max():.0e} of the largest", "accurate",
+           f"patch-test error {err:.1e} (bound 10 eps v_max/v_sliver = {bound:.0e})")
+
+
+@pytest.mark.parametrize("t", [1e-13, 0.0])
+def test_degenerate_element_raises_mesh_error_naming_it(t):
+    mesh, e = flattened(t)
+    for call in (validate_mesh, lambda m: stiffness(m, {1: (1e3, 0.3)}),
+                 lambda m: RoiModel(m, {1: (1e3, 0.3)}, m.node_sets["min2"], [])):
+        with pytest.raises(MeshError, match=rf"element {e} is (degenerate|inverted)") as info:
+            call(mesh)
+    record(f"degenerate element (height fraction {t:g})", "MeshError", str(info.value))
