@@ -11,6 +11,7 @@ import sys
 # name: (module with main(argv), one-line description)
 SUBCOMMANDS = {
     "assembly": ("cbc_ros.bench.assembly", "stiffness assembly of a ~100k-tetrahedron box"),
+    "tradeoff": ("cbc_ros.bench.tradeoff", "speed against accuracy: full, condensed, CBC, conventional, grown ROIs"),
 }
 
 

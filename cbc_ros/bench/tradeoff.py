@@ -1,0 +1,284 @@
+"""Speed against accuracy: ``python -m cbc_ros.bench tradeoff --out DIR [--queries Q]``.
+
+On the 3D phantom and the synthetic pelvis, in one run, every model answers the same needle load:
+
+- ``full``: the full model (ground truth, :class:`~cbc_ros.core.solve.LinearSolver` on ``K_full``);
+- ``exact C``: the paper's ROI with the exactly condensed compliance (``exact_compliance_matrix``);
+- ``cbc <name>``: the ROI with each registered CBC estimator, fitted from the experiments' observation
+  palpations (phantom: Table I row ``diff2``; pelvis: the three skin palpations of Table I(B));
+- ``conv <name>``: the ROI with each of the paper's conventional boundary conditions;
+- ``grown s <bc>``: the paper's ROI grown towards the full model's bounding box by a fraction s (its
+  bounding box moves s of the way to the full one; s = 1 is the whole mesh), with a conventional
+  condition on the grown ROI's cut faces (its interface nodes): ``fixed`` (held) or ``sliding`` (zero
+  displacement normal to the bounding-box face they lie on; interface nodes on no face are held).
+
+The needle (:func:`needle_load` on the paper's ROI; pelvis: the suggested needle, phantom: a vertical
+needle from near the ROI's top centre to 60 % of its depth) is scaled so the full model's tip moves
+4.5 mm.  Errors are over the paper's ROI nodes only, relative to d0 = the largest true nodal
+displacement there (Table I(B)'s normalisation): ``all`` = mean nodal error / d0, ``tip`` = error of
+the interpolated tip point / d0.
+
+Costs: set-up = assembly (``stiffness`` of the model's mesh) + factorisation (solver construction) +
+estimation (fitting, or the exact condensation); query latency = wall time of one public solve
+(``RoiSolver.solve(forces=...)``, ``LinearSolver.solve``) for one force vector, median and p99 over
+``--queries`` needle loads (jittered needles, random magnitudes) after a warm-up; memory = nonzeros
+and bytes of the sparse LU factor (L + U, SuperLU, MMD_AT_PLUS_A, symmetric mode, as the core uses).
+
+Written to DIR: ``tradeoff.md`` (tables, cheapest model per accuracy target, the two target ratios),
+``tradeoff.png`` (error against query latency with the Pareto front) and ``tradeoff.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from ..core.assembly import stiffness
+from ..core.condensation import exact_compliance_matrix
+from ..core.registry import DEFAULT, ESTIMATORS
+from ..core.roi import RoiSolver
+from ..core.scene import Scene
+from ..core.solve import LinearSolver, node_dofs
+from ..core.submodel import cells_in_box
+from ..experiments import interactions as ia
+from ..experiments.evaluation import fit, palpation_rows
+from .tradeoff_report import write
+
+try:
+    from ..core.interactions import NEEDLE_TIP_DISPLACEMENT, needle_load
+except ImportError:                   # until the needle helpers have moved from the experiments into the core
+    from ..experiments.interactions import needle_load
+    NEEDLE_TIP_DISPLACEMENT = 4.5e-3  # m: the full model's needle-tip displacement (paper III-D)
+
+TARGETS = (0.05, 0.10, 0.20)          # accuracy targets on the all-node error (fractions of d0)
+GROWTH = (0.25, 0.5, 0.75, 1.0)       # fractions of the way from the ROI's bounding box to the full one
+SPEEDUP_TARGET, ERROR_RATIO_TARGET = 20.0, 0.6
+EQUAL_LATENCY = 1.5                   # "equal latency": conventional models no slower than this x the CBC's
+
+
+def phantom_needle(exp):
+    """A vertical needle near the ROI's top centre (off the grid lines) down to 60 % of the ROI's depth."""
+    pts = exp.roi.mesh.points
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    entry = np.array([*(0.5 * (lo[:2] + hi[:2]) + np.array([0.07, 0.03]) * (hi[:2] - lo[:2])), hi[2]])
+    return entry, entry - np.array([0.0, 0.0, 0.6 * (hi[2] - lo[2])])
+
+
+def observations(exp):
+    """The experiments' observation palpations ``[(node, D, U)]`` (module docstring)."""
+    if exp.name != "pelvis":
+        return palpation_rows(exp, ia.OBS_DIRECTIONS[exp.dim], ia.EVAL_DIRECTIONS[exp.dim], ("diff2",))["diff2"]["obs"]
+    pts, roi = exp.roi.mesh.points, exp.roi
+    entry, tip = (np.asarray(p) for p in exp.meta["needle_m"])
+    load = needle_load(roi.mesh, np.setdiff1d(np.arange(roi.mesh.n_nodes), roi.fixed), entry, tip)
+    probes = ia.ring_probes(pts, exp.probe_surface, entry, np.ptp(pts[:, :2], axis=0).min() / 3, 3, exclude=load.nodes)
+    D = exp.d0 * np.array([[0.0, 0.0, 1.0]])
+    return [(int(n), D, exp.palpate([n], D[:, None, :])) for n in probes]
+
+
+def needle_queries(exp, entry, tip, count: int, pool: int = 8, seed: int = 0):
+    """The reference needle (scaled, with its truth) and ``count`` query force fields in full numbering."""
+    roi, full_n = exp.roi, exp.scene.full.n_nodes
+    free = np.setdiff1d(np.arange(roi.mesh.n_nodes), roi.fixed)
+    to_full = exp.scene.sub.node_map
+    rng = np.random.default_rng(seed)
+    jitter = 0.02 * np.linalg.norm(tip - entry)
+    loads = [needle_load(roi.mesh, free, entry, tip)]
+    loads += [needle_load(roi.mesh, free, entry + rng.uniform(-jitter, jitter, 3) * [1, 1, 0],
+                          tip + rng.uniform(-jitter, jitter, 3)) for _ in range(pool - 1)]
+    fields = []
+    for ld in loads:
+        F = np.zeros((full_n, 3))
+        F[to_full[ld.nodes]] = ld.forces
+        fields.append(F)
+    unit = exp.roi_part(exp.load(fields[0])[0])
+    scale = NEEDLE_TIP_DISPLACEMENT / float(np.linalg.norm(loads[0].at_tip(unit)))
+    queries = [fields[k % pool] * scale * rng.uniform(0.5, 1.5) for k in range(count)]
+    return {"load": loads[0], "F": scale * fields[0], "truth": scale * unit, "queries": queries, "force_N": scale}
+
+
+def factor_memory(A) -> tuple[int, int]:
+    """Nonzeros and bytes of the SuperLU factor L + U of the SPD matrix A (the core's options)."""
+    lu = spla.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                   options={"SymmetricMode": True})
+    mats = (lu.L, lu.U)
+    return sum(m.nnz for m in mats), sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes for m in mats)
+
+
+def _timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0
+
+
+def cut_conditions(roi, kind: str) -> dict:
+    """RoiSolver keywords for a conventional condition on the cut faces (interface) of a grown ROI."""
+    cut = roi.interface
+    if kind == "fixed" or cut.size == 0:
+        return {"fixed": [cut]}
+    pts = roi.mesh.points
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    tol = 1e-6 * float(np.max(hi - lo))
+    normal, on_face = [], np.zeros(len(pts), bool)
+    for a in range(roi.dim):
+        for end in (lo[a], hi[a]):
+            nodes = cut[np.abs(pts[cut, a] - end) <= tol]
+            on_face[nodes] = True
+            if nodes.size:
+                normal.append((nodes, a))
+    return {"fixed": [cut[~on_face[cut]]], "normal": normal}
+
+
+def grown_scene(exp, s: float) -> Scene:
+    """The paper's ROI grown a fraction s of the way to the full model's bounding box (s = 1: everything)."""
+    full, roi_pts = exp.scene.full, exp.roi.mesh.points
+    flo, fhi = full.points.min(axis=0), full.points.max(axis=0)
+    lo, hi = roi_pts.min(axis=0), roi_pts.max(axis=0)
+    mask = np.asarray(exp.scene.roi_cells, bool) | cells_in_box(full, lo - s * (lo - flo), hi + s * (fhi - hi))
+    sc = exp.scene
+    return Scene(full, sc.materials, sc.fixed, mask, sc.plane, sc.thickness)
+
+
+class _Model:
+    """One model under test: its solve, the full-node numbers of its nodes, and its costs."""
+
+    def __init__(self, name, kind, solve, nodes_full, setup, memory, meta=None):
+        self.name, self.kind, self.solve, self.nodes_full = name, kind, solve, nodes_full
+        self.setup, self.memory, self.meta = setup, memory, meta or {}
+
+
+def _roi_model(name, kind, scene, compliance, bc, assembly_s, estimation_s=0.0):
+    roi = scene.roi
+    solver, fact = _timed(lambda: RoiSolver(roi, compliance, **bc))
+    mem = factor_memory(solver.T.T @ solver.A @ solver.T)
+    setup = {"assembly": assembly_s, "factorisation": fact, "estimation": estimation_s}
+    return _Model(name, kind, lambda F: solver.solve(forces=F), scene.sub.node_map, setup, mem,
+                  {"dofs": int(solver.T.shape[1])})
+
+
+def build_models(exp, estimators) -> list:
+    """Every model of the module docstring for one experiment scene."""
+    sc, roi = exp.scene, exp.roi
+    _, asm_full = _timed(lambda: stiffness(sc.full, sc.materials, sc.plane, sc.thickness))
+    sc.K_full  # noqa: B018  (cached; its assembly is timed above)
+    fixed = node_dofs(sc.fixed, exp.dim)
+    full, fact = _timed(lambda: LinearSolver(sc.K_full, fixed))
+    n = sc.full.n_nodes
+    models = [_Model("full", "full", lambda F: full.solve(F.ravel())[0].reshape(n, -1), np.arange(n),
+                     {"assembly": asm_full, "factorisation": fact, "estimation": 0.0},
+                     factor_memory(sc.K_full[full.free][:, full.free]), {"dofs": int(full.free.size)})]
+    _, asm = _timed(lambda: stiffness(roi.mesh, roi.materials, roi.plane, roi.thickness))
+    roi.K  # noqa: B018
+    C, est = _timed(lambda: exact_compliance_matrix(sc))
+    models.append(_roi_model("exact C", "exact", sc, C, {}, asm, est))
+    obs = observations(exp)
+    for name in estimators:
+        C, est = _timed(lambda: fit(exp, name, obs))
+        models.append(_roi_model(f"cbc {name}", "cbc", sc, C, {}, asm, est))
+    for name, bc in exp.baselines.items():
+        models.append(_roi_model(f"conv {name}", "conv", sc, None, bc, asm))
+    for s in GROWTH:
+        g = grown_scene(exp, s)
+        _, asm_g = _timed(lambda: stiffness(g.roi.mesh, g.roi.materials, g.roi.plane, g.roi.thickness))
+        g.roi.K  # noqa: B018
+        for bc in (("fixed",) if g.roi.interface.size == 0 else ("fixed", "sliding")):
+            models.append(_roi_model(f"grown {s:g} {bc}", "grown", g, None, cut_conditions(g.roi, bc), asm_g))
+    return models
+
+
+def evaluate(exp, model, needle, queries: int, warmup: int = 20) -> dict:
+    """Error on the paper's ROI nodes and the latency of ``queries`` solves of one model."""
+    pos = np.full(exp.scene.full.n_nodes, -1)
+    pos[model.nodes_full] = np.arange(model.nodes_full.size)
+    roi_pos = pos[exp.scene.sub.node_map]
+    u = model.solve(needle["F"][model.nodes_full])[roi_pos]
+    d, load = needle["truth"], needle["load"]
+    d0 = float(np.linalg.norm(d, axis=1).max())
+    err_all = float(np.linalg.norm(u - d, axis=1).mean()) / d0
+    err_tip = float(np.linalg.norm(load.at_tip(u) - load.at_tip(d))) / d0
+    Fs = [F[model.nodes_full] for F in needle["queries"][:queries]]
+    for F in Fs[:warmup]:
+        model.solve(F)
+    lat = np.empty(len(Fs))
+    for k, F in enumerate(Fs):
+        t0 = time.perf_counter()
+        model.solve(F)
+        lat[k] = time.perf_counter() - t0
+    return {"model": model.name, "kind": model.kind, "dofs": model.meta["dofs"], "err_all": err_all,
+            "err_tip": err_tip, **{f"setup_{k}_s": v for k, v in model.setup.items()},
+            "setup_s": sum(model.setup.values()), "query_median_s": float(np.median(lat)),
+            "query_p99_s": float(np.percentile(lat, 99)), "queries": len(Fs),
+            "factor_nnz": int(model.memory[0]), "factor_bytes": int(model.memory[1])}
+
+
+def cheapest(rows, target: float):
+    """The row with the smallest median query latency whose all-node error is at most ``target``."""
+    ok = [r for r in rows if r["err_all"] <= target]
+    return min(ok, key=lambda r: r["query_median_s"]) if ok else None
+
+
+def pareto(rows) -> list:
+    """Rows on the error/latency Pareto front, by increasing latency."""
+    front, best = [], np.inf
+    for r in sorted(rows, key=lambda r: (r["query_median_s"], r["err_all"])):
+        if r["err_all"] < best:
+            front.append(r)
+            best = r["err_all"]
+    return front
+
+
+def targets(rows, default=DEFAULT) -> dict:
+    """The issue's two ratios: full / default-CBC median latency, and default-CBC error / best
+    conventional error among conventional models (paper ROI or grown) no slower than EQUAL_LATENCY x."""
+    by = {r["model"]: r for r in rows}
+    cbc, full = by[f"cbc {default}"], by["full"]
+    conv = [r for r in rows if r["kind"] in ("conv", "grown")
+            and r["query_median_s"] <= EQUAL_LATENCY * cbc["query_median_s"]]
+    best = min(conv, key=lambda r: r["err_all"]) if conv else None
+    speedup = full["query_median_s"] / cbc["query_median_s"]
+    ratio = cbc["err_all"] / best["err_all"] if best else float("nan")
+    return {"default": default, "speedup": speedup, "speedup_met": bool(speedup >= SPEEDUP_TARGET),
+            "best_conventional": best["model"] if best else None, "error_ratio": ratio,
+            "error_ratio_met": bool(ratio <= ERROR_RATIO_TARGET)}
+
+
+def run(scenes, queries: int = 1000, estimators=None, log=print) -> dict:
+    """``{scene name: {"rows", "pareto", "cheapest", "targets", "needle"}}`` for (exp, entry, tip) triples."""
+    estimators = list(ESTIMATORS) if estimators is None else list(estimators)
+    out = {}
+    for exp, entry, tip in scenes:
+        t0 = time.perf_counter()
+        needle = needle_queries(exp, np.asarray(entry, float), np.asarray(tip, float), queries)
+        rows = [evaluate(exp, m, needle, queries) for m in build_models(exp, estimators)]
+        out[exp.name] = {"rows": rows, "pareto": [r["model"] for r in pareto(rows)],
+                         "cheapest": {f"{t:g}": (c["model"] if (c := cheapest(rows, t)) else None) for t in TARGETS},
+                         "targets": targets(rows, DEFAULT if DEFAULT in estimators else estimators[0]),
+                         "needle": {"entry_m": np.asarray(entry).tolist(), "tip_m": np.asarray(tip).tolist(),
+                                    "force_N": needle["force_N"], "nodes": int(needle["load"].nodes.size)},
+                         "seconds": time.perf_counter() - t0}
+        log(f"tradeoff {exp.name}: {len(rows)} models in {out[exp.name]['seconds']:.1f} s")
+    return out
+
+
+def default_scenes():
+    """The 3D phantom and the pelvis with their needles."""
+    from ..experiments.scenes import pelvis, phantom3d
+    ph, pv = phantom3d(), pelvis()
+    return [(ph, *phantom_needle(ph)), (pv, *(np.asarray(p) for p in pv.meta["needle_m"]))]
+
+
+def main(argv=None) -> int:
+    """Command-line entry: run both scenes, write the report, table and plot to --out."""
+    parser = argparse.ArgumentParser(prog="python -m cbc_ros.bench tradeoff", description=__doc__.split("\n")[0])
+    parser.add_argument("--out", required=True, type=Path, help="directory for tradeoff.md / .png / .json")
+    parser.add_argument("--queries", type=int, default=1000, help="needle queries per model (default 1000)")
+    args = parser.parse_args(argv)
+    if args.queries < 1:
+        parser.error("--queries must be >= 1")
+    res = run(default_scenes(), args.queries)
+    print(write(res, args.out))
+    return 0

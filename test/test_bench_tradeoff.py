@@ -1,0 +1,80 @@
+"""Smoke test of the speed/accuracy benchmark on a tiny phantom: structure and consistency, no timings."""
+import json
+
+import numpy as np
+import pytest
+
+from cbc_ros.bench import __main__ as bench
+from cbc_ros.bench.tradeoff import (GROWTH, NEEDLE_TIP_DISPLACEMENT, TARGETS, cheapest, needle_queries, pareto,
+                                    phantom_needle, run)
+from cbc_ros.bench.tradeoff_report import write
+from cbc_ros.core.registry import ESTIMATORS
+from cbc_ros.experiments.scenes import phantom3d
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return phantom3d(lengths=(0.06, 0.06, 0.08), divisions=(6, 6, 8), roi_box=((0.02, 0.02, 0.04), (0.04, 0.04, 0.08)))
+
+
+@pytest.fixture(scope="module")
+def result(tiny):
+    return run([(tiny, *phantom_needle(tiny))], queries=25, log=lambda *a: None)[tiny.name]
+
+
+def test_needle_is_scaled_to_the_tip_displacement(tiny):
+    nd = needle_queries(tiny, *phantom_needle(tiny), count=5)
+    assert np.linalg.norm(nd["load"].at_tip(nd["truth"])) == pytest.approx(NEEDLE_TIP_DISPLACEMENT, rel=1e-9)
+    assert len(nd["queries"]) == 5 and all(np.abs(F).sum() > 0 for F in nd["queries"])
+
+
+def test_every_model_is_present_and_exact_models_match_the_full_one(result, tiny):
+    by = {r["model"]: r for r in result["rows"]}
+    expected = {"full", "exact C", *(f"cbc {n}" for n in ESTIMATORS), *(f"conv {n}" for n in tiny.baselines),
+                *(f"grown {s:g} fixed" for s in GROWTH)}
+    assert expected <= set(by)
+    # Exact condensation and an ROI grown to the whole mesh reproduce the full model (round-off only).
+    assert by["exact C"]["err_all"] < 1e-8 and by[f"grown {GROWTH[-1]:g} fixed"]["err_all"] < 1e-8
+    assert by["full"]["err_all"] < 1e-10
+    # A conventional ROI is not exact.
+    assert min(by[f"conv {n}"]["err_all"] for n in tiny.baselines) > 1e-3
+    grown = [by[f"grown {s:g} fixed"]["dofs"] for s in GROWTH]
+    assert grown == sorted(grown) and grown[-1] == by["full"]["dofs"]
+
+
+def test_costs_are_consistent(result):
+    for r in result["rows"]:
+        assert r["queries"] == 25
+        assert 0 < r["query_median_s"] <= r["query_p99_s"]
+        assert r["setup_s"] == pytest.approx(r["setup_assembly_s"] + r["setup_factorisation_s"] + r["setup_estimation_s"])
+        assert r["factor_nnz"] >= r["dofs"] and r["factor_bytes"] > 0
+
+
+def test_cheapest_and_pareto_are_consistent(result):
+    rows = result["rows"]
+    for t in TARGETS:
+        c = cheapest(rows, t)
+        assert c["model"] == result["cheapest"][f"{t:g}"] and c["err_all"] <= t
+        assert all(r["err_all"] > t for r in rows if r["query_median_s"] < c["query_median_s"])
+    front = pareto(rows)
+    errs = [r["err_all"] for r in front]
+    assert errs == sorted(errs, reverse=True) and len(set(errs)) == len(errs)
+    for r in rows:            # nothing off the front dominates a front member
+        assert not any(r["query_median_s"] < f["query_median_s"] and r["err_all"] < f["err_all"] for f in front)
+    by = {r["model"]: r for r in rows}
+    t = result["targets"]
+    assert t["speedup"] == pytest.approx(by["full"]["query_median_s"] / by[f"cbc {t['default']}"]["query_median_s"])
+    assert t["error_ratio"] == pytest.approx(by[f"cbc {t['default']}"]["err_all"] / by[t["best_conventional"]]["err_all"])
+
+
+def test_report_files(result, tiny, tmp_path):
+    md = write({tiny.name: result}, tmp_path)
+    assert (tmp_path / "tradeoff.png").stat().st_size > 1000
+    assert json.loads((tmp_path / "tradeoff.json").read_text())[tiny.name]["pareto"] == result["pareto"]
+    assert md == (tmp_path / "tradeoff.md").read_text()
+    assert md.count("| cbc ") == len(ESTIMATORS) and "tradeoff.png" in md
+
+
+def test_dispatcher_lists_tradeoff(capsys):
+    assert bench.main(["--help"]) == 0
+    assert "tradeoff" in capsys.readouterr().out
