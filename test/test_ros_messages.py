@@ -8,13 +8,13 @@ from scipy.spatial import cKDTree
 from std_msgs.msg import Header
 
 from cbc_ros.core.compliance import Compliance
-from cbc_ros.core.mesh import box_mesh
+from cbc_ros.core.mesh import Mesh, box_mesh
 from cbc_ros.core.scenes import scene_from_config
 from cbc_ros.ros.locate import Locator, OutsideMeshError
 from cbc_ros.ros.messages import (MessageError, compliance_from_cloud, compliance_to_cloud, deformation_from_cloud,
                                   deformation_to_cloud, displacements_from_cloud, forces_from_cloud,
                                   observation_from_cloud, query_to_cloud)
-from cbc_ros.ros.phantom_scanner import observation_cloud
+from cbc_ros.ros.scanner_node import observation_cloud
 from cbc_ros.ros.point_cloud import CloudError, create_cloud
 
 TOL = 1e-6
@@ -126,6 +126,50 @@ def test_locator_matches_brute_force_on_a_perturbed_mesh():
     all_w = loc.weights(np.arange(len(mesh.cells))[None, :], p[:, None, :])
     assert np.all(all_w[np.arange(200), cell].min(axis=1) >= -1e-9)
     assert np.all(w >= 0) and np.allclose(w.sum(axis=1), 1.0)
+
+
+def test_nearest_vertex_is_the_nearest_of_the_containing_element_not_the_heaviest():
+    skinny = Mesh(np.array([[0.0, 0.0], [0.10, 0.0], [0.0, 0.01]]), np.array([[0, 1, 2]]))
+    p = np.array([[0.048, 0.001]])                   # weights (0.42, 0.48, 0.10): vertex 1 weighs most
+    node, dist = Locator(skinny).nearest_vertex(p)
+    assert node.tolist() == [0] and np.isclose(dist[0], np.hypot(0.048, 0.001))
+    mesh = box_mesh([1.0, 2.0, 1.0], [4, 5, 3], perturb=0.2, seed=3)
+    loc = Locator(mesh)
+    q = RNG.uniform([0, 0, 0], [1, 2, 1], size=(300, 3))
+    node, dist = loc.nearest_vertex(q)
+    cell, w = loc.locate(q)
+    vertices = mesh.cells[cell]
+    assert np.all(np.any(vertices == node[:, None], axis=1))                # a vertex of the element
+    every = np.linalg.norm(mesh.points[vertices] - q[:, None], axis=2)
+    np.testing.assert_allclose(dist, np.linalg.norm(mesh.points[node] - q, axis=1), rtol=1e-12)
+    assert np.all(dist <= every.min(axis=1) + 1e-15)                        # and none of them is nearer
+    heaviest = vertices[np.arange(len(q)), w.argmax(axis=1)]
+    assert np.any(heaviest != node)                 # the case the weight rule got wrong occurs here
+
+
+def test_a_displacement_between_nodes_is_prescribed_at_the_nearest_vertex():
+    loc = Locator(ROI.mesh)
+    cell = 5
+    corners = PTS[ROI.mesh.cells[cell]]
+    p = np.array([0.32, 0.28, 0.25, 0.15]) @ corners          # vertex 0 weighs most
+    dist = np.linalg.norm(corners - p, axis=1)
+    want = ROI.mesh.cells[cell][dist.argmin()]
+    assert dist.argmin() != 0                                   # in this element another vertex is nearer
+    nodes, values = displacements_from_cloud(query_to_cloud(header(), "displacement", [[0, 0, 1e-3]], points=[p]),
+                                             ROI, loc, "roi", TOL, snap=1.0)
+    assert nodes.tolist() == [want] and np.allclose(values, [[0, 0, 1e-3]])
+
+
+def test_empty_compliance_cloud_means_no_estimate():
+    msg = compliance_to_cloud(header(), None, PTS)
+    full = compliance_to_cloud(header(), Compliance(ROI.interface, np.zeros((ROI.interface.size, 3, 3))), PTS)
+    assert msg.width * msg.height == 0
+    assert [(f.name, f.datatype, f.offset) for f in msg.fields] == [(f.name, f.datatype, f.offset) for f in full.fields]
+    assert compliance_from_cloud(msg, ROI, TREE, "roi", TOL, allow_empty=True) is None
+    with pytest.raises(CloudError, match="cloud is empty"):
+        compliance_from_cloud(msg, ROI, TREE, "roi", TOL)
+    with pytest.raises(MessageError, match="frame_id 'map'"):
+        compliance_from_cloud(compliance_to_cloud(header("map"), None, PTS), ROI, TREE, "roi", TOL, allow_empty=True)
 
 
 def test_queries_at_nodes_and_points():

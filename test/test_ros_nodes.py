@@ -21,12 +21,12 @@ from cbc_ros.core.roi import RoiSolver
 from cbc_ros.core.scenes import conventional_boundary
 from cbc_ros.core.solve import LinearSolver, node_dofs
 from cbc_ros.ros.client import DeformationClient, QueryRejected, QueryTimeout, wait
-from cbc_ros.ros.compliance_estimator import ComplianceEstimator
-from cbc_ros.ros.deformation_server import DeformationServer
+from cbc_ros.ros.estimator_node import ComplianceEstimator
 from cbc_ros.ros.messages import compliance_from_cloud, compliance_to_cloud, observation_from_cloud
-from cbc_ros.ros.params import config_file
-from cbc_ros.ros.phantom_scanner import PhantomScanner
+from cbc_ros.ros.params import ParameterError, config_file
 from cbc_ros.ros.runtime import LATCHED, RELIABLE
+from cbc_ros.ros.scanner_node import PhantomScanner
+from cbc_ros.ros.server_node import DeformationServer
 from ros_harness import SMALL, TINY, Harness
 
 
@@ -197,6 +197,94 @@ def test_conventional_server_matches_core_baseline(h):
     np.testing.assert_allclose(fut.result().u, expected.solve(forces=f), rtol=1e-9, atol=1e-15)
     bottom = conventional_boundary(server.roi, "bottom")["fixed"][0]
     assert np.abs(fut.result().u[bottom]).max() == 0.0
+    status = json.loads(h.call(node.create_client(Trigger, "deformation_server/status"), Trigger.Request()).message)
+    assert status["boundary"] == "all_fix" and status["version"] == 1 and status["stamp"] is None   # no estimate
+
+
+def test_reset_tells_late_joiners_there_is_no_estimate(h, tmp_path):
+    rig = Rig(h, SMALL, tmp_path / "state.json")
+    rig.scan()
+    served = rig.server.model
+    fields = [(f.name, f.datatype) for f in rig.compliance[-1].fields]
+    assert h.call(rig.node.create_client(Trigger, "reset"), Trigger.Request()).success
+    assert h.spin_until(lambda: rig.estimator.wait_idle(0) and rig.server.wait_idle(0) and rig.server.estimate_reset)
+    late = []
+    rig.node.create_subscription(PointCloud2, "compliance", late.append, LATCHED)
+    assert h.spin_until(lambda: late)
+    assert late[-1].width * late[-1].height == 0 and [(f.name, f.datatype) for f in late[-1].fields] == fields
+    assert rig.server.model is served                           # the last good model stays in use
+    status = json.loads(h.call(rig.node.create_client(Trigger, "deformation_server/status"),
+                               Trigger.Request()).message)
+    assert status["estimate_reset"] and status["version"] == 1 and status["stamp"] == list(served.stamp)
+    newcomer = h.add(DeformationServer, SMALL, boundary="cbc")
+    newcomer.get_logger().info("late server")
+    assert h.spin_until(lambda: newcomer.estimate_reset and newcomer.wait_idle(0)) and newcomer.model is None
+    rig.scan()                                                  # a new estimate: one observation only
+    assert not rig.server.estimate_reset and rig.server.model.version == 2
+    assert rig.estimator.estimator.n_observations == 1
+
+
+def test_persist_false_neither_reads_nor_writes_the_state_file(h, tmp_path):
+    path = tmp_path / "state.json"
+    path.write_text("not a state file")
+    rig = Rig(h, SMALL, path, persist=False)
+    rig.scan()
+    assert rig.estimator.estimator.n_observations == 1 and path.read_text() == "not a state file"
+    assert h.call(rig.node.create_client(Trigger, "reset"), Trigger.Request()).success
+    assert h.spin_until(lambda: rig.estimator.wait_idle(0) and rig.estimator.latest is None)
+    assert path.read_text() == "not a state file"
+    assert "persist:=false" in rig.estimator.describe_parameter("persist").description
+
+
+def test_scanner_and_server_read_displacement_queries_with_the_same_snap_distance(h):
+    scanner = h.add(PhantomScanner, SMALL, snap_distance=2e-3)
+    server = h.add(DeformationServer, SMALL, boundary="bottom", snap_distance=2e-3)
+    node = h.plain_node("tester")
+    client, truth = DeformationClient(node), DeformationClient(node, answer_topic="ground_truth")
+    assert h.spin_until(lambda: client.server_ready() and truth.server_ready())
+    roi = server.roi
+    target = int(np.argmin(np.linalg.norm(roi.mesh.points - [0.03, 0.03, 0.05], axis=1)))
+    point = roi.mesh.points[target] + [3e-3, 0.0, 0.0]                 # 3 mm from its nearest node
+    value = [[0.0, 0.0, -1e-3]]
+
+    def ask():
+        stamp = client.new_stamp()
+        futures = truth.expect(stamp), client.query_displacement(value, points=[point], stamp=stamp)
+        assert h.spin_until(lambda: all(f.done() for f in futures))
+        return futures
+
+    for future in ask():                                             # beyond 2 mm: neither answers
+        with pytest.raises(QueryRejected):
+            future.result()
+    for n in (scanner, server):
+        assert n.set_parameters([Parameter("snap_distance", value=5e-3)])[0].successful
+    gt, answer = (f.result() for f in ask())                         # within 5 mm: both, at the same node
+    for u in (gt.u, answer.u):
+        np.testing.assert_allclose(u[target], value[0], atol=1e-15)
+
+
+def test_model_parameter_is_checked_and_no_compliance_message_kills_the_server(h, monkeypatch, capfd):
+    with pytest.raises(ParameterError, match="parameter 'model' must be one of \\['diag', 'block'\\], got 'full'"):
+        DeformationServer(context=h.context, parameter_overrides=[Parameter("model", value="full")])
+    server = h.add(DeformationServer, SMALL)
+    node = h.plain_node("tester")
+    pub = node.create_publisher(PointCloud2, "compliance", LATCHED)
+    roi = server.roi
+    comp = Compliance(roi.interface, np.eye(3) * 100.0 * np.ones((roi.interface.size, 1, 1)))
+    h.wait_matched(pub)
+    pub.publish(compliance_to_cloud(Header(frame_id="roi"), comp, roi.mesh.points))
+    assert h.spin_until(lambda: server.model is not None and server.wait_idle(0))
+    model, received, rejected = server.model, server.n_received, server.n_rejected
+
+    def unexpected(*args, **kwargs):
+        raise TypeError("an error nobody foresaw")
+    monkeypatch.setattr("cbc_ros.ros.server_node.compliance_from_cloud", unexpected)
+    capfd.readouterr()
+    pub.publish(compliance_to_cloud(Header(frame_id="roi"), comp, roi.mesh.points))
+    assert h.spin_until(lambda: server.n_received > received)
+    assert server.n_rejected == rejected + 1 and server.model is model
+    warnings = [line for line in capfd.readouterr().err.splitlines() if "compliance dropped" in line]
+    assert len(warnings) == 1 and "TypeError: an error nobody foresaw" in warnings[0]
 
 
 def test_blocking_wait_for_scripts_that_spin_elsewhere(h):

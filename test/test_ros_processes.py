@@ -10,6 +10,7 @@ import json
 import os
 import signal
 import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -140,9 +141,45 @@ def _dump(procs) -> str:
     return "\n".join(f"--- {p.name} (exit {p.popen.poll()}):\n{p.err_path.read_text()}" for p in procs.values())
 
 
-def test_bad_parameters_exit_2_with_the_reason(tmp_path):
+@pytest.mark.parametrize("name, override, words", [
+    ("deformation_server", "boundary:=bogus", ["'boundary'", "'bogus'"]),
+    ("deformation_server", "model:=full", ["'model'", "'full'"]),
+    ("deformation_server", "snap_distance:=20.0", ["'snap_distance'", "20.0", "out of range"]),
+    ("phantom_scanner", "seed:=0.5", ["'seed'", "'0.5'", "INTEGER"]),
+    ("compliance_estimator", "persist:=maybe", ["'persist'", "'maybe'", "BOOL"]),
+])
+def test_bad_parameters_exit_2_with_the_reason(tmp_path, name, override, words):
     params = write_params(tmp_path / "params.yaml", tmp_path / "state.json")
-    proc = Proc("deformation_server", params, tmp_path, "-p", "boundary:=bogus")
+    proc = Proc(name, params, tmp_path, "-p", override)
     proc.popen.wait(timeout=30)
     code, err = proc.stop(None)
-    assert code == 2 and "cannot start" in err and "'bogus'" in err and "Traceback" not in err, err
+    lines = [line for line in err.splitlines() if "cannot start" in line]
+    assert code == 2 and len(lines) == 1 and "Traceback" not in err, err
+    assert "[FATAL]" in lines[0] and all(w in lines[0] for w in words), lines[0]
+
+
+def _catches_sigterm(pid: int) -> bool:
+    status = Path(f"/proc/{pid}/status").read_text()
+    mask = int(next(line.split()[1] for line in status.splitlines() if line.startswith("SigCgt:")), 16)
+    return bool(mask >> (signal.SIGTERM - 1) & 1)
+
+
+def _rclpy_loaded(pid: int) -> bool:
+    return "_rclpy_pybind11" in Path(f"/proc/{pid}/maps").read_text()
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs /proc (Linux)")
+def test_sigterm_before_rclpy_is_up_exits_0(tmp_path):
+    """SIGTERM as soon as the process handles it: that must be before rclpy is even imported, and exit 0."""
+    params = write_params(tmp_path / "params.yaml", tmp_path / "state.json")
+    proc = Proc("compliance_estimator", params, tmp_path)
+    pid = proc.popen.pid
+    try:
+        deadline = time.monotonic() + 30
+        while proc.popen.poll() is None and not _catches_sigterm(pid) and time.monotonic() < deadline:
+            time.sleep(0.001)
+        early = not _rclpy_loaded(pid)
+    finally:
+        code, err = proc.stop(signal.SIGTERM)
+    assert early, "the process only handled SIGTERM once rclpy was loaded"
+    assert code == 0 and "Traceback" not in err and "estimating" not in err, f"exit {code}\n{err}"

@@ -1,144 +1,24 @@
-"""compliance_estimator: observations in, the compliance estimate out (latched) and on disk.
+"""``ros2 run cbc_ros compliance_estimator``: the node of :mod:`cbc_ros.ros.estimator_node` as a process.
 
-Topics: ``observations`` (sub, PointCloud2), ``compliance`` (pub, transient local, depth 1; header stamp
-= the newest observation taken in).  Services (std_srvs/Trigger): ``reset`` (forget every observation
-and delete the state file), ``~/status`` (JSON: observation count, rejected messages, estimator).
-Validation runs in the callback; updates and fits run on a worker thread, in arrival order (a burst
-of observations is fitted once).  After a reset nothing is published until the next observation; the
-transient-local history still hands the pre-reset estimate to late joiners until then.
+Kept free of slow imports so that ``main`` can take over SIGTERM first (:mod:`.startup`); the node's
+names (``ComplianceEstimator``, ``PARAMS``, ...) are importable from here too, loaded on first use.
 """
-from __future__ import annotations
-
-import json
-import os
 import sys
 
-from rclpy.node import Node
-from scipy.spatial import cKDTree
-from sensor_msgs.msg import PointCloud2
-from std_msgs.msg import Header
-from std_srvs.srv import Trigger
-
-from ..core.scenes import scene_from_config
-from . import state
-from .messages import compliance_to_cloud, observation_from_cloud
-from .params import SCENE, Spec, declare, expand, scene_config
-from .point_cloud import CloudError
-from .runtime import LATCHED, RELIABLE, BatchWorker, run
-
-PARAMS = [
-    Spec("estimator", "output_error", "'output_error' (noise-robust) or 'equation_error' (the paper's)"),
-    Spec("model", "diag", "spring block per interface node: 'diag' or 'block'"),
-    Spec("alpha", 0.0, "output_error: relative ridge weight towards the equation-error prior", 0.0, 1e6),
-    Spec("state_file", "$ROS_HOME/cbc_ros/compliance.json",
-         "estimate + statistics, reloaded at start-up ($ROS_HOME defaults to ~/.ros); empty: not kept"),
-]
-
-
-class ComplianceEstimator(Node):
-    """Keeps the compliance estimate of the configured ROI current from observed displacements."""
-
-    NAME = "compliance_estimator"
-
-    def __init__(self, **kwargs):
-        super().__init__(self.NAME, **kwargs)
-        os.environ.setdefault("ROS_HOME", os.path.expanduser("~/.ros"))
-        p = declare(self, SCENE + PARAMS)
-        self.roi = scene_from_config(scene_config(p)).roi
-        self._frame, self._tol = p["frame_id"], p["position_tolerance"]
-        self._path = expand(p["state_file"]) if p["state_file"] else ""
-        self.estimator = state.make_estimator(p["estimator"], self.roi, p["model"], p["alpha"])
-        self._kind = p["estimator"]
-        self._tree = cKDTree(self.roi.mesh.points)
-        self.n_received = self.n_rejected = 0
-        self.latest = None                      # (Compliance, stamp) last published
-        self._pub = self.create_publisher(PointCloud2, "compliance", LATCHED)
-        self._restore()
-        self._worker = BatchWorker(self._handle, self._on_error, "compliance-fit")
-        self.create_subscription(PointCloud2, "observations", self._on_observation, RELIABLE)
-        self.create_service(Trigger, "reset", self._on_reset)
-        self.create_service(Trigger, "~/status", self._on_status)
-        self.get_logger().info(f"estimating {p['model']} compliance ({self._kind}) on {self.roi.interface.size} "
-                               f"interface nodes of a {self.roi.mesh.n_nodes}-node ROI")
-
-    def _restore(self):
-        if not self._path:
-            return
-        try:
-            comp = state.load(self._path, self.estimator)
-        except (ValueError, KeyError, TypeError, OSError) as exc:
-            self.get_logger().warning(f"ignoring state file {self._path}: {exc}")
-            self.estimator.reset()
-            return
-        if comp is not None:
-            stamp = comp.meta.get("stamp", [0, 0])
-            self._publish(comp, stamp)
-            self.get_logger().info(f"restored {self.estimator.n_observations} observations from {self._path}")
-
-    def _on_observation(self, msg):
-        self.n_received += 1
-        try:
-            obs = observation_from_cloud(msg, self.roi, self._tree, self._frame, self._tol)
-        except CloudError as exc:
-            self.n_rejected += 1
-            self.get_logger().warning(f"observation dropped: {exc}")
-            return
-        self._worker.put(("obs", obs, (msg.header.stamp.sec, msg.header.stamp.nanosec)))
-
-    def _on_reset(self, request, response):
-        self._worker.put(("reset",))
-        response.success, response.message = True, "reset queued after the observations already received"
-        return response
-
-    def _on_status(self, request, response):
-        latest = self.latest[1] if self.latest else None
-        response.success = True
-        response.message = json.dumps({"n_observations": self.estimator.n_observations,
-                                       "received": self.n_received, "rejected": self.n_rejected,
-                                       "estimator": self._kind, "model": self.estimator.model,
-                                       "stamp": latest, "interface_nodes": int(self.roi.interface.size)})
-        return response
-
-    def _handle(self, items):
-        stamp, fresh = None, False
-        for item in items:
-            if item[0] == "reset":
-                self.estimator.reset()
-                self.latest, stamp, fresh = None, None, False
-                if self._path:
-                    state.remove(self._path)
-            else:
-                self.estimator.update(item[1].u, item[1].manipulated)
-                stamp, fresh = item[2], True
-        if not fresh:
-            return
-        comp = self.estimator.estimate()
-        self._publish(comp, stamp)
-        if self._path:
-            state.save(self._path, comp, self.estimator, stamp)
-
-    def _publish(self, comp, stamp):
-        header = Header(frame_id=self._frame)
-        header.stamp.sec, header.stamp.nanosec = int(stamp[0]), int(stamp[1])
-        self._pub.publish(compliance_to_cloud(header, comp, self.roi.mesh.points))
-        self.latest = (comp, list(stamp))
-
-    def _on_error(self, exc):
-        self.get_logger().error(f"estimate not updated: {type(exc).__name__}: {exc}")
-
-    def wait_idle(self, timeout=None) -> bool:
-        """Block until every accepted observation is in the estimate (tests, scripts)."""
-        return self._worker.wait_idle(timeout)
-
-    def destroy_node(self):
-        """Stop the worker, then destroy the node."""
-        self._worker.stop()
-        return super().destroy_node()
+from . import startup
 
 
 def main(args=None):
     """Entry point of ``ros2 run cbc_ros compliance_estimator``; returns the exit code."""
+    startup.guard()
+    from .estimator_node import ComplianceEstimator
+    from .runtime import run
     return run(ComplianceEstimator, args)
+
+
+def __getattr__(name):
+    from . import estimator_node
+    return getattr(estimator_node, name)
 
 
 if __name__ == "__main__":

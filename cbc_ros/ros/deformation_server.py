@@ -1,147 +1,24 @@
-"""deformation_server: the ROI model answering force and displacement queries.
+"""``ros2 run cbc_ros deformation_server``: the node of :mod:`cbc_ros.ros.server_node` as a process.
 
-Topics: ``compliance`` (sub, transient local; only with boundary 'cbc'), ``force_query`` and
-``displacement_query`` (sub), ``deformation`` (pub; header stamp copied from the query).  A query that
-cannot be answered gets one warning naming the reason and an empty deformation cloud with its stamp.
-Service ``~/status`` (Trigger, JSON): boundary, model version, stamp of the compliance in use.
-
-New estimates are factorised on a worker thread; the finished solver replaces the old one by a single
-reference assignment, so every query is answered by one whole model, old or new.
+Kept free of slow imports so that ``main`` can take over SIGTERM first (:mod:`.startup`); the node's
+names (``DeformationServer``, ``PARAMS``, ...) are importable from here too, loaded on first use.
 """
-from __future__ import annotations
-
-import json
 import sys
-from dataclasses import dataclass
 
-from rclpy.node import Node
-from sensor_msgs.msg import PointCloud2
-from std_msgs.msg import Header
-from std_srvs.srv import Trigger
-
-from ..core.roi import RoiSolver
-from ..core.scenes import CONVENTIONAL, conventional_boundary, scene_from_config
-from ..core.solve import SolveError
-from .locate import Locator
-from .messages import compliance_from_cloud, deformation_to_cloud, displacements_from_cloud, forces_from_cloud
-from .params import SCENE, Spec, declare, follow, scene_config
-from .point_cloud import CloudError
-from .runtime import LATCHED, RELIABLE, BatchWorker, run
-
-PARAMS = [
-    Spec("boundary", "cbc", f"'cbc' (the estimated compliance) or a conventional one: {', '.join(CONVENTIONAL)}"),
-    Spec("model", "diag", "label for the compliance model received ('diag' or 'block'; informational)"),
-    Spec("free_set", "skin", "boundary 'all': the node set left free (every other ROI surface node is fixed)"),
-    Spec("snap_distance", 0.005, "displacement queries at points: farthest distance (m) to the node that "
-         "gets the prescribed displacement", 0.0, 10.0, read_only=False),
-]
-
-
-@dataclass(frozen=True)
-class Model:
-    """A factorised ROI model and where it came from."""
-
-    solver: RoiSolver
-    version: int
-    source: str
-    stamp: tuple = (0, 0)
-
-
-class DeformationServer(Node):
-    """Answers ROI deformation queries with the current compliance estimate or a conventional BC."""
-
-    NAME = "deformation_server"
-
-    def __init__(self, **kwargs):
-        super().__init__(self.NAME, **kwargs)
-        p = declare(self, SCENE + PARAMS)
-        self.roi = scene_from_config(scene_config(p)).roi
-        self._frame, self._tol, self.snap = p["frame_id"], p["position_tolerance"], p["snap_distance"]
-        follow(self, {"snap_distance": "snap"})
-        self._model_name = p["model"]
-        self.boundary = p["boundary"]
-        self.locator = Locator(self.roi.mesh)
-        self.model = None                        # replaced whole, never mutated
-        self.n_received = self.n_rejected = 0
-        self._pub = self.create_publisher(PointCloud2, "deformation", RELIABLE)
-        self._worker = BatchWorker(self._build, self._on_error, "model-build")
-        if self.boundary == "cbc":
-            self.create_subscription(PointCloud2, "compliance", self._on_compliance, LATCHED)
-        else:
-            kw = conventional_boundary(self.roi, self.boundary, p["free_set"])
-            self.model = Model(RoiSolver(self.roi, **kw), 1, self.boundary)
-        self.create_subscription(PointCloud2, "force_query", self._on_force, RELIABLE)
-        self.create_subscription(PointCloud2, "displacement_query", self._on_displacement, RELIABLE)
-        self.create_service(Trigger, "~/status", self._on_status)
-        self.get_logger().info(f"ROI of {self.roi.mesh.n_nodes} nodes, boundary {self.boundary!r}")
-
-    def _on_compliance(self, msg):
-        self.n_received += 1
-        try:
-            comp = compliance_from_cloud(msg, self.roi, self.locator.nodes, self._frame, self._tol, self._model_name)
-        except CloudError as exc:
-            self.n_rejected += 1
-            self.get_logger().warning(f"compliance dropped, model unchanged: {exc}")
-            return
-        self._worker.put(comp)
-
-    def _build(self, items):
-        comp = items[-1]                          # older estimates in the batch are superseded
-        solver = RoiSolver(self.roi, comp)
-        version = self.model.version + 1 if self.model else 1
-        self.model = Model(solver, version, "cbc", tuple(comp.meta["stamp"]))
-
-    def _on_error(self, exc):
-        self.get_logger().warning(f"compliance not used, model unchanged: {type(exc).__name__}: {exc}")
-
-    def _on_force(self, msg):
-        self._answer(msg, lambda model: model.solver.solve(
-            forces=forces_from_cloud(msg, self.roi, self.locator, self._frame, self._tol)))
-
-    def _on_displacement(self, msg):
-        def solve(model):
-            nodes, values = displacements_from_cloud(msg, self.roi, self.locator, self._frame, self._tol, self.snap)
-            return model.solver.solve(nodes=nodes, values=values)
-        self._answer(msg, solve)
-
-    def _answer(self, msg, solve):
-        self.n_received += 1
-        model = self.model                        # one reference for the whole answer
-        try:
-            if model is None:
-                raise CloudError("no compliance estimate received yet")
-            u = solve(model)
-        except (CloudError, ValueError, SolveError) as exc:
-            self.n_rejected += 1
-            self.get_logger().warning(f"query at t={msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d} "
-                                      f"not answered: {exc}")
-            self._pub.publish(deformation_to_cloud(Header(stamp=msg.header.stamp, frame_id=self._frame),
-                                                   self.roi.mesh.points[:0], u=self.roi.mesh.points[:0]))
-            return
-        self._pub.publish(deformation_to_cloud(Header(stamp=msg.header.stamp, frame_id=self._frame),
-                                               self.roi.mesh.points, u))
-
-    def _on_status(self, request, response):
-        model = self.model
-        response.success = model is not None
-        response.message = json.dumps({"boundary": self.boundary, "version": model.version if model else 0,
-                                       "stamp": list(model.stamp) if model else None,
-                                       "received": self.n_received, "rejected": self.n_rejected})
-        return response
-
-    def wait_idle(self, timeout=None) -> bool:
-        """Block until every accepted compliance is built into the model (tests, scripts)."""
-        return self._worker.wait_idle(timeout)
-
-    def destroy_node(self):
-        """Stop the worker, then destroy the node."""
-        self._worker.stop()
-        return super().destroy_node()
+from . import startup
 
 
 def main(args=None):
     """Entry point of ``ros2 run cbc_ros deformation_server``; returns the exit code."""
+    startup.guard()
+    from .runtime import run
+    from .server_node import DeformationServer
     return run(DeformationServer, args)
+
+
+def __getattr__(name):
+    from . import server_node
+    return getattr(server_node, name)
 
 
 if __name__ == "__main__":

@@ -70,8 +70,14 @@ class Locator:
         return out
 
     def nearest_vertex(self, points):
-        """For each point: its element's vertex with the largest weight, and the distance to it (m)."""
+        """For each point: the vertex of its containing element nearest to it, and that distance (m).
+
+        Nearest in the Euclidean sense, which is not the vertex of largest weight in a distorted element.
+        """
         points = np.atleast_2d(np.asarray(points, float))
-        cell, w = self.locate(points)
-        node = self.cells[cell, w.argmax(axis=1)]
-        return node, np.linalg.norm(points - self.nodes.data[node], axis=1)
+        cell, _ = self.locate(points)
+        vertices = self.cells[cell]                                     # (q, d + 1)
+        dist = np.linalg.norm(self.nodes.data[vertices] - points[:, None, :], axis=2)
+        j = dist.argmin(axis=1)
+        rows = np.arange(len(points))
+        return vertices[rows, j], dist[rows, j]

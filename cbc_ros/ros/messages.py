@@ -9,11 +9,12 @@ Layouts (what the nodes send):
 
 - observation: x y z (rest) ux uy uz float64, node uint32, manipulated uint8 (1 = probe applied here)
 - compliance: x y z float32, node uint32, kxx kyy kzz kxy kxz kyz float64 (N/m), one point per
-  interface node
+  interface node; the same fields with zero points: "no estimate" (the estimator was reset)
 - force_query: x y z or node; fx fy fz (N).  Loads between nodes are spread by the shape functions.
-- displacement_query: x y z or node; dx dy dz (m).  Prescribed at the nearest vertex of the element
-  holding the point, if within ``snap`` (m): the ROI solver prescribes nodal DOFs only, and a
-  multi-point constraint ``sum_k w_k u_k = d`` is not supported.
+- displacement_query: x y z or node; dx dy dz (m).  Prescribed at the vertex of the element holding
+  the point that is nearest to it (Euclidean), if within ``snap`` (m; parameter ``snap_distance`` of
+  the server and the scanner alike): the ROI solver prescribes nodal DOFs only, and a multi-point
+  constraint ``sum_k w_k u_k = d`` is not supported.
 - deformation: x y z (deformed) float32, ux uy uz float64, node uint32, one point per ROI node
 """
 from __future__ import annotations
@@ -112,8 +113,10 @@ def observation_from_cloud(msg, roi, tree, frame_id: str, tol: float):
         raise MessageError(str(exc)) from exc
 
 
-def compliance_to_cloud(header, comp: Compliance, points) -> object:
-    """Compliance cloud: one point per interface node with its spring block (N/m)."""
+def compliance_to_cloud(header, comp: Compliance | None, points) -> object:
+    """Compliance cloud: one point per interface node with its spring block (N/m); None: no points."""
+    if comp is None:
+        comp = Compliance(np.zeros(0, np.int64), np.zeros((0, points.shape[1], points.shape[1])))
     d = comp.dim
     xyz = np.zeros((comp.nodes.size, 3))
     xyz[:, :d] = points[comp.nodes]
@@ -126,10 +129,18 @@ def compliance_to_cloud(header, comp: Compliance, points) -> object:
     return create_cloud(header, fields, dtypes=types)
 
 
-def compliance_from_cloud(msg, roi, tree, frame_id: str, tol: float, model: str = "block") -> Compliance:
-    """Validated PSD :class:`Compliance` on exactly the ROI's interface nodes."""
+def compliance_from_cloud(msg, roi, tree, frame_id: str, tol: float, model: str = "block",
+                          allow_empty: bool = False) -> Compliance | None:
+    """Validated PSD :class:`Compliance` on exactly the ROI's interface nodes.
+
+    A cloud with the compliance fields and no points means "no estimate": None if ``allow_empty``,
+    else MessageError.
+    """
     check_frame(msg, frame_id)
-    cols = cloud_to_arrays(msg, dict.fromkeys(K_NAMES, FLOAT), {"node": INT, **dict.fromkeys(XYZ, FLOAT)})
+    cols = cloud_to_arrays(msg, dict.fromkeys(K_NAMES, FLOAT), {"node": INT, **dict.fromkeys(XYZ, FLOAT)},
+                           allow_empty=allow_empty)
+    if len(cols[K_NAMES[0]]) == 0:
+        return None
     node = match_nodes(cols, roi.mesh.points, tree, tol, require_xyz=False)
     _unique(node, "compliance")
     if not np.array_equal(np.sort(node), roi.interface):

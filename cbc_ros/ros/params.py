@@ -6,9 +6,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import ParameterException
 from rclpy.parameter import Parameter
 
 PACKAGE = "cbc_ros"
+MODELS = ("diag", "block")             # compliance models: spring block per interface node
 _T = Parameter.Type
 
 
@@ -35,13 +37,32 @@ def _descriptor(spec: Spec) -> ParameterDescriptor:
     return desc
 
 
+class ParameterError(ValueError):
+    """A parameter value the node cannot start with (wrong type, out of range, unknown choice)."""
+
+
 def declare(node, specs) -> dict:
-    """Declare every spec on ``node``; returns name -> value (None where unset and without default)."""
+    """Declare every spec on ``node``; returns name -> value (None where unset and without default).
+
+    An override of the wrong type or out of range raises :class:`ParameterError` naming the parameter
+    and the value (rclpy's own exceptions are not ValueErrors).
+    """
     values = {}
     for spec in specs:
-        p = node.declare_parameter(spec.name, spec.default, _descriptor(spec))
+        try:
+            p = node.declare_parameter(spec.name, spec.default, _descriptor(spec))
+        except ParameterException as exc:
+            text = str(exc).removesuffix(f": {spec.name}")       # rclpy appends the parameter name
+            raise ParameterError(f"parameter {spec.name!r} rejected: {text}") from None
         values[spec.name] = p.value
     return values
+
+
+def choice(values: dict, name: str, allowed) -> str:
+    """``values[name]`` if it is one of ``allowed``, else ParameterError naming both."""
+    if values[name] not in allowed:
+        raise ParameterError(f"parameter {name!r} must be one of {list(allowed)}, got {values[name]!r}")
+    return values[name]
 
 
 def follow(node, attributes: dict) -> None:
@@ -70,6 +91,9 @@ SCENE = [
     Spec("frame_id", "roi", "frame of every cloud (incoming ones are checked against it)"),
     Spec("position_tolerance", 1e-6, "distance (m) within which a point matches a node", 0.0, 1.0),
 ]
+#: The displacement-query rule the server and the scanner share (cbc_ros.ros.messages.displacements_from_cloud).
+SNAP = Spec("snap_distance", 0.005, "displacement queries at points: farthest distance (m) from the point to "
+            "the nearest vertex of its element, which gets the prescribed displacement", 0.0, 10.0, read_only=False)
 
 
 def scene_config(values: dict) -> dict:

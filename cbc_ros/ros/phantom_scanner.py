@@ -1,149 +1,24 @@
-"""phantom_scanner: the full model standing in for imaging and motion tracking.
+"""``ros2 run cbc_ros phantom_scanner``: the node of :mod:`cbc_ros.ros.scanner_node` as a process.
 
-Service ``scan`` (Trigger): apply the next palpation of the configured list to the full model and
-publish the ROI's displacements on ``observations`` (noise per NOTES item 8 when ``snr`` > 0; the probe
-node, flagged ``manipulated``, and the fixed nodes stay exact).  Ground truth: subscribes
-``force_query`` and ``displacement_query`` (ROI nodes or points, as the server reads them) and publishes
-the full model's ROI displacements on ``ground_truth`` with the query's stamp.
+Kept free of slow imports so that ``main`` can take over SIGTERM first (:mod:`.startup`); the node's
+names (``PhantomScanner``, ``observation_cloud``, ...) are importable from here too, loaded on first use.
 """
-from __future__ import annotations
-
 import sys
 
-import numpy as np
-from rclpy.node import Node
-from sensor_msgs.msg import PointCloud2
-from std_msgs.msg import Header
-from std_srvs.srv import Trigger
-
-from ..core.scenes import palpation_directions, scene_from_config
-from ..core.solve import LinearSolver, SolveError, node_dofs
-from .locate import Locator
-from .messages import deformation_to_cloud, displacements_from_cloud, forces_from_cloud
-from .params import SCENE, Spec, declare, follow, scene_config
-from .point_cloud import CloudError, create_cloud
-from .runtime import RELIABLE, run
-
-PARAMS = [
-    Spec("palpation_points", [0.07, 0.07, 0.16], "probe positions x, y, z... (m); each is snapped to the "
-         "nearest ROI node that is not held"),
-    Spec("palpation_grid", [2, 2], "palpation directions: [M] in 2D, [m, n] in 3D (NOTES item 6)"),
-    Spec("palpation_magnitude", 4.8e-4, "probe displacement d0 (m)", 0.0, 1.0, read_only=False),
-    Spec("snr", 0.0, "signal-to-noise ratio of uniform observation noise; 0: no noise", 0.0, 1e9, read_only=False),
-    Spec("seed", 0, "noise seed", 0, 2**31 - 1),
-]
-
-
-def probe_nodes(scene, points) -> np.ndarray:
-    """Full-mesh node nearest to each point among the ROI nodes that are not fixed."""
-    roi_nodes = np.setdiff1d(scene.sub.node_map, scene.fixed)
-    pts = np.asarray(points, float).reshape(-1, scene.dim)
-    dist = np.linalg.norm(scene.full.points[roi_nodes][None] - pts[:, None], axis=2)
-    return roi_nodes[dist.argmin(axis=1)]
-
-
-def add_noise(u, known, snr, rng):
-    """``u`` plus U(-a, a) per component, a = max nodal |u| / snr; rows ``known`` (probe, fixed) exact."""
-    a = float(np.linalg.norm(u, axis=1).max()) / snr
-    noisy = u + rng.uniform(-a, a, u.shape)
-    noisy[known] = u[known]
-    return noisy
-
-
-class PhantomScanner(Node):
-    """Full model: palpations on request, ground truth for queries."""
-
-    NAME = "phantom_scanner"
-
-    def __init__(self, **kwargs):
-        super().__init__(self.NAME, **kwargs)
-        p = declare(self, SCENE + PARAMS)
-        self.scene = scene = scene_from_config(scene_config(p))
-        self._frame, self._tol = p["frame_id"], p["position_tolerance"]
-        d = scene.dim
-        self.solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, d))
-        self.locator = Locator(scene.roi.mesh)
-        self.probes = probe_nodes(scene, p["palpation_points"])
-        self.directions = palpation_directions(d, p["palpation_grid"])
-        self.d0, self.snr = p["palpation_magnitude"], p["snr"]
-        follow(self, {"palpation_magnitude": "d0", "snr": "snr"})
-        self._rng = np.random.default_rng(p["seed"])
-        self.n_scans = self.n_received = 0
-        self._obs = self.create_publisher(PointCloud2, "observations", RELIABLE)
-        self._truth = self.create_publisher(PointCloud2, "ground_truth", RELIABLE)
-        self.create_service(Trigger, "scan", self._on_scan)
-        self.create_subscription(PointCloud2, "force_query", self._on_force, RELIABLE)
-        self.create_subscription(PointCloud2, "displacement_query", self._on_displacement, RELIABLE)
-        self.get_logger().info(f"full model of {scene.full.n_nodes} nodes; {len(self.probes)} probe node(s), "
-                               f"{len(self.directions)} directions")
-
-    def palpation(self, k: int):
-        """Full-mesh probe node and displacement (m) of palpation ``k`` (cycling through the list)."""
-        return self.probes[k % len(self.probes)], self.d0 * self.directions[k % len(self.directions)]
-
-    def _on_scan(self, request, response):
-        listeners = self._obs.get_subscription_count()
-        if listeners == 0:
-            response.success, response.message = False, "nobody subscribes to observations yet: scan not taken"
-            return response
-        node, value = self.palpation(self.n_scans)
-        u = self.solver.solve(extra_dofs=node_dofs([node], self.scene.dim), extra_values=value)[0]
-        u_roi = u.reshape(-1, self.scene.dim)[self.scene.sub.node_map]
-        probe = int(self.scene.sub.full_to_sub[node])
-        if self.snr > 0:
-            u_roi = add_noise(u_roi, np.r_[probe, self.scene.roi.fixed], self.snr, self._rng)
-        header = Header(stamp=self.get_clock().now().to_msg(), frame_id=self._frame)
-        self._obs.publish(observation_cloud(header, self.scene.roi.mesh.points, u_roi, [probe]))
-        self.n_scans += 1
-        response.success = True
-        response.message = (f"scan {self.n_scans}: ROI node {probe} (full node {node}) moved by "
-                            f"{np.round(value, 9).tolist()} m; stamp {header.stamp.sec}.{header.stamp.nanosec:09d}; "
-                            f"{listeners} subscriber(s)")
-        return response
-
-    def _on_force(self, msg):
-        def solve():
-            f_roi = forces_from_cloud(msg, self.scene.roi, self.locator, self._frame, self._tol)
-            f = np.zeros((self.scene.full.n_nodes, self.scene.dim))
-            f[self.scene.sub.node_map] = f_roi
-            return self.solver.solve(f.ravel())[0]
-        self._answer(msg, solve)
-
-    def _on_displacement(self, msg):
-        def solve():
-            nodes, values = displacements_from_cloud(msg, self.scene.roi, self.locator, self._frame, self._tol, 1.0)
-            full = self.scene.sub.node_map[nodes]
-            return self.solver.solve(extra_dofs=node_dofs(full, self.scene.dim), extra_values=values.ravel())[0]
-        self._answer(msg, solve)
-
-    def _answer(self, msg, solve):
-        self.n_received += 1
-        header = Header(stamp=msg.header.stamp, frame_id=self._frame)
-        pts = self.scene.roi.mesh.points
-        try:
-            u = solve().reshape(-1, self.scene.dim)[self.scene.sub.node_map]
-        except (CloudError, ValueError, SolveError) as exc:
-            self.get_logger().warning(f"no ground truth for query: {exc}")
-            self._truth.publish(deformation_to_cloud(header, pts[:0], pts[:0]))
-            return
-        self._truth.publish(deformation_to_cloud(header, pts, u))
-
-
-def observation_cloud(header, points, u, manipulated) -> PointCloud2:
-    """Observation cloud (float64 rest positions and displacements, node, manipulated flag)."""
-    n, d = points.shape
-    X, U = np.zeros((n, 3)), np.zeros((n, 3))
-    X[:, :d], U[:, :d] = points, u
-    flags = np.zeros(n, np.uint8)
-    flags[np.asarray(manipulated, np.int64)] = 1
-    fields = {"x": X[:, 0], "y": X[:, 1], "z": X[:, 2], "ux": U[:, 0], "uy": U[:, 1], "uz": U[:, 2],
-              "node": np.arange(n), "manipulated": flags}
-    return create_cloud(header, fields, dtypes={"node": np.uint32})
+from . import startup
 
 
 def main(args=None):
     """Entry point of ``ros2 run cbc_ros phantom_scanner``; returns the exit code."""
+    startup.guard()
+    from .runtime import run
+    from .scanner_node import PhantomScanner
     return run(PhantomScanner, args)
+
+
+def __getattr__(name):
+    from . import scanner_node
+    return getattr(scanner_node, name)
 
 
 if __name__ == "__main__":

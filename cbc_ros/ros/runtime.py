@@ -6,8 +6,11 @@ import threading
 
 import rclpy
 import rclpy.logging
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from . import startup
 
 #: The latest compliance estimate, kept for late joiners.
 LATCHED = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
@@ -74,19 +77,21 @@ class BatchWorker:
 def run(node_class, args=None) -> int:
     """Init rclpy, spin ``node_class()`` until SIGINT/SIGTERM or shutdown, then clean up.
 
-    Returns the exit code: 0 after a signal or shutdown, 2 when the node cannot start (bad parameters,
-    missing mesh: the reason is logged, no traceback).  rclpy installs handlers for SIGINT and SIGTERM
-    that shut the context down, which ends ``spin`` with ExternalShutdownException; a SIGINT during
-    start-up raises KeyboardInterrupt instead.
+    Returns the exit code: 0 after a signal or shutdown, 2 when the node cannot start (bad parameters:
+    a wrong type, out of range, an unknown choice; a missing mesh: one fatal log line with the reason,
+    no traceback).  rclpy installs handlers for SIGINT and SIGTERM that shut the context down, which
+    ends ``spin`` with ExternalShutdownException; a SIGINT during start-up raises KeyboardInterrupt
+    instead.  Before ``rclpy.init`` a SIGTERM is handled by :mod:`.startup` (exit 0).
     """
     rclpy.init(args=args)
+    startup.release()
     node, code = None, 0
     try:
         node = node_class()
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ValueError, OSError, RuntimeError) as exc:
+    except (ValueError, OSError, RuntimeError, ParameterException) as exc:
         if rclpy.ok():                            # not a side effect of a signal during start-up
             rclpy.logging.get_logger(node_class.NAME).fatal(
                 f"cannot start: {type(exc).__name__}: {exc}")

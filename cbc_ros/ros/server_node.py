@@ -1,0 +1,156 @@
+"""The deformation_server node: the ROI model answering force and displacement queries.
+
+Topics: ``compliance`` (sub, transient local; only with boundary 'cbc'), ``force_query`` and
+``displacement_query`` (sub), ``deformation`` (pub; header stamp copied from the query).  A query that
+cannot be answered gets one warning naming the reason and an empty deformation cloud with its stamp.
+A compliance that cannot be used gets one warning and is dropped; the model in use stays.
+Service ``~/status`` (Trigger, JSON): boundary, model version, ``stamp`` of the compliance in use
+([sec, nanosec]; null when there is none: no estimate yet, or a conventional boundary), ``estimate_reset``.
+
+An empty compliance cloud (the estimator was reset, see :mod:`.estimator_node`) is not an estimate:
+the server keeps answering with the last good model (or keeps rejecting queries if it never had
+one), logs that the estimate was reset and reports ``estimate_reset: true`` until a new one arrives.
+
+New estimates are factorised on a worker thread; the finished solver replaces the old one by a single
+reference assignment, so every query is answered by one whole model, old or new.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+from rclpy.node import Node
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Header
+from std_srvs.srv import Trigger
+
+from ..core.roi import RoiSolver
+from ..core.scenes import CONVENTIONAL, conventional_boundary, scene_from_config
+from ..core.solve import SolveError
+from .locate import Locator
+from .messages import compliance_from_cloud, deformation_to_cloud, displacements_from_cloud, forces_from_cloud
+from .params import MODELS, SCENE, SNAP, Spec, choice, declare, follow, scene_config
+from .point_cloud import CloudError
+from .runtime import LATCHED, RELIABLE, BatchWorker
+
+PARAMS = [
+    Spec("boundary", "cbc", f"'cbc' (the estimated compliance) or a conventional one: {', '.join(CONVENTIONAL)}"),
+    Spec("model", "diag", "label for the compliance model received: 'diag' or 'block' (informational)"),
+    Spec("free_set", "skin", "boundary 'all': the node set left free (every other ROI surface node is fixed)"),
+    SNAP,
+]
+
+
+@dataclass(frozen=True)
+class Model:
+    """A factorised ROI model and where it came from."""
+
+    solver: RoiSolver
+    version: int
+    source: str
+    stamp: tuple | None = None                 # of the compliance; None: a conventional boundary
+
+
+class DeformationServer(Node):
+    """Answers ROI deformation queries with the current compliance estimate or a conventional BC."""
+
+    NAME = "deformation_server"
+
+    def __init__(self, **kwargs):
+        super().__init__(self.NAME, **kwargs)
+        p = declare(self, SCENE + PARAMS)
+        self.boundary = choice(p, "boundary", ("cbc",) + CONVENTIONAL)
+        self._model_name = choice(p, "model", MODELS)
+        self.roi = scene_from_config(scene_config(p)).roi
+        self._frame, self._tol, self.snap = p["frame_id"], p["position_tolerance"], p["snap_distance"]
+        follow(self, {"snap_distance": "snap"})
+        self.locator = Locator(self.roi.mesh)
+        self.model = None                        # replaced whole, never mutated
+        self.n_received = self.n_rejected = 0
+        self.estimate_reset = False
+        self._pub = self.create_publisher(PointCloud2, "deformation", RELIABLE)
+        self._worker = BatchWorker(self._build, self._on_error, "model-build")
+        if self.boundary == "cbc":
+            self.create_subscription(PointCloud2, "compliance", self._on_compliance, LATCHED)
+        else:
+            kw = conventional_boundary(self.roi, self.boundary, p["free_set"])
+            self.model = Model(RoiSolver(self.roi, **kw), 1, self.boundary)
+        self.create_subscription(PointCloud2, "force_query", self._on_force, RELIABLE)
+        self.create_subscription(PointCloud2, "displacement_query", self._on_displacement, RELIABLE)
+        self.create_service(Trigger, "~/status", self._on_status)
+        self.get_logger().info(f"ROI of {self.roi.mesh.n_nodes} nodes, boundary {self.boundary!r}")
+
+    def _on_compliance(self, msg):
+        self.n_received += 1
+        try:
+            comp = compliance_from_cloud(msg, self.roi, self.locator.nodes, self._frame, self._tol,
+                                         self._model_name, allow_empty=True)
+        except Exception as exc:  # noqa: BLE001  (whatever is wrong with a message, the server stays up)
+            self.n_rejected += 1
+            self.get_logger().warning(f"compliance dropped, model unchanged: {type(exc).__name__}: {exc}")
+            return
+        self._worker.put(comp)                    # None (a reset) too: in order with the estimates
+
+    def _build(self, items):
+        comps = [c for c in items if c is not None]
+        if comps:
+            comp = comps[-1]                      # older estimates in the batch are superseded
+            solver = RoiSolver(self.roi, comp)
+            version = self.model.version + 1 if self.model else 1
+            self.model = Model(solver, version, "cbc", tuple(comp.meta["stamp"]))
+        self.estimate_reset = items[-1] is None
+        if self.estimate_reset:
+            model = self.model
+            kept = f"still serving model version {model.version} (stamp {list(model.stamp)})" if model else \
+                "no model yet"
+            self.get_logger().info(f"empty compliance: the estimate was reset upstream; {kept} until a new "
+                                   "estimate arrives")
+
+    def _on_error(self, exc):
+        self.get_logger().warning(f"compliance not used, model unchanged: {type(exc).__name__}: {exc}")
+
+    def _on_force(self, msg):
+        self._answer(msg, lambda model: model.solver.solve(
+            forces=forces_from_cloud(msg, self.roi, self.locator, self._frame, self._tol)))
+
+    def _on_displacement(self, msg):
+        def solve(model):
+            nodes, values = displacements_from_cloud(msg, self.roi, self.locator, self._frame, self._tol, self.snap)
+            return model.solver.solve(nodes=nodes, values=values)
+        self._answer(msg, solve)
+
+    def _answer(self, msg, solve):
+        self.n_received += 1
+        model = self.model                        # one reference for the whole answer
+        try:
+            if model is None:
+                raise CloudError("no compliance estimate received yet")
+            u = solve(model)
+        except (CloudError, ValueError, SolveError) as exc:
+            self.n_rejected += 1
+            self.get_logger().warning(f"query at t={msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d} "
+                                      f"not answered: {exc}")
+            self._pub.publish(deformation_to_cloud(Header(stamp=msg.header.stamp, frame_id=self._frame),
+                                                   self.roi.mesh.points[:0], u=self.roi.mesh.points[:0]))
+            return
+        self._pub.publish(deformation_to_cloud(Header(stamp=msg.header.stamp, frame_id=self._frame),
+                                               self.roi.mesh.points, u))
+
+    def _on_status(self, request, response):
+        model = self.model
+        response.success = model is not None
+        stamp = list(model.stamp) if model and model.stamp is not None else None
+        response.message = json.dumps({"boundary": self.boundary, "version": model.version if model else 0,
+                                       "stamp": stamp, "estimate_reset": self.estimate_reset,
+                                       "received": self.n_received, "rejected": self.n_rejected})
+        return response
+
+    def wait_idle(self, timeout=None) -> bool:
+        """Block until every accepted compliance (or reset) is handled (tests, scripts)."""
+        return self._worker.wait_idle(timeout)
+
+    def destroy_node(self):
+        """Stop the worker, then destroy the node."""
+        self._worker.stop()
+        return super().destroy_node()
+
