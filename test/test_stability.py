@@ -11,9 +11,14 @@ import numpy as np
 import pytest
 
 from cbc_ros.core.assembly import stiffness
+from cbc_ros.core.compliance import Compliance
+from cbc_ros.core.condensation import exact_compliance_matrix
+from cbc_ros.core.estimators import ObservationError
 from cbc_ros.core.mesh import Mesh, MeshError, box_mesh, load_mesh, signed_volumes, validate_mesh
-from cbc_ros.core.scene import RoiModel
-from cbc_ros.core.solve import LinearSolver, node_dofs
+from cbc_ros.core.registry import ESTIMATORS, make_estimator
+from cbc_ros.core.roi import RoiSolver, delta
+from cbc_ros.core.scene import RoiModel, Scene
+from cbc_ros.core.solve import LinearSolver, SolveError, node_dofs
 
 EPS = np.finfo(float).eps
 ROWS = {}
@@ -279,3 +284,210 @@ def test_degenerate_element_raises_mesh_error_naming_it(t):
         with pytest.raises(MeshError, match=rf"element {e} is (degenerate|inverted)") as info:
             call(mesh)
     record(f"degenerate element (height fraction {t:g})", "MeshError", str(info.value))
+
+
+# -- singular observation sets for the estimators ----------------------------------------------------------
+G = np.array([[0.01, -0.02]])                              # probe displacement (m)
+D0 = float(np.linalg.norm(G))
+
+
+def make_scene(top: bool) -> Scene:
+    """8 x 8 perturbed unit square, bottom fixed, two materials; ROI x in (0.25, 0.75), either the full
+    height (stands on the fixed bottom) or y > 0.375 (no fixed nodes: held only by its compliance)."""
+    grid = box_mesh((1.0, 1.0), (8, 8))
+    pert = box_mesh((1.0, 1.0), (8, 8), perturb=0.15, seed=2)
+    c = grid.points[grid.cells].mean(axis=1)
+    labels = np.where(c[:, 0] + 0.3 * c[:, 1] < 0.62, 1, 2)
+    mesh = Mesh(pert.points, pert.cells, labels, pert.node_sets)
+    roi = (c[:, 0] > 0.25) & (c[:, 0] < 0.75) & (c[:, 1] > (0.375 if top else 0.0))
+    return Scene(mesh, {1: (3e3, 0.3), 2: (2.5e4, 0.45)}, pert.node_sets["min1"], roi)
+
+
+SCENES = {}
+
+
+def scene(top=False) -> Scene:
+    if top not in SCENES:
+        SCENES[top] = make_scene(top)
+    return SCENES[top]
+
+
+def top_nodes(sc):
+    return np.flatnonzero(np.isclose(sc.roi.mesh.points[:, 1], 1.0))
+
+
+def observe(sc, probe, g):
+    """ROI displacement (n, 2) of the full model with ``probe`` (ROI nodes) prescribed to ``g``."""
+    full = LinearSolver(sc.K_full, node_dofs(sc.fixed, 2))
+    u, _ = full.solve(extra_dofs=node_dofs(sc.sub.node_map[probe], 2), extra_values=np.ravel(g))
+    return u.reshape(-1, 2)[sc.sub.node_map]
+
+
+def checked_solve(roi, compliance, probe, g):
+    """Build the ROI solver, palpate, and check: finite, and (K + C) u = 0 away from the probe and fixed
+    nodes (normwise backward error).  Returns u (n, 2)."""
+    solver = RoiSolver(roi, compliance)
+    u = solver.solve(nodes=probe, values=g)
+    assert np.all(np.isfinite(u))
+    r = solver.reactions(u)
+    free = np.setdiff1d(np.arange(roi.mesh.n_nodes), np.union1d(probe, roi.fixed))
+    back = np.abs(r[free]).max() / (abs(solver.A).sum(axis=1).max() * np.abs(u).max())
+    assert back < 1e-12, f"ROI residual {back:.1e}"
+    return u
+
+
+def check_estimate(c: Compliance):
+    """Finite and PSD (to round-off) blocks on the interface."""
+    assert np.all(np.isfinite(c.blocks))
+    assert c.min_eigenvalue() >= -1e-12 * max(np.abs(c.blocks).max(), 1e-300)
+
+
+@pytest.mark.parametrize("name", sorted(ESTIMATORS))
+def test_single_observation(name):
+    sc = scene()
+    probe = top_nodes(sc)[[2]]
+    u = observe(sc, probe, G)
+    est = make_estimator(name, sc.roi)
+    est.update(u, probe)
+    c = est.estimate()
+    check_estimate(c)
+    err = delta(checked_solve(sc.roi, c, probe, G), u, D0)
+    free = delta(checked_solve(sc.roi, None, probe, G), u, D0)
+    assert err < 0.1 * free, "one observation already beats a free interface on that observation"
+    record(f"{name}: a single observation", "PSD, solves",
+           f"delta {100 * err:.2f} % on it (free interface {100 * free:.1f} %); "
+           f"{len(c.meta['rank_deficient_nodes'])} rank-deficient nodes reported")
+
+
+@pytest.mark.parametrize("name", sorted(ESTIMATORS))
+def test_collinear_observations(name):
+    sc = scene()
+    probe = top_nodes(sc)[[2]]
+    u = observe(sc, probe, G)
+    one, many = make_estimator(name, sc.roi), make_estimator(name, sc.roi)
+    one.update(u, probe)
+    for s in (0.5, 1.0, -2.0):                           # the same field scaled: rank one per node
+        many.update(s * u, probe)
+    c1, c = one.estimate(), many.estimate()
+    check_estimate(c)
+    if name.endswith("block"):
+        moved = sc.roi.interface[np.abs(u[sc.roi.interface]).max(axis=1) > 0]
+        assert set(moved.tolist()) <= set(c.meta["rank_deficient_nodes"])
+    diff = np.abs(c.blocks - c1.blocks).max() / np.abs(c1.blocks).max()
+    err = delta(checked_solve(sc.roi, c, probe, G), u, D0)
+    err1 = delta(checked_solve(sc.roi, c1, probe, G), u, D0)
+    if name.startswith("paper"):
+        assert diff < 1e-10, "scaled copies carry no new information: same minimum-norm estimate"
+    else:
+        assert err < 1.5 * err1 + 1e-4, "the normalised output-error objective is unchanged by scaled copies"
+    record(f"{name}: collinear observations", "PSD, solves",
+           f"delta {100 * err:.2f} % (single: {100 * err1:.2f} %); blocks differ by {diff:.1e}; "
+           f"{len(c.meta['rank_deficient_nodes'])} rank-deficient nodes")
+
+
+@pytest.mark.parametrize("name", sorted(ESTIMATORS))
+def test_zero_displacement_at_interface_nodes(name):
+    sc = scene()
+    probe = top_nodes(sc)[[2]]
+    u = observe(sc, probe, G)
+    blind = u.copy()
+    blind[sc.roi.interface] = 0.0
+    est, ref = make_estimator(name, sc.roi), make_estimator(name, sc.roi)
+    est.update(u, probe)
+    ref.update(u, probe)
+    est.update(blind, probe)
+    c = est.estimate()
+    check_estimate(c)
+    err = delta(checked_solve(sc.roi, c, probe, G), u, D0)
+    if name.startswith("paper"):                         # u_i = 0 adds nothing to M_i and Q_i
+        assert np.allclose(c.blocks, ref.estimate().blocks, rtol=1e-12, atol=0)
+    only = make_estimator(name, sc.roi)
+    only.update(blind, probe)
+    c0 = only.estimate()
+    check_estimate(c0)
+    err0 = delta(checked_solve(sc.roi, c0, probe, G), u, D0)
+    if name.startswith("paper"):
+        assert np.all(c0.blocks == 0) and set(c0.meta["rank_deficient_nodes"]) == set(sc.roi.interface.tolist())
+    record(f"{name}: zero displacement at the interface", "PSD, solves",
+           f"with a real observation: delta {100 * err:.2f} %; alone: estimate "
+           f"{'exactly 0' if not c0.blocks.any() else f'floor {np.abs(c0.blocks).max():.1e} N/m'}, "
+           f"delta {100 * err0:.1f} % (no information)")
+
+
+@pytest.mark.parametrize("name", sorted(ESTIMATORS))
+def test_every_node_manipulated_is_rejected(name):
+    sc = scene()
+    probe = top_nodes(sc)[[2]]
+    u = observe(sc, probe, G)
+    est = make_estimator(name, sc.roi)
+    est.update(u, probe)
+    before, n_obs = est.estimate().blocks, est.n_observations
+    with pytest.raises(ObservationError, match="every node is manipulated") as info:
+        est.update(u, np.arange(sc.roi.mesh.n_nodes))
+    assert est.n_observations == n_obs and np.array_equal(est.estimate().blocks, before), "state unchanged"
+    record(f"{name}: every node manipulated", "ObservationError", f"{info.value}; estimate unchanged")
+
+
+SNRS = [np.inf, 100.0, 10.0, 1.0]
+
+
+@pytest.mark.parametrize("name", sorted(ESTIMATORS))
+def test_noise_down_to_snr_1(name):
+    sc = scene()
+    tops = top_nodes(sc)
+    rng = np.random.default_rng(11)
+    train = [(tops[[i]], s * np.array([[a, b]])) for i in (1, 3) for (a, b), s in
+             (((0.0, -1.0), 0.02), ((1.0, 0.0), 0.01))]
+    fields = [(p, g, observe(sc, p, g)) for p, g in train]
+    query = (tops[[2]], np.array([[0.005, -0.015]]))     # between the training probes
+    truth = observe(sc, *query)
+    errs = []
+    for snr in SNRS:
+        est = make_estimator(name, sc.roi)
+        for p, g, u in fields:
+            free = np.setdiff1d(np.arange(len(u)), p)
+            noisy = u.copy()
+            sigma = np.sqrt(np.mean(u[free] ** 2)) / snr
+            noisy[free] += sigma * rng.standard_normal(noisy[free].shape)
+            est.update(noisy, p)
+        c = est.estimate()
+        check_estimate(c)
+        errs.append(delta(checked_solve(sc.roi, c, *query), truth, np.linalg.norm(query[1])))
+    free = delta(checked_solve(sc.roi, None, *query), truth, np.linalg.norm(query[1]))
+    assert errs[0] < 0.3 * free, "noise-free: the estimate beats a free interface on a held-out probe"
+    record(f"{name}: noise, SNR inf / 100 / 10 / 1", "PSD, solves",
+           "held-out delta " + " / ".join(f"{100 * e:.1f}" for e in errs) + f" % (free interface {100 * free:.1f} %)")
+
+
+# -- an ROI held only by its compliance, and one with a zero estimate ---------------------------------------
+def test_roi_held_only_by_its_compliance():
+    sc = scene(top=True)
+    assert sc.roi.fixed.size == 0
+    probe = top_nodes(sc)[[2]]
+    truth = observe(sc, probe, G)
+    u = checked_solve(sc.roi, exact_compliance_matrix(sc), probe, G)
+    err = np.abs(u - truth).max() / np.abs(truth).max()
+    assert err < 1e-10, "exact condensation reproduces the full model"
+    est = make_estimator("oe_diag", sc.roi)
+    for i in (1, 3):
+        p = top_nodes(sc)[[i]]
+        est.update(observe(sc, p, G), p)
+    c = est.estimate()
+    check_estimate(c)
+    d = delta(checked_solve(sc.roi, c, probe, G), truth, D0)
+    record("ROI with no fixed nodes, exact compliance", "accurate", f"max error {err:.1e} vs the full model")
+    record("ROI with no fixed nodes, default estimate (2 probes)", "solves",
+           f"held-out delta {100 * d:.1f} %; residual < 1e-12")
+
+
+def test_roi_with_zero_estimate_is_a_clear_error():
+    sc = scene(top=True)
+    probe = top_nodes(sc)[[2]]
+    est = make_estimator("paper_diag", sc.roi)
+    est.update(np.zeros((sc.roi.mesh.n_nodes, 2)), probe)     # nothing moved: the estimate is zero
+    c = est.estimate()
+    assert not c.blocks.any()
+    for comp in (c, Compliance(sc.roi.interface, np.zeros((sc.roi.interface.size, 2, 2)), "diag")):
+        with pytest.raises(SolveError, match="not held") as info:
+            RoiSolver(sc.roi, comp)
+    record("ROI with no fixed nodes, zero estimate", "SolveError", str(info.value))
