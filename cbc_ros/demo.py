@@ -6,8 +6,10 @@ Starts the nodes as processes on loopback DDS: ``phantom_scanner`` (the full mod
 baseline in a namespace of its own).  It triggers three palpation scans, waits until both CBC servers
 run on an estimate holding all three, sends needle-insertion force queries to every server and to the
 scanner (same stamp), prints the errors and the query round-trip latency and writes a PNG of the
-deformed ROI.  The needle (issue 4, scenes/needle_forces): friction on the ROI nodes within 10 mm of the
-shaft, weighted 1/distance, along the shaft, scaled so that the true tip displacement is 4.5 mm.
+deformed ROI.  The needle (issue 4): :func:`cbc_ros.core.interactions.needle_load` on the ROI's free nodes
+(radius R holding 8 nodes along the shaft, weights 1/max(r, R/4), 1 N along the shaft), scaled so that
+the true displacement of the tip point (interpolated in its cell) is 4.5 mm; the shallower insertions
+use the same total force.
 
     python -m cbc_ros.demo [--scene pelvis|phantom3d] [--snr 20] [--out build/demo]
 """
@@ -32,13 +34,13 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
 from .core.roi import delta
-from .core.scenes import needle_forces, scene_from_config
+from .core.interactions import NEEDLE_TIP_DISPLACEMENT as TARGET, needle_load
+from .core.scenes import scene_from_config
 from .demo_plot import plot
 from .ros.client import DeformationClient, wait
 from .ros.params import config_file, scene_config
 from .ros.runtime import RELIABLE
 
-TARGET = 4.5e-3                       # m, true displacement of the needle tip (paper III-D)
 SCENES = {
     "pelvis": {"config": "pelvis.yaml", "baselines": ("only_bone", "all"), "mesh": "pelvis.vtu",
                "entry": (0.0655, 0.085, 0.0), "tip": (0.0655, 0.085, 0.060)},
@@ -220,18 +222,20 @@ def report(demo, scene_def, roi, procs, out, args, t_start) -> int:
         poll(lambda: demo.served_stamp(label) == demo.stamps[-1], 180, f"{label} to take in all three", 0.2)
     print(f"estimates in use after {time.monotonic() - t_start:.1f} s")
     entry, tip = np.array(scene_def["entry"]), np.array(scene_def["tip"])
-    tip_node = int(np.linalg.norm(roi.mesh.points - tip, axis=1).argmin())
-    unit = needle_forces(roi.mesh.points, entry, tip, 0.010, 1.0)
-    scale = TARGET / np.linalg.norm(demo.query_all(unit)["truth"][tip_node])
+    free = np.setdiff1d(np.arange(roi.mesh.n_nodes), roi.fixed)
+    load = needle_load(roi.mesh, free, entry, tip)
+    unit = load.field(roi.mesh.n_nodes)
+    scale = load.scale_for(demo.query_all(unit)["truth"], TARGET)
     rows, depths = {}, (0.25, 0.5, 0.75, 1.0)
     for depth in depths:
-        answers = demo.query_all(scale * needle_forces(roi.mesh.points, entry, entry + depth * (tip - entry),
-                                                       0.010, 1.0))
+        at_depth = needle_load(roi.mesh, free, entry, entry + depth * (tip - entry))
+        answers = demo.query_all(at_depth.field(roi.mesh.n_nodes, scale))
         truth = answers.pop("truth")
         for label, u in answers.items():
             rows.setdefault(label, []).append((delta(u, truth, TARGET), np.linalg.norm(u - truth, axis=1).mean(),
-                                               np.linalg.norm(u[tip_node] - truth[tip_node])))
-    print(f"\nneedle from {1e3 * entry} to {1e3 * tip} mm, {scale:.3g} N total friction at full depth, "
+                                               np.linalg.norm(load.at_tip(u) - load.at_tip(truth))))
+    print(f"\nneedle from {1e3 * entry} to {1e3 * tip} mm ({load.nodes.size} nodes within R = {1e3 * load.R:.1f} mm), "
+          f"{scale:.3g} N total friction at full depth, "
           f"d0 = true tip displacement {1e3 * TARGET} mm; errors at full depth (mean over {len(depths)} depths)")
     print(f"| {'model':24} | {'all nodes, % of d0':>20} | {'all nodes, mm':>16} | {'tip, mm':>16} |")
     print(f"|{'-' * 26}|{'-' * 22}|{'-' * 18}|{'-' * 18}|")

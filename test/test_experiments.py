@@ -1,6 +1,6 @@
 """The experiments: small versions of Table I and Fig. 3 asserting the issue's orderings, and the
-experiment machinery checked against physics (exact compliance reproduces the full model, loads and
-directions have the stated magnitudes, noise respects its bound).
+experiment machinery checked against physics (exact compliance reproduces the full model, the baselines
+hold what they say, the pelvis needle load is as defined; directions and noise: test_core_interactions).
 
 Acceptance orderings (issue 4): noise-free, the paper's ``diag`` beats both conventional baselines in
 every row of Table I(A); in (B) its needle-tip error is at most 0.6 x the better baseline's; the
@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from cbc_ros.core.condensation import exact_compliance_matrix
+from cbc_ros.core.interactions import needle_load, segment_distance
 from cbc_ros.core.registry import DEFAULT
 from cbc_ros.core.roi import RoiSolver
-from cbc_ros.experiments import interactions as ia
 from cbc_ros.experiments import scenes
 from cbc_ros.experiments.__main__ import main
 from cbc_ros.experiments.evaluation import palpation_error, palpation_rows
@@ -48,27 +48,6 @@ def pelvis():
 
 
 # -- the machinery -----------------------------------------------------------------------------------
-def test_directions_have_magnitude_d0_and_the_papers_angles():
-    d0 = 0.48e-3
-    D2 = ia.directions(2, (7,), d0)
-    assert np.allclose(np.linalg.norm(D2, axis=1), d0)
-    assert np.allclose(np.arctan2(D2[:, 1], D2[:, 0]) % (2 * np.pi), np.pi * np.arange(1, 8) / 7)
-    D3 = ia.directions(3, (3, 3), d0)
-    assert D3.shape == (9, 3) and np.allclose(np.linalg.norm(D3, axis=1), d0)
-    assert np.allclose(np.arccos(D3[:, 2] / d0), np.repeat(np.pi * np.arange(1, 4) / 3, 3))
-
-
-def test_noise_is_bounded_by_max_displacement_over_snr_and_spares_known_nodes():
-    rng = np.random.default_rng(1)
-    u = rng.normal(size=(200, 3))
-    noisy = ia.add_noise(u, [3, 7], 20.0, rng)
-    a = np.linalg.norm(u, axis=1).max() / 20.0
-    assert np.array_equal(noisy[[3, 7]], u[[3, 7]])
-    err = np.abs(noisy - u)
-    assert err.max() <= a and err.max() > 0.9 * a            # uniform on (-a, a): fills the interval
-    assert abs(np.mean(noisy - u)) < 0.1 * a
-
-
 def test_exact_compliance_reproduces_the_full_model_in_every_row(small3d, phantom2d):
     """With the true C the ROI model is exact: validates probes, ground truth and the node maps."""
     for exp, obs, ev in ((small3d, (3, 3), (3, 3)), (phantom2d, (3,), (7,))):
@@ -91,13 +70,13 @@ def test_all_fix_baseline_holds_side_faces_in_their_normal_direction(small3d):
     assert np.abs(u[:, kw["fixed"][0]]).max() == 0.0
 
 
-def test_needle_load_is_unit_force_along_the_shaft_inversely_weighted(pelvis):
+def test_pelvis_needle_load_is_unit_force_along_the_shaft_inversely_weighted(pelvis):
     entry, tip = (np.asarray(p) for p in pelvis.meta["needle_m"])
     free = np.setdiff1d(np.arange(pelvis.roi.mesh.n_nodes), pelvis.roi.fixed)
-    load = ia.needle_load(pelvis.roi.mesh, free, entry, tip, 8)
+    load = needle_load(pelvis.roi.mesh, free, entry, tip, 8)
     assert load.nodes.size >= 8 and not np.isin(load.nodes, pelvis.roi.fixed).any()
     assert np.allclose(load.forces.sum(axis=0), [0.0, 0.0, 1.0])
-    r = ia.segment_distance(pelvis.roi.mesh.points[load.nodes], entry, tip)
+    r = segment_distance(pelvis.roi.mesh.points[load.nodes], entry, tip)
     assert r.max() <= load.R * (1 + 1e-9)
     mag = np.linalg.norm(load.forces, axis=1)
     w = 1 / np.maximum(r, load.R / 4)

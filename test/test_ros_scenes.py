@@ -1,12 +1,13 @@
-"""cbc_ros.core.scenes (used by the nodes; no ROS): config -> Scene, conventional BCs, palpation, needle."""
+"""cbc_ros.core.scenes (used by the nodes and the experiments; no ROS): config -> Scene, conventional BCs.
+
+Palpation directions, noise and the needle load: test_core_interactions."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from cbc_ros.core.roi import RoiSolver
-from cbc_ros.core.scenes import (conventional_boundary, needle_forces, palpation_directions,
-                                 scene_from_config)
+from cbc_ros.core.scenes import conventional_boundary, scene_from_config
 from cbc_ros.ros.params import resolve_mesh
 
 PELVIS = {"mesh_file": str(resolve_mesh("pelvis.vtu")), "mesh_scale": 1e-3, "material_labels": [1, 2, 3],
@@ -56,30 +57,3 @@ def test_conventional_boundaries_hold_what_they_say():
     assert np.array_equal(np.union1d(held, skin), np.union1d(pelvis.mesh.boundary_nodes(), skin))
     with pytest.raises(ValueError, match="unknown conventional boundary 'cbc'"):
         conventional_boundary(roi, "cbc")
-
-
-def test_palpation_directions_follow_the_notes():
-    d2 = palpation_directions(2, [4])
-    np.testing.assert_allclose(d2, [[np.cos(np.pi * i / 4), np.sin(np.pi * i / 4)] for i in range(1, 5)])
-    d3 = palpation_directions(3, [2, 3])
-    assert d3.shape == (6, 3) and np.allclose(np.linalg.norm(d3, axis=1), 1.0)
-    t, p = np.pi * 1 / 2, np.pi * 2 / 3                              # i = 1, j = 2 -> row (i-1)*n + (j-1)
-    np.testing.assert_allclose(d3[1], [np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])
-    with pytest.raises(ValueError, match=r"\[m, n\]"):
-        palpation_directions(3, [3])
-
-
-def test_needle_forces_sum_to_the_total_along_the_shaft_inverse_to_distance():
-    rng = np.random.default_rng(0)
-    pts = rng.uniform(-0.02, 0.02, size=(400, 3))
-    entry, tip = np.array([0.0, 0.0, -0.02]), np.array([0.0, 0.0, 0.01])
-    f = needle_forces(pts, entry, tip, 0.005, 2.5)
-    mag = np.linalg.norm(f, axis=1)
-    assert np.isclose(mag.sum(), 2.5) and np.allclose(f[:, :2], 0) and np.all(f[:, 2] >= 0)
-    r = np.linalg.norm(pts[:, :2], axis=1)
-    inside = (pts[:, 2] >= entry[2]) & (pts[:, 2] <= tip[2]) & (r <= 0.005) & (r > 0.0005)
-    np.testing.assert_allclose(mag[inside] * r[inside], (mag[inside] * r[inside])[0])   # weight ~ 1/r
-    beyond = np.linalg.norm(pts - np.clip(pts[:, 2:], -0.02, 0.01) * [0, 0, 1], axis=1) > 0.005
-    assert np.all(mag[beyond] == 0)
-    with pytest.raises(ValueError, match="no node within"):
-        needle_forces(pts, [1.0, 1.0, 1.0], [1.0, 1.0, 2.0], 0.001, 1.0)

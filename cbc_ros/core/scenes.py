@@ -1,4 +1,6 @@
-"""Scenes from configuration, conventional boundary conditions, palpation and needle loads.
+"""Scenes from configuration and the conventional ROI boundary conditions.
+
+Palpation directions, observation noise and the needle load are in :mod:`.interactions`.
 
 A scene configuration is a flat dictionary (the ROS nodes fill it from their ``scene.*`` parameters):
 
@@ -16,11 +18,16 @@ import logging
 
 import numpy as np
 
+from .interactions import palpation_directions  # noqa: F401  (see below)
 from .mesh import MeshError, box_mesh, load_mesh
 from .scene import RoiModel, Scene
 from .submodel import cells_in_box
 
 log = logging.getLogger(__name__)
+
+# palpation_directions is defined in .interactions; it is re-exported here only for the committed
+# ros/phantom_scanner.py, which imports it from this module.  Delete the import once that node imports
+# it from core.interactions (the reworked ros/scanner_node.py does).
 
 #: Conventional ROI boundary conditions (NOTES item 9) understood by :func:`conventional_boundary`.
 CONVENTIONAL = ("only_bone", "bottom", "all_fix", "all")
@@ -91,72 +98,40 @@ def _roi_cells(mesh, cfg):
     return mask
 
 
+def box_faces(points: np.ndarray, rel_tol: float = 1e-6) -> dict:
+    """Node sets on the faces of the bounding box of ``points``: ``min{a}`` / ``max{a}`` per axis a
+    (within ``rel_tol`` of the box's largest extent)."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    tol = rel_tol * float(np.max(hi - lo))
+    faces = {}
+    for a in range(points.shape[1]):
+        faces[f"min{a}"] = np.flatnonzero(np.abs(points[:, a] - lo[a]) <= tol)
+        faces[f"max{a}"] = np.flatnonzero(np.abs(points[:, a] - hi[a]) <= tol)
+    return faces
+
+
 def conventional_boundary(roi: RoiModel, name: str, free_set: str = "skin", rel_tol: float = 1e-6) -> dict:
     """``{'fixed': [...], 'normal': [...]}`` keyword arguments of ``RoiSolver`` for a conventional BC.
 
+    The one definition of the paper's baselines (NOTES item 9), for the nodes and the experiments.
     only_bone: nothing beyond the ROI's own fixed nodes; bottom: the ROI's lowest face (minimum of the
-    last coordinate) fixed; all_fix: bottom plus zero normal displacement on the side faces of the
-    ROI's bounding box; all: every ROI boundary node fixed except those in node set ``free_set``.
+    last coordinate, :func:`box_faces`) fixed; all_fix: bottom plus zero normal displacement on the side
+    faces of the ROI's bounding box (bottom nodes left out of those); all: every ROI boundary node fixed
+    except those in node set ``free_set``.
     """
-    pts = roi.mesh.points
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
-    tol = rel_tol * float(np.max(hi - lo))
-    d = roi.dim
-    bottom = np.flatnonzero(pts[:, d - 1] <= lo[d - 1] + tol)
+    if name not in CONVENTIONAL:
+        raise ValueError(f"unknown conventional boundary {name!r}; known: {list(CONVENTIONAL)}")
     if name == "only_bone":
         return {"fixed": [], "normal": []}
-    if name == "bottom":
-        return {"fixed": [bottom], "normal": []}
-    if name == "all_fix":
-        normal = []
-        for a in range(d - 1):
-            for side in (lo[a], hi[a]):
-                nodes = np.setdiff1d(np.flatnonzero(np.abs(pts[:, a] - side) <= tol), bottom)
-                normal.append((nodes, a))
-        return {"fixed": [bottom], "normal": normal}
     if name == "all":
         if free_set not in roi.mesh.node_sets:
             raise ValueError(f"boundary 'all' needs node set {free_set!r} (have {sorted(roi.mesh.node_sets)})")
         held = np.setdiff1d(roi.mesh.boundary_nodes(), roi.mesh.node_sets[free_set])
         return {"fixed": [held], "normal": []}
-    raise ValueError(f"unknown conventional boundary {name!r}; known: {list(CONVENTIONAL)}")
-
-
-def palpation_directions(dim: int, grid) -> np.ndarray:
-    """Unit palpation directions (NOTES item 6), shape (k, dim), as the experiments use them.
-
-    2D: ``(cos(pi i/M), sin(pi i/M))`` for i = 1..M, M = grid[0].  3D: ``theta_i = pi i/m``,
-    ``phi_j = pi j/n`` for i = 1..m, j = 1..n (i-major), direction ``(sin t cos p, sin t sin p, cos t)``.
-    """
-    grid = [int(g) for g in np.atleast_1d(grid)]
-    if len(grid) != dim - 1 or min(grid) < 1:
-        raise ValueError(f"palpation grid must be {'[M]' if dim == 2 else '[m, n]'} of positive counts, got {grid}")
-    if dim == 2:
-        t = np.pi * np.arange(1, grid[0] + 1) / grid[0]
-        return np.stack([np.cos(t), np.sin(t)], axis=1)
-    t = np.repeat(np.pi * np.arange(1, grid[0] + 1) / grid[0], grid[1])
-    p = np.tile(np.pi * np.arange(1, grid[1] + 1) / grid[1], grid[0])
-    return np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], axis=1)
-
-
-def needle_forces(points: np.ndarray, entry, tip, radius: float, total: float) -> np.ndarray:
-    """Nodal friction forces (n, d) of a straight needle from ``entry`` to ``tip``.
-
-    Nodes within ``radius`` of the shaft segment get a force along the insertion direction, weighted
-    by the inverse of their distance to the shaft (floored at radius / 10), with magnitudes summing to
-    ``total`` (N).  Raises ValueError if no node lies within the radius.
-    """
-    entry, tip = np.asarray(entry, float), np.asarray(tip, float)
-    axis = tip - entry
-    length = np.linalg.norm(axis)
-    if length == 0:
-        raise ValueError("needle entry and tip coincide")
-    axis /= length
-    rel = points - entry
-    s = np.clip(rel @ axis, 0.0, length)
-    dist = np.linalg.norm(rel - s[:, None] * axis, axis=1)
-    near = dist <= radius
-    if not near.any():
-        raise ValueError(f"no node within {radius} m of the needle shaft")
-    w = np.where(near, 1.0 / np.maximum(dist, radius / 10), 0.0)
-    return (total * w / w.sum())[:, None] * axis
+    faces = box_faces(roi.mesh.points, rel_tol)
+    up = roi.dim - 1
+    bottom = faces[f"min{up}"]
+    if name == "bottom":
+        return {"fixed": [bottom], "normal": []}
+    normal = [(np.setdiff1d(faces[f"{end}{a}"], bottom), a) for a in range(up) for end in ("min", "max")]
+    return {"fixed": [bottom], "normal": normal}

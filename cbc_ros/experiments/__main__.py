@@ -17,8 +17,8 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+from ..core.interactions import NOISE_MODES  # noqa: E402
 from ..core.registry import DEFAULT, ESTIMATORS  # noqa: E402
-from . import interactions as ia  # noqa: E402
 from . import report, scenes  # noqa: E402
 from .fig3 import DEFAULT_MS, fig3  # noqa: E402
 from .plots import plot_fig3, plot_table1  # noqa: E402
@@ -50,8 +50,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--scenes", type=lambda s: s.split(","), default=["2D", "3D", "pelvis"],
                    help="Table I scenes: 2D,3D,pelvis")
     p.add_argument("--snr", type=float, default=20.0)
-    p.add_argument("--noise", choices=ia.NOISE_MODES, default="max",
-                   help="noise amplitude: max (a = max|u|/SNR, NOTES item 8), rms or node (see interactions)")
+    p.add_argument("--noise", choices=NOISE_MODES, default="max",
+                   help="noise amplitude: max (a = max|u|/SNR, NOTES item 8), rms or node (see core.interactions)")
     p.add_argument("--trials", type=int, default=10, help="noise draws per noisy figure")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")

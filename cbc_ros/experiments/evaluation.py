@@ -14,6 +14,7 @@ import zlib
 
 import numpy as np
 
+from ..core.interactions import add_noise, palpation_directions
 from ..core.registry import make_estimator
 from ..core.roi import RoiSolver, delta
 from . import interactions as ia
@@ -25,8 +26,8 @@ def palpation_rows(exp, obs_counts, eval_counts, rows=("same", "diff1", "diff2")
     """Ground truth per row: ``{row: {"obs": [(node, D, U)], "eval": (node, D, U)}}`` with probe node
     (ROI numbering), palpations D (q, d) and full-model ROI displacements U (q, n_roi, d)."""
     pts, layout = exp.roi.mesh.points, ia.LAYOUTS[exp.dim]
-    D_obs = ia.directions(exp.dim, obs_counts, exp.d0)
-    D_eval = ia.directions(exp.dim, eval_counts, exp.d0)
+    D_obs = exp.d0 * palpation_directions(exp.dim, obs_counts)
+    D_eval = exp.d0 * palpation_directions(exp.dim, eval_counts)
     cache = {}
 
     def truth(node, D):
@@ -45,13 +46,13 @@ def palpation_rows(exp, obs_counts, eval_counts, rows=("same", "diff1", "diff2")
 
 
 def fit(exp, name: str, observations, snr=None, rng=None, noise: str = "max"):
-    """An estimator ``name`` fed every observation ``(node, D, U)``, with noise (:func:`.add_noise`,
-    ``noise`` its mode) when snr is given.  Returns the estimated Compliance."""
+    """An estimator ``name`` fed every observation ``(node, D, U)``, with noise
+    (:func:`~cbc_ros.core.interactions.add_noise`, ``noise`` its mode) when snr is given.  Returns the estimated Compliance."""
     est = make_estimator(name, exp.roi)
     for node, _, U in observations:
         known = np.append(exp.roi.fixed, node)
         for u in U:
-            est.update(u if snr is None else ia.add_noise(u, known, snr, rng, noise), [node])
+            est.update(u if snr is None else add_noise(u, known, snr, rng, noise), [node])
     return est.estimate()
 
 

@@ -2,7 +2,8 @@
 
 An :class:`ExperimentScene` wraps a core :class:`~cbc_ros.core.scene.Scene` with what the experiments
 need besides: the conventional boundary conditions of the paper (NOTES item 9) as keyword arguments of
-:class:`~cbc_ros.core.roi.RoiSolver`, the probe surface, and ground truth from the full model through one
+:class:`~cbc_ros.core.roi.RoiSolver` (from :func:`~cbc_ros.core.scenes.conventional_boundary`, under the
+paper's labels ``BASELINES``), the probe surface, and ground truth from the full model through one
 factorisation of ``K_full`` (palpation: prescribed displacement of a probe node via the solver's extra
 DOFs; needle: nodal forces).
 """
@@ -18,6 +19,7 @@ import numpy as np
 from ..core.materials import Material
 from ..core.mesh import box_mesh, load_mesh
 from ..core.scene import Scene
+from ..core.scenes import box_faces, conventional_boundary
 from ..core.solve import LinearSolver, node_dofs
 from ..core.submodel import cells_in_box
 
@@ -25,6 +27,9 @@ log = logging.getLogger(__name__)
 
 MESH_DIR = Path(__file__).resolve().parents[2] / "meshes"
 PHANTOM_STRAIN = 0.003                     # palpation magnitude: 0.3 % of the full depth (NOTES item 6)
+# The paper's baseline labels -> conventional_boundary names (NOTES item 9).
+BASELINES = {"phantom": {"bottom": "bottom", "all fix": "all_fix"},
+             "pelvis": {"only bone": "only_bone", "all": "all"}}
 
 
 @dataclass
@@ -80,25 +85,9 @@ class ExperimentScene:
         return u[..., self.scene.sub.node_map, :]
 
 
-def box_faces(points: np.ndarray, rel_tol: float = 1e-6) -> dict:
-    """ROI node sets on the faces of the ROI's bounding box: ``min{a}`` / ``max{a}`` per axis a."""
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    tol = rel_tol * float(np.max(hi - lo))
-    faces = {}
-    for a in range(points.shape[1]):
-        faces[f"min{a}"] = np.flatnonzero(np.abs(points[:, a] - lo[a]) <= tol)
-        faces[f"max{a}"] = np.flatnonzero(np.abs(points[:, a] - hi[a]) <= tol)
-    return faces
-
-
-def phantom_baselines(points: np.ndarray) -> dict:
-    """NOTES item 9: ``bottom`` (ROI bottom face held in all directions) and ``all fix`` (also every
-    side face held in its normal direction).  The last axis is vertical."""
-    faces = box_faces(points)
-    up = points.shape[1] - 1
-    bottom = faces[f"min{up}"]
-    sides = [(faces[f"{end}{a}"], a) for a in range(up) for end in ("min", "max")]
-    return {"bottom": {"fixed": [bottom]}, "all fix": {"fixed": [bottom], "normal": sides}}
+def paper_baselines(roi, kind: str) -> dict:
+    """Paper label -> RoiSolver keyword arguments of the ``kind`` ('phantom' or 'pelvis') baselines."""
+    return {label: conventional_boundary(roi, name) for label, name in BASELINES[kind].items()}
 
 
 def _phantom(name, full, roi_cells, fixed, materials, plane, thickness, meta) -> ExperimentScene:
@@ -110,7 +99,7 @@ def _phantom(name, full, roi_cells, fixed, materials, plane, thickness, meta) ->
     depth = float(np.ptp(full.points[:, up]))
     meta = dict(meta, full_nodes=full.n_nodes, roi_nodes=scene.roi.mesh.n_nodes,
                 interface_nodes=int(scene.roi.interface.size), depth_m=depth)
-    return ExperimentScene(name, scene, phantom_baselines(pts), probe, PHANTOM_STRAIN * depth, meta)
+    return ExperimentScene(name, scene, paper_baselines(scene.roi, "phantom"), probe, PHANTOM_STRAIN * depth, meta)
 
 
 def phantom3d(lengths=(0.14, 0.14, 0.16), divisions=(14, 14, 16), roi_box=((0.04, 0.04, 0.08), (0.10, 0.10, 0.16)),
@@ -173,12 +162,10 @@ def pelvis(mesh_path=None, nu: float = 0.49, moduli=None, needle_mm=NEEDLE_MM) -
     scene = Scene(full, materials, full.node_sets["bone"], roi_cells)
     roi = scene.roi
     skin = roi.mesh.node_sets["skin"]
-    held = np.setdiff1d(roi.mesh.boundary_nodes(), skin)
-    baselines = {"only bone": {}, "all": {"fixed": [held]}}
     probe = np.intersect1d(skin, roi.classes["surface"])
     depth = float(np.ptp(full.points[:, 2]))
     meta = {"mesh": str(path), "nu": nu, "E_Pa": {int(k): float(v) for k, v in moduli.items()},
             "full_nodes": full.n_nodes, "roi_nodes": roi.mesh.n_nodes, "interface_nodes": int(roi.interface.size),
             "roi_bone_nodes": int(roi.fixed.size), "roi_skin_nodes": int(skin.size), "depth_m": depth,
             "needle_m": (np.asarray(needle_mm, float) * 1e-3).tolist()}
-    return ExperimentScene("pelvis", scene, baselines, probe, PHANTOM_STRAIN * depth, meta)
+    return ExperimentScene("pelvis", scene, paper_baselines(roi, "pelvis"), probe, PHANTOM_STRAIN * depth, meta)

@@ -5,8 +5,9 @@ noise-free observations and from ``trials`` noisy draws (SNR ``snr``), are score
 averaged over the evaluation palpations.  (B) Three palpations of the perineal skin (along +z, the
 inward normal, magnitude 0.3 % of the model's height) inside the ROI, at the skin nodes nearest to a
 circle of radius 1/3 of the ROI's smaller horizontal extent around the needle entry (skipping the nodes
-the needle loads), train each estimator; the needle load (see :mod:`.interactions`) is then predicted by the ROI model and compared
-with the full model over all ROI nodes and at the tip.  Percentages are relative to d0 = the largest
+the needle loads), train each estimator; the needle load (:mod:`cbc_ros.core.interactions`, 1 N scaled so
+that the full model's tip point moves 4.5 mm) is then predicted by the ROI model and compared with the
+full model over all ROI nodes and at the tip.  Percentages are relative to d0 = the largest
 nodal displacement of the full model in the ROI (the paper's normalisation).
 """
 from __future__ import annotations
@@ -15,12 +16,11 @@ import time
 
 import numpy as np
 
+from ..core.interactions import NEEDLE_TIP_DISPLACEMENT, needle_load
 from ..core.registry import ESTIMATORS
 from ..core.roi import RoiSolver
 from . import interactions as ia
 from .evaluation import fit, map_tasks, noise_rng, palpation_error, palpation_rows
-
-NEEDLE_TIP_DISPLACEMENT = 4.5e-3     # m: the full model's displacement at the needle tip
 
 
 def phantom_table(exp, estimators=None, snr: float = 20.0, trials: int = 10, seed: int = 0, jobs: int = 1,
@@ -76,11 +76,11 @@ def pelvis_table(exp, estimators=None, n_probes: int = 3, jobs: int = 1, tip_dis
     roi, pts = exp.roi, exp.roi.mesh.points
     entry, tip = (np.asarray(p) for p in exp.meta["needle_m"])
     free = np.setdiff1d(np.arange(roi.mesh.n_nodes), roi.fixed)
-    load = ia.needle_load(roi.mesh, free, entry, tip, n_needle_nodes)
+    load = needle_load(roi.mesh, free, entry, tip, n_needle_nodes)
     F_full = np.zeros((exp.scene.full.n_nodes, 3))
     F_full[exp.scene.sub.node_map[load.nodes]] = load.forces
     d_unit = exp.roi_part(exp.load(F_full)[0])
-    scale = tip_displacement / float(np.linalg.norm(load.at_tip(d_unit)))
+    scale = load.scale_for(d_unit, tip_displacement)
     truth = scale * d_unit
     d0 = float(np.linalg.norm(truth, axis=1).max())
     extent = np.ptp(pts[:, :2], axis=0).min()
