@@ -75,7 +75,7 @@ def uniaxial_supports(mesh):
 
 
 # -- Poisson's ratio: volumetric locking ----------------------------------------------------------------
-NUS = [0.0, 0.3, 0.49, 0.499, 0.4999]
+NUS = [0.0, 0.3, 0.45, 0.49, 0.499, 0.4999]
 LOCK_MESHES = [(8, 2, 2), (16, 4, 4), (32, 8, 8)]
 
 
@@ -103,10 +103,12 @@ def test_poisson_ratio_locking_is_measured():
     assert np.all(np.diff(fine) > 0), f"error grows with nu on a fixed mesh: {fine}"
     rate = errs[-2] / errs[-1]                              # error reduction from one refinement
     assert fine[0] < 0.08 and rate[0] > 2.5 and rate[1] > 2.5, "compressible: converges at about O(h^1.5)"
-    assert rate[2] > 1.4, "nu = 0.49 still converges, slowly"
+    assert rate[2] > 2.0 and fine[2] < 3 * fine[0], "nu = 0.45 converges, a little slower"
+    assert rate[3] > 1.4, "nu = 0.49 still converges, slowly"
     assert fine[-1] > 0.9 and rate[-1] < 1.1, "nu = 0.4999 is locked: 90 % error and no convergence"
     for nu, e, r in zip(NUS, fine, rate):
-        verdict = "accurate" if e < 2 * fine[0] else ("degraded (locking)" if r > 1.4 else "locked: wrong")
+        verdict = "trustworthy: converges" if r > 2.0 else ("locking: converges slowly" if r > 1.4 else
+                                                            "locked: wrong, no convergence")
         record(f"nu = {nu} (cantilever, 32x8x8 tets)", verdict,
                f"error {e:.3f} vs exact bending field; x{r:.2f} smaller per refinement; residual < 1e-10")
 
@@ -408,10 +410,12 @@ def test_zero_displacement_at_interface_nodes(name):
     err0 = delta(checked_solve(sc.roi, c0, probe, G), u, D0)
     if name.startswith("paper"):
         assert np.all(c0.blocks == 0) and set(c0.meta["rank_deficient_nodes"]) == set(sc.roi.interface.tolist())
+    kdiag = np.median(sc.roi.K.diagonal())
+    alone = "exactly 0 (every node rank-deficient)" if not c0.blocks.any() else \
+        f"springs up to {np.abs(c0.blocks).max() / kdiag:.1f} x median diag(K) (zero motion read as stiff support)"
     record(f"{name}: zero displacement at the interface", "PSD, solves",
-           f"with a real observation: delta {100 * err:.2f} %; alone: estimate "
-           f"{'exactly 0' if not c0.blocks.any() else f'floor {np.abs(c0.blocks).max():.1e} N/m'}, "
-           f"delta {100 * err0:.1f} % (no information)")
+           f"with a real observation: delta {100 * err:.2f} %; that observation alone: {alone}, "
+           f"delta {100 * err0:.1f} %")
 
 
 @pytest.mark.parametrize("name", sorted(ESTIMATORS))
