@@ -18,16 +18,11 @@ import logging
 
 import numpy as np
 
-from .interactions import palpation_directions  # noqa: F401  (see below)
 from .mesh import MeshError, box_mesh, load_mesh
 from .scene import RoiModel, Scene
 from .submodel import cells_in_box
 
 log = logging.getLogger(__name__)
-
-# palpation_directions is defined in .interactions; it is re-exported here only for the committed
-# ros/phantom_scanner.py, which imports it from this module.  Delete the import once that node imports
-# it from core.interactions (the reworked ros/scanner_node.py does).
 
 #: Conventional ROI boundary conditions (NOTES item 9) understood by :func:`conventional_boundary`.
 CONVENTIONAL = ("only_bone", "bottom", "all_fix", "all")

@@ -47,7 +47,8 @@ def palpation_rows(exp, obs_counts, eval_counts, rows=("same", "diff1", "diff2")
 
 def fit(exp, name: str, observations, snr=None, rng=None, noise: str = "max"):
     """An estimator ``name`` fed every observation ``(node, D, U)``, with noise
-    (:func:`~cbc_ros.core.interactions.add_noise`, ``noise`` its mode) when snr is given.  Returns the estimated Compliance."""
+    (:func:`~cbc_ros.core.interactions.add_noise`, ``noise`` its mode) when snr is given.  Returns the
+    estimated Compliance."""
     est = make_estimator(name, exp.roi)
     for node, _, U in observations:
         known = np.append(exp.roi.fixed, node)

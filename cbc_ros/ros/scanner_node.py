@@ -15,7 +15,8 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
-from ..core.scenes import palpation_directions, scene_from_config
+from ..core.interactions import palpation_directions
+from ..core.scenes import scene_from_config
 from ..core.solve import LinearSolver, SolveError, node_dofs
 from .locate import Locator
 from .messages import deformation_to_cloud, displacements_from_cloud, forces_from_cloud
