@@ -12,9 +12,10 @@ from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
 from cbc_ros.core.compliance import Compliance
-from cbc_ros.ros.client import DeformationClient
+from cbc_ros.ros.client import DeformationClient, QueryRejected
 from cbc_ros.ros.estimator_node import ComplianceEstimator
-from cbc_ros.ros.messages import K_NAMES, compliance_from_cloud, compliance_to_cloud, observation_from_cloud
+from cbc_ros.ros.messages import (K_NAMES, compliance_from_cloud, compliance_to_cloud, observation_from_cloud,
+                                  query_to_cloud)
 from cbc_ros.ros.point_cloud import CloudError, create_cloud
 from cbc_ros.ros.runtime import LATCHED, RELIABLE
 from cbc_ros.ros.scanner_node import PhantomScanner
@@ -143,6 +144,19 @@ def test_malformed_query_and_compliance_leave_the_model(rig):
         rig.roi.interface.size - 1, 3, 3))), rig.points)
     send(rig, "compliance", comp)
     check_unchanged_or_taken(rig, "compliance", comp, before)
+    assert rig.srv.model is before[2]
+
+
+def test_answers_that_do_not_fit_a_cloud_are_rejected_not_fatal(rig, capfd):
+    """1e300 m prescribed: the solve is fine, the deformed float32 positions overflow; both nodes answer empty."""
+    before = snapshot(rig)
+    capfd.readouterr()
+    msg = query_to_cloud(Header(frame_id="roi"), "displacement", [[0.0, 0.0, 1e300]], nodes=[60])
+    future = send(rig, "displacement_query", msg)                   # also waits for the scanner
+    with pytest.raises(QueryRejected):
+        future.result()
+    err = capfd.readouterr().err
+    assert "overflows float32" in err and "no ground truth for query" in err
     assert rig.srv.model is before[2]
 
 

@@ -124,11 +124,11 @@ class PhantomScanner(Node):
         pts = self.scene.roi.mesh.points
         try:
             u = solve().reshape(-1, self.scene.dim)[self.scene.sub.node_map]
+            answer = deformation_to_cloud(header, pts, u)                  # packing can fail too (float32)
         except (CloudError, ValueError, SolveError) as exc:
             self.get_logger().warning(f"no ground truth for query: {exc}")
-            self._truth.publish(deformation_to_cloud(header, pts[:0], pts[:0]))
-            return
-        self._truth.publish(deformation_to_cloud(header, pts, u))
+            answer = deformation_to_cloud(header, pts[:0], pts[:0])
+        self._truth.publish(answer)
 
 
 def observation_cloud(header, points, u, manipulated) -> PointCloud2:

@@ -122,19 +122,18 @@ class DeformationServer(Node):
     def _answer(self, msg, solve):
         self.n_received += 1
         model = self.model                        # one reference for the whole answer
+        header = Header(stamp=msg.header.stamp, frame_id=self._frame)
+        pts = self.roi.mesh.points
         try:
             if model is None:
                 raise CloudError("no compliance estimate received yet")
-            u = solve(model)
+            answer = deformation_to_cloud(header, pts, solve(model))      # packing can fail too (float32)
         except (CloudError, ValueError, SolveError) as exc:
             self.n_rejected += 1
             self.get_logger().warning(f"query at t={msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d} "
                                       f"not answered: {exc}")
-            self._pub.publish(deformation_to_cloud(Header(stamp=msg.header.stamp, frame_id=self._frame),
-                                                   self.roi.mesh.points[:0], u=self.roi.mesh.points[:0]))
-            return
-        self._pub.publish(deformation_to_cloud(Header(stamp=msg.header.stamp, frame_id=self._frame),
-                                               self.roi.mesh.points, u))
+            answer = deformation_to_cloud(header, pts[:0], pts[:0])
+        self._pub.publish(answer)
 
     def _on_status(self, request, response):
         model = self.model
