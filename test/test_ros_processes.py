@@ -150,9 +150,7 @@ def _dump(procs) -> str:
 ])
 def test_bad_parameters_exit_2_with_the_reason(tmp_path, name, override, words):
     params = write_params(tmp_path / "params.yaml", tmp_path / "state.json")
-    proc = Proc(name, params, tmp_path, "-p", override)
-    proc.popen.wait(timeout=30)
-    code, err = proc.stop(None)
+    code, err = Proc(name, params, tmp_path, "-p", override).stop(None)    # killed if still up after 15 s
     lines = [line for line in err.splitlines() if "cannot start" in line]
     assert code == 2 and len(lines) == 1 and "Traceback" not in err, err
     assert "[FATAL]" in lines[0] and all(w in lines[0] for w in words), lines[0]
