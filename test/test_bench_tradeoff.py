@@ -25,7 +25,7 @@ def result(tiny):
 def test_needle_is_scaled_to_the_tip_displacement(tiny):
     nd = needle_queries(tiny, *phantom_needle(tiny), count=5)
     assert np.linalg.norm(nd["load"].at_tip(nd["truth"])) == pytest.approx(NEEDLE_TIP_DISPLACEMENT, rel=1e-9)
-    assert len(nd["queries"]) == 5 and all(np.abs(F).sum() > 0 for F in nd["queries"])
+    assert nd["scales"].shape == (5,) and all(np.abs(F).sum() > 0 for F in nd["pool"])
 
 
 def test_every_model_is_present_and_exact_models_match_the_full_one(result, tiny):

@@ -21,8 +21,9 @@ the interpolated tip point / d0.
 Costs: set-up = assembly (``stiffness`` of the model's mesh) + factorisation (solver construction) +
 estimation (fitting, or the exact condensation); query latency = wall time of one public solve
 (``RoiSolver.solve(forces=...)``, ``LinearSolver.solve``) for one force vector, median and p99 over
-``--queries`` needle loads (jittered needles, random magnitudes) after a warm-up; memory = nonzeros
-and bytes of the sparse LU factor (L + U, SuperLU, MMD_AT_PLUS_A, symmetric mode, as the core uses).
+``--queries`` needle loads (jittered needles, random magnitudes) after a warm-up, interleaved across
+the models (query k of every model, then query k + 1) so that other load on the machine affects all
+alike; memory = nonzeros and bytes of the sparse LU factor (L + U, SuperLU, MMD_AT_PLUS_A, symmetric mode, as the core uses).
 
 Written to DIR: ``tradeoff.md`` (tables, cheapest model per accuracy target, the two target ratios),
 ``tradeoff.png`` (error against query latency with the Pareto front) and ``tradeoff.json``.
@@ -81,7 +82,8 @@ def observations(exp):
 
 
 def needle_queries(exp, entry, tip, count: int, pool: int = 8, seed: int = 0):
-    """The reference needle (scaled, with its truth) and ``count`` query force fields in full numbering."""
+    """The reference needle (scaled, with its truth), a pool of jittered needle force fields (full
+    numbering) and ``count`` query magnitudes (query k: pool field k mod pool times scales[k])."""
     roi, full_n = exp.roi, exp.scene.full.n_nodes
     free = np.setdiff1d(np.arange(roi.mesh.n_nodes), roi.fixed)
     to_full = exp.scene.sub.node_map
@@ -97,8 +99,8 @@ def needle_queries(exp, entry, tip, count: int, pool: int = 8, seed: int = 0):
         fields.append(F)
     unit = exp.roi_part(exp.load(fields[0])[0])
     scale = NEEDLE_TIP_DISPLACEMENT / float(np.linalg.norm(loads[0].at_tip(unit)))
-    queries = [fields[k % pool] * scale * rng.uniform(0.5, 1.5) for k in range(count)]
-    return {"load": loads[0], "F": scale * fields[0], "truth": scale * unit, "queries": queries, "force_N": scale}
+    return {"load": loads[0], "F": scale * fields[0], "truth": scale * unit, "pool": [scale * F for F in fields],
+            "scales": rng.uniform(0.5, 1.5, count), "force_N": scale}
 
 
 def factor_memory(A) -> tuple[int, int]:
@@ -190,29 +192,34 @@ def build_models(exp, estimators) -> list:
     return models
 
 
-def evaluate(exp, model, needle, queries: int, warmup: int = 20) -> dict:
-    """Error on the paper's ROI nodes and the latency of ``queries`` solves of one model."""
+def evaluate(exp, model, needle) -> dict:
+    """Costs and errors on the paper's ROI nodes of one model (latency is added by :func:`latencies`)."""
     pos = np.full(exp.scene.full.n_nodes, -1)
     pos[model.nodes_full] = np.arange(model.nodes_full.size)
-    roi_pos = pos[exp.scene.sub.node_map]
-    u = model.solve(needle["F"][model.nodes_full])[roi_pos]
+    u = model.solve(needle["F"][model.nodes_full])[pos[exp.scene.sub.node_map]]
     d, load = needle["truth"], needle["load"]
     d0 = float(np.linalg.norm(d, axis=1).max())
-    err_all = float(np.linalg.norm(u - d, axis=1).mean()) / d0
-    err_tip = float(np.linalg.norm(load.at_tip(u) - load.at_tip(d))) / d0
-    Fs = [F[model.nodes_full] for F in needle["queries"][:queries]]
-    for F in Fs[:warmup]:
-        model.solve(F)
-    lat = np.empty(len(Fs))
-    for k, F in enumerate(Fs):
-        t0 = time.perf_counter()
-        model.solve(F)
-        lat[k] = time.perf_counter() - t0
-    return {"model": model.name, "kind": model.kind, "dofs": model.meta["dofs"], "err_all": err_all,
-            "err_tip": err_tip, **{f"setup_{k}_s": v for k, v in model.setup.items()},
-            "setup_s": sum(model.setup.values()), "query_median_s": float(np.median(lat)),
-            "query_p99_s": float(np.percentile(lat, 99)), "queries": len(Fs),
+    return {"model": model.name, "kind": model.kind, "dofs": model.meta["dofs"],
+            "err_all": float(np.linalg.norm(u - d, axis=1).mean()) / d0,
+            "err_tip": float(np.linalg.norm(load.at_tip(u) - load.at_tip(d))) / d0,
+            **{f"setup_{k}_s": v for k, v in model.setup.items()}, "setup_s": sum(model.setup.values()),
             "factor_nnz": int(model.memory[0]), "factor_bytes": int(model.memory[1])}
+
+
+def latencies(models, needle, warmup: int = 20) -> np.ndarray:
+    """Seconds (models, queries) of single force-vector solves, interleaved across the models query by
+    query, so that load from other processes hits every model alike and ratios stay fair."""
+    pools = [[F[m.nodes_full] for F in needle["pool"]] for m in models]
+    scales = needle["scales"]
+    lat = np.empty((len(models), scales.size))
+    for k in range(-warmup, scales.size):
+        for i, m in enumerate(models):
+            F = pools[i][k % len(pools[i])] * scales[k % scales.size]
+            t0 = time.perf_counter()
+            m.solve(F)
+            if k >= 0:
+                lat[i, k] = time.perf_counter() - t0
+    return lat
 
 
 def cheapest(rows, target: float):
@@ -253,7 +260,10 @@ def run(scenes, queries: int = 1000, estimators=None, log=print) -> dict:
     for exp, entry, tip in scenes:
         t0 = time.perf_counter()
         needle = needle_queries(exp, np.asarray(entry, float), np.asarray(tip, float), queries)
-        rows = [evaluate(exp, m, needle, queries) for m in build_models(exp, estimators)]
+        models = build_models(exp, estimators)
+        rows = [evaluate(exp, m, needle) for m in models]
+        for r, lat in zip(rows, latencies(models, needle)):
+            r.update(query_median_s=float(np.median(lat)), query_p99_s=float(np.percentile(lat, 99)), queries=lat.size)
         out[exp.name] = {"rows": rows, "pareto": [r["model"] for r in pareto(rows)],
                          "cheapest": {f"{t:g}": (c["model"] if (c := cheapest(rows, t)) else None) for t in TARGETS},
                          "targets": targets(rows, DEFAULT if DEFAULT in estimators else estimators[0]),
