@@ -15,7 +15,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
-from ..core.interactions import palpation_directions
+from ..core.interactions import add_noise, palpation_directions
 from ..core.scenes import scene_from_config
 from ..core.solve import LinearSolver, SolveError, node_dofs
 from .locate import Locator
@@ -41,14 +41,6 @@ def probe_nodes(scene, points) -> np.ndarray:
     pts = np.asarray(points, float).reshape(-1, scene.dim)
     dist = np.linalg.norm(scene.full.points[roi_nodes][None] - pts[:, None], axis=2)
     return roi_nodes[dist.argmin(axis=1)]
-
-
-def add_noise(u, known, snr, rng):
-    """``u`` plus U(-a, a) per component, a = max nodal |u| / snr; rows ``known`` (probe, fixed) exact."""
-    a = float(np.linalg.norm(u, axis=1).max()) / snr
-    noisy = u + rng.uniform(-a, a, u.shape)
-    noisy[known] = u[known]
-    return noisy
 
 
 class PhantomScanner(Node):
@@ -92,7 +84,7 @@ class PhantomScanner(Node):
         u_roi = u.reshape(-1, self.scene.dim)[self.scene.sub.node_map]
         probe = int(self.scene.sub.full_to_sub[node])
         if self.snr > 0:
-            u_roi = add_noise(u_roi, np.r_[probe, self.scene.roi.fixed], self.snr, self._rng)
+            u_roi = add_noise(u_roi, np.r_[probe, self.scene.roi.fixed], self.snr, self._rng, "max")
         header = Header(stamp=self.get_clock().now().to_msg(), frame_id=self._frame)
         self._obs.publish(observation_cloud(header, self.scene.roi.mesh.points, u_roi, [probe]))
         self.n_scans += 1
