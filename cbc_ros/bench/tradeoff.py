@@ -21,9 +21,8 @@ the interpolated tip point / d0.
 Costs: set-up = assembly (``stiffness`` of the model's mesh) + factorisation (solver construction) +
 estimation (fitting, or the exact condensation); query latency = wall time of one public solve
 (``RoiSolver.solve(forces=...)``, ``LinearSolver.solve``) for one force vector, median and p99 over
-``--queries`` needle loads (jittered needles, random magnitudes) after a warm-up, interleaved across
-the models (query k of every model, then query k + 1) so that other load on the machine affects all
-alike; memory = nonzeros and bytes of the sparse LU factor (L + U, SuperLU, MMD_AT_PLUS_A, symmetric mode, as the core uses).
+``--queries`` needle loads (jittered needles, random magnitudes), the models taking turns in blocks of
+100 queries (each block after a short warm-up) so that other load on the machine affects all alike; memory = nonzeros and bytes of the sparse LU factor (L + U, SuperLU, MMD_AT_PLUS_A, symmetric mode, as the core uses).
 
 Written to DIR: ``tradeoff.md`` (tables, cheapest model per accuracy target, the two target ratios),
 ``tradeoff.png`` (error against query latency with the Pareto front) and ``tradeoff.json``.
@@ -206,19 +205,22 @@ def evaluate(exp, model, needle) -> dict:
             "factor_nnz": int(model.memory[0]), "factor_bytes": int(model.memory[1])}
 
 
-def latencies(models, needle, warmup: int = 20) -> np.ndarray:
-    """Seconds (models, queries) of single force-vector solves, interleaved across the models query by
-    query, so that load from other processes hits every model alike and ratios stay fair."""
+def latencies(models, needle, block: int = 100, warmup: int = 3) -> np.ndarray:
+    """Seconds (models, queries) of single force-vector solves.  The models take turns in blocks of
+    ``block`` consecutive queries (each after ``warmup`` untimed ones), so load from other processes is
+    spread over every model alike while each block runs with its own factor warm in the cache, as in a
+    server that holds one model."""
     pools = [[F[m.nodes_full] for F in needle["pool"]] for m in models]
     scales = needle["scales"]
     lat = np.empty((len(models), scales.size))
-    for k in range(-warmup, scales.size):
+    for start in range(0, scales.size, block):
         for i, m in enumerate(models):
-            F = pools[i][k % len(pools[i])] * scales[k % scales.size]
-            t0 = time.perf_counter()
-            m.solve(F)
-            if k >= 0:
-                lat[i, k] = time.perf_counter() - t0
+            for k in range(start - warmup, min(start + block, scales.size)):
+                F = pools[i][k % len(pools[i])] * scales[k % scales.size]
+                t0 = time.perf_counter()
+                m.solve(F)
+                if k >= start:
+                    lat[i, k] = time.perf_counter() - t0
     return lat
 
 
