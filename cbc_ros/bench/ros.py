@@ -1,0 +1,435 @@
+"""Through ROS: ``python -m cbc_ros.bench ros --out DIR [--duration S] [--queries Q] [--obs-seconds S]``.
+
+One run, out of process, on loopback (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a ``ROS_DOMAIN_ID``
+of the run's own are set when missing): the installed ``deformation_server`` and ``compliance_estimator``
+with the scene's parameter file, and a bare rclpy echo node (a small python subprocess, below).
+
+- estimator: in process, the core estimator's ``update`` and ``estimate`` time per observation; through
+  ROS, observation clouds (the scanner's ``observation_cloud`` of full-model palpations) at 100 Hz: how
+  many arrive (estimator status), and the lag from an observation to the compliance stamped with it
+  (the estimator fits a burst once, so a fit slower than 10 ms is not a backlog while the lag stays flat).
+- round trip: ``force_query`` -> ``deformation`` (matched by stamp) against the echo node, which answers
+  every query with a cloud of the server's answer layout and size (ROI nodes x fields); Q sequential
+  queries each, interleaved in blocks so machine load affects both alike.  Target: median <= 1.5 x echo.
+- sustained: queries at 1 kHz for ``--duration`` s; sent / answered / out of order, latency, the server's
+  VmRSS at the start and at the end.
+Writes ``ros.json`` to --out and prints a markdown table.  Every process is stopped with SIGINT.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[2]
+ECHO = r"""
+import sys, rclpy
+from rclpy.node import Node
+from rclpy.executors import ExternalShutdownException
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Header
+import numpy as np
+from cbc_ros.ros.messages import deformation_to_cloud
+from cbc_ros.ros.runtime import RELIABLE
+rclpy.init()
+node = Node("bench_echo")
+n = int(sys.argv[1])
+answer = deformation_to_cloud(Header(frame_id="echo"), np.zeros((n, 3)), np.zeros((n, 3)))
+pub = node.create_publisher(PointCloud2, "echo_answer", RELIABLE)
+def on_query(msg):
+    answer.header.stamp = msg.header.stamp
+    pub.publish(answer)
+node.create_subscription(PointCloud2, "echo_query", on_query, RELIABLE)
+try:
+    rclpy.spin(node)
+except (KeyboardInterrupt, ExternalShutdownException):
+    pass
+finally:
+    node.destroy_node()
+    rclpy.try_shutdown()
+"""
+
+
+def ros_env() -> dict:
+    """os.environ with loopback discovery and a domain id of this run (set when missing)."""
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 100 + 1))
+    return dict(os.environ)
+
+
+class Procs:
+    """Child processes, each stopped with SIGINT (then SIGKILL after a grace period) by ``stop``."""
+
+    def __init__(self, log_dir: Path):
+        self.log_dir, self.procs = log_dir, {}
+
+    def start(self, name, argv):
+        with open(self.log_dir / f"{name}.log", "w") as log:     # the child keeps its own descriptor
+            self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=ros_env())
+        return self.procs[name]
+
+    def stop(self, grace: float = 10.0) -> dict:
+        """SIGINT every child; returns their exit codes (killed ones: the negative signal)."""
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        codes = {}
+        for name, p in self.procs.items():
+            try:
+                codes[name] = p.wait(grace)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                codes[name] = p.wait()
+        return codes
+
+
+def vmrss_kib(pid: int) -> int:
+    """Resident set size of ``pid`` in KiB (/proc/<pid>/status VmRSS)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise RuntimeError(f"no VmRSS for pid {pid}")
+
+
+def stats_ms(seconds) -> dict:
+    """Median, p99 and max of latencies given in seconds, in ms."""
+    a = np.asarray(seconds, float) * 1e3
+    if a.size == 0:
+        return {"n": 0, "median_ms": None, "p99_ms": None, "max_ms": None}
+    return {"n": int(a.size), "median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)),
+            "max_ms": float(a.max())}
+
+
+class Prober:
+    """Publishes query clouds with stamp (tag, seq) and times the answers matched by stamp."""
+
+    def __init__(self, node, query_topic, answer_topic, frame_id, probe_node, tag):
+        from sensor_msgs.msg import PointCloud2
+
+        from ..ros.runtime import RELIABLE
+        self.pub = node.create_publisher(PointCloud2, query_topic, RELIABLE)
+        self.sub = node.create_subscription(PointCloud2, answer_topic, self._on_answer, RELIABLE)
+        self.frame_id, self.probe, self.tag = frame_id, probe_node, tag
+        self.reset()
+
+    def reset(self):
+        """Forget every query sent and answer seen."""
+        self.sent, self.latency, self.seq, self.last = {}, {}, 0, -1
+        self.out_of_order = self.empty = self.duplicates = 0
+
+    def ready(self) -> bool:
+        return self.pub.get_subscription_count() > 0 and self.sub.get_publisher_count() > 0
+
+    def send(self) -> int:
+        from std_msgs.msg import Header
+
+        from ..ros.messages import query_to_cloud
+        seq, self.seq = self.seq, self.seq + 1
+        header = Header(frame_id=self.frame_id)
+        header.stamp.sec, header.stamp.nanosec = self.tag, seq
+        msg = query_to_cloud(header, "force", [[0.0, 0.0, 0.5]], nodes=[self.probe])
+        self.sent[seq] = time.perf_counter()
+        self.pub.publish(msg)
+        return seq
+
+    def _on_answer(self, msg):
+        t = time.perf_counter()
+        seq = msg.header.stamp.nanosec
+        if msg.header.stamp.sec != self.tag or seq not in self.sent:
+            return
+        if seq in self.latency:
+            self.duplicates += 1
+            return
+        self.latency[seq] = t - self.sent[seq]
+        self.empty += msg.width == 0
+        self.out_of_order += seq < self.last
+        self.last = max(self.last, seq)
+
+
+def spin_until(executor, cond, timeout):
+    """Spin until ``cond()`` or the deadline; returns ``cond()``."""
+    deadline = time.monotonic() + timeout
+    while not cond() and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.005)
+    return bool(cond())
+
+
+def sequential(executor, prober, count, timeout=1.0) -> list:
+    """``count`` queries, each sent after the previous answer; their latencies (s)."""
+    out = []
+    for _ in range(count):
+        seq = prober.send()
+        if spin_until(executor, lambda: seq in prober.latency, timeout):
+            out.append(prober.latency[seq])
+    return out
+
+
+def round_trip(executor, server, echo, queries, block=100) -> dict:
+    """Sequential round trips of the server and the echo, interleaved in blocks."""
+    lat = {"server": [], "echo": []}
+    for start in range(0, queries, block):
+        for name, p in (("server", server), ("echo", echo)):
+            lat[name] += sequential(executor, p, min(block, queries - start))
+    s, e = stats_ms(lat["server"]), stats_ms(lat["echo"])
+    ratio = s["median_ms"] / e["median_ms"]
+    return {"server": s, "echo": e, "ratio_median": ratio, "target_ratio": 1.5, "met": bool(ratio <= 1.5),
+            "rejected": server.empty}
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of ``pid`` (s) from /proc/<pid>/stat."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def sustained(executor, prober, pid, duration, rate=1000.0) -> dict:
+    """Queries at ``rate`` Hz for ``duration`` s; counts, latency, server VmRSS start/end."""
+    prober.reset()
+    rss0, period, t0 = vmrss_kib(pid), 1.0 / rate, time.perf_counter()
+    cpu0, own0 = cpu_seconds(pid), time.process_time()
+    next_t, end = t0, t0 + duration
+    while (now := time.perf_counter()) < end:
+        if now >= next_t:
+            prober.send()
+            next_t += period
+        else:
+            executor.spin_once(timeout_sec=next_t - now)
+    cpu = {"server_cpu_fraction": (cpu_seconds(pid) - cpu0) / duration,
+           "bench_cpu_fraction": (time.process_time() - own0) / duration}
+    spin_until(executor, lambda: len(prober.latency) >= prober.seq, 5.0)
+    rss1 = vmrss_kib(pid)
+    sent, got = prober.seq, len(prober.latency)
+    return {"duration_s": duration, "rate_hz": rate, "sent": sent, "received": got, "lost": sent - got,
+            "out_of_order": prober.out_of_order, "rejected": prober.empty, "duplicates": prober.duplicates,
+            "achieved_rate_hz": sent / duration, "latency": stats_ms(list(prober.latency.values())),
+            "vmrss_kib_start": rss0, "vmrss_kib_end": rss1, **cpu,
+            "met": bool(sent == got and prober.out_of_order == 0 and prober.empty == 0)}
+
+
+def load_scene(params_file: Path):
+    """The scene, the parameters and the scanner's palpation fields (ROI displacements, probe node)."""
+    from ..core.interactions import palpation_directions
+    from ..core.scenes import scene_from_config
+    from ..core.solve import LinearSolver, node_dofs
+    from ..ros.params import resolve_mesh
+    from ..ros.scanner_node import probe_nodes
+    p = yaml.safe_load(params_file.read_text())["/**"]["ros__parameters"]
+    cfg = dict(p["scene"])
+    if cfg.get("mesh_file"):
+        cfg["mesh_file"] = str(resolve_mesh(cfg["mesh_file"]))
+    scene = scene_from_config(cfg)
+    solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, scene.dim))
+    fields = []
+    for probe in probe_nodes(scene, p["palpation_points"]):
+        for direction in palpation_directions(scene.dim, p["palpation_grid"]):
+            value = p["palpation_magnitude"] * direction
+            u = solver.solve(extra_dofs=node_dofs([probe], scene.dim), extra_values=value)[0]
+            fields.append((u.reshape(-1, scene.dim)[scene.sub.node_map], int(scene.sub.full_to_sub[probe])))
+    return scene, p, fields
+
+
+def estimator_in_process(scene, p, fields, count=200, fits=5) -> dict:
+    """Core estimator (the node's kind and model): update time per observation, time of one fit."""
+    from ..ros import state
+    est = state.make_estimator(p.get("estimator", "output_error"), scene.roi, p.get("model", "diag"),
+                               p.get("alpha", 0.0))
+    upd, fit = [], []
+    for k in range(count):
+        u, probe = fields[k % len(fields)]
+        t = time.perf_counter()
+        est.update(u, [probe])
+        upd.append(time.perf_counter() - t)
+    for _ in range(fits):
+        t = time.perf_counter()
+        comp = est.estimate()
+        fit.append(time.perf_counter() - t)
+    return comp, {"estimator": p.get("estimator", "output_error"), "model": p.get("model", "diag"),
+            "update": stats_ms(upd), "estimate": stats_ms(fit)}
+
+
+def server_compute(scene, p, comp, probe, count=300) -> dict:
+    """In process, the server's work per force query: parse, ROI solve, pack the answer (medians, ms)."""
+    from std_msgs.msg import Header
+
+    from ..core.roi import RoiSolver
+    from ..ros.locate import Locator
+    from ..ros.messages import deformation_to_cloud, forces_from_cloud, query_to_cloud
+    solver, locator, pts = RoiSolver(scene.roi, comp), Locator(scene.roi.mesh), scene.roi.mesh.points
+    header = Header(frame_id=p["frame_id"])
+    msg = query_to_cloud(header, "force", [[0.0, 0.0, 0.5]], nodes=[probe])
+    times = {"parse": [], "solve": [], "pack": []}
+    for _ in range(count):
+        t0 = time.perf_counter()
+        f = forces_from_cloud(msg, scene.roi, locator, p["frame_id"], p["position_tolerance"])
+        t1 = time.perf_counter()
+        u = solver.solve(forces=f)
+        t2 = time.perf_counter()
+        deformation_to_cloud(header, pts, u)
+        t3 = time.perf_counter()
+        for k, dt in zip(times, (t1 - t0, t2 - t1, t3 - t2)):
+            times[k].append(dt)
+    return {f"{k}_ms": float(np.median(v)) * 1e3 for k, v in times.items()}
+
+
+def estimator_through_ros(executor, node, scene, p, fields, seconds, rate=100.0, tag=3) -> dict:
+    """Observations at ``rate`` Hz; arrivals, compliance lag (s) and whether the last one is fitted."""
+    from sensor_msgs.msg import PointCloud2
+    from std_msgs.msg import Header
+    from std_srvs.srv import Trigger
+
+    from ..ros.runtime import LATCHED, RELIABLE
+    from ..ros.scanner_node import observation_cloud
+    sent, lags = {}, []
+    pub = node.create_publisher(PointCloud2, "observations", RELIABLE)
+
+    def on_compliance(msg):
+        seq = msg.header.stamp.nanosec
+        if msg.header.stamp.sec == tag and seq in sent:
+            lags.append((seq, time.perf_counter() - sent[seq]))
+    node.create_subscription(PointCloud2, "compliance", on_compliance, LATCHED)
+    status = node.create_client(Trigger, "compliance_estimator/status")
+    if not spin_until(executor, lambda: pub.get_subscription_count() > 0 and status.service_is_ready(), 60):
+        raise RuntimeError("compliance_estimator did not come up (see its log)")
+    n, period, points = int(seconds * rate), 1.0 / rate, scene.roi.mesh.points
+    t0 = time.perf_counter()
+    for k in range(n):
+        spin_until(executor, lambda: time.perf_counter() >= t0 + k * period, 1.0)
+        u, probe = fields[k % len(fields)]
+        header = Header(frame_id=p["frame_id"])
+        header.stamp.sec, header.stamp.nanosec = tag, k
+        sent[k] = time.perf_counter()
+        pub.publish(observation_cloud(header, points, u, [probe]))
+    achieved = n / (time.perf_counter() - t0)
+    caught_up = spin_until(executor, lambda: bool(lags) and lags[-1][0] == n - 1, 30.0)
+    future = status.call_async(Trigger.Request())
+    spin_until(executor, future.done, 10.0)
+    info = json.loads(future.result().message) if future.done() else {}
+    lag = np.array([t for _, t in lags])
+    third = max(1, lag.size // 3)
+    first, last = (float(np.median(lag[:third])), float(np.median(lag[-third:]))) if lag.size else (None, None)
+    flat = bool(lag.size) and last <= 1.5 * first + 0.05
+    ok = bool(caught_up and info.get("received") == n and info.get("rejected") == 0 and flat)
+    return {"rate_hz": rate, "achieved_rate_hz": achieved, "sent": n, "received": info.get("received"),
+            "rejected": info.get("rejected"), "n_observations": info.get("n_observations"),
+            "compliance_messages": len(lags), "observations_per_fit": n / max(1, len(lags)),
+            "lag": stats_ms(lag), "lag_first_third_ms": first and first * 1e3,
+            "lag_last_third_ms": last and last * 1e3, "last_observation_fitted": caught_up, "met": ok}
+
+
+def wait_model(executor, node, stamp, timeout=60.0) -> dict:
+    """Poll the server's status until it serves the compliance with ``stamp`` (its rebuilds are done)."""
+    from std_srvs.srv import Trigger
+    client, info = node.create_client(Trigger, "deformation_server/status"), {}
+    deadline = time.monotonic() + timeout
+    while info.get("stamp") != stamp and time.monotonic() < deadline:
+        if not spin_until(executor, client.service_is_ready, 10.0):
+            break
+        future = client.call_async(Trigger.Request())
+        if spin_until(executor, future.done, 10.0):
+            info = json.loads(future.result().message)
+        spin_until(executor, lambda: False, 0.1)
+    if info.get("stamp") != stamp:
+        raise RuntimeError(f"the server does not serve the estimate {stamp} (status {info})")
+    return info
+
+
+def table(res: dict) -> str:
+    """Markdown table of the figures."""
+    a, b, c, ci = res["round_trip"], res["sustained"], res["estimator_ros"], res["estimator_core"]
+    f = lambda v: "-" if v is None else f"{v:.3g}"  # noqa: E731
+    rows = [
+        ("round trip, server (median / p99)", f"{f(a['server']['median_ms'])} / {f(a['server']['p99_ms'])} ms", ""),
+        ("round trip, echo (median / p99)", f"{f(a['echo']['median_ms'])} / {f(a['echo']['p99_ms'])} ms", ""),
+        ("server's own work in process: parse / solve / pack", " / ".join(
+            f"{res['server_compute'][k + '_ms']:.3g}" for k in ("parse", "solve", "pack")) + " ms", ""),
+        ("server / echo median", f"{a['ratio_median']:.2f} x", "met" if a["met"] else "NOT met"),
+        (f"{b['rate_hz']:.0f} Hz for {b['duration_s']:g} s: sent / answered / out of order",
+         f"{b['sent']} / {b['received']} / {b['out_of_order']}", "met" if b["met"] else "NOT met"),
+        ("sustained latency (median / p99)", f"{f(b['latency']['median_ms'])} / {f(b['latency']['p99_ms'])} ms", ""),
+        ("sustained CPU: server / bench (fraction of a core)",
+         f"{b['server_cpu_fraction']:.2f} / {b['bench_cpu_fraction']:.2f}", ""),
+        ("server VmRSS start / end", f"{b['vmrss_kib_start'] / 1024:.1f} / {b['vmrss_kib_end'] / 1024:.1f} MiB",
+         "no growth" if b["vmrss_kib_end"] <= 1.05 * b["vmrss_kib_start"] else "grew"),
+        (f"estimator ({ci['estimator']}, {ci['model']}): update per observation (median)",
+         f"{f(ci['update']['median_ms'])} ms", ""),
+        ("estimator: one fit (estimate, median)", f"{f(ci['estimate']['median_ms'])} ms", ""),
+        (f"{c['rate_hz']:.0f} obs/s: sent / received / rejected", f"{c['sent']} / {c['received']} / {c['rejected']}",
+         "met" if c["met"] else "NOT met"),
+        ("compliance lag (median / p99; first / last third median)",
+         f"{f(c['lag']['median_ms'])} / {f(c['lag']['p99_ms'])} ms; {f(c['lag_first_third_ms'])} / "
+         f"{f(c['lag_last_third_ms'])} ms", f"{c['observations_per_fit']:.1f} obs per fit"),
+    ]
+    lines = ["| figure | value | target |", "|---|---|---|"] + [f"| {r} | {v} | {t} |" for r, v, t in rows]
+    return "\n".join(lines)
+
+
+def run(args) -> dict:
+    """Start the nodes, measure (c), (a), (b), stop everything; the figures."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    ros_env()
+    share = ROOT / "install" / "cbc_ros" / "share" / "cbc_ros" / "config"
+    lib = ROOT / "install" / "cbc_ros" / "lib" / "cbc_ros"
+    params = args.params_file or share / f"{args.config}.yaml"
+    args.out.mkdir(parents=True, exist_ok=True)
+    procs = Procs(args.out)
+    ros_args = ["--ros-args", "--params-file", str(params)]
+    rclpy.init()
+    node, res = Node("cbc_bench_ros"), {"params_file": str(params), "domain_id": os.environ["ROS_DOMAIN_ID"]}
+    res["loadavg_start"] = os.getloadavg()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        server = procs.start("deformation_server", [str(lib / "deformation_server")] + ros_args)
+        procs.start("compliance_estimator", [str(lib / "compliance_estimator")] + ros_args + ["-p", "persist:=false"])
+        scene, p, fields = load_scene(params)
+        procs.start("echo", [sys.executable, "-c", ECHO, str(scene.roi.mesh.n_nodes)])
+        res["roi_nodes"] = scene.roi.mesh.n_nodes
+        comp, res["estimator_core"] = estimator_in_process(scene, p, fields, fits=args.fits)
+        res["server_compute"] = server_compute(scene, p, comp, fields[0][1])
+        res["estimator_ros"] = estimator_through_ros(executor, node, scene, p, fields, args.obs_seconds)
+        res["server_model"] = wait_model(executor, node, [3, res["estimator_ros"]["sent"] - 1])
+        probe = fields[0][1]
+        srv = Prober(node, "force_query", "deformation", p["frame_id"], probe, 1)
+        echo = Prober(node, "echo_query", "echo_answer", p["frame_id"], probe, 2)
+        if not spin_until(executor, lambda: srv.ready() and echo.ready(), 60):
+            raise RuntimeError("server or echo not discovered (see the logs in --out)")
+        for pr in (srv, echo):
+            sequential(executor, pr, args.warmup)
+            pr.reset()
+        res["round_trip"] = round_trip(executor, srv, echo, args.queries)
+        res["sustained"] = sustained(executor, srv, server.pid, args.duration)
+    finally:
+        node.destroy_node()
+        executor.shutdown()
+        rclpy.try_shutdown()
+        res["exit_codes"] = procs.stop()
+        res["loadavg_end"] = os.getloadavg()
+    return res
+
+
+def main(argv=None) -> int:
+    """Command-line entry: run the benchmark, print the table, write ros.json to --out."""
+    parser = argparse.ArgumentParser(prog="python -m cbc_ros.bench ros", description=__doc__.split("\n")[0])
+    parser.add_argument("--out", required=True, type=Path, help="directory for ros.json and the node logs")
+    parser.add_argument("--config", default="pelvis", help="parameter file in share/cbc_ros/config (no .yaml)")
+    parser.add_argument("--params-file", type=Path, help="a parameter file of one scene instead of --config")
+    parser.add_argument("--queries", type=int, default=1000, help="sequential round trips each (server, echo)")
+    parser.add_argument("--warmup", type=int, default=100, help="round trips first, not counted")
+    parser.add_argument("--duration", type=float, default=60.0, help="seconds of 1 kHz queries")
+    parser.add_argument("--obs-seconds", type=float, default=10.0, help="seconds of 100 Hz observations")
+    parser.add_argument("--fits", type=int, default=5, help="in-process estimator fits timed")
+    args = parser.parse_args(argv)
+    res = run(args)
+    (args.out / "ros.json").write_text(json.dumps(res, indent=2) + "\n")
+    print(table(res))
+    return 0
