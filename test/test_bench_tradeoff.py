@@ -78,3 +78,19 @@ def test_report_files(result, tiny, tmp_path):
 def test_dispatcher_lists_tradeoff(capsys):
     assert bench.main(["--help"]) == 0
     assert "tradeoff" in capsys.readouterr().out
+
+
+def test_scaling_benchmark_structure():
+    from cbc_ros.bench.scaling import SOLVERS, _fit, report, run
+    res = run(divisions=(2, 3), rtol=1e-10, step_limit=1e9, log=lambda *a: None)
+    assert [r["dofs"] for r in res["sizes"]] == [3 * 3 ** 3, 3 * 4 ** 3]
+    for r in res["sizes"]:
+        assert r["free_dofs"] == r["dofs"] - 3 * (r["n"] + 1) ** 2          # bottom face held
+        for s in SOLVERS:
+            v = r["solvers"][s]
+            assert v["residual"] < 1e-8 and v["setup_s"] >= 0 and v["query_s"] > 0 and v["memory_nnz"] >= r["free_dofs"]
+    assert "cg jacobi" in report(res)
+    skipped = run(divisions=(2, 3, 4), solvers=("cg jacobi",), step_limit=0.0, log=lambda *a: None)
+    assert "skipped" in skipped["sizes"][2]["solvers"]["cg jacobi"]
+    x = np.array([3e3, 1e4, 3e4, 1e5])
+    assert _fit(x, 2e-7 * x ** 1.5) == pytest.approx(1.5)
