@@ -39,6 +39,7 @@ import scipy.sparse.linalg as spla
 
 from ..core.assembly import stiffness
 from ..core.condensation import exact_compliance_matrix
+from ..core.interactions import NEEDLE_TIP_DISPLACEMENT, needle_load
 from ..core.registry import DEFAULT, ESTIMATORS
 from ..core.roi import RoiSolver
 from ..core.scene import Scene
@@ -47,12 +48,6 @@ from ..core.submodel import cells_in_box
 from ..experiments import interactions as ia
 from ..experiments.evaluation import fit, palpation_rows
 from .tradeoff_report import write
-
-try:
-    from ..core.interactions import NEEDLE_TIP_DISPLACEMENT, needle_load
-except ImportError:                   # until the needle helpers have moved from the experiments into the core
-    from ..experiments.interactions import needle_load
-    NEEDLE_TIP_DISPLACEMENT = 4.5e-3  # m: the full model's needle-tip displacement (paper III-D)
 
 TARGETS = (0.05, 0.10, 0.20)          # accuracy targets on the all-node error (fractions of d0)
 GROWTH = (0.25, 0.5, 0.75, 1.0)       # fractions of the way from the ROI's bounding box to the full one
@@ -97,7 +92,7 @@ def needle_queries(exp, entry, tip, count: int, pool: int = 8, seed: int = 0):
         F[to_full[ld.nodes]] = ld.forces
         fields.append(F)
     unit = exp.roi_part(exp.load(fields[0])[0])
-    scale = NEEDLE_TIP_DISPLACEMENT / float(np.linalg.norm(loads[0].at_tip(unit)))
+    scale = loads[0].scale_for(unit, NEEDLE_TIP_DISPLACEMENT)
     return {"load": loads[0], "F": scale * fields[0], "truth": scale * unit, "pool": [scale * F for F in fields],
             "scales": rng.uniform(0.5, 1.5, count), "force_N": scale}
 
