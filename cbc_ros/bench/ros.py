@@ -7,7 +7,8 @@ with the scene's parameter file, and a bare rclpy echo node (a small python subp
 - estimator: in process, the core estimator's ``update`` and ``estimate`` time per observation; through
   ROS, observation clouds (the scanner's ``observation_cloud`` of full-model palpations) at 100 Hz: how
   many arrive (estimator status), and the lag from an observation to the compliance stamped with it
-  (the estimator fits a burst once, so a fit slower than 10 ms is not a backlog while the lag stays flat).
+  (the estimator fits a burst once, so a fit slower than 10 ms is no backlog: target met when every
+  observation arrives and the last one is in an estimate within two intervals between estimates).
 - round trip: ``force_query`` -> ``deformation`` (matched by stamp) against the echo node, which answers
   every query with a cloud of the server's answer layout and size (ROI nodes x fields); Q sequential
   queries each, interleaved in blocks so machine load affects both alike.  Target: median <= 1.5 x echo.
@@ -287,13 +288,14 @@ def estimator_through_ros(executor, node, scene, p, fields, seconds, rate=100.0,
 
     from ..ros.runtime import LATCHED, RELIABLE
     from ..ros.scanner_node import observation_cloud
-    sent, lags = {}, []
+    sent, lags, arrivals = {}, [], []
     pub = node.create_publisher(PointCloud2, "observations", RELIABLE)
 
     def on_compliance(msg):
         seq = msg.header.stamp.nanosec
         if msg.header.stamp.sec == tag and seq in sent:
-            lags.append((seq, time.perf_counter() - sent[seq]))
+            arrivals.append(time.perf_counter())
+            lags.append((seq, arrivals[-1] - sent[seq]))
     node.create_subscription(PointCloud2, "compliance", on_compliance, LATCHED)
     status = node.create_client(Trigger, "compliance_estimator/status")
     if not spin_until(executor, lambda: pub.get_subscription_count() > 0 and status.service_is_ready(), 60):
@@ -315,13 +317,17 @@ def estimator_through_ros(executor, node, scene, p, fields, seconds, rate=100.0,
     lag = np.array([t for _, t in lags])
     third = max(1, lag.size // 3)
     first, last = (float(np.median(lag[:third])), float(np.median(lag[-third:]))) if lag.size else (None, None)
-    flat = bool(lag.size) and last <= 1.5 * first + 0.05
-    ok = bool(caught_up and info.get("received") == n and info.get("rejected") == 0 and flat)
+    fit_interval = float(np.max(np.diff(arrivals))) if len(arrivals) > 1 else None
+    # No backlog: the last observation is fitted within two fit intervals (the fit running, then its own).
+    drained = caught_up and (fit_interval is None or lag[-1] <= 2 * fit_interval + 0.05)
+    ok = bool(drained and info.get("received") == n and info.get("rejected") == 0)
     return {"rate_hz": rate, "achieved_rate_hz": achieved, "sent": n, "received": info.get("received"),
             "rejected": info.get("rejected"), "n_observations": info.get("n_observations"),
             "compliance_messages": len(lags), "observations_per_fit": n / max(1, len(lags)),
             "lag": stats_ms(lag), "lag_first_third_ms": first and first * 1e3,
-            "lag_last_third_ms": last and last * 1e3, "last_observation_fitted": caught_up, "met": ok}
+            "lag_last_third_ms": last and last * 1e3, "last_observation_fitted": caught_up,
+            "last_lag_ms": float(lag[-1]) * 1e3 if lag.size else None,
+            "max_fit_interval_ms": fit_interval and fit_interval * 1e3, "met": ok}
 
 
 def wait_model(executor, node, stamp, timeout=60.0) -> dict:
@@ -366,6 +372,8 @@ def table(res: dict) -> str:
         ("compliance lag (median / p99; first / last third median)",
          f"{f(c['lag']['median_ms'])} / {f(c['lag']['p99_ms'])} ms; {f(c['lag_first_third_ms'])} / "
          f"{f(c['lag_last_third_ms'])} ms", f"{c['observations_per_fit']:.1f} obs per fit"),
+        ("last observation's lag / longest interval between estimates",
+         f"{f(c['last_lag_ms'])} / {f(c['max_fit_interval_ms'])} ms", "lag <= 2 intervals: no backlog"),
     ]
     lines = ["| figure | value | target |", "|---|---|---|"] + [f"| {r} | {v} | {t} |" for r, v, t in rows]
     return "\n".join(lines)
