@@ -32,7 +32,8 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[2]
 ECHO = r"""
-import sys, rclpy
+import faulthandler, signal, sys, rclpy
+faulthandler.register(signal.SIGUSR1)        # the bench asks for a traceback before killing a hung echo
 from rclpy.node import Node
 from rclpy.executors import ExternalShutdownException
 from sensor_msgs.msg import PointCloud2
@@ -77,16 +78,19 @@ class Procs:
             self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=ros_env())
         return self.procs[name]
 
-    def stop(self, grace: float = 10.0) -> dict:
-        """SIGINT every child; returns their exit codes (killed ones: the negative signal)."""
+    def stop(self, grace: float = 15.0) -> dict:
+        """SIGINT every child; their exit codes (a child still running after ``grace`` s is killed: -9)."""
         for p in self.procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
-        codes = {}
+        codes, deadline = {}, time.monotonic() + grace
         for name, p in self.procs.items():
             try:
-                codes[name] = p.wait(grace)
+                codes[name] = p.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
+                if name == "echo":
+                    p.send_signal(signal.SIGUSR1)      # its traceback goes to echo.log
+                    time.sleep(0.5)
                 p.kill()
                 codes[name] = p.wait()
         return codes
