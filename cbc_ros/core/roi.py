@@ -115,7 +115,10 @@ class RoiSolver:
                 width = max(vals.shape[1], rhs.shape[1])
                 rhs = np.broadcast_to(rhs, (rhs.shape[0], width))
                 vals = np.broadcast_to(vals, (vals.shape[0], width))
-        v, _ = self._solver.solve(rhs, extra_dofs=extra, extra_values=vals)
+        if extra is None:
+            v = self._solver.displacements(np.ascontiguousarray(rhs))
+        else:
+            v, _ = self._solver.solve(rhs, extra_dofs=extra, extra_values=vals)
         u = (self.T @ v).T.reshape(-1, n, d)
         return u if q else u[0]
 

@@ -124,6 +124,18 @@ class LinearSolver:
             raise SolveError("solve produced non-finite displacements")
         return (u[:, 0], r[:, 0]) if vec else (u, r)
 
+    def displacements(self, F: np.ndarray) -> np.ndarray:
+        """Fast path: displacements (n, k) for finite loads ``F`` (n, k) with every fixed DOF at zero.
+
+        No reactions and no input checks beyond finiteness of the result: for hot query loops whose loads
+        were validated upstream.
+        """
+        u = np.zeros((self.n, F.shape[1]))
+        u[self.free] = self._solve(F[self.free])
+        if not np.all(np.isfinite(u)):
+            raise SolveError("solve produced non-finite displacements")
+        return u
+
     def _extra(self, uf, dofs, values, k):
         if np.any((dofs < 0) | (dofs >= self.n)):
             raise ValueError(f"extra prescribed DOF(s) {dofs[(dofs < 0) | (dofs >= self.n)].tolist()} "

@@ -20,12 +20,20 @@ from ..core.materials import Material
 from ..core.mesh import box_mesh, load_mesh
 from ..core.scene import Scene
 from ..core.scenes import box_faces, conventional_boundary
+from ..resources import resolve_mesh
 from ..core.solve import LinearSolver, node_dofs
 from ..core.submodel import cells_in_box
 
 log = logging.getLogger(__name__)
 
-MESH_DIR = Path(__file__).resolve().parents[2] / "meshes"
+
+
+def _shipped(name: str):
+    """A shipped mesh (share/cbc_ros/meshes of an install, else the source tree), or None."""
+    try:
+        return resolve_mesh(name)
+    except FileNotFoundError:
+        return None
 PHANTOM_STRAIN = 0.003                     # palpation magnitude: 0.3 % of the full depth (NOTES item 6)
 # The paper's baseline labels -> conventional_boundary names (NOTES item 9).
 BASELINES = {"phantom": {"bottom": "bottom", "all fix": "all_fix"},
@@ -120,7 +128,7 @@ def phantom2d(mesh_path=None, lengths=(0.14, 0.16), divisions=(21, 24), roi_box=
     ``meshes/phantom2d.vtu`` when it exists; ``"box"`` or a missing file: a structured ``box_mesh`` with
     ``divisions`` and ``roi_box``).  plane: 'stress' (default: a 10 mm slab loaded in its plane) or 'strain'.
     """
-    path = MESH_DIR / "phantom2d.vtu" if mesh_path is None else mesh_path
+    path = (_shipped("phantom2d.vtu") or "box") if mesh_path is None else mesh_path
     if path != "box" and Path(path).is_file():
         full = load_mesh(path, scale=1e-3, label_key="material")
         roi_cells = load_mesh(path, scale=1e-3, label_key="roi").labels == 1
@@ -149,7 +157,7 @@ def pelvis(mesh_path=None, nu: float = 0.49, moduli=None, needle_mm=NEEDLE_MM) -
     Baselines (NOTES item 9): ``only bone`` (the ROI's bone nodes, always held) and ``all`` (every ROI
     boundary node held except the inferior skin).  Probe surface: ROI skin nodes off the interface.
     """
-    path = MESH_DIR / "pelvis.vtu" if mesh_path is None else Path(mesh_path)
+    path = (_shipped("pelvis.vtu") or Path("meshes/pelvis.vtu")) if mesh_path is None else Path(mesh_path)
     if not path.is_file():
         raise FileNotFoundError(f"pelvis mesh {path} not found (scripts/make_meshes.py writes it)")
     full = load_mesh(path, scale=1e-3, label_key="material")

@@ -9,6 +9,8 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.exceptions import ParameterException
 from rclpy.parameter import Parameter
 
+from ..resources import config_file, resolve_mesh, share_dir  # noqa: F401  (part of this module's API)
+
 PACKAGE = "cbc_ros"
 MODELS = ("diag", "block")             # compliance models: spring block per interface node
 _T = Parameter.Type
@@ -104,39 +106,6 @@ def scene_config(values: dict) -> dict:
         cfg["mesh_file"] = str(resolve_mesh(cfg["mesh_file"]))
     return cfg
 
-
-def share_dir() -> Path | None:
-    """share/cbc_ros of the installed package, or None when it is not on AMENT_PREFIX_PATH."""
-    try:
-        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
-    except ImportError:
-        return None
-    try:
-        return Path(get_package_share_directory(PACKAGE))
-    except PackageNotFoundError:
-        return None
-
-
-def resolve_mesh(name: str) -> Path:
-    """A mesh path: as given if it exists, else in share/cbc_ros/meshes, else in the source tree."""
-    candidates = [Path(name)]
-    share = share_dir()
-    if share is not None:
-        candidates.append(share / "meshes" / name)
-    candidates.append(Path(__file__).resolve().parents[2] / "meshes" / name)
-    for path in candidates:
-        if path.is_file():
-            return path
-    raise FileNotFoundError(f"mesh {name!r} not found (looked in {[str(p) for p in candidates]})")
-
-
-def config_file(name: str) -> Path:
-    """A parameter file of the package (share/cbc_ros/config, else the source tree)."""
-    share = share_dir()
-    for base in ([share / "config"] if share else []) + [Path(__file__).resolve().parents[2] / "config"]:
-        if (base / name).is_file():
-            return base / name
-    raise FileNotFoundError(f"config {name!r} not found")
 
 
 def expand(path: str) -> str:
