@@ -78,8 +78,9 @@ class LinearSolver:
         self.free = np.flatnonzero(mask)
         self._free_pos = np.full(n, -1)
         self._free_pos[self.free] = np.arange(self.free.size)
-        self._Kff = K[self.free][:, self.free]
-        self._Kfc = K[self.free][:, self.fixed]
+        K_f = K[self.free]
+        self._Kff = K_f[:, self.free]
+        self._Kfc = K_f[:, self.fixed]
         self._solve = factorize(self._Kff)
 
     @property
@@ -111,15 +112,14 @@ class LinearSolver:
         _check_finite(g, "prescribed displacement", self.fixed)
         rhs = F[self.free] - self._Kfc @ g
         uf = self._solve(rhs)
-        if extra_dofs is not None and len(extra_dofs):
-            uf = self._extra(uf, np.asarray(extra_dofs, np.int64), extra_values, k)
+        extra = np.asarray(extra_dofs, np.int64) if extra_dofs is not None and len(extra_dofs) else None
+        if extra is not None:
+            uf = self._extra(uf, extra, extra_values, k)
         u = np.zeros((self.n, k))
         u[self.free] = uf
         u[self.fixed] = g
         r = self.K @ u - F
-        r[self.free] = 0.0
-        if extra_dofs is not None and len(extra_dofs):
-            r[extra_dofs] = (self.K @ u - F)[extra_dofs]
+        r[self.free if extra is None else np.setdiff1d(self.free, extra)] = 0.0
         if not np.all(np.isfinite(u)):
             raise SolveError("solve produced non-finite displacements")
         return (u[:, 0], r[:, 0]) if vec else (u, r)
