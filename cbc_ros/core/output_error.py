@@ -90,10 +90,10 @@ class OutputErrorEstimator:
         loss = 0.0
         idofs = node_dofs(self.nodes, d)
         for key, (G, H, uu, _) in self.sets.items():
-            m = node_dofs(np.asarray(key), d)
-            free = self._free(np.asarray(key))
-            solve = factorize(A[free][:, free])
-            Xf = solve(-(A[free][:, m]).toarray())
+            m, free = self._set_dofs[key]
+            A_f = A[free]
+            solve = factorize(A_f[:, free])
+            Xf = solve(-A_f[:, m].toarray())
             Hf = H[free]
             R = Xf @ G - Hf
             loss += np.sum(Xf * R) - np.sum(Xf * Hf) + uu
@@ -130,6 +130,7 @@ class OutputErrorEstimator:
         self._tril = np.tril_indices(d)
         self._x0 = self._params(prior.blocks)
         self._norm = sum(s[2] for s in self.sets.values()) or 1.0
+        self._set_dofs = {key: (node_dofs(np.asarray(key), d), self._free(np.asarray(key))) for key in self.sets}
         x_init = self._x0
         bounds = [(_FLOOR, None)] * x_init.size if self.model == "diag" else None
         res = so.minimize(self._loss, x_init, jac=True, method="L-BFGS-B", bounds=bounds,
