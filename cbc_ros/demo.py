@@ -27,7 +27,6 @@ from pathlib import Path
 
 import numpy as np
 import rclpy
-import yaml
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
@@ -38,7 +37,7 @@ from .core.interactions import NEEDLE_TIP_DISPLACEMENT as TARGET, needle_load
 from .core.scenes import scene_from_config
 from .demo_plot import plot
 from .ros.client import DeformationClient, wait
-from .ros.params import config_file, scene_config
+from .ros.params import config_file, read_params_file, scene_config
 from .ros.runtime import RELIABLE
 
 SCENES = {
@@ -106,9 +105,8 @@ def start(scene: dict, params: Path, tmp: Path, logs: Path, snr: float) -> list:
 
 def load_scene(params: Path):
     """The scene of a parameter file (the same one the nodes build)."""
-    values = yaml.safe_load(params.read_text())["/**"]["ros__parameters"]
-    flat = {f"scene.{k}": v for k, v in values.pop("scene").items()}
-    return scene_from_config(scene_config(flat)), values["frame_id"]
+    values = read_params_file(params)
+    return scene_from_config(scene_config(values)), values["frame_id"]
 
 
 class Demo:

@@ -28,7 +28,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 ROOT = Path(__file__).resolve().parents[2]
 ECHO = r"""
@@ -224,13 +223,10 @@ def load_scene(params_file: Path):
     from ..core.interactions import palpation_directions
     from ..core.scenes import scene_from_config
     from ..core.solve import LinearSolver, node_dofs
-    from ..ros.params import resolve_mesh
+    from ..ros.params import read_params_file, scene_config
     from ..ros.scanner_node import probe_nodes
-    p = yaml.safe_load(params_file.read_text())["/**"]["ros__parameters"]
-    cfg = dict(p["scene"])
-    if cfg.get("mesh_file"):
-        cfg["mesh_file"] = str(resolve_mesh(cfg["mesh_file"]))
-    scene = scene_from_config(cfg)
+    p = read_params_file(params_file)
+    scene = scene_from_config(scene_config(p))
     solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, scene.dim))
     fields = []
     for probe in probe_nodes(scene, p["palpation_points"]):

@@ -7,13 +7,10 @@ from pathlib import Path
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.exceptions import ParameterException
-from rclpy.parameter import Parameter
 
 from ..resources import config_file, resolve_mesh, share_dir  # noqa: F401  (part of this module's API)
 
-PACKAGE = "cbc_ros"
 MODELS = ("diag", "block")             # compliance models: spring block per interface node
-_T = Parameter.Type
 
 
 @dataclass(frozen=True)
@@ -106,6 +103,14 @@ def scene_config(values: dict) -> dict:
         cfg["mesh_file"] = str(resolve_mesh(cfg["mesh_file"]))
     return cfg
 
+
+def read_params_file(path) -> dict:
+    """The ``/**`` ``ros__parameters`` of a parameter file, ``scene`` flattened to the ``scene.*`` names
+    :func:`declare` returns (so :func:`scene_config` builds the scene the nodes build from it)."""
+    import yaml                                   # only scripts read parameter files; the nodes get rcl's
+    values = dict(yaml.safe_load(Path(path).read_text())["/**"]["ros__parameters"])
+    values.update({f"scene.{k}": v for k, v in values.pop("scene", {}).items()})
+    return values
 
 
 def expand(path: str) -> str:
