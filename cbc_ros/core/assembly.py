@@ -13,7 +13,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .materials import as_materials, elasticity_matrix
-from .mesh import Mesh, MeshError, signed_volumes
+from .mesh import Mesh, MeshError, check_materials, signed_volumes
 
 log = logging.getLogger(__name__)
 
@@ -57,11 +57,8 @@ def element_dofs(cells: np.ndarray, dim: int) -> np.ndarray:
 def element_elasticity(mesh: Mesh, materials, plane: str = "strain") -> np.ndarray:
     """Per-element elasticity matrices D, shape (m, n_strain, n_strain), from the cell labels."""
     mats = as_materials(materials)
+    check_materials(mesh, mats)
     uniq, inv = np.unique(mesh.labels, return_inverse=True)
-    missing = [int(u) for u in uniq if int(u) not in mats]
-    if missing:
-        first = int(np.flatnonzero(mesh.labels == missing[0])[0])
-        raise MeshError(f"label(s) {missing} have no material (first at element {first})")
     locked = sorted(int(u) for u in uniq if mats[int(u)].nu > _LOCKING_NU)
     if locked:
         log.warning("label(s) %s have nu > %g: linear elements lock volumetrically there and under-predict "

@@ -109,7 +109,8 @@ def validate_mesh(mesh: Mesh, materials=None, rel_tol: float = 1e-12) -> None:
     if len(mesh.labels) != len(cells):
         raise MeshError(f"{len(mesh.labels)} labels for {len(cells)} cells")
     vol = signed_volumes(pts, cells)
-    scale = np.ptp(pts[np.unique(cells)], axis=0).max() ** mesh.dim
+    used = np.unique(cells)
+    scale = np.ptp(pts[used], axis=0).max() ** mesh.dim
     tiny = rel_tol * scale
     inv = np.flatnonzero(vol < -tiny)
     if inv.size:
@@ -121,13 +122,18 @@ def validate_mesh(mesh: Mesh, materials=None, rel_tol: float = 1e-12) -> None:
         if nodes.size and (nodes.min() < 0 or nodes.max() >= len(pts)):
             raise MeshError(f"node set '{name}' has indices outside [0, {len(pts)})")
     if materials is not None:
-        missing = sorted(set(np.unique(mesh.labels).tolist()) - set(materials))
-        if missing:
-            first = int(np.flatnonzero(mesh.labels == missing[0])[0])
-            raise MeshError(f"label(s) {missing} have no material (first at element {first})")
-    unused = len(pts) - len(np.unique(cells))
+        check_materials(mesh, materials)
+    unused = len(pts) - len(used)
     if unused:
         log.warning("mesh has %d unused node(s) (not referenced by any cell)", unused)
+
+
+def check_materials(mesh: Mesh, materials) -> None:
+    """Raise :class:`MeshError` naming the labels of ``mesh`` that ``materials`` (label -> ...) lacks."""
+    missing = sorted(set(np.unique(mesh.labels).tolist()) - set(materials))
+    if missing:
+        first = int(np.flatnonzero(mesh.labels == missing[0])[0])
+        raise MeshError(f"label(s) {missing} have no material (first at element {first})")
 
 
 def _point_dim(points: np.ndarray, cell_type: str) -> int:
