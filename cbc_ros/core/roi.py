@@ -190,9 +190,3 @@ def delta(u, d, d0: float) -> float:
     """The paper's error: mean Euclidean nodal error over all nodes divided by d0 (a fraction)."""
     u, d = np.asarray(u, float), np.asarray(d, float)
     return float(np.linalg.norm(u - d, axis=-1).mean() / d0)
-
-
-def normal_constraints(roi: RoiModel, sets) -> list:
-    """Conventional ``(nodes, axis)`` pairs from ``{node_set_name: axis}`` on the ROI mesh."""
-    return [(roi.mesh.node_sets[name], axis) for name, axis in sets.items()]
-
