@@ -13,8 +13,7 @@ from cbc_ros.core.scenes import scene_from_config
 from cbc_ros.ros.locate import Locator, OutsideMeshError
 from cbc_ros.ros.messages import (MessageError, compliance_from_cloud, compliance_to_cloud, deformation_from_cloud,
                                   deformation_to_cloud, displacements_from_cloud, forces_from_cloud,
-                                  observation_from_cloud, query_to_cloud)
-from cbc_ros.ros.scanner_node import observation_cloud
+                                  observation_from_cloud, observation_to_cloud, query_to_cloud)
 from cbc_ros.ros.point_cloud import CloudError, create_cloud
 
 TOL = 1e-6
@@ -47,7 +46,7 @@ def convert_obs(fields, frame="roi"):
 
 
 def test_observation_round_trip_with_and_without_node_field():
-    sent = observation_cloud(header(), PTS, U, [3])
+    sent = observation_to_cloud(header(), PTS, U, [3])
     obs = observation_from_cloud(sent, ROI, TREE, "roi", TOL)
     np.testing.assert_array_equal(obs.u, U)
     np.testing.assert_array_equal(obs.manipulated, [3])
@@ -206,7 +205,7 @@ def test_2d_clouds_need_zero_out_of_plane_components():
     with pytest.raises(MessageError, match="out-of-plane component fz = 0.5"):
         forces_from_cloud(msg, roi, loc, "roi", TOL)
     u = RNG.normal(size=(roi.mesh.n_nodes, 2))
-    obs = observation_from_cloud(observation_cloud(header(), roi.mesh.points, u, [1]), roi,
+    obs = observation_from_cloud(observation_to_cloud(header(), roi.mesh.points, u, [1]), roi,
                                  cKDTree(roi.mesh.points), "roi", TOL)
     np.testing.assert_array_equal(obs.u, u)
 

@@ -5,7 +5,7 @@ of the run's own are set when missing): the installed ``deformation_server`` and
 with the scene's parameter file, and a bare rclpy echo node (a small python subprocess, below).
 
 - estimator: in process, the core estimator's ``update`` and ``estimate`` time per observation; through
-  ROS, observation clouds (the scanner's ``observation_cloud`` of full-model palpations) at 100 Hz: how
+  ROS, observation clouds (the scanner's ``observation_to_cloud`` of full-model palpations) at 100 Hz: how
   many arrive (estimator status), and the lag from an observation to the compliance stamped with it
   (the estimator fits a burst once, so a fit slower than 10 ms is no backlog: target met when every
   observation arrives and the last one is in an estimate within two intervals between estimates).
@@ -287,7 +287,7 @@ def estimator_through_ros(executor, node, scene, p, fields, seconds, rate=100.0,
     from std_srvs.srv import Trigger
 
     from ..ros.runtime import LATCHED, RELIABLE
-    from ..ros.scanner_node import observation_cloud
+    from ..ros.messages import observation_to_cloud
     sent, lags, arrivals = {}, [], []
     pub = node.create_publisher(PointCloud2, "observations", RELIABLE)
 
@@ -308,7 +308,7 @@ def estimator_through_ros(executor, node, scene, p, fields, seconds, rate=100.0,
         header = Header(frame_id=p["frame_id"])
         header.stamp.sec, header.stamp.nanosec = tag, k
         sent[k] = time.perf_counter()
-        pub.publish(observation_cloud(header, points, u, [probe]))
+        pub.publish(observation_to_cloud(header, points, u, [probe]))
     achieved = n / (time.perf_counter() - t0)
     caught_up = spin_until(executor, lambda: bool(lags) and lags[-1][0] == n - 1, 30.0)
     future = status.call_async(Trigger.Request())

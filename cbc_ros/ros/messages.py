@@ -84,6 +84,14 @@ def match_nodes(cols, points, tree, tol: float, require_xyz: bool = True) -> np.
     return node.astype(np.int64)
 
 
+def _pad3(a) -> np.ndarray:
+    """(q, d) rows as (q, 3), zero beyond d (clouds always carry x, y, z components)."""
+    a = np.atleast_2d(np.asarray(a, float))
+    out = np.zeros((len(a), 3))
+    out[:, :a.shape[1]] = a
+    return out
+
+
 def _unique(node, what):
     vals, counts = np.unique(node, return_counts=True)
     if np.any(counts > 1):
@@ -113,13 +121,23 @@ def observation_from_cloud(msg, roi, tree, frame_id: str, tol: float):
         raise MessageError(str(exc)) from exc
 
 
+def observation_to_cloud(header, points, u, manipulated) -> object:
+    """Observation cloud: every ROI node at rest with its displacement; ``manipulated`` nodes flagged."""
+    n = len(points)
+    X, U = _pad3(points), _pad3(u)
+    flags = np.zeros(n, np.uint8)
+    flags[np.asarray(manipulated, np.int64)] = 1
+    fields = {"x": X[:, 0], "y": X[:, 1], "z": X[:, 2], "ux": U[:, 0], "uy": U[:, 1], "uz": U[:, 2],
+              "node": np.arange(n), "manipulated": flags}
+    return create_cloud(header, fields, dtypes={"node": np.uint32})
+
+
 def compliance_to_cloud(header, comp: Compliance | None, points) -> object:
     """Compliance cloud: one point per interface node with its spring block (N/m); None: no points."""
     if comp is None:
         comp = Compliance(np.zeros(0, np.int64), np.zeros((0, points.shape[1], points.shape[1])))
     d = comp.dim
-    xyz = np.zeros((comp.nodes.size, 3))
-    xyz[:, :d] = points[comp.nodes]
+    xyz = _pad3(points[comp.nodes])
     fields = {k: xyz[:, a] for a, k in enumerate(XYZ)}
     fields["node"] = comp.nodes
     for name, (a, b) in zip(K_NAMES, _PAIRS):
@@ -170,11 +188,8 @@ def _stamp(header):
 
 def deformation_to_cloud(header, points, u) -> object:
     """Deformation cloud: every ROI node at its deformed position, with its displacement."""
-    n, d = points.shape
-    U = np.zeros((n, 3))
-    U[:, :d] = u
-    X = np.zeros((n, 3))
-    X[:, :d] = points
+    n = len(points)
+    X, U = _pad3(points), _pad3(u)
     fields = {k: X[:, a] + U[:, a] for a, k in enumerate(XYZ)}
     fields.update({k: U[:, a] for a, k in enumerate(("ux", "uy", "uz"))})
     fields["node"] = np.arange(n)
@@ -237,15 +252,10 @@ def displacements_from_cloud(msg, roi, locator, frame_id: str, tol: float, snap:
 def query_to_cloud(header, kind: str, vectors, nodes=None, points=None) -> object:
     """A force ('force') or displacement ('displacement') query cloud at ROI nodes or at points."""
     names = ("fx", "fy", "fz") if kind == "force" else ("dx", "dy", "dz")
-    v = np.atleast_2d(np.asarray(vectors, float))
-    V = np.zeros((len(v), 3))
-    V[:, :v.shape[1]] = v
-    fields = {}
-    types = {}
+    V = _pad3(vectors)
+    fields, types = {}, {}
     if points is not None:
-        p = np.atleast_2d(np.asarray(points, float))
-        P = np.zeros((len(p), 3))
-        P[:, :p.shape[1]] = p
+        P = _pad3(points)
         fields.update({k: P[:, a] for a, k in enumerate(XYZ)})
     if nodes is not None:
         fields["node"] = np.asarray(nodes, np.int64).ravel()

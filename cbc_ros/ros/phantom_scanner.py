@@ -1,7 +1,7 @@
 """``ros2 run cbc_ros phantom_scanner``: the node of :mod:`cbc_ros.ros.scanner_node` as a process.
 
 Kept free of slow imports so that ``main`` can take over SIGTERM first (:mod:`.startup`); the node's
-names (``PhantomScanner``, ``observation_cloud``, ...) are importable from here too, loaded on first use.
+names (``PhantomScanner``, ``probe_nodes``, ...) are importable from here too, loaded on first use.
 """
 import sys
 

@@ -19,9 +19,9 @@ from ..core.interactions import add_noise, palpation_directions
 from ..core.scenes import scene_from_config
 from ..core.solve import LinearSolver, SolveError, node_dofs
 from .locate import Locator
-from .messages import deformation_to_cloud, displacements_from_cloud, forces_from_cloud
+from .messages import deformation_to_cloud, displacements_from_cloud, forces_from_cloud, observation_to_cloud
 from .params import SCENE, SNAP, Spec, declare, follow, scene_config
-from .point_cloud import CloudError, create_cloud
+from .point_cloud import CloudError
 from .runtime import RELIABLE
 
 PARAMS = [
@@ -86,7 +86,7 @@ class PhantomScanner(Node):
         if self.snr > 0:
             u_roi = add_noise(u_roi, np.r_[probe, self.scene.roi.fixed], self.snr, self._rng, "max")
         header = Header(stamp=self.get_clock().now().to_msg(), frame_id=self._frame)
-        self._obs.publish(observation_cloud(header, self.scene.roi.mesh.points, u_roi, [probe]))
+        self._obs.publish(observation_to_cloud(header, self.scene.roi.mesh.points, u_roi, [probe]))
         self.n_scans += 1
         response.success = True
         response.message = (f"scan {self.n_scans}: ROI node {probe} (full node {node}) moved by "
@@ -121,16 +121,4 @@ class PhantomScanner(Node):
             self.get_logger().warning(f"no ground truth for query: {exc}")
             answer = deformation_to_cloud(header, pts[:0], pts[:0])
         self._truth.publish(answer)
-
-
-def observation_cloud(header, points, u, manipulated) -> PointCloud2:
-    """Observation cloud (float64 rest positions and displacements, node, manipulated flag)."""
-    n, d = points.shape
-    X, U = np.zeros((n, 3)), np.zeros((n, 3))
-    X[:, :d], U[:, :d] = points, u
-    flags = np.zeros(n, np.uint8)
-    flags[np.asarray(manipulated, np.int64)] = 1
-    fields = {"x": X[:, 0], "y": X[:, 1], "z": X[:, 2], "ux": U[:, 0], "uy": U[:, 1], "uz": U[:, 2],
-              "node": np.arange(n), "manipulated": flags}
-    return create_cloud(header, fields, dtypes={"node": np.uint32})
 
