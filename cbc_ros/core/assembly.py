@@ -51,7 +51,7 @@ def strain_displacement(grads: np.ndarray) -> np.ndarray:
 
 def element_dofs(cells: np.ndarray, dim: int) -> np.ndarray:
     """Global DOF indices of every element, shape (m, (dim + 1) * dim)."""
-    return (cells[:, :, None] * dim + np.arange(dim)).reshape(len(cells), -1)
+    return (cells[:, :, None] * dim + np.arange(dim)).reshape(len(cells), cells.shape[1] * dim)
 
 
 def element_elasticity(mesh: Mesh, materials, plane: str = "strain") -> np.ndarray:
@@ -91,16 +91,19 @@ def element_stiffness(mesh: Mesh, materials, plane: str = "strain", thickness: f
     return np.matmul(np.swapaxes(B, 1, 2), DB) * vol[:, None, None]
 
 
-def assemble(mesh: Mesh, blocks: np.ndarray) -> sp.csr_matrix:
-    """Sum element matrices ``blocks`` (m, k, k) into a sparse (n_dofs, n_dofs) CSR matrix."""
-    dofs = element_dofs(mesh.cells, mesh.dim)
+def scatter_blocks(dofs: np.ndarray, blocks: np.ndarray, n: int) -> sp.csr_matrix:
+    """Sum dense blocks ``blocks[e]`` (m, k, k) at DOFs ``dofs[e]`` (m, k) into a sparse (n, n) CSR matrix."""
     k = dofs.shape[1]
     rows = np.repeat(dofs, k, axis=1).ravel()
     cols = np.tile(dofs, (1, k)).ravel()
-    n = mesh.n_dofs
-    K = sp.coo_matrix((blocks.ravel(), (rows, cols)), shape=(n, n)).tocsr()
+    K = sp.coo_matrix((np.asarray(blocks).ravel(), (rows, cols)), shape=(n, n)).tocsr()
     K.sum_duplicates()
     return K
+
+
+def assemble(mesh: Mesh, blocks: np.ndarray) -> sp.csr_matrix:
+    """Sum element matrices ``blocks`` (m, k, k) into a sparse (n_dofs, n_dofs) CSR matrix."""
+    return scatter_blocks(element_dofs(mesh.cells, mesh.dim), blocks, mesh.n_dofs)
 
 
 def stiffness(mesh: Mesh, materials, plane: str = "strain", thickness: float = 1.0) -> sp.csr_matrix:

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
+from .assembly import element_dofs, scatter_blocks
+
 FORMAT = "cbc_ros.compliance"
 
 
@@ -54,11 +56,7 @@ class Compliance:
 
     def matrix(self, n_nodes: int) -> sp.csr_matrix:
         """The block-diagonal compliance as a sparse (n_nodes d, n_nodes d) matrix."""
-        d = self.dim
-        dofs = self.nodes[:, None] * d + np.arange(d)
-        rows = np.repeat(dofs, d, axis=1).ravel()
-        cols = np.tile(dofs, (1, d)).ravel()
-        return sp.csr_matrix((self.blocks.ravel(), (rows, cols)), shape=(n_nodes * d, n_nodes * d))
+        return scatter_blocks(element_dofs(self.nodes[:, None], self.dim), self.blocks, n_nodes * self.dim)
 
     def min_eigenvalue(self) -> float:
         """Smallest eigenvalue over all blocks (>= 0 for a physical, PSD compliance)."""

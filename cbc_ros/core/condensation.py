@@ -14,7 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .assembly import stiffness
+from .assembly import scatter_blocks, stiffness
 from .scene import Scene
 from .solve import factorize, node_dofs
 
@@ -84,10 +84,7 @@ def exact_compliance_matrix(scene: Scene) -> sp.csr_matrix:
     """The exact C as a sparse matrix over all ROI DOFs (zero outside the interface)."""
     C = exact_compliance(scene)
     dofs = node_dofs(scene.roi.interface, scene.dim)
-    n = scene.roi.mesh.n_dofs
-    rows = np.repeat(dofs, dofs.size)
-    cols = np.tile(dofs, dofs.size)
-    return sp.csr_matrix((C.ravel(), (rows, cols)), shape=(n, n))
+    return scatter_blocks(dofs[None, :], C[None], scene.roi.mesh.n_dofs)
 
 
 def condensed_stiffness(scene: Scene) -> sp.csr_matrix:
