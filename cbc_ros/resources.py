@@ -30,7 +30,7 @@ def _find(kind: str, name: str, as_given: bool) -> Path:
     for path in candidates:
         if path.is_file():
             return path
-    raise FileNotFoundError(f"{kind[:-1]} {name!r} not found (looked in {[str(p) for p in candidates]})")
+    raise FileNotFoundError(f"{kind} file {name!r} not found (looked in {[str(p) for p in candidates]})")
 
 
 def resolve_mesh(name: str) -> Path:
