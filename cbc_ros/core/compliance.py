@@ -10,6 +10,7 @@ File format (JSON, UTF-8)::
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -69,7 +70,6 @@ class Compliance:
 
     def save(self, path) -> None:
         """Write the documented JSON file (atomically: a temporary file renamed into place)."""
-        import os
         tmp = f"{path}.tmp"
         with open(tmp, "w", encoding="utf-8") as fh:
             json.dump(self.to_dict(), fh)

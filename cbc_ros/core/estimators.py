@@ -122,10 +122,9 @@ class EquationErrorEstimator:
         blocks = np.einsum("nq,qab->nab", theta, self.E)
         clipped = np.zeros(len(blocks), bool)
         if self.psd and len(blocks):
-            neg = np.linalg.eigvalsh(blocks).min(axis=1) < 0
-            clipped = neg
-            if neg.any():
-                blocks[neg] = self._psd_fit(blocks[neg], neg)
+            clipped = np.linalg.eigvalsh(blocks).min(axis=1) < 0
+            if clipped.any():
+                blocks[clipped] = self._psd_fit(blocks[clipped], clipped)
         deficient = self.nodes[rank < p]
         if deficient.size:
             log.info("%d of %d interface nodes are rank-deficient", deficient.size, self.nodes.size)
