@@ -82,6 +82,7 @@ class LinearSolver:
         self._Kff = K_f[:, self.free]
         self._Kfc = K_f[:, self.fixed]
         self._solve = factorize(self._Kff)
+        self._extra_cache = None
 
     @property
     def n(self) -> int:
@@ -147,12 +148,21 @@ class LinearSolver:
             raise ValueError("extra prescribed DOFs repeat")
         vals = np.zeros((len(dofs), k)) if values is None else _columns(values, len(dofs), k, "extra_values")
         _check_finite(vals, "prescribed displacement", dofs)
-        E = np.zeros((self.free.size, len(dofs)))
-        E[pos, np.arange(len(dofs))] = 1.0
-        AE = self._solve(E)                       # A^-1 E, one column per extra DOF
-        S = AE[pos]                               # E^T A^-1 E, SPD
+        AE, S = self._extra_operators(pos)
         lam = np.linalg.solve(S, vals - uf[pos])
         return uf + AE @ lam
+
+    def _extra_operators(self, pos):
+        """``A^-1 E`` and ``S = E^T A^-1 E`` for the extra DOFs at free positions ``pos``; the last set is
+        kept, so repeated queries at the same DOFs (a held palpation) cost one solve each."""
+        key = pos.tobytes()
+        cached = self._extra_cache                # one read: another thread may replace it meanwhile
+        if cached is None or cached[0] != key:
+            E = np.zeros((self.free.size, len(pos)))
+            E[pos, np.arange(len(pos))] = 1.0
+            AE = self._solve(E)                   # A^-1 E, one column per extra DOF
+            cached = self._extra_cache = (key, AE, AE[pos])   # AE[pos] = E^T A^-1 E, SPD
+        return cached[1], cached[2]
 
 
 def _columns(a, rows: int, k: int, name: str) -> np.ndarray:
