@@ -55,7 +55,8 @@ def schur_complement(E: sp.csr_matrix, keep, elim) -> np.ndarray:
     E_kk = E[keep][:, keep].toarray()
     if elim.size == 0:
         return E_kk
-    E_ee = sp.csc_matrix(E[elim][:, elim])
+    E_e = E[elim]
+    E_ee = sp.csc_matrix(E_e[:, elim])
     order = spla.splu(E_ee, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                       options={"SymmetricMode": True}).perm_c
     perm = np.concatenate([elim[np.argsort(order)], keep])
@@ -68,7 +69,7 @@ def schur_complement(E: sp.csr_matrix, keep, elim) -> np.ndarray:
         U = lu.U.tocsr()[-m:, -m:].toarray()
         return L @ U
     log.info("SuperLU reordered the kept DOFs; falling back to %d solves", m)
-    E_ek = E[elim][:, keep].toarray()
+    E_ek = E_e[:, keep].toarray()
     return E_kk - E_ek.T @ factorize(E_ee)(E_ek)
 
 
