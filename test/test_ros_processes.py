@@ -92,14 +92,23 @@ def test_executables_answer_restart_and_exit_cleanly(h, tmp_path):
         assert h.spin_until(lambda: scan.service_is_ready() and status.service_is_ready() and client.server_ready()
                             and truth.server_ready() and node.count_subscribers("observations") >= 2
                             and node.count_subscribers("compliance") >= 2, 30), _dump(procs)
-        for _ in range(2):
+        est = node.create_client(Trigger, "compliance_estimator/status")
+        assert h.spin_until(est.service_is_ready, 30), _dump(procs)
+        received = lambda: json.loads(h.call(est, Trigger.Request()).message)["received"]  # noqa: E731
+        # The graph can list the estimator's subscription before the scanner's writer has matched it, and
+        # a volatile message sent in between is lost; scan until the estimator has taken two (bounded).
+        got, scans = 0, 0
+        while got < 2 and scans < 8:
             assert h.call(scan, Trigger.Request()).success
-        assert h.spin_until(lambda: len(observed) == 2)
+            scans += 1
+            h.spin_until(lambda: received() > got, 5)
+            got = received()
+        assert got >= 2, f"estimator took {got} of {scans} scans\n{_dump(procs)}"
+        assert h.spin_until(lambda: len(observed) == scans)
         last = [observed[-1].header.stamp.sec, observed[-1].header.stamp.nanosec]
         seen = []
         served = lambda: seen.append(json.loads(h.call(status, Trigger.Request()).message)) or \
             seen[-1]["stamp"] == last  # noqa: E731
-        est = node.create_client(Trigger, "compliance_estimator/status")
         assert h.spin_until(served, 30), (f"last observation {last}, server {seen[-1]}, test got {len(latched)} "
                                           f"compliance, estimator {h.call(est, Trigger.Request()).message}\n"
                                           f"{_dump(procs)}")
