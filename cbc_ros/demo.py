@@ -122,6 +122,8 @@ class Demo:
         self.status = {label: self.node.create_client(Trigger, f"{ns}/deformation_server/status")
                        for label, ns in setups.items()}
         self.scan_client = self.node.create_client(Trigger, "scan")
+        self.estimators = [self.node.create_client(Trigger, name)
+                           for name in ("compliance_estimator/status", "paper/compliance_estimator/status")]
         self.stamps = []
         self.node.create_subscription(PointCloud2, "observations",
                                       lambda m: self.stamps.append([m.header.stamp.sec, m.header.stamp.nanosec]),
@@ -137,10 +139,38 @@ class Demo:
     def wait_ready(self, timeout=40.0):
         """Every server, the scanner and their services discovered."""
         poll(lambda: all(c.server_ready() for c in self.clients.values()) and self.truth.server_ready()
-             and all(s.service_is_ready() for s in self.status.values()) and self.scan_client.service_is_ready()
+             and all(s.service_is_ready() for s in [*self.status.values(), *self.estimators])
+             and self.scan_client.service_is_ready()
              and self.node.count_subscribers("/observations") >= 3                 # the demo and two estimators
              and min(self.node.count_subscribers(t) for t in ("/compliance", "/paper/compliance")) >= 1,
              timeout, "the nodes to start")
+
+    def received(self) -> list:
+        """How many observations each estimator has taken in."""
+        return [json.loads(self.call(c).message)["received"] for c in self.estimators]
+
+    def scan(self, wanted: int = 3, max_scans: int = 6) -> int:
+        """Scan until every estimator has taken ``wanted`` observations, the last one included.
+
+        The graph can list an estimator's subscription before the scanner's writer has matched it, and a
+        volatile observation sent in between is lost to that estimator; so a scan is repeated (bounded).
+        Returns the number of scans.
+        """
+        counts = self.received()
+        for scans in range(1, max_scans + 1):
+            result = self.call(self.scan_client)
+            if not result.success:
+                raise RuntimeError(f"scan failed: {result.message}")
+            print("  " + result.message)
+            target = [c + 1 for c in counts]
+            try:
+                poll(lambda: all(n >= t for n, t in zip(self.received(), target)), 5, "the estimators", 0.1)
+            except RuntimeError:
+                pass
+            counts = self.received()
+            if all(n >= t for n, t in zip(counts, target)) and min(counts) >= wanted:
+                return scans
+        raise RuntimeError(f"estimators took {counts} observations of {max_scans} scans")
 
     def served_stamp(self, label):
         """Stamp of the compliance the server ``label`` runs on (None: none or conventional)."""
@@ -210,12 +240,8 @@ def report(demo, scene_def, roi, procs, out, args, t_start) -> int:
     name = "synthetic pelvis (not patient data: meshes/README.md)" if args.scene == "pelvis" else args.scene
     print(f"{len(procs)} nodes up after {time.monotonic() - t_start:.1f} s ({name}: ROI {roi.mesh.n_nodes} "
           f"nodes, {roi.interface.size} on the interface; SNR {args.snr or 'none'})")
-    for _ in range(3):
-        result = demo.call(demo.scan_client)
-        if not result.success:
-            raise RuntimeError(f"scan failed: {result.message}")
-        print("  " + result.message)
-    poll(lambda: len(demo.stamps) == 3, 10, "the observations")
+    scans = demo.scan()
+    poll(lambda: len(demo.stamps) == scans, 10, "the observations")
     for label in ("CBC output-error diag", "CBC paper diag"):
         poll(lambda: demo.served_stamp(label) == demo.stamps[-1], 180, f"{label} to take in all three", 0.2)
     print(f"estimates in use after {time.monotonic() - t_start:.1f} s")
