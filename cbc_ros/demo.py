@@ -3,7 +3,7 @@
 Starts the nodes as processes on loopback DDS: ``phantom_scanner`` (the full model), two
 ``compliance_estimator`` s (the default output-error fit; the paper's equation-error fit in namespace
 /paper) and one ``deformation_server`` per boundary condition (CBC with each estimate; each conventional
-baseline in a namespace of its own).  It triggers three palpation scans, waits until both CBC servers
+baseline in a namespace of its own).  It triggers palpation scans (repeating one an estimator missed), waits until both CBC servers
 run on an estimate holding all three, sends needle-insertion force queries to every server and to the
 scanner (same stamp), prints the errors and the query round-trip latency and writes a PNG of the
 deformed ROI.  The needle (issue 4): :func:`cbc_ros.core.interactions.needle_load` on the ROI's free nodes
