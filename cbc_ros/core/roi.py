@@ -5,6 +5,14 @@ sets (``normal``: an axis per set, or per-node unit normals).  Normal constraint
 the change of variables ``u = T v`` (tangent bases at constrained nodes), so the reduced system
 ``T^T (K + C) T`` stays symmetric positive definite.  One factorisation serves every query; a palpation
 (prescribed displacement at a few nodes) reuses it through the solver's Schur complement.
+
+Force queries loaded at a few DOFs ``L`` (a load at a node, or a point load spread over an element's
+nodes) need only the columns ``R_L = T (T^T A T)^-1 T^T E_L`` of the model's inverse: ``u = R_L f_L``.
+Those columns are kept per loaded DOF set (least recently used first out, within a memory budget) from
+the second query at a set on; the first query of a set is one sparse solve, so loads that move on
+each query cost no more than without the cache.  A dense inverse (pelvis ROI, 960 DOFs: 7 MB, 0.15 s
+single-threaded, 3 s with OpenBLAS threads on two busy cores) would make every model swap 5 to 100 times
+slower than its factorisation (20-30 ms), so it is not built.
 """
 from __future__ import annotations
 
@@ -13,7 +21,7 @@ import scipy.sparse as sp
 
 from .compliance import Compliance
 from .scene import RoiModel
-from .solve import LinearSolver, SolveError
+from .solve import LinearSolver, ResponseCache, SolveError
 
 
 def rigid_modes(points: np.ndarray) -> np.ndarray:
@@ -58,6 +66,8 @@ class RoiSolver:
             self._check_held(A)
         self._solver = LinearSolver(Ar, ())
         self.A = A
+        self._Tt = self.T.T.tocsr()
+        self._responses = ResponseCache()
 
     def _transform(self, n, d, held, normal):
         normals = {}
@@ -100,7 +110,10 @@ class RoiSolver:
         n, d = self.roi.mesh.n_nodes, self.roi.dim
         q = _batch(forces, 3) or _batch(values, 3)
         F = np.zeros((q or 1, n, d)) if forces is None else _queries(forces, n, d, "forces")
-        rhs = self.T.T @ F.reshape(F.shape[0], -1).T                   # (n_red, q)
+        if forces is not None and (nodes is None or not len(nodes)):
+            u = self._force_response(F.reshape(F.shape[0], -1)).reshape(-1, n, d)
+            return u if q else u[0]
+        rhs = self._Tt @ F.reshape(F.shape[0], -1).T                   # (n_red, q)
         extra = vals = None
         if nodes is not None and len(nodes):
             nodes = np.asarray(nodes, np.int64).ravel()
@@ -121,6 +134,24 @@ class RoiSolver:
             v, _ = self._solver.solve(rhs, extra_dofs=extra, extra_values=vals)
         u = (self.T @ v).T.reshape(-1, n, d)
         return u if q else u[0]
+
+    def _force_response(self, F: np.ndarray) -> np.ndarray:
+        """Displacements (q, n d) for loads F (q, n d): cached response columns at the loaded DOFs, else one
+        sparse solve (see the module docstring)."""
+        loaded = np.flatnonzero(F.any(axis=0))
+        R = self._responses.get(loaded, self._response_columns)
+        if R is None:
+            u = (self.T @ self._solver.displacements(self._Tt @ F.T)).T
+        else:
+            u = F[:, loaded] @ R
+        if not np.all(np.isfinite(u)):
+            raise SolveError("solve produced non-finite displacements")
+        return u
+
+    def _response_columns(self, loaded: np.ndarray) -> np.ndarray:
+        """``R_L^T`` (k, n d): the displacement of every DOF per unit load at each loaded DOF."""
+        E = self._Tt[:, loaded].toarray()
+        return np.ascontiguousarray((self.T @ self._solver.displacements(E)).T)
 
     def reactions(self, u: np.ndarray, forces=None) -> np.ndarray:
         """Nodal forces ``(K + C) u - f`` (N), nonzero where displacement is held or prescribed."""

@@ -4,10 +4,13 @@ With the constrained DOFs c (prescribed values g) and the free DOFs f, the solve
 ``K_ff u_f = f_f - K_fc g``; the reactions are ``r_c = K_cf u_f + K_cc g - f_c``.  Extra prescribed DOFs p
 that vary from query to query reuse the same factorisation through a small Schur complement:
 ``u = A^-1 (f + E lam)`` with ``E^T A^-1 E lam = g_p - E^T A^-1 f`` (A = K_ff, E selects p).
+:class:`ResponseCache` keeps such columns per DOF set for hot query loops (see :mod:`.roi`).
 """
 from __future__ import annotations
 
 import logging
+import threading
+from collections import OrderedDict
 
 import numpy as np
 import scipy.sparse as sp
@@ -163,6 +166,51 @@ class LinearSolver:
             AE = self._solve(E)                   # A^-1 E, one column per extra DOF
             cached = self._extra_cache = (key, AE, AE[pos])   # AE[pos] = E^T A^-1 E, SPD
         return cached[1], cached[2]
+
+
+class ResponseCache:
+    """Response columns per loaded DOF set, least recently used out first, within ``budget`` bytes.
+
+    A set is admitted on its second request (the first is answered by a plain solve: ``get`` returns
+    None); sets of more than ``max_dofs`` DOFs are never cached.  Safe to share between threads.
+    """
+
+    def __init__(self, budget: int = 32 * 2**20, max_dofs: int = 24, max_seen: int = 4096):
+        self.budget, self.max_dofs, self.max_seen = budget, max_dofs, max_seen
+        self._items, self._seen, self._bytes = OrderedDict(), set(), 0
+        self._lock = threading.Lock()
+
+    def get(self, loaded: np.ndarray, build):
+        """The cached ``build(loaded)`` for this set, building and keeping it on its second request; or None."""
+        if not 0 < loaded.size <= self.max_dofs:
+            return None
+        key = loaded.tobytes()
+        with self._lock:
+            item = self._items.get(key)
+            if item is not None:
+                self._items.move_to_end(key)
+                return item
+            if key not in self._seen:
+                if len(self._seen) >= self.max_seen:
+                    self._seen.clear()
+                self._seen.add(key)
+                return None
+        item = build(loaded)
+        with self._lock:
+            self._keep(key, item)
+        return item
+
+    def _keep(self, key, item):
+        if item.nbytes > self.budget // 4 or key in self._items:
+            return
+        self._items[key] = item
+        self._bytes += item.nbytes
+        while self._bytes > self.budget:
+            _, old = self._items.popitem(last=False)
+            self._bytes -= old.nbytes
+
+    def __len__(self) -> int:
+        return len(self._items)
 
 
 def _columns(a, rows: int, k: int, name: str) -> np.ndarray:
