@@ -11,7 +11,7 @@ from cbc_ros.core.compliance import Compliance
 from cbc_ros.core.mesh import Mesh, box_mesh
 from cbc_ros.core.scenes import scene_from_config
 from cbc_ros.ros.locate import Locator, OutsideMeshError
-from cbc_ros.ros.messages import (MessageError, compliance_from_cloud, compliance_to_cloud, deformation_from_cloud,
+from cbc_ros.ros.messages import (DeformationPacker, MessageError, compliance_from_cloud, compliance_to_cloud, deformation_from_cloud,
                                   deformation_to_cloud, displacements_from_cloud, forces_from_cloud,
                                   observation_from_cloud, observation_to_cloud, query_to_cloud)
 from cbc_ros.ros.point_cloud import CloudError, create_cloud
@@ -220,3 +220,83 @@ def test_deformation_cloud_round_trip_and_deformed_positions():
     from cbc_ros.ros.point_cloud import read_structured
     xyz = np.stack([read_structured(msg)[k] for k in "xyz"], axis=1)
     np.testing.assert_allclose(xyz, PTS + U, atol=1e-8)                 # float32 positions for RViz
+
+
+def reference_deformation(points, u):
+    """The deformation layout written out field by field with the generic packer."""
+    X = np.zeros((len(points), 3))
+    X[:, :points.shape[1]] = points
+    V = np.zeros_like(X)
+    V[:, :u.shape[1]] = u
+    fields = {k: X[:, a] + V[:, a] for a, k in enumerate("xyz")}
+    fields.update({k: V[:, a] for a, k in enumerate(("ux", "uy", "uz"))})
+    fields["node"] = np.arange(len(points))
+    return create_cloud(header(), fields, dtypes={"x": np.float32, "y": np.float32, "z": np.float32,
+                                                  "node": np.uint32})
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_deformation_packer_writes_the_documented_layout_and_answers_do_not_share_data(dim):
+    points = PTS[:, :dim]
+    packer = DeformationPacker(points)
+    first = packer.pack(header(), U[:, :dim])
+    second = packer.pack(header(), -2 * U[:, :dim])
+    for msg, u in ((first, U[:, :dim]), (second, -2 * U[:, :dim])):
+        ref = reference_deformation(points, u)
+        assert bytes(msg.data) == bytes(ref.data)
+        assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields] == \
+            [(f.name, f.offset, f.datatype, f.count) for f in ref.fields]
+        assert (msg.width, msg.height, msg.point_step, msg.row_step, msg.is_dense, msg.is_bigendian) == \
+            (ref.width, ref.height, ref.point_step, ref.row_step, True, False)
+    assert first.fields is not second.fields
+
+
+def test_deformation_packer_rejects_overflow_and_wrong_shapes_then_packs_again():
+    packer = DeformationPacker(PTS)
+    huge = U.copy()
+    huge[5, 1] = 1e300
+    with pytest.raises(CloudError, match="field 'y': value .* at point 5 overflows float32"):
+        packer.pack(header(), huge)
+    with pytest.raises(ValueError, match=r"shape \(%d, 3\)" % N):
+        packer.pack(header(), U[:-1])
+    assert bytes(packer.pack(header(), U).data) == bytes(reference_deformation(PTS, U).data)
+    nan = U.copy()
+    nan[2, 0] = np.nan
+    assert packer.pack(header(), nan).is_dense is False                   # not an overflow: packed, not dense
+
+
+def test_node_force_queries_decode_alike_in_the_client_layout_and_in_any_other():
+    loc = Locator(ROI.mesh)
+    f = RNG.normal(size=(3, 3))
+    nodes = [4, 9, 4]
+    client = query_to_cloud(header(), "force", f, nodes=nodes)
+    expected = np.zeros((N, 3))
+    np.add.at(expected, nodes, f)
+    cols = {"fz": f[:, 2], "node": np.array(nodes), "fx": f[:, 0], "fy": f[:, 1]}
+    others = [create_cloud(header(), cols, dtypes={"node": np.int32}),
+              create_cloud(header(), {"node": np.array(nodes), "fx": f[:, 0], "fy": f[:, 1], "fz": f[:, 2]},
+                           dtypes={"node": np.uint32}, point_step=32)]
+    for msg in [client] + others:
+        np.testing.assert_array_equal(forces_from_cloud(msg, ROI, loc, "roi", TOL), expected)
+
+
+def client_query(force=(0.0, 0.0, 1.0), node=3, **change):
+    """A force query in the client's own layout, with message attributes replaced by ``change``."""
+    msg = query_to_cloud(header(), "force", [force], nodes=[node])
+    for name, value in change.items():
+        target = msg.header if name == "frame_id" else msg
+        setattr(target, name, value(msg) if callable(value) else value)
+    return msg
+
+
+@pytest.mark.parametrize("msg, words", [
+    (client_query(node=N), f"unknown node {N}"),
+    (client_query(force=(0.0, np.nan, 1.0)), "'fy' has 1 non-finite"),
+    (client_query(data=lambda m: m.data[:-1]), "data has 27 bytes"),
+    (client_query(row_step=29), "row_step 29"),
+    (client_query(width=0, row_step=0, data=b""), "cloud is empty"),
+    (client_query(frame_id="map"), "frame_id 'map'"),
+], ids=["node", "nan", "short", "row_step", "empty", "frame"])
+def test_malformed_queries_in_the_client_layout_name_the_problem(msg, words):
+    with pytest.raises(CloudError, match=words):
+        forces_from_cloud(msg, ROI, Locator(ROI.mesh), "roi", TOL)

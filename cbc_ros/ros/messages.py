@@ -19,7 +19,11 @@ Layouts (what the nodes send):
 """
 from __future__ import annotations
 
+import array
+
 import numpy as np
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Header
 
 from ..core.compliance import Compliance
 from ..core.estimators import ObservationError, check_observation
@@ -186,16 +190,63 @@ def _stamp(header):
     return [int(header.stamp.sec), int(header.stamp.nanosec)]
 
 
+class DeformationPacker:
+    """Deformation clouds of one ROI, packed fast: the layout, the node column and the rest positions are
+    laid out once; each answer writes only the deformed positions and the displacements into a buffer.
+
+    Byte for byte the cloud of :func:`deformation_to_cloud`; every answer gets its own message and data.
+    """
+
+    def __init__(self, points):
+        self._rest = _pad3(points)
+        n, self._shape = len(self._rest), np.shape(np.atleast_2d(points))
+        zero = np.zeros(n)
+        fields = {k: self._rest[:, a] for a, k in enumerate(XYZ)}
+        fields.update({k: zero for k in ("ux", "uy", "uz")})
+        fields["node"] = np.arange(n)
+        self._template = create_cloud(Header(), fields, dtypes={**dict.fromkeys(XYZ, np.float32), "node": np.uint32})
+        self._buf = np.frombuffer(self._template.data, np.uint8).copy()
+        offsets = {f.name: f.offset for f in self._template.fields}
+        view = self._buf.view(np.dtype({"names": ["xyz", "u"], "formats": [("<f4", 3), ("<f8", 3)],
+                                        "offsets": [offsets["x"], offsets["ux"]],
+                                        "itemsize": self._template.point_step}))
+        self._xyz, self._u = view["xyz"], view["u"]
+
+    def pack(self, header, u) -> object:
+        """The cloud of every node at ``points + u`` with its displacement ``u`` (n, d) in m.
+
+        Raises CloudError when a deformed position overflows float32.
+        """
+        u = np.asarray(u, float)
+        if u.shape != self._shape:
+            raise ValueError(f"displacements must have shape {self._shape}, got {u.shape}")
+        d = u.shape[1]
+        self._u[:, :d] = u
+        with np.errstate(over="ignore", invalid="ignore"):
+            np.add(self._rest[:, :d], u, out=self._xyz[:, :d], casting="same_kind")
+        finite = bool(np.isfinite(self._xyz).all())
+        if not finite:
+            _check_overflow(self._xyz, self._rest + self._u)
+        t = self._template
+        cloud = PointCloud2(header=header, height=1, width=t.width, fields=list(t.fields), is_bigendian=False,
+                            point_step=t.point_step, row_step=t.row_step, is_dense=finite)
+        data = array.array("B")
+        data.frombytes(self._buf)
+        cloud.data = data
+        return cloud
+
+
+def _check_overflow(xyz32, xyz):
+    """Raise CloudError for the first deformed position that is finite in float64 but not in float32."""
+    lost = np.argwhere(~np.isfinite(xyz32) & np.isfinite(xyz))
+    if lost.size:
+        i, a = lost[0]
+        raise CloudError(f"field {XYZ[a]!r}: value {xyz[i, a]} at point {i} overflows float32")
+
+
 def deformation_to_cloud(header, points, u) -> object:
     """Deformation cloud: every ROI node at its deformed position, with its displacement."""
-    n = len(points)
-    X, U = _pad3(points), _pad3(u)
-    fields = {k: X[:, a] + U[:, a] for a, k in enumerate(XYZ)}
-    fields.update({k: U[:, a] for a, k in enumerate(("ux", "uy", "uz"))})
-    fields["node"] = np.arange(n)
-    types = dict.fromkeys(XYZ, np.float32)
-    types["node"] = np.uint32
-    return create_cloud(header, fields, dtypes=types)
+    return DeformationPacker(np.asarray(points, float)).pack(header, u)
 
 
 def deformation_from_cloud(msg):
@@ -209,10 +260,37 @@ def _query_cols(msg, frame_id, names):
     return cloud_to_arrays(msg, dict.fromkeys(names, FLOAT), {"node": INT, **dict.fromkeys(XYZ, FLOAT)})
 
 
+#: The client's force query at nodes (:func:`query_to_cloud`): node uint32, fx fy fz float64, packed.
+_NODE_FORCES = (("node", 0, 6, 1), ("fx", 4, 8, 1), ("fy", 12, 8, 1), ("fz", 20, 8, 1))
+_NODE_FORCES_DTYPE = np.dtype({"names": ["node", "f"], "formats": ["<u4", ("<f8", 3)], "offsets": [0, 4],
+                               "itemsize": 28})
+
+
+def _node_forces_fast(msg, n: int, d: int):
+    """Nodal forces (n, d) of a valid query in the client's layout ``_NODE_FORCES``; None for any other
+    cloud and for any problem, which the full parser then reports."""
+    k = msg.width * msg.height
+    if (msg.is_bigendian or msg.point_step != 28 or msg.row_step != 28 * msg.width or k == 0
+            or len(msg.data) != 28 * k
+            or tuple((f.name, f.offset, f.datatype, f.count) for f in msg.fields) != _NODE_FORCES):
+        return None
+    points = np.frombuffer(msg.data, _NODE_FORCES_DTYPE, count=k)
+    node, f = points["node"], points["f"]
+    if node.max() >= n or not np.isfinite(f).all() or (d == 2 and f[:, 2].any()):
+        return None
+    out = np.zeros((n, d))
+    np.add.at(out, node, f[:, :d])
+    return out
+
+
 def forces_from_cloud(msg, roi, locator, frame_id: str, tol: float) -> np.ndarray:
     """Nodal forces (n, d) in N of a force query; point loads between nodes spread by shape functions."""
-    cols = _query_cols(msg, frame_id, ("fx", "fy", "fz"))
+    check_frame(msg, frame_id)
     n, d = roi.mesh.points.shape
+    fast = _node_forces_fast(msg, n, d)
+    if fast is not None:
+        return fast
+    cols = _query_cols(msg, frame_id, ("fx", "fy", "fz"))
     f = _vectors(cols, ("fx", "fy", "fz"), d, "force")
     if "node" in cols:
         node = match_nodes(cols, roi.mesh.points, locator.nodes, tol, require_xyz=False)

@@ -28,7 +28,8 @@ from ..core.roi import RoiSolver
 from ..core.scenes import CONVENTIONAL, conventional_boundary, scene_from_config
 from ..core.solve import SolveError
 from .locate import Locator
-from .messages import compliance_from_cloud, deformation_to_cloud, displacements_from_cloud, forces_from_cloud
+from .messages import (DeformationPacker, compliance_from_cloud, deformation_to_cloud, displacements_from_cloud,
+                       forces_from_cloud)
 from .params import MODELS, SCENE, SNAP, Spec, choice, declare, follow, scene_config
 from .point_cloud import CloudError
 from .runtime import LATCHED, RELIABLE, BatchWorker
@@ -65,6 +66,7 @@ class DeformationServer(Node):
         self._frame, self._tol, self.snap = p["frame_id"], p["position_tolerance"], p["snap_distance"]
         follow(self, {"snap_distance": "snap"})
         self.locator = Locator(self.roi.mesh)
+        self._packer = DeformationPacker(self.roi.mesh.points)
         self.model = None                        # replaced whole, never mutated
         self.n_received = self.n_rejected = 0
         self.estimate_reset = False
@@ -123,16 +125,16 @@ class DeformationServer(Node):
         self.n_received += 1
         model = self.model                        # one reference for the whole answer
         header = Header(stamp=msg.header.stamp, frame_id=self._frame)
-        pts = self.roi.mesh.points
         try:
             if model is None:
                 raise CloudError("no compliance estimate received yet")
-            answer = deformation_to_cloud(header, pts, solve(model))      # packing can fail too (float32)
+            answer = self._packer.pack(header, solve(model))              # packing can fail too (float32)
         except (CloudError, ValueError, SolveError) as exc:
             self.n_rejected += 1
             self.get_logger().warning(f"query at t={msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d} "
                                       f"not answered: {exc}")
-            answer = deformation_to_cloud(header, pts[:0], pts[:0])
+            empty = self.roi.mesh.points[:0]
+            answer = deformation_to_cloud(header, empty, empty)
         self._pub.publish(answer)
 
     def _on_status(self, request, response):
