@@ -102,20 +102,21 @@ def table3d(phantom3d):
     return phantom_table(phantom3d, SMALL, trials=2, seed=3)
 
 
+def _assert_noise_target(res, ratio):
+    """Issue 3's target: at SNR 20 on diff1, the default's error is at most ``ratio`` x ``bottom``'s."""
+    r = res["rows"]["diff1"]
+    assert r["noisy"][DEFAULT]["mean"] <= ratio * r["baselines"]["bottom"], (r["noisy"][DEFAULT], r["baselines"])
+
+
 def test_table1a_2d_orderings(phantom2d):
-    _assert_table_a(phantom_table(phantom2d, SMALL, trials=2, seed=3))
+    res = phantom_table(phantom2d, SMALL, trials=2, seed=3)
+    _assert_table_a(res)
+    _assert_noise_target(res, 0.5)
 
 
 def test_table1a_3d_orderings(table3d):
-    _assert_table_a(table3d, rows=("same", "diff2"))
-    r = table3d["rows"]["diff1"]
-    assert r["clean"]["paper_diag"] < min(r["baselines"].values()), r
-
-
-@pytest.mark.xfail(strict=True, reason="open (issues 3 and 4): on the 3D phantom's diff1 row the default "
-                   "output-error diag fit (about 12-13 %) does not beat the bottom baseline (11.7 %)")
-def test_table1a_3d_diff1_default_beats_baselines(table3d):
-    _assert_table_a(table3d, rows=("diff1",))
+    _assert_table_a(table3d)
+    _assert_noise_target(table3d, 0.6)
 
 
 def test_table1b_pelvis_orderings(pelvis):

@@ -6,6 +6,10 @@ File format (JSON, UTF-8)::
      "nodes": [i, ...],                  # ROI node indices
      "blocks": [[[kxx, kxy, kxz], ...], ...],  # N/m, one symmetric d x d block per node
      "meta": {...}}                      # free-form: estimator state, observation count
+
+A coupled compliance (:class:`CoupledCompliance`, model ``"coupled"``) also has the field
+``"matrix"``: the dense symmetric PSD stiffness (N/m) on the DOFs of ``nodes`` (node-major, d |nodes|
+square); its ``"blocks"`` are that matrix's node-diagonal blocks, for readers that only use those.
 """
 from __future__ import annotations
 
@@ -47,8 +51,10 @@ class Compliance:
         if uniq.size != self.nodes.size or (uniq.size and uniq[0] < 0):
             raise ValueError(f"compliance nodes must be distinct and non-negative; repeated: "
                              f"{uniq[counts > 1][:10].tolist()}, smallest: {uniq[:1].tolist()}")
-        if self.model not in ("diag", "block"):
-            raise ValueError(f"compliance model must be 'diag' or 'block', got {self.model!r}")
+        if self.model not in self._MODELS:
+            raise ValueError(f"compliance model must be one of {self._MODELS}, got {self.model!r}")
+
+    _MODELS = ("diag", "block")
 
     @property
     def dim(self) -> int:
@@ -100,8 +106,11 @@ class Compliance:
             raise ValueError(f"field 'blocks' must have shape ({nodes.size}, {d}, {d}) for {nodes.size} nodes "
                              f"in {d}D, got {blocks.shape}")
         model = data.get("model", "block")
+        if model == "coupled":
+            return CoupledCompliance.from_matrix(nodes.astype(np.int64), _matrix_field(data, nodes.size * d), d,
+                                                 dict(data.get("meta", {})))
         if model not in ("diag", "block"):
-            raise ValueError(f"field 'model' must be 'diag' or 'block', got {model!r}")
+            raise ValueError(f"field 'model' must be 'diag', 'block' or 'coupled', got {model!r}")
         return cls(nodes.astype(np.int64), blocks, model, dict(data.get("meta", {})))
 
     @classmethod
@@ -109,6 +118,59 @@ class Compliance:
         """Read a file written by :meth:`save`."""
         with open(path, encoding="utf-8") as fh:
             return cls.from_dict(json.load(fh))
+
+
+class CoupledCompliance(Compliance):
+    """A dense symmetric PSD stiffness ``coupled`` (N/m) on the DOFs of ``nodes``: springs that also
+    couple different interface nodes.  ``blocks`` holds its node-diagonal blocks."""
+
+    _MODELS = ("coupled",)
+
+    def __init__(self, nodes, coupled, dim: int, meta: dict | None = None):
+        nodes = np.asarray(nodes, dtype=np.int64).ravel()
+        coupled = np.asarray(coupled, dtype=float)
+        k = nodes.size * dim
+        if coupled.shape != (k, k):
+            raise ValueError(f"coupled compliance must be ({k}, {k}) for {nodes.size} nodes in {dim}D, "
+                             f"got {coupled.shape}")
+        if not np.isfinite(coupled).all():
+            raise ValueError("coupled compliance has non-finite entries")
+        scale = np.abs(coupled).max(initial=0.0)
+        if np.abs(coupled - coupled.T).max(initial=0.0) > 1e-9 * scale:
+            raise ValueError("coupled compliance is not symmetric")
+        self.coupled = 0.5 * (coupled + coupled.T)
+        super().__init__(nodes, blocks_from_matrix(self.coupled, np.arange(nodes.size), dim), "coupled",
+                         dict(meta or {}))
+
+    @classmethod
+    def from_matrix(cls, nodes, coupled, dim: int, meta=None) -> "CoupledCompliance":
+        """The same as the constructor (named for symmetry with :meth:`Compliance.from_dict`)."""
+        return cls(nodes, coupled, dim, meta)
+
+    def matrix(self, n_nodes: int) -> sp.csr_matrix:
+        """The coupled compliance as a sparse (n_nodes d, n_nodes d) matrix (dense on the interface)."""
+        dofs = element_dofs(self.nodes[:, None], self.dim).ravel()
+        return scatter_blocks(dofs[None, :], self.coupled[None], n_nodes * self.dim)
+
+    def min_eigenvalue(self) -> float:
+        """Smallest eigenvalue of the coupled matrix (>= 0 for a physical compliance)."""
+        return float(np.linalg.eigvalsh(self.coupled).min()) if self.nodes.size else 0.0
+
+    def to_dict(self) -> dict:
+        """JSON-ready dictionary: the node-wise format plus the field ``"matrix"``."""
+        return dict(super().to_dict(), matrix=self.coupled.tolist())
+
+
+def _matrix_field(data: dict, k: int) -> np.ndarray:
+    if "matrix" not in data:
+        raise ValueError("a 'coupled' compliance file lacks the field 'matrix'")
+    try:
+        C = np.asarray(data["matrix"], float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"field 'matrix' must be a numeric array ({exc})") from None
+    if C.shape != (k, k):
+        raise ValueError(f"field 'matrix' must have shape ({k}, {k}), got {C.shape}")
+    return C
 
 
 def _sym(a: np.ndarray) -> np.ndarray:

@@ -1,21 +1,24 @@
 """Named estimators, so experiments, benchmarks and nodes pick one by a string.
 
 ``paper_diag`` / ``paper_block``: the paper's equation-error fit (PSD-constrained);
-``oe_diag`` / ``oe_block``: the output-error (displacement-space) fit.  ``DEFAULT`` is the package's
+``oe_diag`` / ``oe_block``: the output-error (displacement-space) fit of node-wise springs;
+``oe_padding``: the output-error fit of a coupled compliance (moduli of condensed virtual paddings).  ``DEFAULT`` is the package's
 default estimator (see README, "Choosing an estimator").
 """
 from __future__ import annotations
 
 from .estimators import EquationErrorEstimator
 from .output_error import OutputErrorEstimator
+from .padding_fit import PaddingEstimator
 
 ESTIMATORS = {
     "paper_diag": lambda roi, **kw: EquationErrorEstimator(roi, "diag", **kw),
     "paper_block": lambda roi, **kw: EquationErrorEstimator(roi, "block", **kw),
     "oe_diag": lambda roi, **kw: OutputErrorEstimator(roi, "diag", **kw),
     "oe_block": lambda roi, **kw: OutputErrorEstimator(roi, "block", **kw),
+    "oe_padding": lambda roi, **kw: PaddingEstimator(roi, **kw),
 }
-DEFAULT = "oe_diag"
+DEFAULT = "oe_padding"
 
 
 def make_estimator(name: str, roi, **kwargs):

@@ -1,0 +1,205 @@
+"""A coupled compliance model class: condensed virtual paddings, one per held face group.
+
+Node-wise springs cannot carry load from one interface node to another, and with the few independent
+observations a probe gives (one node: d fields) no fit can make them transfer to another probe site
+(README, "Choosing an estimator").  This module builds a small dictionary of coupled, symmetric PSD
+interface stiffnesses ``C_k`` (N/m per Pa of modulus) that an estimator combines with non-negative
+weights (moduli, Pa): ``C = sum_k w_k C_k`` (:mod:`.padding_fit`).
+
+Each ``C_k`` is the exact static condensation onto the interface of a *virtual padding*: a layer of
+linear elements extruded outward from the ROI's interface faces along smoothed vertex normals, of
+thickness ``H`` and unit Young's modulus (Poisson's ratio of the ROI), whose far face is held on one
+group of faces (faces grouped by the sign and axis of their outward normal, e.g. ``-z``) and free
+elsewhere, or held everywhere (group ``all``).  A padding held below and free at the sides carries a
+side's vertical load down to its base, as surrounding tissue does; the weights say how stiff each
+such path is.  The padding never enters the ROI solve: only its condensed ``C`` does.
+
+One sparse factorisation per thickness condenses the padding onto interface + far-face DOFs; each
+group's ``C_k`` is then a small dense Schur complement of that.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+
+from .assembly import stiffness
+from .condensation import schur_complement
+from .materials import Material
+from .mesh import Mesh
+from .scene import RoiModel
+from .solve import node_dofs
+
+log = logging.getLogger(__name__)
+
+AXES = "xyz"
+THICKNESSES = (0.5, 1.0)           # default padding thicknesses, fractions of the ROI's median extent
+
+
+@dataclass
+class PaddingBasis:
+    """Basis matrices ``mats[k]`` (m d x m d, N/m per Pa) on ``node_dofs(nodes)``, labelled ``labels[k]``
+    (``(thickness_m, group)``)."""
+
+    nodes: np.ndarray
+    mats: np.ndarray
+    labels: list
+
+    def matrix(self, weights) -> np.ndarray:
+        """``sum_k weights[k] mats[k]`` (dense, on the basis' interface DOFs)."""
+        return np.tensordot(np.asarray(weights, float), self.mats, axes=1)
+
+
+def interface_faces(roi: RoiModel):
+    """Boundary facets of the ROI shared with the exterior: every node an interface or fixed node, at
+    least one an interface node.  Returns ``(faces (f, d), normals (f, d) unit outward, sizes (f,))``
+    (sizes: edge length in 2D, triangle area in 3D)."""
+    cells, d = roi.mesh.cells, roi.dim
+    facets = np.concatenate([np.delete(cells, j, axis=1) for j in range(d + 1)])
+    opposite = np.concatenate([cells[:, j] for j in range(d + 1)])
+    _, first, counts = np.unique(np.sort(facets, axis=1), axis=0, return_index=True, return_counts=True)
+    once = first[counts == 1]
+    faces, opposite = facets[once], opposite[once]
+    keep = np.isin(faces, np.union1d(roi.interface, roi.fixed)).all(axis=1) & \
+        np.isin(faces, roi.interface).any(axis=1)
+    faces, opposite = faces[keep], opposite[keep]
+    p = roi.mesh.points
+    if d == 2:
+        t = p[faces[:, 1]] - p[faces[:, 0]]
+        n = np.stack([t[:, 1], -t[:, 0]], axis=1)
+    else:
+        n = 0.5 * np.cross(p[faces[:, 1]] - p[faces[:, 0]], p[faces[:, 2]] - p[faces[:, 0]])
+    n[np.einsum("ij,ij->i", n, p[faces[:, 0]] - p[opposite]) < 0] *= -1
+    size = np.linalg.norm(n, axis=1)
+    return faces, n / size[:, None], size
+
+
+def face_groups(normals: np.ndarray) -> np.ndarray:
+    """Group label of each face: the sign and axis of its normal's largest component (``'-z'``)."""
+    axis = np.argmax(np.abs(normals), axis=1)
+    sign = np.where(normals[np.arange(len(normals)), axis] > 0, "+", "-")
+    return np.char.add(sign, np.array(list(AXES))[axis])
+
+
+def vertex_normals(faces, normals, sizes, n_points: int, smoothing: int = 2) -> np.ndarray:
+    """Size-weighted unit normals at every point (zero off the faces), smoothed ``smoothing`` times by
+    averaging over the faces around each vertex (straightens the normals of a ragged, voxel-like cut)."""
+    face_n = normals
+    for _ in range(smoothing + 1):
+        acc = np.zeros((n_points, normals.shape[1]))
+        for k in range(faces.shape[1]):
+            np.add.at(acc, faces[:, k], face_n * sizes[:, None])
+        length = np.linalg.norm(acc, axis=1, keepdims=True)
+        vn = np.divide(acc, length, out=np.zeros_like(acc), where=length > 0)
+        face_n = vn[faces].mean(axis=1)
+    return vn
+
+
+def _prisms(faces_local, m: int, layers: int, d: int) -> np.ndarray:
+    """Simplices filling the extruded layers (vertex v of layer l is ``l m + v``).  Each prism is split by
+    the sorted-vertex rule, so neighbouring prisms share their quadrilateral faces' diagonals."""
+    f = np.sort(faces_local, axis=1)
+    out = []
+    for layer in range(layers):
+        lo = f + layer * m
+        hi = lo + m
+        if d == 2:
+            a, b = lo.T
+            out += [np.stack([a, b, hi[:, 1]], 1), np.stack([a, hi[:, 0], hi[:, 1]], 1)]
+        else:
+            a, b, c = lo.T
+            a2, b2, c2 = hi.T
+            out += [np.stack([a, b, c, c2], 1), np.stack([a, b, b2, c2], 1), np.stack([a, a2, b2, c2], 1)]
+    cells = np.concatenate(out)
+    return cells
+
+
+def _orient(points, cells):
+    """Swap two vertices of negatively oriented simplices (the padding's elements are built unoriented)."""
+    x = points[cells]
+    jac = x[:, 1:, :] - x[:, :1, :]
+    flip = np.linalg.det(jac) < 0
+    cells[flip, :2] = cells[flip][:, [1, 0]]
+    return cells
+
+
+def padding_layer(roi: RoiModel, thickness: float, faces, normals, sizes):
+    """The extruded padding: ``(Mesh, iface (m,) ROI nodes = its layer 0, layers)``."""
+    d = roi.dim
+    iface = np.unique(faces)
+    vn = vertex_normals(faces, normals, sizes, roi.mesh.n_nodes)[iface]
+    local = np.full(roi.mesh.n_nodes, -1)
+    local[iface] = np.arange(iface.size)
+    spacing = float(np.median(sizes if d == 2 else np.sqrt(2.0 * sizes)))
+    layers = max(2, int(np.ceil(thickness / spacing)))
+    offsets = np.linspace(0.0, thickness, layers + 1)
+    points = np.concatenate([roi.mesh.points[iface] + s * vn for s in offsets])
+    cells = _orient(points, _prisms(local[faces], iface.size, layers, d))
+    return Mesh(points, cells, np.ones(len(cells), np.int64), {}), iface, layers
+
+
+def _poisson(roi: RoiModel) -> float:
+    """Poisson's ratio of the padding: the median over the ROI's elements (one of the ROI's own values)."""
+    return float(np.median([roi.materials[int(k)].nu for k in np.unique(roi.mesh.labels)
+                            for _ in range(int(np.sum(roi.mesh.labels == k)))]))
+
+
+def cached_basis(roi: RoiModel, thicknesses=THICKNESSES) -> PaddingBasis:
+    """:func:`padding_basis` of ``roi``, built once per ROI object and thicknesses (kept on the ROI)."""
+    cache = roi.__dict__.setdefault("_padding_bases", {})
+    key = tuple(float(t) for t in thicknesses)
+    if key not in cache:
+        cache[key] = padding_basis(roi, key)
+    return cache[key]
+
+
+def padding_basis(roi: RoiModel, thicknesses=THICKNESSES, groups=None) -> PaddingBasis:
+    """The dictionary of condensed paddings of ``roi``: for each thickness (fraction of the ROI's median
+    extent) one matrix per face group held (``groups``: default every group present), one held
+    everywhere (``all``) and, when the ROI has fixed nodes on its interface faces, one whose far face is
+    free (``free``: held only where it continues the ROI's fixed boundary).  Padding nodes extruded from the ROI's fixed nodes are held in every layer, so the
+    padding continues the ROI's held boundary (a column standing on a fixed base gets side paddings that
+    stand on it too).  Raises ValueError when the ROI has no interface faces."""
+    faces, normals, sizes = interface_faces(roi)
+    if faces.size == 0:
+        raise ValueError("the ROI has no interface faces (boundary facets whose nodes are interface or fixed "
+                         "nodes, at least one interface): a padding cannot be attached")
+    d = roi.dim
+    extent = float(np.median(np.ptp(roi.mesh.points, axis=0)))
+    labels_f = face_groups(normals)
+    present = sorted(set(labels_f.tolist())) if groups is None else list(groups)
+    material = {1: Material(1.0, _poisson(roi))}
+    mats, labels = [], []
+    for frac in thicknesses:
+        H = float(frac) * extent
+        mesh, iface, layers = padding_layer(roi, H, faces, normals, sizes)
+        m = iface.size
+        moving = np.flatnonzero(~np.isin(iface, roi.fixed))         # layer-0 positions that are not held
+        K = sp.csr_matrix(stiffness(mesh, material, roi.plane, roi.thickness))
+        inner = (np.arange(1, layers)[:, None] * m + moving).ravel()
+        far = layers * m + moving
+        S = schur_complement(K, node_dofs(np.concatenate([moving, far]), d), node_dofs(inner, d))
+        S = 0.5 * (S + S.T)
+        local = np.full(roi.mesh.n_nodes, -1)
+        local[iface] = np.arange(m)
+        variants = present + ["all"] + (["free"] if moving.size < m else [])
+        for g in variants:
+            held = np.isin(moving, local[faces[labels_f == g]]) if g in present else np.full(moving.size, g == "all")
+            mats.append(_hold(S, moving.size * d, node_dofs(np.flatnonzero(~held), d) + moving.size * d))
+            labels.append((H, g))
+        log.info("padding %.4g m: %d layers, %d elements, %d basis matrices", H, layers, len(mesh.cells),
+                 len(variants))
+    return PaddingBasis(iface[moving], np.stack(mats), labels)
+
+
+def _hold(S: np.ndarray, n_keep: int, free) -> np.ndarray:
+    """Interface block of S with the far DOFs not in ``free`` held and those in ``free`` condensed out."""
+    keep = np.arange(n_keep)
+    C = S[np.ix_(keep, keep)]
+    if free.size:
+        factor = sla.cho_factor(S[np.ix_(free, free)])
+        C = C - S[np.ix_(keep, free)] @ sla.cho_solve(factor, S[np.ix_(free, keep)])
+    return 0.5 * (C + C.T)
