@@ -117,11 +117,16 @@ class Prober:
 
     def __init__(self, node, query_topic, answer_topic, frame_id, probe_node, tag):
         from sensor_msgs.msg import PointCloud2
+        from std_msgs.msg import Header
 
+        from ..ros.messages import query_to_cloud
         from ..ros.runtime import RELIABLE
         self.pub = node.create_publisher(PointCloud2, query_topic, RELIABLE)
         self.sub = node.create_subscription(PointCloud2, answer_topic, self._on_answer, RELIABLE)
-        self.frame_id, self.probe, self.tag = frame_id, probe_node, tag
+        self.tag = tag
+        # The same query every time (0.5 N at the probe node): built once, only the stamp changes.
+        self.query = query_to_cloud(Header(frame_id=frame_id), "force", [[0.0, 0.0, 0.5]], nodes=[probe_node])
+        self.query.header.stamp.sec = tag
         self.reset()
 
     def reset(self):
@@ -133,15 +138,11 @@ class Prober:
         return self.pub.get_subscription_count() > 0 and self.sub.get_publisher_count() > 0
 
     def send(self) -> int:
-        from std_msgs.msg import Header
-
-        from ..ros.messages import query_to_cloud
+        """Publish the query with stamp (tag, next seq); returns the seq."""
         seq, self.seq = self.seq, self.seq + 1
-        header = Header(frame_id=self.frame_id)
-        header.stamp.sec, header.stamp.nanosec = self.tag, seq
-        msg = query_to_cloud(header, "force", [[0.0, 0.0, 0.5]], nodes=[self.probe])
+        self.query.header.stamp.nanosec = seq
         self.sent[seq] = time.perf_counter()
-        self.pub.publish(msg)
+        self.pub.publish(self.query)
         return seq
 
     def _on_answer(self, msg):
@@ -262,8 +263,8 @@ def server_compute(scene, p, comp, probe, count=300) -> dict:
 
     from ..core.roi import RoiSolver
     from ..ros.locate import Locator
-    from ..ros.messages import deformation_to_cloud, forces_from_cloud, query_to_cloud
-    solver, locator, pts = RoiSolver(scene.roi, comp), Locator(scene.roi.mesh), scene.roi.mesh.points
+    from ..ros.messages import DeformationPacker, forces_from_cloud, query_to_cloud
+    solver, locator, packer = RoiSolver(scene.roi, comp), Locator(scene.roi.mesh), DeformationPacker(scene.roi.mesh.points)
     header = Header(frame_id=p["frame_id"])
     msg = query_to_cloud(header, "force", [[0.0, 0.0, 0.5]], nodes=[probe])
     times = {"parse": [], "solve": [], "pack": []}
@@ -273,7 +274,7 @@ def server_compute(scene, p, comp, probe, count=300) -> dict:
         t1 = time.perf_counter()
         u = solver.solve(forces=f)
         t2 = time.perf_counter()
-        deformation_to_cloud(header, pts, u)
+        packer.pack(header, u)
         t3 = time.perf_counter()
         for k, dt in zip(times, (t1 - t0, t2 - t1, t3 - t2)):
             times[k].append(dt)
