@@ -36,7 +36,7 @@ from .core.roi import delta
 from .core.interactions import NEEDLE_TIP_DISPLACEMENT as TARGET, needle_load
 from .core.scenes import scene_from_config
 from .demo_plot import plot
-from .ros.client import DeformationClient, wait
+from .ros.client import DeformationClient, scan_until_observed, wait
 from .ros.params import config_file, read_params_file, scene_config
 from .ros.runtime import RELIABLE
 
@@ -86,6 +86,13 @@ def poll(condition, timeout: float, what: str, period: float = 0.05):
         if time.monotonic() > deadline:
             raise RuntimeError(f"timed out waiting for {what}")
         time.sleep(period)
+
+
+def _settle(condition, timeout: float) -> None:
+    """Poll ``condition`` for at most ``timeout`` s; a timeout is no error (the caller checks again)."""
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.1)
 
 
 def start(scene: dict, params: Path, tmp: Path, logs: Path, snr: float) -> list:
@@ -150,27 +157,15 @@ class Demo:
         return [json.loads(self.call(c).message)["received"] for c in self.estimators]
 
     def scan(self, wanted: int = 3, max_scans: int = 6) -> int:
-        """Scan until every estimator has taken ``wanted`` observations, the last one included.
-
-        The graph can list an estimator's subscription before the scanner's writer has matched it, and a
-        volatile observation sent in between is lost to that estimator; so a scan is repeated (bounded).
-        Returns the number of scans.
+        """Scan until every estimator has taken ``wanted`` observations, the last one included (a scan an
+        estimator missed is repeated: :func:`.ros.client.scan_until_observed`).  Returns the number of scans.
         """
-        counts = self.received()
-        for scans in range(1, max_scans + 1):
+        def one_scan():
             result = self.call(self.scan_client)
             if not result.success:
                 raise RuntimeError(f"scan failed: {result.message}")
             print("  " + result.message)
-            target = [c + 1 for c in counts]
-            try:
-                poll(lambda: all(n >= t for n, t in zip(self.received(), target)), 5, "the estimators", 0.1)
-            except RuntimeError:
-                pass
-            counts = self.received()
-            if all(n >= t for n, t in zip(counts, target)) and min(counts) >= wanted:
-                return scans
-        raise RuntimeError(f"estimators took {counts} observations of {max_scans} scans")
+        return scan_until_observed(one_scan, self.received, _settle, wanted, max_scans)
 
     def served_stamp(self, label):
         """Stamp of the compliance the server ``label`` runs on (None: none or conventional)."""

@@ -22,7 +22,7 @@ from std_srvs.srv import Trigger
 from cbc_ros.core.roi import RoiSolver
 from cbc_ros.core.scenes import scene_from_config
 from cbc_ros.core.solve import LinearSolver, node_dofs
-from cbc_ros.ros.client import DeformationClient
+from cbc_ros.ros.client import DeformationClient, scan_until_observed
 from cbc_ros.ros.messages import compliance_from_cloud
 from cbc_ros.ros.runtime import LATCHED, RELIABLE
 from ros_harness import SMALL, Harness
@@ -94,16 +94,14 @@ def test_executables_answer_restart_and_exit_cleanly(h, tmp_path):
                             and node.count_subscribers("compliance") >= 2, 30), _dump(procs)
         est = node.create_client(Trigger, "compliance_estimator/status")
         assert h.spin_until(est.service_is_ready, 30), _dump(procs)
-        received = lambda: json.loads(h.call(est, Trigger.Request()).message)["received"]  # noqa: E731
-        # The graph can list the estimator's subscription before the scanner's writer has matched it, and
-        # a volatile message sent in between is lost; scan until the estimator has taken two (bounded).
-        got, scans = 0, 0
-        while got < 2 and scans < 8:
+        received = lambda: [json.loads(h.call(est, Trigger.Request()).message)["received"]]  # noqa: E731
+
+        def one_scan():
             assert h.call(scan, Trigger.Request()).success
-            scans += 1
-            h.spin_until(lambda: received() > got, 5)
-            got = received()
-        assert got >= 2, f"estimator took {got} of {scans} scans\n{_dump(procs)}"
+        try:                                    # a scan the estimator missed is repeated (bounded)
+            scans = scan_until_observed(one_scan, received, h.spin_until, wanted=2, max_scans=8)
+        except RuntimeError as exc:
+            pytest.fail(f"{exc}\n{_dump(procs)}")
         assert h.spin_until(lambda: len(observed) == scans)
         last = [observed[-1].header.stamp.sec, observed[-1].header.stamp.nanosec]
         seen = []

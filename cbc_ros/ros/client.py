@@ -129,6 +129,27 @@ _LAST = [0]                                   # newest stamp handed out (ns), pe
 _STAMP_LOCK = threading.Lock()
 
 
+def scan_until_observed(scan, received, wait_until, wanted: int = 1, max_scans: int = 6,
+                        settle: float = 5.0) -> int:
+    """Trigger scans until every estimator has taken ``wanted`` observations, the last scan's included.
+
+    The graph can list an estimator's subscription before the scanner's writer has matched it, and a
+    volatile observation sent in between is lost to that estimator; so a scan is repeated (bounded).
+    ``scan()`` triggers one scan (raising if it fails); ``received()`` lists every estimator's count of
+    observations taken in; ``wait_until(condition, timeout)`` spins or polls until ``condition()`` or the
+    timeout, whichever comes first.  Returns the number of scans; RuntimeError after ``max_scans``.
+    """
+    counts = list(received())
+    for scans in range(1, max_scans + 1):
+        scan()
+        target = [c + 1 for c in counts]
+        wait_until(lambda: all(n >= t for n, t in zip(received(), target)), settle)
+        counts = list(received())
+        if all(n >= t for n, t in zip(counts, target)) and min(counts) >= wanted:
+            return scans
+    raise RuntimeError(f"estimators took {counts} observations of {max_scans} scans")
+
+
 def wait(future: Future, timeout: float | None = None):
     """Block until ``future`` is done and return its result (re-raising its exception).
 
