@@ -196,25 +196,26 @@ def cpu_seconds(pid: int) -> float:
 
 
 def sustained(executor, prober, pid, duration, rate=1000.0) -> dict:
-    """Queries at ``rate`` Hz for ``duration`` s; counts, latency, server VmRSS start/end."""
+    """``duration * rate`` queries, query k due at k / rate s (a late one goes out at once, so the schedule
+    catches up); counts, latency, CPU, server VmRSS start/end."""
     prober.reset()
-    rss0, period, t0 = vmrss_kib(pid), 1.0 / rate, time.perf_counter()
-    cpu0, own0 = cpu_seconds(pid), time.process_time()
-    next_t, end = t0, t0 + duration
-    while (now := time.perf_counter()) < end:
-        if now >= next_t:
-            prober.send()
-            next_t += period
-        else:
-            executor.spin_once(timeout_sec=next_t - now)
-    cpu = {"server_cpu_fraction": (cpu_seconds(pid) - cpu0) / duration,
-           "bench_cpu_fraction": (time.process_time() - own0) / duration}
+    count, period = int(round(duration * rate)), 1.0 / rate
+    rss0, cpu0, own0, t0 = vmrss_kib(pid), cpu_seconds(pid), time.process_time(), time.perf_counter()
+    for k in range(count):
+        due = t0 + k * period
+        while (now := time.perf_counter()) < due:
+            executor.spin_once(timeout_sec=due - now)
+        prober.send()
+    elapsed = time.perf_counter() - t0 + period
+    cpu = {"server_cpu_fraction": (cpu_seconds(pid) - cpu0) / elapsed,
+           "bench_cpu_fraction": (time.process_time() - own0) / elapsed}
     spin_until(executor, lambda: len(prober.latency) >= prober.seq, 5.0)
     rss1 = vmrss_kib(pid)
     sent, got = prober.seq, len(prober.latency)
-    return {"duration_s": duration, "rate_hz": rate, "sent": sent, "received": got, "lost": sent - got,
+    return {"duration_s": duration, "elapsed_s": elapsed, "rate_hz": rate, "sent": sent, "received": got,
+            "lost": sent - got,
             "out_of_order": prober.out_of_order, "rejected": prober.empty, "duplicates": prober.duplicates,
-            "achieved_rate_hz": sent / duration, "latency": stats_ms(list(prober.latency.values())),
+            "achieved_rate_hz": sent / elapsed, "latency": stats_ms(list(prober.latency.values())),
             "vmrss_kib_start": rss0, "vmrss_kib_end": rss1, **cpu,
             "met": bool(sent == got and prober.out_of_order == 0 and prober.empty == 0)}
 
