@@ -1,7 +1,8 @@
 """``make demo``: palpate, estimate, insert a needle, and compare every model with the ground truth.
 
 Starts the nodes as processes on loopback DDS: ``phantom_scanner`` (the full model), two
-``compliance_estimator`` s (the default output-error fit; the paper's equation-error fit in namespace
+``compliance_estimator`` s (the default output-error fit of the coupled padding model; the paper's
+equation-error fit of diagonal springs, ``model: diag``, in namespace
 /paper) and one ``deformation_server`` per boundary condition (CBC with each estimate; each conventional
 baseline in a namespace of its own).  It triggers palpation scans (repeating one an estimator missed), waits until both CBC servers
 run on an estimate holding all three, sends needle-insertion force queries to every server and to the
@@ -100,10 +101,10 @@ def start(scene: dict, params: Path, tmp: Path, logs: Path, snr: float) -> list:
     procs = [Proc("phantom_scanner", "phantom_scanner", params, logs, "-p", f"snr:={snr}"),
              Proc("estimator_oe", "compliance_estimator", params, logs, "-p", f"state_file:={tmp / 'oe.json'}"),
              Proc("estimator_paper", "compliance_estimator", params, logs, "-r", "__ns:=/paper", "-r",
-                  "observations:=/observations", "-p", "estimator:=equation_error",
+                  "observations:=/observations", "-p", "estimator:=equation_error", "-p", "model:=diag",
                   "-p", f"state_file:={tmp / 'paper.json'}"),
              Proc("server_cbc", "deformation_server", params, logs),
-             Proc("server_paper", "deformation_server", params, logs, "-r", "__ns:=/paper")]
+             Proc("server_paper", "deformation_server", params, logs, "-r", "__ns:=/paper", "-p", "model:=diag")]
     for b in scene["baselines"]:
         procs.append(Proc(f"server_{b}", "deformation_server", params, logs, "-r", f"__ns:=/{b}",
                           "-p", f"boundary:={b}"))
@@ -216,7 +217,7 @@ def run(args) -> int:
     roi = scene.roi
     out = Path(args.out)
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    setups = {"CBC output-error diag": "", "CBC paper diag": "/paper"}
+    setups = {"CBC output-error padding": "", "CBC paper diag": "/paper"}
     setups.update({f"conventional {b}": f"/{b}" for b in scene_def["baselines"]})
     with tempfile.TemporaryDirectory(prefix="cbc_demo_") as tmp:
         procs = start(scene_def, params, Path(tmp), out / "logs", args.snr)
@@ -237,7 +238,7 @@ def report(demo, scene_def, roi, procs, out, args, t_start) -> int:
           f"nodes, {roi.interface.size} on the interface; SNR {args.snr or 'none'})")
     scans = demo.scan()
     poll(lambda: len(demo.stamps) == scans, 10, "the observations")
-    for label in ("CBC output-error diag", "CBC paper diag"):
+    for label in ("CBC output-error padding", "CBC paper diag"):
         poll(lambda: demo.served_stamp(label) == demo.stamps[-1], 180, f"{label} to take in all three", 0.2)
     print(f"estimates in use after {time.monotonic() - t_start:.1f} s")
     entry, tip = np.array(scene_def["entry"]), np.array(scene_def["tip"])

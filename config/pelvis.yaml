@@ -14,7 +14,7 @@
       roi_field: roi
     # compliance_estimator
     estimator: output_error
-    model: diag
+    model: padding                      # coupled padding moduli (output_error only); or diag / block
     state_file: $ROS_HOME/cbc_ros/pelvis_compliance.json
     # deformation_server: cbc, or the conventional baselines only_bone / all (free_set stays free)
     boundary: cbc

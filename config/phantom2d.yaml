@@ -15,7 +15,7 @@
       plane: strain
       thickness: 0.01
     estimator: output_error
-    model: diag
+    model: padding                      # coupled padding moduli (output_error only); or diag / block
     state_file: $ROS_HOME/cbc_ros/phantom2d_compliance.json
     boundary: cbc                       # or bottom / all_fix
     snap_distance: 0.01

@@ -14,7 +14,7 @@
       fixed_sets: [min2]                # z = 0
       roi_box: [0.04, 0.04, 0.08, 0.10, 0.10, 0.16]
     estimator: output_error
-    model: diag
+    model: padding                      # coupled padding moduli (output_error only); or diag / block
     state_file: $ROS_HOME/cbc_ros/phantom3d_compliance.json
     boundary: cbc                       # or bottom / all_fix
     snap_distance: 0.006

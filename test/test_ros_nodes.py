@@ -44,7 +44,7 @@ class Rig:
         self.h = h
         self.scanner = h.add(PhantomScanner, scene)
         self.estimator = h.add(ComplianceEstimator, scene, {"state_file": str(state_file)}, estimator)
-        self.server = h.add(DeformationServer, scene)
+        self.server = h.add(DeformationServer, scene, {k: v for k, v in estimator.items() if k == "model"})
         self.node = h.plain_node("tester")
         self.observed = []
         self.node.create_subscription(PointCloud2, "observations", self.observed.append, RELIABLE)
@@ -111,7 +111,7 @@ def config_overrides(name: str) -> dict:
 
 def test_2d_phantom_config_end_to_end(h, tmp_path):
     cfg = config_overrides("phantom2d.yaml")
-    cfg.update(estimator="equation_error", frame_id="roi")
+    cfg.update(estimator="equation_error", model="diag", frame_id="roi")
     rig = Rig(h, cfg, tmp_path / "state.json")
     for _ in range(3):
         rig.scan()
@@ -264,7 +264,8 @@ def test_scanner_and_server_read_displacement_queries_with_the_same_snap_distanc
 
 
 def test_model_parameter_is_checked_and_no_compliance_message_kills_the_server(h, monkeypatch, capfd):
-    with pytest.raises(ParameterError, match="parameter 'model' must be one of \\['diag', 'block'\\], got 'full'"):
+    with pytest.raises(ParameterError,
+                       match="parameter 'model' must be one of \\['diag', 'block', 'padding'\\], got 'full'"):
         DeformationServer(context=h.context, parameter_overrides=[Parameter("model", value="full")])
     server = h.add(DeformationServer, SMALL)
     node = h.plain_node("tester")

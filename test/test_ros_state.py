@@ -25,7 +25,8 @@ def palpations(k):
     return out
 
 
-@pytest.mark.parametrize("kind, model", [("equation_error", "block"), ("output_error", "diag")])
+@pytest.mark.parametrize("kind, model", [("equation_error", "block"), ("output_error", "diag"),
+                                         ("output_error", "padding")])
 def test_saved_statistics_restore_exactly_and_the_stream_continues(tmp_path, kind, model):
     obs = palpations(3)
     a = state.make_estimator(kind, SCENE.roi, model, 0.0)
@@ -37,6 +38,9 @@ def test_saved_statistics_restore_exactly_and_the_stream_continues(tmp_path, kin
     comp = state.load(str(path), b)
     assert comp.meta["stamp"] == [5, 7] and b.n_observations == 2
     assert json.dumps(state.estimator_state(b), sort_keys=True) == json.dumps(state.estimator_state(a), sort_keys=True)
+    if model == "padding":                          # the coupled matrix itself is kept, not only its blocks
+        np.testing.assert_array_equal(comp.coupled, a.estimate().coupled)
+        np.testing.assert_array_equal(comp.nodes, a.basis.nodes)
     for est in (a, b):
         est.update(*obs[2])
     assert json.dumps(state.estimator_state(b), sort_keys=True) == json.dumps(state.estimator_state(a), sort_keys=True)
@@ -58,3 +62,19 @@ def test_state_of_another_estimator_or_roi_is_refused(tmp_path):
         state.load(str(path), state.make_estimator("equation_error", small.roi, "diag", 0.0))
     with pytest.raises(ValueError, match="estimator must be one of"):
         state.make_estimator("kalman", SCENE.roi, "diag", 0.0)
+    with pytest.raises(ValueError, match="model 'padding' needs estimator 'output_error'"):
+        state.make_estimator("equation_error", SCENE.roi, "padding", 0.0)
+
+
+def test_padding_state_is_refused_by_a_node_wise_estimator_and_the_other_way_round(tmp_path):
+    pad = state.make_estimator("output_error", SCENE.roi, "padding", 0.0)
+    diag = state.make_estimator("output_error", SCENE.roi, "diag", 0.0)
+    for est in (pad, diag):
+        for u, m in palpations(1):
+            est.update(u, m)
+        state.save(str(tmp_path / f"{est.model}.json"), est.estimate(), est, (0, 0))
+    for est, other in ((pad, "diag"), (diag, "coupled")):
+        fresh = state.make_estimator("output_error", SCENE.roi, "padding" if est is pad else "diag", 0.0)
+        with pytest.raises(ValueError, match=f"holds a '{other}' compliance; this estimator makes '{est.model}'"):
+            state.load(str(tmp_path / f"{other}.json"), fresh)
+        assert fresh.n_observations == 0

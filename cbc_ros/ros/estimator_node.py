@@ -1,7 +1,9 @@
 """The compliance_estimator node: observations in, the compliance estimate out (latched) and on disk.
 
 Topics: ``observations`` (sub, PointCloud2), ``compliance`` (pub, transient local, depth 1; header stamp
-= the newest observation taken in).  Services (std_srvs/Trigger): ``reset`` (forget every observation
+= the newest observation taken in; layout: node-wise springs for ``model`` 'diag' / 'block'
+(:func:`.messages.compliance_to_cloud`), padding moduli for the default 'padding'
+(:mod:`.padding_messages`)).  Services (std_srvs/Trigger): ``reset`` (forget every observation
 and delete the state file), ``~/status`` (JSON: observation count, rejected messages, estimator).
 Validation runs in the callback; updates and fits run on a worker thread, in arrival order (a burst
 of observations is fitted once).  A reset publishes an empty compliance cloud (the same fields, no
@@ -25,14 +27,17 @@ from std_srvs.srv import Trigger
 from ..core.scenes import scene_from_config
 from . import state
 from .messages import compliance_to_cloud, observation_from_cloud
-from .params import MODELS, SCENE, Spec, choice, declare, expand, scene_config
+from .padding_messages import padding_to_cloud, warm_up
+from .params import MODELS, SCENE, Spec, check_estimator_model, choice, declare, expand, scene_config
 from .point_cloud import CloudError
 from .runtime import LATCHED, RELIABLE, BatchWorker
 
 PARAMS = [
     Spec("estimator", "output_error", "'output_error' (noise-robust) or 'equation_error' (the paper's)"),
-    Spec("model", "diag", "spring block per interface node: 'diag' or 'block'"),
-    Spec("alpha", 0.0, "output_error: relative ridge weight towards the equation-error prior", 0.0, 1e6),
+    Spec("model", "padding", "'padding' (coupled: moduli of condensed virtual paddings; output_error only) or "
+         "a spring block per interface node: 'diag' or 'block'"),
+    Spec("alpha", 0.0, "output_error, models diag and block: relative ridge weight towards the equation-error "
+         "prior", 0.0, 1e6),
     Spec("persist", True, "keep the estimate and its statistics in state_file and reload them at start-up; "
          "false: nothing is read or written (persist:=false; an empty state_file cannot be given with -p)"),
     Spec("state_file", "$ROS_HOME/cbc_ros/compliance.json",
@@ -50,6 +55,8 @@ class ComplianceEstimator(Node):
         os.environ.setdefault("ROS_HOME", os.path.expanduser("~/.ros"))
         p = declare(self, SCENE + PARAMS)
         self._kind, model = choice(p, "estimator", state.ESTIMATORS), choice(p, "model", MODELS)
+        check_estimator_model(self._kind, model)
+        self._padding = model == "padding"
         self.roi = scene_from_config(scene_config(p)).roi
         self._frame, self._tol = p["frame_id"], p["position_tolerance"]
         self._path = expand(p["state_file"]) if p["persist"] and p["state_file"] else ""
@@ -60,6 +67,8 @@ class ComplianceEstimator(Node):
         self._pub = self.create_publisher(PointCloud2, "compliance", LATCHED)
         self._restore()
         self._worker = BatchWorker(self._handle, self._on_error, "compliance-fit")
+        if self._padding:
+            self._worker.put(("warm",))           # the padding basis (seconds in 3D) before the first fit
         self.create_subscription(PointCloud2, "observations", self._on_observation, RELIABLE)
         self.create_service(Trigger, "reset", self._on_reset)
         self.create_service(Trigger, "~/status", self._on_status)
@@ -107,7 +116,9 @@ class ComplianceEstimator(Node):
     def _handle(self, items):
         stamp, fresh = None, False
         for item in items:
-            if item[0] == "reset":
+            if item[0] == "warm":
+                warm_up(self.roi, self.estimator.thicknesses)
+            elif item[0] == "reset":
                 self.estimator.reset()
                 stamp, fresh = None, False
                 if self._path:
@@ -127,7 +138,11 @@ class ComplianceEstimator(Node):
         """Publish ``comp`` (None: the empty "no estimate" cloud) with ``stamp`` (sec, nanosec)."""
         header = Header(frame_id=self._frame)
         header.stamp.sec, header.stamp.nanosec = int(stamp[0]), int(stamp[1])
-        self._pub.publish(compliance_to_cloud(header, comp, self.roi.mesh.points))
+        if self._padding:
+            labels = self.estimator.basis.labels if comp is not None else ()
+            self._pub.publish(padding_to_cloud(header, comp, labels))
+        else:
+            self._pub.publish(compliance_to_cloud(header, comp, self.roi.mesh.points))
         self.latest = (comp, list(stamp)) if comp is not None else None
 
     def _now(self):

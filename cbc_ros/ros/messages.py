@@ -9,7 +9,8 @@ Layouts (what the nodes send):
 
 - observation: x y z (rest) ux uy uz float64, node uint32, manipulated uint8 (1 = probe applied here)
 - compliance: x y z float32, node uint32, kxx kyy kzz kxy kxz kyz float64 (N/m), one point per
-  interface node; the same fields with zero points: "no estimate" (the estimator was reset)
+  interface node; the same fields with zero points: "no estimate" (the estimator was reset).  The
+  coupled padding model has its own layout (thickness, group, weight): :mod:`.padding_messages`
 - force_query: x y z or node; fx fy fz (N).  Loads between nodes are spread by the shape functions.
 - displacement_query: x y z or node; dx dy dz (m).  Prescribed at the vertex of the element holding
   the point that is nearest to it (Euclidean), if within ``snap`` (m; parameter ``snap_distance`` of
@@ -25,7 +26,7 @@ import numpy as np
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 
-from ..core.compliance import Compliance
+from ..core.compliance import Compliance, CoupledCompliance
 from ..core.estimators import ObservationError, check_observation
 from .locate import OutsideMeshError
 from .point_cloud import CloudError, cloud_to_arrays, create_cloud
@@ -137,7 +138,14 @@ def observation_to_cloud(header, points, u, manipulated) -> object:
 
 
 def compliance_to_cloud(header, comp: Compliance | None, points) -> object:
-    """Compliance cloud: one point per interface node with its spring block (N/m); None: no points."""
+    """Compliance cloud: one point per interface node with its spring block (N/m); None: no points.
+
+    A :class:`CoupledCompliance` raises ValueError: its node blocks alone would drop the coupling (send
+    a padding estimate with :func:`cbc_ros.ros.padding_messages.padding_to_cloud`).
+    """
+    if isinstance(comp, CoupledCompliance):
+        raise ValueError("a coupled compliance cannot be sent as node-wise springs (the coupling between "
+                         "interface nodes would be lost): use padding_messages.padding_to_cloud")
     if comp is None:
         comp = Compliance(np.zeros(0, np.int64), np.zeros((0, points.shape[1], points.shape[1])))
     d = comp.dim

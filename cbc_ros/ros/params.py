@@ -10,7 +10,9 @@ from rclpy.exceptions import ParameterException
 
 from ..resources import config_file, resolve_mesh, share_dir  # noqa: F401  (part of this module's API)
 
-MODELS = ("diag", "block")             # compliance models: spring block per interface node
+#: Compliance models: a spring block per interface node ('diag', 'block'), or the coupled padding model
+#: (moduli of condensed virtual paddings, cbc_ros.core.padding; output_error only).  The default: 'padding'.
+MODELS = ("diag", "block", "padding")
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,14 @@ def choice(values: dict, name: str, allowed) -> str:
     if values[name] not in allowed:
         raise ParameterError(f"parameter {name!r} must be one of {list(allowed)}, got {values[name]!r}")
     return values[name]
+
+
+def check_estimator_model(estimator: str, model: str) -> None:
+    """ParameterError for a combination no estimator fits: the padding model is an output-error fit only."""
+    if model == "padding" and estimator != "output_error":
+        raise ParameterError(f"parameter 'model' 'padding' (the coupled padding model) needs estimator "
+                             f"'output_error', got estimator {estimator!r}; the equation-error fit is node-wise: "
+                             f"use model 'diag' or 'block' with it")
 
 
 def follow(node, attributes: dict) -> None:

@@ -30,16 +30,21 @@ from ..core.solve import SolveError
 from .locate import Locator
 from .messages import (DeformationPacker, compliance_from_cloud, deformation_to_cloud, displacements_from_cloud,
                        forces_from_cloud)
+from .padding_messages import PaddingEntries, padding_from_cloud, warm_up
 from .params import MODELS, SCENE, SNAP, Spec, choice, declare, follow, scene_config
 from .point_cloud import CloudError
 from .runtime import LATCHED, RELIABLE, BatchWorker
 
 PARAMS = [
     Spec("boundary", "cbc", f"'cbc' (the estimated compliance) or a conventional one: {', '.join(CONVENTIONAL)}"),
-    Spec("model", "diag", "label for the compliance model received: 'diag' or 'block' (informational)"),
+    Spec("model", "padding", "layout of the compliance received, as the estimator's model: 'padding' (padding "
+         "moduli; the basis is rebuilt from this ROI) or node-wise springs 'diag' / 'block'"),
     Spec("free_set", "skin", "boundary 'all': the node set left free (every other ROI surface node is fixed)"),
     SNAP,
 ]
+
+
+_WARM = object()                               # model-build item: build the padding basis now
 
 
 @dataclass(frozen=True)
@@ -73,6 +78,8 @@ class DeformationServer(Node):
         self._pub = self.create_publisher(PointCloud2, "deformation", RELIABLE)
         self._worker = BatchWorker(self._build, self._on_error, "model-build")
         if self.boundary == "cbc":
+            if self._model_name == "padding":
+                self._worker.put(_WARM)           # the padding basis (seconds in 3D), before the first estimate
             self.create_subscription(PointCloud2, "compliance", self._on_compliance, LATCHED)
         else:
             kw = conventional_boundary(self.roi, self.boundary, p["free_set"])
@@ -85,8 +92,11 @@ class DeformationServer(Node):
     def _on_compliance(self, msg):
         self.n_received += 1
         try:
-            comp = compliance_from_cloud(msg, self.roi, self.locator.nodes, self._frame, self._tol,
-                                         self._model_name, allow_empty=True)
+            if self._model_name == "padding":     # checked here; the basis is matched on the worker
+                comp = padding_from_cloud(msg, self.roi, self._frame, allow_empty=True)
+            else:
+                comp = compliance_from_cloud(msg, self.roi, self.locator.nodes, self._frame, self._tol,
+                                             self._model_name, allow_empty=True)
         except Exception as exc:  # noqa: BLE001  (whatever is wrong with a message, the server stays up)
             self.n_rejected += 1
             self.get_logger().warning(f"compliance dropped, model unchanged: {type(exc).__name__}: {exc}")
@@ -94,9 +104,16 @@ class DeformationServer(Node):
         self._worker.put(comp)                    # None (a reset) too: in order with the estimates
 
     def _build(self, items):
+        if any(i is _WARM for i in items):
+            warm_up(self.roi)
+            items = [i for i in items if i is not _WARM]
+            if not items:
+                return
         comps = [c for c in items if c is not None]
         if comps:
             comp = comps[-1]                      # older estimates in the batch are superseded
+            if isinstance(comp, PaddingEntries):
+                comp = comp.compliance(self.roi)  # basis built (cached) here, never in the query path
             solver = RoiSolver(self.roi, comp)
             version = self.model.version + 1 if self.model else 1
             self.model = Model(solver, version, "cbc", tuple(comp.meta["stamp"]))

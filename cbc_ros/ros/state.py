@@ -3,6 +3,8 @@
 The file is the :class:`Compliance` format (``cbc_ros.core.compliance``) with two more ``meta`` keys:
 ``estimator_state`` (the statistics, below) and ``stamp`` ([sec, nanosec] of the newest observation in
 it).  The state is the core estimator's ``state()`` plus ``kind`` ('equation_error' or 'output_error').
+The padding model (an output-error fit, ``kind`` 'output_error') is saved as a coupled compliance: the
+file's ``model`` is 'coupled' and its ``matrix`` the dense stiffness on the padding basis' nodes.
 """
 from __future__ import annotations
 
@@ -12,21 +14,33 @@ from pathlib import Path
 import numpy as np
 
 from ..core import registry
-from ..core.compliance import Compliance
+from ..core.compliance import Compliance, CoupledCompliance
 from ..core.estimators import EquationErrorEstimator
+from ..core.padding_fit import PaddingEstimator
 
 ESTIMATORS = ("output_error", "equation_error")
 
 
 def make_estimator(kind: str, roi, model: str, alpha: float):
-    """The core estimator ``kind`` ('output_error' or 'equation_error') for ``roi``."""
+    """The core estimator ``kind`` ('output_error' or 'equation_error') of ``model`` ('diag', 'block' or
+    'padding': output_error only; ``alpha`` is not used by it) for ``roi``."""
     if kind not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {kind!r}")
-    if model not in ("diag", "block"):
-        raise ValueError(f"model must be 'diag' or 'block', got {model!r}")
+    if model not in ("diag", "block", "padding"):
+        raise ValueError(f"model must be 'diag', 'block' or 'padding', got {model!r}")
+    if model == "padding":
+        if kind != "output_error":
+            raise ValueError(f"model 'padding' needs estimator 'output_error', got {kind!r}")
+        return registry.make_estimator("oe_padding", roi)
     if kind == "output_error":
         return registry.make_estimator(f"oe_{model}", roi, alpha=alpha)
     return registry.make_estimator(f"paper_{model}", roi)
+
+
+def estimate_nodes(est):
+    """The nodes ``est``'s estimates live on: the padding basis' nodes (built if need be: seconds in 3D)
+    for the padding model, else the interface nodes."""
+    return est.basis.nodes if isinstance(est, PaddingEstimator) else est.nodes
 
 
 def _kind(est) -> str:
@@ -50,7 +64,10 @@ def save(path: str, comp: Compliance, est, stamp) -> None:
     """Write the estimate and the estimator state atomically (parent directories created)."""
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     meta = dict(comp.meta, estimator_state=estimator_state(est), stamp=list(stamp))
-    Compliance(comp.nodes, comp.blocks, comp.model, meta).save(path)
+    if isinstance(comp, CoupledCompliance):
+        CoupledCompliance(comp.nodes, comp.coupled, comp.dim, meta).save(path)
+    else:
+        Compliance(comp.nodes, comp.blocks, comp.model, meta).save(path)
 
 
 def load(path: str, est) -> Compliance | None:
@@ -58,7 +75,9 @@ def load(path: str, est) -> Compliance | None:
     if not os.path.exists(path):
         return None
     comp = Compliance.load(path)
-    if comp.dim != est.roi.dim or not np.array_equal(comp.nodes, est.nodes):
+    if comp.model != est.model:
+        raise ValueError(f"it holds a {comp.model!r} compliance; this estimator makes {est.model!r} ones")
+    if comp.dim != est.roi.dim or not np.array_equal(comp.nodes, estimate_nodes(est)):
         raise ValueError("it holds springs for another interface node set")
     load_estimator_state(est, comp.meta.get("estimator_state", {}))
     return comp
