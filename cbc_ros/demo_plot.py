@@ -14,8 +14,8 @@ def plot(roi, entry, tip, answers, baseline, path: Path) -> Path:
 
     p = roi.mesh.points
     slab = np.abs(p[:, 0] - entry[0]) < 0.006
-    panels = [("ground truth (full model)", answers["truth"]), ("CBC output-error diag",
-              answers["CBC output-error diag"]), (baseline, answers[baseline])]
+    panels = [("ground truth (full model)", answers["truth"]), ("CBC output-error padding",
+              answers["CBC output-error padding"]), (baseline, answers[baseline])]
     vmax = 1e3 * max(np.linalg.norm(u[slab], axis=1).max() for _, u in panels)
     fig, axes = plt.subplots(1, 3, figsize=(10, 5.6), sharex=True, sharey=True, constrained_layout=True)
     for ax, (title, u) in zip(axes, panels):
