@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from rclpy.parameter import Parameter
 from scipy.spatial import cKDTree
 from sensor_msgs.msg import PointCloud2, PointField
@@ -134,6 +136,29 @@ def test_cloud_that_does_not_match_the_rebuilt_basis_is_refused(fitted):
     assert "free" not in {g for _, g in labels}                             # this ROI has no fixed interface node
     with pytest.raises(MessageError, match=rf"point 6: thickness {labels[6][0]!r} m, group 'free' is not a matrix"):
         free.compliance(roi)
+
+
+ROWS = st.lists(st.tuples(st.floats(width=64), st.integers(-3, 300), st.floats(width=64)), max_size=24)
+
+
+@settings(max_examples=200, deadline=None)
+@given(rows=ROWS, group_type=st.sampled_from([np.uint8, np.int32, np.float32]), data=st.data())
+def test_random_padding_clouds_are_parsed_or_refused_with_a_cloud_error(fitted, rows, group_type, data):
+    roi, _, _, msg = fitted
+    if data.draw(st.booleans()):                               # near the real cloud: a few values changed
+        base = cloud_to_arrays(msg, {"thickness": "float", "group": "uint", "weight": "float"})
+        rows = [tuple(r) for r in zip(base["thickness"], base["group"], base["weight"])] + rows[:2]
+    cols = {k: np.array([r[a] for r in rows], float) for a, k in enumerate(("thickness", "group", "weight"))}
+    if group_type is not np.float32:
+        cols["group"] = np.clip(cols["group"], np.iinfo(group_type).min, np.iinfo(group_type).max).astype(np.int64)
+    cloud = create_cloud(Header(frame_id="roi"), cols, dtypes={"group": group_type})
+    try:
+        entries = padding_from_cloud(cloud, roi, "roi", allow_empty=True)
+    except CloudError:
+        return
+    if entries is not None:
+        assert np.all(np.isfinite(entries.weight) & (entries.weight >= 0)) and len(entries.fractions) <= 4
+        assert set(entries.group) <= set(GROUP_CODES) and np.all(entries.thickness > 0)
 
 
 # -- the nodes ---------------------------------------------------------------------------------------------

@@ -4,6 +4,9 @@ Topics: ``compliance`` (sub, transient local; only with boundary 'cbc'), ``force
 ``displacement_query`` (sub), ``deformation`` (pub; header stamp copied from the query).  A query that
 cannot be answered gets one warning naming the reason and an empty deformation cloud with its stamp.
 A compliance that cannot be used gets one warning and is dropped; the model in use stays.
+Parameter ``model`` picks the layout of the compliance topic, as the estimator's: 'padding' (default;
+:mod:`.padding_messages`: the padding basis is rebuilt from this ROI on the model-build worker, once,
+at start-up) or node-wise springs 'diag' / 'block' (:func:`.messages.compliance_from_cloud`).
 Service ``~/status`` (Trigger, JSON): boundary, model version, ``stamp`` of the compliance in use
 ([sec, nanosec]; null when there is none: no estimate yet, or a conventional boundary), ``estimate_reset``.
 
