@@ -94,3 +94,14 @@ def test_scaling_benchmark_structure():
     assert "skipped" in skipped["sizes"][2]["solvers"]["cg jacobi"]
     x = np.array([3e3, 1e4, 3e4, 1e5])
     assert _fit(x, 2e-7 * x ** 1.5) == pytest.approx(1.5)
+
+
+def test_fresh_pairs_never_repeat_a_loaded_set():
+    from cbc_ros.bench.tradeoff import fresh_pairs
+    nodes = np.arange(10, 40)
+    pairs = fresh_pairs(nodes, 300)
+    assert pairs.shape == (300, 2) and np.isin(pairs, nodes).all()
+    assert np.all(pairs[:, 0] != pairs[:, 1])
+    assert len({tuple(sorted(p)) for p in pairs.tolist()}) == 300
+    with pytest.raises(ValueError):
+        fresh_pairs(nodes, 30 * 29 // 2 + 1)                  # more queries than distinct pairs

@@ -22,7 +22,13 @@ Costs: set-up = assembly (``stiffness`` of the model's mesh) + factorisation (so
 estimation (fitting, or the exact condensation); query latency = wall time of one public solve
 (``RoiSolver.solve(forces=...)``, ``LinearSolver.solve``) for one force vector, median and p99 over
 ``--queries`` needle loads (jittered needles, random magnitudes), the models taking turns in blocks of
-100 queries (each block after a short warm-up) so that other load on the machine affects all alike; memory = nonzeros and bytes of the sparse LU factor (L + U, SuperLU, MMD_AT_PLUS_A, symmetric mode, as the core uses).
+100 queries (each block after a short warm-up) so that other load on the machine affects all alike.
+Two regimes: *new* loads, each query adding a negligible load (1e-9 of the needle's) at two ROI nodes
+drawn so that no query repeats another's loaded DOF set, so every query is one sparse solve (the
+latency used for the targets, the Pareto front and "cheapest"); and *repeated* loads, the eight needles
+of the pool again and again, which ``RoiSolver`` answers from cached response columns from the second
+use of a DOF set on (``LinearSolver`` of the full model has no such cache; ``grown 1 fixed`` is the
+whole mesh through ``RoiSolver``, the like-for-like reference there); memory = nonzeros and bytes of the sparse LU factor (L + U, SuperLU, MMD_AT_PLUS_A, symmetric mode, as the core uses).
 
 Written to DIR: ``tradeoff.md`` (tables, cheapest model per accuracy target, the two target ratios),
 ``tradeoff.png`` (error against query latency with the Pareto front) and ``tradeoff.json``.
@@ -200,23 +206,46 @@ def evaluate(exp, model, needle) -> dict:
             "factor_nnz": int(model.memory[0]), "factor_bytes": int(model.memory[1])}
 
 
-def latencies(models, needle, block: int = 100, warmup: int = 3) -> np.ndarray:
+def fresh_pairs(nodes, count: int, seed: int = 1) -> np.ndarray:
+    """``count`` distinct unordered pairs of ``nodes`` (count, 2): one per query and warm-up, so that no
+    two queries load the same DOF set."""
+    rng = np.random.default_rng(seed)
+    n = nodes.size
+    codes = rng.choice(n * (n - 1) // 2, size=count, replace=False)
+    i = (np.floor((1 + np.sqrt(1 + 8 * codes)) / 2)).astype(np.int64)   # codes -> (i > j) pairs
+    j = codes - i * (i - 1) // 2
+    return np.stack([nodes[i], nodes[j]], axis=1)
+
+
+def latencies(models, needle, fresh=None, block: int = 100, warmup: int = 3) -> np.ndarray:
     """Seconds (models, queries) of single force-vector solves.  The models take turns in blocks of
     ``block`` consecutive queries (each after ``warmup`` untimed ones), so load from other processes is
     spread over every model alike while each block runs with its own factor warm in the cache, as in a
-    server that holds one model."""
+    server that holds one model.  ``fresh``: (queries + warm-ups, 2) full-model node pairs given a
+    1e-9 relative load in their query (new loaded DOF sets: no response-column cache can answer)."""
     pools = [[F[m.nodes_full] for F in needle["pool"]] for m in models]
     scales = needle["scales"]
     lat = np.empty((len(models), scales.size))
+    tiny = 1e-9 * np.abs(needle["F"]).max()
     for start in range(0, scales.size, block):
         for i, m in enumerate(models):
+            pos = None if fresh is None else _positions(m.nodes_full, fresh)
             for k in range(start - warmup, min(start + block, scales.size)):
                 F = pools[i][k % len(pools[i])] * scales[k % scales.size]
+                if pos is not None:                     # query k of block b: pair k + warmup (b + 1)
+                    F[pos[(start // block + 1) * warmup + k], 2] += tiny
                 t0 = time.perf_counter()
                 m.solve(F)
                 if k >= start:
                     lat[i, k] = time.perf_counter() - t0
     return lat
+
+
+def _positions(nodes_full, full_nodes):
+    """Positions of full-model nodes in a model's node list."""
+    where = np.full(int(nodes_full.max()) + 1, -1)
+    where[nodes_full] = np.arange(nodes_full.size)
+    return where[full_nodes]
 
 
 def cheapest(rows, target: float):
@@ -259,8 +288,11 @@ def run(scenes, queries: int = 1000, estimators=None, log=print) -> dict:
         needle = needle_queries(exp, np.asarray(entry, float), np.asarray(tip, float), queries)
         models = build_models(exp, estimators)
         rows = [evaluate(exp, m, needle) for m in models]
-        for r, lat in zip(rows, latencies(models, needle)):
-            r.update(query_median_s=float(np.median(lat)), query_p99_s=float(np.percentile(lat, 99)), queries=lat.size)
+        roi_free = exp.scene.sub.node_map[np.setdiff1d(np.arange(exp.roi.mesh.n_nodes), exp.roi.fixed)]
+        fresh = fresh_pairs(roi_free, queries + 3 * (-(-queries // 100)) + 3)
+        for r, lat, rep in zip(rows, latencies(models, needle, fresh), latencies(models, needle)):
+            r.update(query_median_s=float(np.median(lat)), query_p99_s=float(np.percentile(lat, 99)), queries=lat.size,
+                     query_repeat_median_s=float(np.median(rep)), query_repeat_p99_s=float(np.percentile(rep, 99)))
         out[exp.name] = {"rows": rows, "pareto": [r["model"] for r in pareto(rows)],
                          "cheapest": {f"{t:g}": (c["model"] if (c := cheapest(rows, t)) else None) for t in TARGETS},
                          "targets": targets(rows, DEFAULT if DEFAULT in estimators else estimators[0]),

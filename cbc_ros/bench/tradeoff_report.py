@@ -12,14 +12,14 @@ PLOT_FLOOR = 1e-4        # % : exact models (error at round-off) are drawn at th
 def table(rows, pareto=()) -> str:
     """Markdown table of one scene's rows (errors in %, times in ms / s, memory in MiB)."""
     head = ("| model | DOFs | error all % | error tip % | set-up s (asm + fact + est) | query median ms "
-            "| query p99 ms | factor nnz | factor MiB | Pareto |")
+            "| query p99 ms | repeated load median / p99 ms | factor nnz | factor MiB | Pareto |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         lines.append(
             f"| {r['model']} | {r['dofs']} | {100 * r['err_all']:.3g} | {100 * r['err_tip']:.3g} "
             f"| {r['setup_s']:.3f} ({r['setup_assembly_s']:.3f} + {r['setup_factorisation_s']:.3f} + "
             f"{r['setup_estimation_s']:.3f}) | {1e3 * r['query_median_s']:.3f} | {1e3 * r['query_p99_s']:.3f} "
-            f"| {r['factor_nnz']} | {r['factor_bytes'] / 2 ** 20:.2f} | {'*' if r['model'] in pareto else ''} |")
+            f"| {1e3 * r['query_repeat_median_s']:.3f} / {1e3 * r['query_repeat_p99_s']:.3f} | {r['factor_nnz']} | {r['factor_bytes'] / 2 ** 20:.2f} | {'*' if r['model'] in pareto else ''} |")
     return "\n".join(lines)
 
 
@@ -31,7 +31,7 @@ def summary(name, res) -> str:
                       + (f" ({1e3 * by[v]['query_median_s']:.3f} ms)" if v else "") for k, v in res["cheapest"].items())
     met = lambda ok: "met" if ok else "NOT met"  # noqa: E731
     return (f"- cheapest model (by median query latency) per all-node error target: {cheap}\n"
-            f"- speed-up of `cbc {t['default']}` over `full` (median needle query): {t['speedup']:.1f} x "
+            f"- speed-up of `cbc {t['default']}` over `full` (median needle query at a new load set): {t['speedup']:.1f} x "
             f"(target >= 20 x: {met(t['speedup_met'])})\n"
             f"- error of `cbc {t['default']}` / best conventional model at equal latency "
             f"(`{t['best_conventional']}`): {t['error_ratio']:.3f} (target <= 0.6: {met(t['error_ratio_met'])})")
