@@ -256,6 +256,7 @@ def test_padding_estimate_over_ros_answers_as_the_core_and_survives_a_restart(h,
     pub.publish(_edited(rig.compliance[-1], _drop(0)))
     assert h.spin_until(lambda: rig.server.n_received == received + 2)
     assert h.spin_until(lambda: rig.server.wait_idle(0)) and rig.server.model is served
+    assert rig.server.n_rejected == rejected + 2                          # counted, though found on the worker
     np.testing.assert_allclose(rig.answer(_top(roi), f[_top(roi)]), u_ros, rtol=1e-9, atol=1e-9 * np.abs(u_ros).max())
     rig.node.destroy_publisher(pub)                  # its latched cloud would reach the late server below
 

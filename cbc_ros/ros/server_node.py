@@ -33,7 +33,7 @@ from ..core.solve import SolveError
 from .locate import Locator
 from .messages import (DeformationPacker, compliance_from_cloud, deformation_to_cloud, displacements_from_cloud,
                        forces_from_cloud)
-from .padding_messages import PaddingEntries, padding_from_cloud, warm_up
+from .padding_messages import MessageError, PaddingEntries, padding_from_cloud, warm_up
 from .params import MODELS, SCENE, SNAP, Spec, choice, declare, follow, scene_config
 from .point_cloud import CloudError
 from .runtime import LATCHED, RELIABLE, BatchWorker
@@ -116,7 +116,11 @@ class DeformationServer(Node):
         if comps:
             comp = comps[-1]                      # older estimates in the batch are superseded
             if isinstance(comp, PaddingEntries):
-                comp = comp.compliance(self.roi)  # basis built (cached) here, never in the query path
+                try:
+                    comp = comp.compliance(self.roi)  # basis built (cached) here, never in the query path
+                except MessageError:
+                    self.n_rejected += 1              # it does not fit this ROI's basis
+                    raise
             solver = RoiSolver(self.roi, comp)
             version = self.model.version + 1 if self.model else 1
             self.model = Model(solver, version, "cbc", tuple(comp.meta["stamp"]))
