@@ -17,7 +17,8 @@ from cbc_ros.core.roi import RoiSolver
 from cbc_ros.core.scenes import scene_from_config
 from cbc_ros.core.solve import LinearSolver, node_dofs
 from cbc_ros.ros.estimator_node import ComplianceEstimator
-from cbc_ros.ros.messages import MessageError, compliance_to_cloud, observation_from_cloud
+from cbc_ros.ros.messages import (MessageError, compliance_to_cloud, deformation_from_cloud, observation_from_cloud,
+                                  query_to_cloud)
 from cbc_ros.ros.padding_messages import GROUP_CODES, padding_from_cloud, padding_to_cloud
 from cbc_ros.ros.params import ParameterError
 from cbc_ros.ros.point_cloud import CloudError, cloud_to_arrays, create_cloud
@@ -215,7 +216,6 @@ class Rig:
 
     def answer(self, node, force):
         """The server's displacements (n, 3) for ``force`` at ROI ``node``."""
-        from cbc_ros.ros.messages import deformation_from_cloud, query_to_cloud
         n = len(self.answers)
         self.h.wait_matched(self.force, 2)                                 # the scanner and the server
         self.force.publish(query_to_cloud(Header(frame_id="roi"), "force", [force], nodes=[node]))

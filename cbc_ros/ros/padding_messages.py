@@ -1,8 +1,8 @@
 """Compliance clouds of the coupled padding model (``model: padding``) <-> core objects; no Node.
 
 A padding estimate (:class:`~cbc_ros.core.padding_fit.PaddingEstimator`) is ``C = sum_k w_k C_k`` over the
-condensed virtual paddings of :mod:`cbc_ros.core.padding`; the dense ``C`` (thousands of entries per
-node) is never sent.  The ``compliance`` cloud carries the moduli only, one point per basis matrix:
+condensed virtual paddings of :mod:`cbc_ros.core.padding`; the dense ``C`` (``(d m)^2`` entries for m
+interface nodes) is never sent.  The ``compliance`` cloud carries the moduli only, one point per basis matrix:
 
 - thickness float64 (m): the padding's thickness ``H`` (a fraction of the ROI's median extent times it)
 - group uint8: the far-face group held, by :data:`GROUP_CODES`: 1 ``-x``, 2 ``+x``, 3 ``-y``, 4 ``+y``,
@@ -32,7 +32,6 @@ from .point_cloud import cloud_to_arrays, create_cloud
 GROUPS = ("-x", "+x", "-y", "+y", "-z", "+z", "all", "free")
 #: group label -> uint8 code of the ``group`` field (0 is no group: a zeroed field is refused).
 GROUP_CODES = {g: k + 1 for k, g in enumerate(GROUPS)}
-FIELDS = ("thickness", "group", "weight")
 RTOL = 1e-9                                  # thicknesses match the rebuilt basis' to this, relative
 FRACTIONS = (1e-3, 10.0)                     # accepted thickness / median ROI extent
 MAX_THICKNESSES = 4                          # distinct thicknesses per cloud (one basis build each)
@@ -70,7 +69,7 @@ def padding_to_cloud(header, comp: CoupledCompliance | None, labels=()) -> objec
 @dataclass(frozen=True)
 class PaddingEntries:
     """A checked padding cloud: ``thickness`` (k,) m, ``group`` (k,) labels, ``weight`` (k,) Pa, the
-    thickness ``fractions`` of the ROI's median extent (distinct, in order of appearance), ``stamp``."""
+    thickness ``fractions`` of the ROI's median extent (distinct, ascending: the basis' key), ``stamp``."""
 
     thickness: np.ndarray
     group: tuple
@@ -86,8 +85,8 @@ class PaddingEntries:
         for i, (h, g) in enumerate(zip(self.thickness, self.group)):
             k = next((k for k, (H, G) in enumerate(basis.labels) if G == g and abs(H - h) <= RTOL * abs(H)), None)
             if k is None:
-                raise MessageError(f"point {i}: thickness {float(h)!r} m, group {g!r} is not a matrix of this ROI's "
-                                   f"padding basis {_names(basis.labels)}")
+                raise MessageError(f"point {i}: thickness {float(h)!r} m, group {g!r} is not a matrix of this "
+                                   f"ROI's padding basis {_names(basis.labels)}")
             w[k] = self.weight[i]
         lack = [basis.labels[k] for k in np.flatnonzero(np.isnan(w))]
         if lack:
@@ -133,8 +132,9 @@ def padding_from_cloud(msg, roi, frame_id: str, allow_empty: bool = False) -> Pa
     same = (np.diff(code[order]) == 0) & (np.abs(np.diff(h[order])) <= RTOL * h[order][1:])
     if same.any():
         j, i = sorted(order[[int(np.flatnonzero(same)[0]), int(np.flatnonzero(same)[0]) + 1]])
-        raise MessageError(f"point {i} repeats point {j}: thickness {h[i].item()!r} m, group {GROUPS[code[i] - 1]!r}")
-    fractions = tuple(dict.fromkeys(float(f"{x / extent:.12g}") for x in h))
+        raise MessageError(f"point {i} repeats point {j}: thickness {h[i].item()!r} m, "
+                           f"group {GROUPS[code[i] - 1]!r}")
+    fractions = tuple(sorted({float(f"{x / extent:.12g}") for x in h}))         # 12 digits: 0.5 stays 0.5
     if len(fractions) > MAX_THICKNESSES:
         raise MessageError(f"padding cloud has {len(fractions)} distinct thicknesses; at most {MAX_THICKNESSES} "
                            f"are accepted (each is a basis build)")
