@@ -69,6 +69,33 @@ def test_round_trip_is_exact_on_a_basis_rebuilt_from_another_roi_object(fitted):
     assert np.abs(off).max() > 0.1 * np.abs(got.blocks).max()
 
 
+def test_point_order_does_not_matter(fitted):
+    roi, _, comp, msg = fitted
+    order = np.random.default_rng(3).permutation(msg.width)
+    shuffled = _edited(msg, lambda c: {k: v[order] for k, v in c.items()})
+    np.testing.assert_array_equal(padding_from_cloud(shuffled, roi, "roi").compliance(roi).coupled, comp.coupled)
+
+
+def test_2d_phantom_round_trip():
+    from cbc_ros.ros.params import config_file, read_params_file, scene_config
+    cfg = scene_config(read_params_file(config_file("phantom2d.yaml")))
+    scene = scene_from_config(cfg)
+    solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, 2))
+    probe = int(np.linalg.norm(scene.full.points - [0.07, 0.16], axis=1).argmin())
+    est = PaddingEstimator(scene.roi)
+    for v in np.eye(2) * 4.8e-4:
+        u = solver.solve(extra_dofs=node_dofs([probe], 2), extra_values=v)[0].reshape(-1, 2)
+        est.update(u[scene.sub.node_map], [int(scene.sub.full_to_sub[probe])])
+    comp = est.estimate()
+    msg = padding_to_cloud(Header(frame_id="phantom_roi"), comp, est.basis.labels)
+    codes = set(cloud_to_arrays(msg, {"group": "uint"})["group"].tolist())
+    assert codes == {GROUP_CODES[g] for g in ("-x", "+x", "-y", "all")}    # the top centre: cut at sides, bottom
+    other = scene_from_config(cfg).roi
+    got = padding_from_cloud(msg, other, "phantom_roi").compliance(other)
+    np.testing.assert_array_equal(got.coupled, comp.coupled)
+    np.testing.assert_array_equal(got.nodes, est.basis.nodes)
+
+
 def test_empty_cloud_means_no_estimate_and_a_coupled_compliance_is_never_sent_node_wise(fitted):
     roi, est, comp, _ = fitted
     empty = padding_to_cloud(Header(frame_id="roi"), None)
