@@ -5,8 +5,15 @@ imports never load for the numerical ones).  Adding a benchmark is one line in `
 """
 from __future__ import annotations
 
-import importlib
-import sys
+import os
+
+# Benchmarks time single-threaded work on a shared 2-core machine: OpenBLAS threads spinning against
+# other processes made one 700 x 700 Cholesky take 1-2 s instead of 15 ms.  Set before numpy is imported.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import importlib  # noqa: E402
+import sys  # noqa: E402
 
 # name: (module with main(argv), one-line description)
 SUBCOMMANDS = {

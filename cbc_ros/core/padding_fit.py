@@ -134,7 +134,7 @@ class PaddingEstimator:
         self._reduced_cache = self._reduced
         k = len(basis.labels)
         res = so.minimize(self._loss, self._start(k), jac=True, method="L-BFGS-B", bounds=[(_FLOOR, None)] * k,
-                          options={"maxiter": self.max_iter, "ftol": 1e-14, "gtol": 1e-12})
+                          options={"maxiter": self.max_iter, "ftol": 1e-12, "gtol": 1e-10})
         weights = self._E * res.x
         meta = {"estimator": "padding", "n_observations": self.n_observations, "iterations": int(res.nit),
                 "converged": bool(res.success), "loss": float(res.fun),
@@ -144,7 +144,7 @@ class PaddingEstimator:
 
     def _start(self, k: int) -> np.ndarray:
         """Equal weights at the best of a few overall scales (the loss is far from convex in the scale)."""
-        scales = 10.0 ** np.arange(-3.0, 1.5, 0.5)
+        scales = 10.0 ** np.arange(-3.0, 1.5, 1.0)
         losses = [self._loss(np.full(k, s / k))[0] for s in scales]
         return np.full(k, scales[int(np.argmin(losses))] / k)
 
