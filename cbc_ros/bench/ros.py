@@ -177,8 +177,9 @@ def sequential(executor, prober, count, timeout=1.0) -> list:
     return out
 
 
-def round_trip(executor, server, echo, queries, block=100) -> dict:
-    """Sequential round trips of the server and the echo, interleaved in blocks."""
+def round_trip(executor, server, echo, queries, block=10) -> dict:
+    """Sequential round trips of the server and the echo, interleaved in blocks of ``block`` (about 10 ms:
+    short against the load swings of a shared machine, so that they fall on both sides alike)."""
     lat = {"server": [], "echo": []}
     for start in range(0, queries, block):
         for name, p in (("server", server), ("echo", echo)):
