@@ -109,6 +109,7 @@ def test_padding_exterior_is_recovered_and_predicts_unobserved_palpations(case):
     top = top[~np.isin(top, roi.interface)]
     C = fitted(est, palpations(rng, solver, top[:1], roi.dim))          # one probe node, as in diff1
     assert isinstance(C, CoupledCompliance) and C.model == "coupled"
+    assert np.array_equal(C.nodes, est.nodes) and np.isin(est.nodes, roi.interface).all()
     assert rel_err(C.coupled, truth.coupled) <= 1e-3
     assert C.min_eigenvalue() >= -1e-12 * np.abs(C.coupled).max()
     pred = RoiSolver(roi, C)
@@ -180,3 +181,13 @@ def test_roi_without_interface_faces_is_a_clear_error():
     roi = RoiModel(mesh, {1: Material(1e3, 0.3)}, mesh.node_sets["min1"], [4])   # one interior node
     with pytest.raises(ValueError, match="no interface faces"):
         padding_basis(roi)
+
+
+def test_cached_basis_is_built_once_and_bounded():
+    from cbc_ros.core.padding import _CACHED_BASES, cached_basis
+    roi = RoiModel(scene(2, "top").roi.mesh, MATS, scene(2, "top").roi.fixed, scene(2, "top").roi.interface)
+    first = cached_basis(roi, (0.5,))
+    assert cached_basis(roi, (0.5,)) is first
+    for k in range(2 * _CACHED_BASES):
+        cached_basis(roi, (0.1 + 0.05 * k,))
+    assert len(roi._padding_bases) == _CACHED_BASES

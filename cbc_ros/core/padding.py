@@ -37,6 +37,7 @@ log = logging.getLogger(__name__)
 
 AXES = "xyz"
 THICKNESSES = (0.5, 1.0)           # default padding thicknesses, fractions of the ROI's median extent
+_CACHED_BASES = 4                  # padding bases kept per ROI object by cached_basis
 
 
 @dataclass
@@ -152,6 +153,8 @@ def cached_basis(roi: RoiModel, thicknesses=THICKNESSES) -> PaddingBasis:
     cache = roi.__dict__.setdefault("_padding_bases", {})
     key = tuple(float(t) for t in thicknesses)
     if key not in cache:
+        while len(cache) >= _CACHED_BASES:            # oldest first out: a stream of other thickness sets
+            cache.pop(next(iter(cache)))              # cannot grow the ROI's memory without bound
         cache[key] = padding_basis(roi, key)
     return cache[key]
 

@@ -48,8 +48,9 @@ class PaddingEstimator:
 
     @property
     def nodes(self) -> np.ndarray:
-        """The interface nodes the estimate lives on."""
-        return self.roi.interface
+        """The nodes the estimate lives on: the interface nodes on interface faces, fixed ones excluded
+        (builds the basis on first use)."""
+        return self.basis.nodes
 
     @property
     def n_observations(self) -> int:
