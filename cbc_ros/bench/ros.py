@@ -266,7 +266,8 @@ def server_compute(scene, p, comp, probe, count=300) -> dict:
     from ..core.roi import RoiSolver
     from ..ros.locate import Locator
     from ..ros.messages import DeformationPacker, forces_from_cloud, query_to_cloud
-    solver, locator, packer = RoiSolver(scene.roi, comp), Locator(scene.roi.mesh), DeformationPacker(scene.roi.mesh.points)
+    solver, locator = RoiSolver(scene.roi, comp), Locator(scene.roi.mesh)
+    packer = DeformationPacker(scene.roi.mesh.points)
     header = Header(frame_id=p["frame_id"])
     msg = query_to_cloud(header, "force", [[0.0, 0.0, 0.5]], nodes=[probe])
     times = {"parse": [], "solve": [], "pack": []}
