@@ -8,7 +8,13 @@ handler shuts the context down and calls this one afterwards, which must not rai
 """
 from __future__ import annotations
 
+import os
 import signal
+
+# Dense fits in the nodes are a few hundred DOFs; on shared cores (a robot's computer, a 2-core CI box)
+# spinning OpenBLAS threads made one 700 x 700 Cholesky take 1-2 s instead of 15 ms.  A user's own
+# setting of these variables wins.
+_BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 _state = {"armed": False}
 
@@ -19,7 +25,10 @@ def _on_sigterm(signum, frame):
 
 
 def guard() -> None:
-    """Exit 0 on SIGTERM until :func:`release` (call before the slow imports)."""
+    """Exit 0 on SIGTERM until :func:`release`, and one BLAS thread unless the environment says otherwise
+    (call before the slow imports: BLAS reads its variables when numpy is first imported)."""
+    for var in _BLAS_THREADS:
+        os.environ.setdefault(var, "1")
     _state["armed"] = True
     signal.signal(signal.SIGTERM, _on_sigterm)
 
