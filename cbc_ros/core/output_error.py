@@ -63,12 +63,13 @@ class OutputErrorEstimator:
             return                               # no probe: the model predicts zero; nothing to fit
         key = tuple(obs.manipulated.tolist())
         g = obs.u[obs.manipulated].ravel()
-        free = self._free(obs.manipulated)
+        free = self.free_dofs(obs.manipulated)
         uu = float(obs.u.ravel()[free] @ obs.u.ravel()[free])
         G, H, total, count = self.sets.get(key, (0.0, 0.0, 0.0, 0))
         self.sets[key] = (G + np.outer(g, g), H + np.outer(obs.u.ravel(), g), total + uu, count + 1)
 
-    def _free(self, manipulated):
+    def free_dofs(self, manipulated) -> np.ndarray:
+        """DOFs neither manipulated nor fixed: where an observation is fitted."""
         d = self.roi.dim
         held = np.concatenate([node_dofs(manipulated, d), node_dofs(self.roi.fixed, d)])
         return np.setdiff1d(np.arange(self.roi.mesh.n_dofs), held)
@@ -130,7 +131,7 @@ class OutputErrorEstimator:
         self._tril = np.tril_indices(d)
         self._x0 = self._params(prior.blocks)
         self._norm = sum(s[2] for s in self.sets.values()) or 1.0
-        self._set_dofs = {key: (node_dofs(np.asarray(key), d), self._free(np.asarray(key))) for key in self.sets}
+        self._set_dofs = {key: (node_dofs(np.asarray(key), d), self.free_dofs(np.asarray(key))) for key in self.sets}
         x_init = self._x0
         bounds = [(_FLOOR, None)] * x_init.size if self.model == "diag" else None
         res = so.minimize(self._loss, x_init, jac=True, method="L-BFGS-B", bounds=bounds,

@@ -114,8 +114,7 @@ def _prisms(faces_local, m: int, layers: int, d: int) -> np.ndarray:
             a, b, c = lo.T
             a2, b2, c2 = hi.T
             out += [np.stack([a, b, c, c2], 1), np.stack([a, b, b2, c2], 1), np.stack([a, a2, b2, c2], 1)]
-    cells = np.concatenate(out)
-    return cells
+    return np.concatenate(out)
 
 
 def _orient(points, cells):
@@ -143,9 +142,9 @@ def padding_layer(roi: RoiModel, thickness: float, faces, normals, sizes):
 
 
 def _poisson(roi: RoiModel) -> float:
-    """Poisson's ratio of the padding: the median over the ROI's elements (one of the ROI's own values)."""
-    return float(np.median([roi.materials[int(k)].nu for k in np.unique(roi.mesh.labels)
-                            for _ in range(int(np.sum(roi.mesh.labels == k)))]))
+    """Poisson's ratio of the padding: the median over the ROI's elements."""
+    labels, counts = np.unique(roi.mesh.labels, return_counts=True)
+    return float(np.median(np.repeat([roi.materials[int(k)].nu for k in labels], counts)))
 
 
 def cached_basis(roi: RoiModel, thicknesses=THICKNESSES) -> PaddingBasis:

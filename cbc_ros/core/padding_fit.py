@@ -81,7 +81,7 @@ class PaddingEstimator:
         """
         d, K = self.roi.dim, self.roi.K
         m = node_dofs(np.asarray(key), d)
-        free = self._stats._free(np.asarray(key))
+        free = self._stats.free_dofs(np.asarray(key))
         P = node_dofs(self.basis.nodes, d)
         pf, pm = np.flatnonzero(np.isin(P, free)), np.flatnonzero(np.isin(P, m))
         I = P[pf]
