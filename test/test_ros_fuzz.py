@@ -14,9 +14,9 @@ from std_msgs.msg import Header
 from cbc_ros.core.compliance import Compliance
 from cbc_ros.ros.client import DeformationClient, QueryRejected
 from cbc_ros.ros.estimator_node import ComplianceEstimator
-from cbc_ros.ros.messages import (K_NAMES, compliance_from_cloud, compliance_to_cloud, observation_from_cloud,
-                                  query_to_cloud)
+from cbc_ros.ros.messages import K_NAMES, compliance_from_cloud, compliance_to_cloud, observation_from_cloud
 from cbc_ros.ros.point_cloud import CloudError, create_cloud
+from cbc_ros.ros.queries import query_to_cloud
 from cbc_ros.ros.runtime import LATCHED, RELIABLE
 from cbc_ros.ros.scanner_node import PhantomScanner
 from cbc_ros.ros.server_node import DeformationServer

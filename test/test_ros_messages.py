@@ -11,11 +11,11 @@ from cbc_ros.core.compliance import Compliance
 from cbc_ros.core.mesh import Mesh, box_mesh
 from cbc_ros.core.scenes import scene_from_config
 from cbc_ros.ros.locate import Locator, OutsideMeshError
-from cbc_ros.ros.messages import (DeformationPacker, MessageError, compliance_from_cloud, compliance_to_cloud,
-                                  deformation_from_cloud,
-                                  deformation_to_cloud, displacements_from_cloud, forces_from_cloud,
-                                  observation_from_cloud, observation_to_cloud, query_to_cloud)
+from cbc_ros.ros.messages import (MessageError, compliance_from_cloud, compliance_to_cloud,
+    observation_from_cloud, observation_to_cloud)
 from cbc_ros.ros.point_cloud import CloudError, create_cloud
+from cbc_ros.ros.queries import (DeformationPacker, deformation_from_cloud, deformation_to_cloud,
+    displacements_from_cloud, forces_from_cloud, query_to_cloud)
 
 TOL = 1e-6
 SCENE = scene_from_config({"box_lengths": [0.06, 0.06, 0.06], "box_divisions": [3, 3, 3],

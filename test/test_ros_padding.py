@@ -17,11 +17,11 @@ from cbc_ros.core.roi import RoiSolver
 from cbc_ros.core.scenes import scene_from_config
 from cbc_ros.core.solve import LinearSolver, node_dofs
 from cbc_ros.ros.estimator_node import ComplianceEstimator
-from cbc_ros.ros.messages import (MessageError, compliance_to_cloud, deformation_from_cloud, observation_from_cloud,
-                                  query_to_cloud)
+from cbc_ros.ros.messages import MessageError, compliance_to_cloud, observation_from_cloud
 from cbc_ros.ros.padding_messages import GROUP_CODES, padding_from_cloud, padding_to_cloud
 from cbc_ros.ros.params import ParameterError
 from cbc_ros.ros.point_cloud import CloudError, cloud_to_arrays, create_cloud
+from cbc_ros.ros.queries import deformation_from_cloud, query_to_cloud
 from cbc_ros.ros.runtime import LATCHED, RELIABLE
 from cbc_ros.ros.scanner_node import PhantomScanner
 from cbc_ros.ros.server_node import DeformationServer

@@ -38,7 +38,7 @@ from rclpy.executors import ExternalShutdownException
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 import numpy as np
-from cbc_ros.ros.messages import deformation_to_cloud
+from cbc_ros.ros.queries import deformation_to_cloud
 from cbc_ros.ros.runtime import RELIABLE
 rclpy.init()
 node = Node("bench_echo")
@@ -119,7 +119,7 @@ class Prober:
         from sensor_msgs.msg import PointCloud2
         from std_msgs.msg import Header
 
-        from ..ros.messages import query_to_cloud
+        from ..ros.queries import query_to_cloud
         from ..ros.runtime import RELIABLE
         self.pub = node.create_publisher(PointCloud2, query_topic, RELIABLE)
         self.sub = node.create_subscription(PointCloud2, answer_topic, self._on_answer, RELIABLE)
@@ -265,7 +265,7 @@ def server_compute(scene, p, comp, probe, count=300) -> dict:
 
     from ..core.roi import RoiSolver
     from ..ros.locate import Locator
-    from ..ros.messages import DeformationPacker, forces_from_cloud, query_to_cloud
+    from ..ros.queries import DeformationPacker, forces_from_cloud, query_to_cloud
     solver, locator = RoiSolver(scene.roi, comp), Locator(scene.roi.mesh)
     packer = DeformationPacker(scene.roi.mesh.points)
     header = Header(frame_id=p["frame_id"])

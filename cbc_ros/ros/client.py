@@ -22,8 +22,8 @@ from rclpy.task import Future
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 
-from .messages import deformation_from_cloud, query_to_cloud
 from .point_cloud import CloudError
+from .queries import deformation_from_cloud, query_to_cloud
 from .runtime import RELIABLE
 
 

@@ -17,18 +17,16 @@ Layouts (what the nodes send):
   the server and the scanner alike): the ROI solver prescribes nodal DOFs only, and a multi-point
   constraint ``sum_k w_k u_k = d`` is not supported.
 - deformation: x y z (deformed) float32, ux uy uz float64, node uint32, one point per ROI node
+
+The query and deformation clouds are converted in :mod:`.queries`; this module holds the observation
+and node-wise compliance clouds and the rules every cloud shares (frame, node matching).
 """
 from __future__ import annotations
 
-import array
-
 import numpy as np
-from sensor_msgs.msg import PointCloud2
-from std_msgs.msg import Header
 
 from ..core.compliance import Compliance, CoupledCompliance
 from ..core.estimators import ObservationError, check_observation
-from .locate import OutsideMeshError
 from .point_cloud import CloudError, cloud_to_arrays, create_cloud
 
 XYZ = ("x", "y", "z")
@@ -47,7 +45,7 @@ def check_frame(msg, frame_id: str) -> None:
         raise MessageError(f"frame_id {msg.header.frame_id!r} is not the ROI frame {frame_id!r}")
 
 
-def _vectors(cols, names, d, what):
+def vectors(cols, names, d, what):
     v = np.stack([cols[k] for k in names], axis=1)
     if d == 2 and np.any(v[:, 2] != 0):
         i = int(np.flatnonzero(v[:, 2])[0])
@@ -71,7 +69,7 @@ def match_nodes(cols, points, tree, tol: float, require_xyz: bool = True) -> np.
         raise MessageError("points need a 'node' field or x, y, z")
     if require_xyz and not has_xyz:
         raise MessageError("missing position field(s) x, y, z")
-    xyz = _vectors(cols, XYZ, d, "position") if has_xyz else None
+    xyz = vectors(cols, XYZ, d, "position") if has_xyz else None
     if "node" in cols:
         node = _nodes_from_field(cols, n)
         if xyz is not None:
@@ -89,7 +87,7 @@ def match_nodes(cols, points, tree, tol: float, require_xyz: bool = True) -> np.
     return node.astype(np.int64)
 
 
-def _pad3(a) -> np.ndarray:
+def pad3(a) -> np.ndarray:
     """(q, d) rows as (q, 3), zero beyond d (clouds always carry x, y, z components)."""
     a = np.atleast_2d(np.asarray(a, float))
     out = np.zeros((len(a), 3))
@@ -97,7 +95,7 @@ def _pad3(a) -> np.ndarray:
     return out
 
 
-def _unique(node, what):
+def unique_nodes(node, what):
     vals, counts = np.unique(node, return_counts=True)
     if np.any(counts > 1):
         raise MessageError(f"duplicate node {vals[counts > 1][0]} in {what} ({int((counts > 1).sum())} repeated)")
@@ -114,9 +112,9 @@ def observation_from_cloud(msg, roi, tree, frame_id: str, tol: float):
     if q != n:
         raise MessageError(f"observation has {q} points; the ROI has {n} nodes and every node must be observed")
     node = match_nodes(cols, pts, tree, tol)
-    _unique(node, "observation")
+    unique_nodes(node, "observation")
     u = np.empty((n, d))
-    u[node] = _vectors(cols, ("ux", "uy", "uz"), d, "displacement")
+    u[node] = vectors(cols, ("ux", "uy", "uz"), d, "displacement")
     flags = cols.get("manipulated", np.zeros(q, np.int64))
     if np.any((flags != 0) & (flags != 1)):
         raise MessageError(f"field 'manipulated' must be 0 or 1, got {sorted(set(flags.tolist()) - {0, 1})[:5]}")
@@ -129,7 +127,7 @@ def observation_from_cloud(msg, roi, tree, frame_id: str, tol: float):
 def observation_to_cloud(header, points, u, manipulated) -> object:
     """Observation cloud: every ROI node at rest with its displacement; ``manipulated`` nodes flagged."""
     n = len(points)
-    X, U = _pad3(points), _pad3(u)
+    X, U = pad3(points), pad3(u)
     flags = np.zeros(n, np.uint8)
     flags[np.asarray(manipulated, np.int64)] = 1
     fields = {"x": X[:, 0], "y": X[:, 1], "z": X[:, 2], "ux": U[:, 0], "uy": U[:, 1], "uz": U[:, 2],
@@ -149,7 +147,7 @@ def compliance_to_cloud(header, comp: Compliance | None, points) -> object:
     if comp is None:
         comp = Compliance(np.zeros(0, np.int64), np.zeros((0, points.shape[1], points.shape[1])))
     d = comp.dim
-    xyz = _pad3(points[comp.nodes])
+    xyz = pad3(points[comp.nodes])
     fields = {k: xyz[:, a] for a, k in enumerate(XYZ)}
     fields["node"] = comp.nodes
     for name, (a, b) in zip(K_NAMES, _PAIRS):
@@ -172,7 +170,7 @@ def compliance_from_cloud(msg, roi, tree, frame_id: str, tol: float, model: str 
     if len(cols[K_NAMES[0]]) == 0:
         return None
     node = match_nodes(cols, roi.mesh.points, tree, tol, require_xyz=False)
-    _unique(node, "compliance")
+    unique_nodes(node, "compliance")
     if not np.array_equal(np.sort(node), roi.interface):
         extra, lack = np.setdiff1d(node, roi.interface), np.setdiff1d(roi.interface, node)
         raise MessageError(f"compliance must cover the {roi.interface.size} interface nodes exactly, got "
@@ -196,157 +194,3 @@ def compliance_from_cloud(msg, roi, tree, frame_id: str, tol: float, model: str 
 
 def _stamp(header):
     return [int(header.stamp.sec), int(header.stamp.nanosec)]
-
-
-class DeformationPacker:
-    """Deformation clouds of one ROI, packed fast: the layout, the node column and the rest positions are
-    laid out once; each answer writes only the deformed positions and the displacements into a buffer.
-
-    Byte for byte the cloud of :func:`deformation_to_cloud`; every answer gets its own message and data.
-    """
-
-    def __init__(self, points):
-        self._rest = _pad3(points)
-        n, self._shape = len(self._rest), np.shape(np.atleast_2d(points))
-        zero = np.zeros(n)
-        fields = {k: self._rest[:, a] for a, k in enumerate(XYZ)}
-        fields.update({k: zero for k in ("ux", "uy", "uz")})
-        fields["node"] = np.arange(n)
-        self._template = create_cloud(Header(), fields, dtypes={**dict.fromkeys(XYZ, np.float32), "node": np.uint32})
-        self._buf = np.frombuffer(self._template.data, np.uint8).copy()
-        offsets = {f.name: f.offset for f in self._template.fields}
-        view = self._buf.view(np.dtype({"names": ["xyz", "u"], "formats": [("<f4", 3), ("<f8", 3)],
-                                        "offsets": [offsets["x"], offsets["ux"]],
-                                        "itemsize": self._template.point_step}))
-        self._xyz, self._u = view["xyz"], view["u"]
-
-    def pack(self, header, u) -> object:
-        """The cloud of every node at ``points + u`` with its displacement ``u`` (n, d) in m.
-
-        Raises CloudError when a deformed position overflows float32.
-        """
-        u = np.asarray(u, float)
-        if u.shape != self._shape:
-            raise ValueError(f"displacements must have shape {self._shape}, got {u.shape}")
-        d = u.shape[1]
-        self._u[:, :d] = u
-        with np.errstate(over="ignore", invalid="ignore"):
-            np.add(self._rest[:, :d], u, out=self._xyz[:, :d], casting="same_kind")
-        finite = bool(np.isfinite(self._xyz).all())
-        if not finite:
-            _check_overflow(self._xyz, self._rest + self._u)
-        t = self._template
-        cloud = PointCloud2(header=header, height=1, width=t.width, fields=list(t.fields), is_bigendian=False,
-                            point_step=t.point_step, row_step=t.row_step, is_dense=finite)
-        data = array.array("B")
-        data.frombytes(self._buf)
-        cloud.data = data
-        return cloud
-
-
-def _check_overflow(xyz32, xyz):
-    """Raise CloudError for the first deformed position that is finite in float64 but not in float32."""
-    lost = np.argwhere(~np.isfinite(xyz32) & np.isfinite(xyz))
-    if lost.size:
-        i, a = lost[0]
-        raise CloudError(f"field {XYZ[a]!r}: value {xyz[i, a]} at point {i} overflows float32")
-
-
-def deformation_to_cloud(header, points, u) -> object:
-    """Deformation cloud: every ROI node at its deformed position, with its displacement."""
-    return DeformationPacker(np.asarray(points, float)).pack(header, u)
-
-
-def deformation_from_cloud(msg):
-    """``(node (q,), u (q, 3))`` from a deformation cloud (an empty cloud: a rejected query)."""
-    cols = cloud_to_arrays(msg, {"node": INT, "ux": FLOAT, "uy": FLOAT, "uz": FLOAT}, allow_empty=True)
-    return cols["node"], np.stack([cols[k] for k in ("ux", "uy", "uz")], axis=1)
-
-
-def _query_cols(msg, frame_id, names):
-    check_frame(msg, frame_id)
-    return cloud_to_arrays(msg, dict.fromkeys(names, FLOAT), {"node": INT, **dict.fromkeys(XYZ, FLOAT)})
-
-
-#: The client's force query at nodes (:func:`query_to_cloud`): node uint32, fx fy fz float64, packed.
-_NODE_FORCES = (("node", 0, 6, 1), ("fx", 4, 8, 1), ("fy", 12, 8, 1), ("fz", 20, 8, 1))
-_NODE_FORCES_DTYPE = np.dtype({"names": ["node", "f"], "formats": ["<u4", ("<f8", 3)], "offsets": [0, 4],
-                               "itemsize": 28})
-
-
-def _node_forces_fast(msg, n: int, d: int):
-    """Nodal forces (n, d) of a valid query in the client's layout ``_NODE_FORCES``; None for any other
-    cloud and for any problem, which the full parser then reports."""
-    k = msg.width * msg.height
-    if (msg.is_bigendian or msg.point_step != 28 or msg.row_step != 28 * msg.width or k == 0
-            or len(msg.data) != 28 * k
-            or tuple((f.name, f.offset, f.datatype, f.count) for f in msg.fields) != _NODE_FORCES):
-        return None
-    points = np.frombuffer(msg.data, _NODE_FORCES_DTYPE, count=k)
-    node, f = points["node"], points["f"]
-    if node.max() >= n or not np.isfinite(f).all() or (d == 2 and f[:, 2].any()):
-        return None
-    out = np.zeros((n, d))
-    np.add.at(out, node, f[:, :d])
-    return out
-
-
-def forces_from_cloud(msg, roi, locator, frame_id: str, tol: float) -> np.ndarray:
-    """Nodal forces (n, d) in N of a force query; point loads between nodes spread by shape functions."""
-    check_frame(msg, frame_id)
-    n, d = roi.mesh.points.shape
-    fast = _node_forces_fast(msg, n, d)
-    if fast is not None:
-        return fast
-    cols = _query_cols(msg, frame_id, ("fx", "fy", "fz"))
-    f = _vectors(cols, ("fx", "fy", "fz"), d, "force")
-    if "node" in cols:
-        node = match_nodes(cols, roi.mesh.points, locator.nodes, tol, require_xyz=False)
-        out = np.zeros((n, d))
-        np.add.at(out, node, f)
-        return out
-    if not all(k in cols for k in XYZ):
-        raise MessageError("a query needs a 'node' field or x, y, z")
-    try:
-        return locator.spread(_vectors(cols, XYZ, d, "position"), f, n)
-    except OutsideMeshError as exc:
-        raise MessageError(str(exc)) from exc
-
-
-def displacements_from_cloud(msg, roi, locator, frame_id: str, tol: float, snap: float):
-    """``(nodes (k,), values (k, d))`` of a displacement query; see the module docstring for points."""
-    cols = _query_cols(msg, frame_id, ("dx", "dy", "dz"))
-    d = roi.dim
-    v = _vectors(cols, ("dx", "dy", "dz"), d, "displacement")
-    if "node" in cols:
-        node = match_nodes(cols, roi.mesh.points, locator.nodes, tol, require_xyz=False)
-    elif all(k in cols for k in XYZ):
-        try:
-            node, dist = locator.nearest_vertex(_vectors(cols, XYZ, d, "position"))
-        except OutsideMeshError as exc:
-            raise MessageError(str(exc)) from exc
-        if dist.max() > snap:
-            i = int(dist.argmax())
-            raise MessageError(f"point {i} is {dist[i]:.3g} m from the nearest node of its element (snap distance "
-                               f"{snap} m): displacement is prescribed at nodes only")
-    else:
-        raise MessageError("a query needs a 'node' field or x, y, z")
-    _unique(node, "displacement query")
-    return node, v
-
-
-def query_to_cloud(header, kind: str, vectors, nodes=None, points=None) -> object:
-    """A force ('force') or displacement ('displacement') query cloud at ROI nodes or at points."""
-    names = ("fx", "fy", "fz") if kind == "force" else ("dx", "dy", "dz")
-    V = _pad3(vectors)
-    fields, types = {}, {}
-    if points is not None:
-        P = _pad3(points)
-        fields.update({k: P[:, a] for a, k in enumerate(XYZ)})
-    if nodes is not None:
-        fields["node"] = np.asarray(nodes, np.int64).ravel()
-        types["node"] = np.uint32
-    if not fields:
-        raise ValueError("a query needs nodes or points")
-    fields.update({k: V[:, a] for a, k in enumerate(names)})
-    return create_cloud(header, fields, dtypes=types)

@@ -100,7 +100,7 @@ SCENE = [
     Spec("frame_id", "roi", "frame of every cloud (incoming ones are checked against it)"),
     Spec("position_tolerance", 1e-6, "distance (m) within which a point matches a node", 0.0, 1.0),
 ]
-#: The displacement-query rule the server and the scanner share (cbc_ros.ros.messages.displacements_from_cloud).
+#: The displacement-query rule the server and the scanner share (cbc_ros.ros.queries.displacements_from_cloud).
 SNAP = Spec("snap_distance", 0.005, "displacement queries at points: farthest distance (m) from the point to "
             "the nearest vertex of its element, which gets the prescribed displacement", 0.0, 10.0, read_only=False)
 

@@ -19,9 +19,10 @@ from ..core.interactions import add_noise, palpation_directions
 from ..core.scenes import scene_from_config
 from ..core.solve import LinearSolver, SolveError, node_dofs
 from .locate import Locator
-from .messages import deformation_to_cloud, displacements_from_cloud, forces_from_cloud, observation_to_cloud
+from .messages import observation_to_cloud
 from .params import SCENE, SNAP, Spec, declare, follow, scene_config
 from .point_cloud import CloudError
+from .queries import deformation_to_cloud, displacements_from_cloud, forces_from_cloud
 from .runtime import RELIABLE
 
 PARAMS = [

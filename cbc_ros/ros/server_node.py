@@ -31,11 +31,11 @@ from ..core.roi import RoiSolver
 from ..core.scenes import CONVENTIONAL, conventional_boundary, scene_from_config
 from ..core.solve import SolveError
 from .locate import Locator
-from .messages import (DeformationPacker, compliance_from_cloud, deformation_to_cloud, displacements_from_cloud,
-                       forces_from_cloud)
+from .messages import compliance_from_cloud
 from .padding_messages import MessageError, PaddingEntries, padding_from_cloud, warm_up
 from .params import MODELS, SCENE, SNAP, Spec, choice, declare, follow, scene_config
 from .point_cloud import CloudError
+from .queries import DeformationPacker, deformation_to_cloud, displacements_from_cloud, forces_from_cloud
 from .runtime import LATCHED, RELIABLE, BatchWorker
 
 PARAMS = [
