@@ -15,7 +15,7 @@ from cbc_ros.core.compliance import Compliance
 from cbc_ros.core.condensation import exact_compliance_matrix
 from cbc_ros.core.estimators import ObservationError
 from cbc_ros.core.mesh import Mesh, MeshError, box_mesh, load_mesh, signed_volumes, validate_mesh
-from cbc_ros.core.registry import ESTIMATORS, make_estimator
+from cbc_ros.core.registry import DEFAULT, ESTIMATORS, make_estimator
 from cbc_ros.core.roi import RoiSolver, delta
 from cbc_ros.core.scene import RoiModel, Scene
 from cbc_ros.core.solve import LinearSolver, SolveError, node_dofs
@@ -481,16 +481,17 @@ def test_roi_held_only_by_its_compliance():
     u = checked_solve(sc.roi, exact_compliance_matrix(sc), probe, G)
     err = np.abs(u - truth).max() / np.abs(truth).max()
     assert err < 1e-10, "exact condensation reproduces the full model"
-    est = make_estimator("oe_diag", sc.roi)
-    for i in (1, 3):
-        p = top_nodes(sc)[[i]]
-        est.update(observe(sc, p, G), p)
-    c = est.estimate()
-    check_estimate(c)
-    d = delta(checked_solve(sc.roi, c, probe, G), truth, D0)
     record("ROI with no fixed nodes, exact compliance", "accurate", f"max error {err:.1e} vs the full model")
-    record("ROI with no fixed nodes, default estimate (2 probes)", "solves",
-           f"held-out delta {100 * d:.1f} %; residual < 1e-12")
+    for name in ("oe_diag", DEFAULT):
+        est = make_estimator(name, sc.roi)
+        for i in (1, 3):
+            p = top_nodes(sc)[[i]]
+            est.update(observe(sc, p, G), p)
+        c = est.estimate()
+        check_estimate(c)
+        d = delta(checked_solve(sc.roi, c, probe, G), truth, D0)
+        record(f"ROI with no fixed nodes, {name} estimate (2 probes)", "solves",
+               f"held-out delta {100 * d:.1f} %; residual < 1e-12")
 
 
 def test_roi_with_zero_estimate_is_a_clear_error():
