@@ -191,3 +191,12 @@ def test_cached_basis_is_built_once_and_bounded():
     for k in range(2 * _CACHED_BASES):
         cached_basis(roi, (0.1 + 0.05 * k,))
     assert len(roi._padding_bases) == _CACHED_BASES
+
+
+def test_interface_without_an_outward_direction_is_a_clear_error():
+    """Two interface edges meeting at node 1 with opposite outward normals: node 1 has no outward direction."""
+    roi = slab(2)
+    faces = np.array([[0, 1], [1, 2]])
+    normals = np.array([[0.0, 1.0], [0.0, -1.0]])
+    with pytest.raises(ValueError, match="ROI node 1 point in opposite directions"):
+        padding_layer(roi, 0.5, faces, normals, np.ones(2))

@@ -29,7 +29,7 @@ import scipy.sparse as sp
 from .assembly import stiffness
 from .condensation import schur_complement
 from .materials import Material
-from .mesh import Mesh
+from .mesh import Mesh, MeshError
 from .scene import RoiModel
 from .solve import node_dofs
 
@@ -131,6 +131,11 @@ def padding_layer(roi: RoiModel, thickness: float, faces, normals, sizes):
     d = roi.dim
     iface = np.unique(faces)
     vn = vertex_normals(faces, normals, sizes, roi.mesh.n_nodes)[iface]
+    flat = np.flatnonzero(~np.any(vn, axis=1))
+    if flat.size:
+        raise ValueError(f"padding: the interface faces around ROI node {iface[flat[0]]} point in opposite "
+                         f"directions (no outward normal; {flat.size} such nodes): the interface is too thin "
+                         "there to extrude a padding")
     local = np.full(roi.mesh.n_nodes, -1)
     local[iface] = np.arange(iface.size)
     spacing = float(np.median(sizes if d == 2 else np.sqrt(2.0 * sizes)))
@@ -180,7 +185,11 @@ def padding_basis(roi: RoiModel, thicknesses=THICKNESSES, groups=None) -> Paddin
         mesh, iface, layers = padding_layer(roi, H, faces, normals, sizes)
         m = iface.size
         moving = np.flatnonzero(~np.isin(iface, roi.fixed))         # layer-0 positions that are not held
-        K = sp.csr_matrix(stiffness(mesh, material, roi.plane, roi.thickness))
+        try:
+            K = sp.csr_matrix(stiffness(mesh, material, roi.plane, roi.thickness))
+        except MeshError as exc:
+            raise ValueError(f"padding of thickness {H:.4g} m: {exc} (the interface is too ragged for "
+                             "this thickness; try smaller thicknesses)") from exc
         inner = (np.arange(1, layers)[:, None] * m + moving).ravel()
         far = layers * m + moving
         S = schur_complement(K, node_dofs(np.concatenate([moving, far]), d), node_dofs(inner, d))
