@@ -61,13 +61,17 @@ class Mesh:
         """Indices of the nodes referenced by at least one cell."""
         return np.unique(self.cells)
 
-    def boundary_facets(self) -> np.ndarray:
-        """Facets (edges in 2D, triangles in 3D) that belong to exactly one cell, as node index rows."""
+    def boundary_facets(self, opposite: bool = False):
+        """Facets (edges in 2D, triangles in 3D) that belong to exactly one cell, as node index rows;
+        with ``opposite``, also the node of that cell not on the facet (which side is inside)."""
         k = self.dim + 1
         faces = np.concatenate([np.delete(self.cells, j, axis=1) for j in range(k)])
         key = np.sort(faces, axis=1)
         _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-        return faces[cnt[inv.ravel()] == 1]
+        once = cnt[inv.ravel()] == 1
+        if not opposite:
+            return faces[once]
+        return faces[once], np.concatenate([self.cells[:, j] for j in range(k)])[once]
 
     def boundary_nodes(self) -> np.ndarray:
         """Nodes on the mesh boundary."""

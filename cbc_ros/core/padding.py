@@ -29,7 +29,7 @@ import scipy.sparse as sp
 from .assembly import stiffness
 from .condensation import schur_complement
 from .materials import Material
-from .mesh import Mesh, MeshError
+from .mesh import Mesh, MeshError, orient_cells
 from .scene import RoiModel
 from .solve import node_dofs
 
@@ -38,6 +38,16 @@ log = logging.getLogger(__name__)
 AXES = "xyz"
 THICKNESSES = (0.5, 1.0)           # default padding thicknesses, fractions of the ROI's median extent
 _CACHED_BASES = 4                  # padding bases kept per ROI object by cached_basis
+
+
+def label_key(label) -> str:
+    """The name of a basis label ``(thickness_m, group)``, as in ``meta['weights_Pa']`` of an estimate."""
+    return f"{label[0]:.4g} m {label[1]}"
+
+
+def median_extent(roi: RoiModel) -> float:
+    """The length the padding thicknesses are fractions of: the median of the ROI's bounding-box sides."""
+    return float(np.median(np.ptp(roi.mesh.points, axis=0)))
 
 
 @dataclass
@@ -58,12 +68,8 @@ def interface_faces(roi: RoiModel):
     """Boundary facets of the ROI shared with the exterior: every node an interface or fixed node, at
     least one an interface node.  Returns ``(faces (f, d), normals (f, d) unit outward, sizes (f,))``
     (sizes: edge length in 2D, triangle area in 3D)."""
-    cells, d = roi.mesh.cells, roi.dim
-    facets = np.concatenate([np.delete(cells, j, axis=1) for j in range(d + 1)])
-    opposite = np.concatenate([cells[:, j] for j in range(d + 1)])
-    _, first, counts = np.unique(np.sort(facets, axis=1), axis=0, return_index=True, return_counts=True)
-    once = first[counts == 1]
-    faces, opposite = facets[once], opposite[once]
+    d = roi.dim
+    faces, opposite = roi.mesh.boundary_facets(opposite=True)
     keep = np.isin(faces, np.union1d(roi.interface, roi.fixed)).all(axis=1) & \
         np.isin(faces, roi.interface).any(axis=1)
     faces, opposite = faces[keep], opposite[keep]
@@ -117,15 +123,6 @@ def _prisms(faces_local, m: int, layers: int, d: int) -> np.ndarray:
     return np.concatenate(out)
 
 
-def _orient(points, cells):
-    """Swap two vertices of negatively oriented simplices (the padding's elements are built unoriented)."""
-    x = points[cells]
-    jac = x[:, 1:, :] - x[:, :1, :]
-    flip = np.linalg.det(jac) < 0
-    cells[flip, :2] = cells[flip][:, [1, 0]]
-    return cells
-
-
 def padding_layer(roi: RoiModel, thickness: float, faces, normals, sizes):
     """The extruded padding: ``(Mesh, iface (m,) ROI nodes = its layer 0, layers)``."""
     d = roi.dim
@@ -142,7 +139,7 @@ def padding_layer(roi: RoiModel, thickness: float, faces, normals, sizes):
     layers = max(2, int(np.ceil(thickness / spacing)))
     offsets = np.linspace(0.0, thickness, layers + 1)
     points = np.concatenate([roi.mesh.points[iface] + s * vn for s in offsets])
-    cells = _orient(points, _prisms(local[faces], iface.size, layers, d))
+    cells = orient_cells(points, _prisms(local[faces], iface.size, layers, d))
     return Mesh(points, cells, np.ones(len(cells), np.int64), {}), iface, layers
 
 
@@ -175,7 +172,7 @@ def padding_basis(roi: RoiModel, thicknesses=THICKNESSES, groups=None) -> Paddin
         raise ValueError("the ROI has no interface faces (boundary facets whose nodes are interface or fixed "
                          "nodes, at least one interface): a padding cannot be attached")
     d = roi.dim
-    extent = float(np.median(np.ptp(roi.mesh.points, axis=0)))
+    extent = median_extent(roi)
     labels_f = face_groups(normals)
     present = sorted(set(labels_f.tolist())) if groups is None else list(groups)
     material = {1: Material(1.0, _poisson(roi))}

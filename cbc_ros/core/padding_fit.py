@@ -20,7 +20,7 @@ import scipy.optimize as so
 
 from .compliance import CoupledCompliance
 from .output_error import OutputErrorEstimator
-from .padding import THICKNESSES, cached_basis
+from .padding import THICKNESSES, cached_basis, label_key
 from .scene import RoiModel
 from .solve import SolveError, factorize, node_dofs
 
@@ -101,8 +101,7 @@ class PaddingEstimator:
         C = self._E * self.basis.matrix(theta)
         gradC = np.zeros_like(C)
         loss = 0.0
-        for key, (G, H, uu, _) in self._stats.sets.items():
-            r = self._reduced[key]
+        for r, G, HI, HJ, uu in self._fit_sets:
             pf, pm = r["pf"], r["pm"]
             try:
                 factor = sla.cho_factor(r["S"] + C[np.ix_(pf, pf)])
@@ -112,8 +111,8 @@ class PaddingEstimator:
             Xp[pm, r["sel"]] = 1.0
             XI = sla.cho_solve(factor, -(r["B"] + C[np.ix_(pf, pm)] @ Xp[pm]))
             XJ = r["T"] @ XI + r["W"]
-            RI, RJ = XI @ G - H[r["I"]], XJ @ G - H[r["J"]]
-            loss += np.sum(XI * RI) + np.sum(XJ * RJ) - np.sum(XI * H[r["I"]]) - np.sum(XJ * H[r["J"]]) + uu
+            RI, RJ = XI @ G - HI, XJ @ G - HJ
+            loss += np.sum(XI * RI) + np.sum(XJ * RJ) - np.sum(XI * HI) - np.sum(XJ * HJ) + uu
             Lp = np.zeros_like(Xp)
             Lp[pf] = sla.cho_solve(factor, RI + r["T"].T @ RJ)
             Xp[pf] = XI
@@ -131,15 +130,16 @@ class PaddingEstimator:
             raise ValueError("the padding estimator needs at least one observation with manipulated nodes")
         basis = self.basis
         self._norm = sum(s[2] for s in sets.values()) or 1.0
-        self._reduced = {key: self._reduced_cache.get(key) or self._reduce(key) for key in sets}
-        self._reduced_cache = self._reduced
+        self._reduced_cache = {key: self._reduced_cache.get(key) or self._reduce(key) for key in sets}
+        self._fit_sets = [(r, G, H[r["I"]], H[r["J"]], uu)          # H's rows sliced once per fit
+                          for r, (G, H, uu, _) in zip(self._reduced_cache.values(), sets.values())]
         k = len(basis.labels)
         res = so.minimize(self._loss, self._start(k), jac=True, method="L-BFGS-B", bounds=[(_FLOOR, None)] * k,
                           options={"maxiter": self.max_iter, "ftol": 1e-12, "gtol": 1e-10})
         weights = self._E * res.x
         meta = {"estimator": "padding", "n_observations": self.n_observations, "iterations": int(res.nit),
                 "converged": bool(res.success), "loss": float(res.fun),
-                "weights_Pa": {f"{H:.4g} m {g}": float(w) for (H, g), w in zip(basis.labels, weights)},
+                "weights_Pa": {label_key(lb): float(w) for lb, w in zip(basis.labels, weights)},
                 "rank_deficient_nodes": []}
         return CoupledCompliance(basis.nodes, basis.matrix(weights), self.roi.dim, meta)
 

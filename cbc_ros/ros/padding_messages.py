@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.compliance import CoupledCompliance
-from ..core.padding import THICKNESSES, cached_basis
-from .messages import FLOAT, INT, MessageError, check_frame
+from ..core.padding import THICKNESSES, cached_basis, label_key, median_extent
+from .messages import FLOAT, INT, MessageError, check_frame, header_stamp
 from .point_cloud import cloud_to_arrays, create_cloud
 
 GROUPS = ("-x", "+x", "-y", "+y", "-z", "+z", "all", "free")
@@ -35,11 +35,6 @@ GROUP_CODES = {g: k + 1 for k, g in enumerate(GROUPS)}
 RTOL = 1e-9                                  # thicknesses match the rebuilt basis' to this, relative
 FRACTIONS = (1e-3, 10.0)                     # accepted thickness / median ROI extent
 MAX_THICKNESSES = 4                          # distinct thicknesses per cloud (one basis build each)
-
-
-def label_key(label) -> str:
-    """The key of a basis label ``(H, group)`` in ``CoupledCompliance.meta['weights_Pa']``."""
-    return f"{label[0]:.4g} m {label[1]}"
 
 
 def weights_of(comp: CoupledCompliance, labels) -> np.ndarray:
@@ -99,11 +94,6 @@ def _names(labels) -> list:
     return [(float(H), G) for H, G in labels]
 
 
-def median_extent(roi) -> float:
-    """The length the padding thicknesses are fractions of (as in :func:`~cbc_ros.core.padding.padding_basis`)."""
-    return float(np.median(np.ptp(roi.mesh.points, axis=0)))
-
-
 def padding_from_cloud(msg, roi, frame_id: str, allow_empty: bool = False) -> PaddingEntries | None:
     """Checked :class:`PaddingEntries` of a padding compliance cloud (no basis is built: cheap).
 
@@ -138,8 +128,7 @@ def padding_from_cloud(msg, roi, frame_id: str, allow_empty: bool = False) -> Pa
     if len(fractions) > MAX_THICKNESSES:
         raise MessageError(f"padding cloud has {len(fractions)} distinct thicknesses; at most {MAX_THICKNESSES} "
                            f"are accepted (each is a basis build)")
-    stamp = [int(msg.header.stamp.sec), int(msg.header.stamp.nanosec)]
-    return PaddingEntries(h, tuple(GROUPS[c - 1] for c in code), w, fractions, stamp)
+    return PaddingEntries(h, tuple(GROUPS[c - 1] for c in code), w, fractions, header_stamp(msg.header))
 
 
 def warm_up(roi, thicknesses=THICKNESSES) -> None:
