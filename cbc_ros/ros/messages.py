@@ -189,8 +189,9 @@ def compliance_from_cloud(msg, roi, tree, frame_id: str, tol: float, model: str 
         raise MessageError(f"compliance block of node {node[i]} is not positive semi-definite "
                            f"(eigenvalue {low[i]:.4g} N/m)")
     order = np.argsort(node)
-    return Compliance(node[order], blocks[order], model, {"stamp": _stamp(msg.header)})
+    return Compliance(node[order], blocks[order], model, {"stamp": header_stamp(msg.header)})
 
 
-def _stamp(header):
+def header_stamp(header) -> list:
+    """``[sec, nanosec]`` of a message header (the form estimates carry in ``meta['stamp']``)."""
     return [int(header.stamp.sec), int(header.stamp.nanosec)]

@@ -16,7 +16,6 @@ import numpy as np
 from ..core import registry
 from ..core.compliance import Compliance, CoupledCompliance
 from ..core.estimators import EquationErrorEstimator
-from ..core.padding_fit import PaddingEstimator
 
 ESTIMATORS = ("output_error", "equation_error")
 
@@ -35,12 +34,6 @@ def make_estimator(kind: str, roi, model: str, alpha: float):
     if kind == "output_error":
         return registry.make_estimator(f"oe_{model}", roi, alpha=alpha)
     return registry.make_estimator(f"paper_{model}", roi)
-
-
-def estimate_nodes(est):
-    """The nodes ``est``'s estimates live on: the padding basis' nodes (built if need be: seconds in 3D)
-    for the padding model, else the interface nodes."""
-    return est.basis.nodes if isinstance(est, PaddingEstimator) else est.nodes
 
 
 def _kind(est) -> str:
@@ -77,7 +70,7 @@ def load(path: str, est) -> Compliance | None:
     comp = Compliance.load(path)
     if comp.model != est.model:
         raise ValueError(f"it holds a {comp.model!r} compliance; this estimator makes {est.model!r} ones")
-    if comp.dim != est.roi.dim or not np.array_equal(comp.nodes, estimate_nodes(est)):
+    if comp.dim != est.roi.dim or not np.array_equal(comp.nodes, est.nodes):
         raise ValueError("it holds springs for another interface node set")
     load_estimator_state(est, comp.meta.get("estimator_state", {}))
     return comp
