@@ -14,6 +14,7 @@ from scipy.spatial import Delaunay
 from scipy.special import roots_jacobi
 
 from cbc_ros.core.mesh import Mesh, orient_cells
+from cbc_ros.core.roi import rigid_modes
 
 
 # --- quadrature -------------------------------------------------------------------------------------
@@ -128,22 +129,6 @@ def on_plane(mesh, axis, value, tol=1e-12):
 
 
 # --- rigid modes and supports ----------------------------------------------------------------------
-
-def rigid_modes(points):
-    """Columns: translations then infinitesimal rotations, shape (n * dim, 3 or 6), node-major."""
-    n, dim = points.shape
-    x = points - points.mean(axis=0)
-    modes = []
-    for a in range(dim):
-        t = np.zeros((n, dim))
-        t[:, a] = 1.0
-        modes.append(t.ravel())
-    axes = [(0, 1)] if dim == 2 else [(1, 2), (2, 0), (0, 1)]
-    for i, j in axes:                                              # rotation in the (i, j) plane
-        r = np.zeros((n, dim))
-        r[:, i], r[:, j] = -x[:, j], x[:, i]
-        modes.append(r.ravel())
-    return np.stack(modes, axis=1)
 
 
 def minimal_supports(points):

@@ -194,9 +194,7 @@ def build_models(exp, estimators) -> list:
 
 def evaluate(exp, model, needle) -> dict:
     """Costs and errors on the paper's ROI nodes of one model (latency is added by :func:`latencies`)."""
-    pos = np.full(exp.scene.full.n_nodes, -1)
-    pos[model.nodes_full] = np.arange(model.nodes_full.size)
-    u = model.solve(needle["F"][model.nodes_full])[pos[exp.scene.sub.node_map]]
+    u = model.solve(needle["F"][model.nodes_full])[_positions(model.nodes_full, exp.scene.sub.node_map)]
     d, load = needle["truth"], needle["load"]
     d0 = float(np.linalg.norm(d, axis=1).max())
     return {"model": model.name, "kind": model.kind, "dofs": model.meta["dofs"],
