@@ -7,8 +7,9 @@ import threading
 import rclpy
 import rclpy.logging
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from . import startup
 
@@ -19,6 +20,7 @@ LATCHED = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=Relia
 RELIABLE = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
 
 _STOP = object()
+_POLL = 0.1           # s: longest wait of the spin loop before it looks at the stop flag again
 
 
 class BatchWorker:
@@ -79,23 +81,24 @@ def run(node_class, args=None) -> int:
 
     Returns the exit code: 0 after a signal or shutdown, 2 when the node cannot start (bad parameters:
     a wrong type, out of range, an unknown choice; a missing mesh: one fatal log line with the reason,
-    no traceback).  rclpy installs handlers for SIGINT and SIGTERM that shut the context down, which
-    ends ``spin`` with ExternalShutdownException; a SIGINT during start-up raises KeyboardInterrupt
-    instead.  Before ``rclpy.init`` a SIGTERM is handled by :mod:`.startup` (exit 0).
+    no traceback).  SIGINT and SIGTERM set :func:`.startup.stop_requested` (rclpy's own handlers are
+    off, see :mod:`.startup`), which the spin loop checks at least every ``_POLL`` seconds; before
+    ``rclpy.init`` a SIGTERM is handled by :mod:`.startup` (exit 0).
     """
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     startup.release()
     node, code = None, 0
     try:
         node = node_class()
-        rclpy.spin(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while rclpy.ok() and not startup.stop_requested():
+            executor.spin_once(timeout_sec=_POLL)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ValueError, OSError, RuntimeError, ParameterException) as exc:
-        if rclpy.ok():                            # not a side effect of a signal during start-up
-            rclpy.logging.get_logger(node_class.NAME).fatal(
-                f"cannot start: {type(exc).__name__}: {exc}")
-            code = 2
+        rclpy.logging.get_logger(node_class.NAME).fatal(f"cannot start: {type(exc).__name__}: {exc}")
+        code = 2
     finally:
         if node is not None:
             node.destroy_node()

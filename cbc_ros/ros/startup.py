@@ -1,10 +1,12 @@
-"""SIGTERM during start-up: the first thing each executable's ``main`` calls; standard library only.
+"""SIGINT and SIGTERM for the executables: the first thing each ``main`` calls; standard library only.
 
-Importing numpy, scipy and rclpy takes about half a second, and until ``rclpy.init`` installs its
-own handlers a SIGTERM would kill the process with code 143.  :func:`guard` installs a handler that
-ends the process with code 0 (``SystemExit(0)``, so nothing is left half done: nothing has started
-yet).  :func:`release`, called right after ``rclpy.init``, makes it a no-op: from then on rclpy's
-handler shuts the context down and calls this one afterwards, which must not raise then.
+Importing numpy, scipy and rclpy takes about half a second, and a SIGTERM meanwhile would kill the
+process with code 143.  :func:`guard` installs a handler that ends the process with code 0
+(``SystemExit(0)``, so nothing is left half done: nothing has started yet).  :func:`release`, called
+right after ``rclpy.init``, replaces it: from then on SIGINT and SIGTERM only set a flag,
+:func:`stop_requested`, which the spin loop of :func:`cbc_ros.ros.runtime.run` polls.  rclpy's own
+handlers are not used: with them, about one SIGTERM in eight (measured: 1 of 8 runs of the process
+test, on an idle machine) left the server blocked in ``rclpy.spin`` with its context never shut down.
 """
 from __future__ import annotations
 
@@ -16,12 +18,16 @@ import signal
 # setting of these variables wins.
 _BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
-_state = {"armed": False}
+_state = {"armed": False, "stop": False}
 
 
 def _on_sigterm(signum, frame):
     if _state["armed"]:
         raise SystemExit(0)
+
+
+def _on_stop(signum, frame):
+    _state["stop"] = True
 
 
 def guard() -> None:
@@ -34,5 +40,12 @@ def guard() -> None:
 
 
 def release() -> None:
-    """rclpy handles SIGTERM now; the guard stays installed (rclpy chains to it) but does nothing."""
+    """After ``rclpy.init``: SIGINT and SIGTERM request a stop (:func:`stop_requested`) instead."""
     _state["armed"] = False
+    signal.signal(signal.SIGINT, _on_stop)
+    signal.signal(signal.SIGTERM, _on_stop)
+
+
+def stop_requested() -> bool:
+    """True once SIGINT or SIGTERM arrived after :func:`release`."""
+    return _state["stop"]
