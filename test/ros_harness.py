@@ -72,14 +72,21 @@ class Harness:
         if not self.spin_until(lambda: publisher.get_subscription_count() >= count, timeout):
             raise TimeoutError(f"{publisher.topic_name}: no subscriber after {timeout} s")
 
-    def call(self, client, request, timeout: float = 10.0):
-        """Call a service and spin until the response arrives."""
+    def call(self, client, request, timeout: float = 10.0, attempts: int = 1):
+        """Call a service and spin until the response arrives.
+
+        attempts > 1 (idempotent services only, e.g. status): send the request again when no answer came
+        within ``timeout / attempts``.  A client's first request can be lost in DDS even though
+        ``service_is_ready()`` holds, when the server's reply writer has not matched the client's reader yet.
+        """
         if not self.spin_until(client.service_is_ready, timeout):
             raise TimeoutError(f"service {client.srv_name} not available")
-        future = client.call_async(request)
-        if not self.spin_until(future.done, timeout):
-            raise TimeoutError(f"service {client.srv_name} did not answer")
-        return future.result()
+        for _ in range(attempts):
+            future = client.call_async(request)
+            if self.spin_until(future.done, timeout / attempts):
+                return future.result()
+            client.remove_pending_request(future)
+        raise TimeoutError(f"service {client.srv_name} did not answer")
 
     def close(self) -> None:
         """Destroy every node, the executor and the context."""

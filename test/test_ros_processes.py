@@ -94,7 +94,8 @@ def test_executables_answer_restart_and_exit_cleanly(h, tmp_path):
                             and node.count_subscribers("compliance") >= 2, 30), _dump(procs)
         est = node.create_client(Trigger, "compliance_estimator/status")
         assert h.spin_until(est.service_is_ready, 30), _dump(procs)
-        received = lambda: [json.loads(h.call(est, Trigger.Request()).message)["received"]]  # noqa: E731
+        # the estimator and this test's own subscriber: either may miss a scan sent before its reader matched
+        received = lambda: [json.loads(h.call(est, Trigger.Request(), attempts=3).message)["received"], len(observed)]  # noqa: E731
 
         def one_scan():
             assert h.call(scan, Trigger.Request()).success
@@ -102,13 +103,13 @@ def test_executables_answer_restart_and_exit_cleanly(h, tmp_path):
             scans = scan_until_observed(one_scan, received, h.spin_until, wanted=2, max_scans=8)
         except RuntimeError as exc:
             pytest.fail(f"{exc}\n{_dump(procs)}")
-        assert h.spin_until(lambda: len(observed) == scans)
+        assert 1 <= len(observed) <= scans
         last = [observed[-1].header.stamp.sec, observed[-1].header.stamp.nanosec]
         seen = []
-        served = lambda: seen.append(json.loads(h.call(status, Trigger.Request()).message)) or \
+        served = lambda: seen.append(json.loads(h.call(status, Trigger.Request(), attempts=3).message)) or \
             seen[-1]["stamp"] == last  # noqa: E731
         assert h.spin_until(served, 30), (f"last observation {last}, server {seen[-1]}, test got {len(latched)} "
-                                          f"compliance, estimator {h.call(est, Trigger.Request()).message}\n"
+                                          f"compliance, estimator {h.call(est, Trigger.Request(), attempts=3).message}\n"
                                           f"{_dump(procs)}")
 
         scene = scene_from_config({k[6:]: v for k, v in SMALL.items() if k.startswith("scene.")})
