@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from meshgen_common import (Mesh, check_basic, extract_simplices, init_gmsh, interface_nodes,
-                            oriented, snap, tet_quality)
+                            oriented, snap, stack_blocks, tet_quality)
 from pelvis_anatomy import (BLADDER, EXTENT, NEEDLE, PROSTATE, ROI_BOX, bone_distance,
                             bone_primitives, check_layout)
 
@@ -90,10 +90,7 @@ def build():
         points, blocks = extract_simplices(gmsh, 3)
     finally:
         gmsh.finalize()
-    ents = sorted(blocks)
-    cells = np.concatenate([blocks[e] for e in ents])
-    pick = lambda group, yes: np.concatenate(  # noqa: E731
-        [np.full(len(blocks[e]), yes if e in group else 0, np.int32) for e in ents])
+    cells, pick = stack_blocks(blocks)
     material = np.maximum(np.maximum(pick(prostate, PROSTATE_ID), pick(bladder, BLADDER_ID)), SOFT)
     planes = [(a, v) for a in range(3) for v in (0.0, EXTENT[a], ROI_BOX[0][a], ROI_BOX[1][a])]
     points = snap(points, planes)

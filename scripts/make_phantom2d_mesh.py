@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from meshgen_common import (check_basic, extract_simplices, init_gmsh, interface_nodes, oriented,
-                            snap, triangle_quality)
+                            snap, stack_blocks, triangle_quality)
 
 EXTENT = (140.0, 160.0)
 ROI_BOX = ((40.0, 80.0), (100.0, 160.0))
@@ -44,9 +44,8 @@ def build():
         points, blocks = extract_simplices(gmsh, 2)
     finally:
         gmsh.finalize()
-    ents = sorted(blocks)
-    cells = np.concatenate([blocks[e] for e in ents])
-    roi = np.concatenate([np.full(len(blocks[e]), int(e in roi_tags), np.int32) for e in ents])
+    cells, flag = stack_blocks(blocks)
+    roi = flag(roi_tags)
     planes = [(a, v) for a in range(2) for v in (0.0, EXTENT[a], ROI_BOX[0][a], ROI_BOX[1][a])] + [(2, 0.0)]
     points = snap(points, planes)
     return points, oriented(points, cells), roi

@@ -58,6 +58,16 @@ def extract_simplices(gmsh, dim: int):
     return coords[used].copy(), {ent: np.searchsorted(tags, c) for ent, c in blocks.items()}
 
 
+def stack_blocks(blocks: dict):
+    """The cells of every entity of ``blocks`` (from :func:`extract_simplices`) in tag order, and
+    ``flag(tags, value=1)``: int32 per cell, ``value`` on the cells of entities in ``tags``, else 0."""
+    ents = sorted(blocks)
+
+    def flag(tags, value: int = 1) -> np.ndarray:
+        return np.concatenate([np.full(len(blocks[e]), value if e in tags else 0, np.int32) for e in ents])
+    return np.concatenate([blocks[e] for e in ents]), flag
+
+
 def snap(points: np.ndarray, planes, tol: float = 1e-6) -> np.ndarray:
     """Set coordinates within ``tol`` of the given (axis, value) planes to the exact value."""
     points = points.copy()
