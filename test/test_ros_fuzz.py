@@ -81,6 +81,9 @@ def check_unchanged_or_taken(rig, topic, msg, state_before):
         assert rig.est.estimator.n_observations == state_before[0] + valid
         if not valid:
             assert rig.est.latest is state_before[1]
+        else:       # the estimate it brings must reach the server before a later check reads the model
+            stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+            assert rig.h.spin_until(lambda: rig.srv.model.stamp == stamp and rig.srv.wait_idle(0))
     elif topic == "compliance":
         try:
             compliance_from_cloud(msg, rig.roi, rig.srv.locator.nodes, "roi", 1e-6)
