@@ -50,6 +50,17 @@ def test_costs_are_consistent(result):
         assert r["factor_nnz"] >= r["dofs"] and r["factor_bytes"] > 0
 
 
+def test_the_default_without_its_response_matrix_is_the_same_model(result, tiny):
+    by = {r["model"]: r for r in result["rows"]}
+    default = result["targets"]["default"]
+    pre, sparse = by[f"cbc {default}"], by[f"cbc {default} sparse"]
+    assert sparse["err_all"] == pytest.approx(pre["err_all"], rel=1e-9, abs=1e-12)
+    assert sparse["response_bytes"] == 0 and by["full"]["response_bytes"] == 0
+    assert pre["response_bytes"] == (tiny.roi.mesh.n_dofs) ** 2 * 8
+    t = result["targets"]
+    assert t["speedup_sparse"] == pytest.approx(by["full"]["query_median_s"] / sparse["query_median_s"])
+
+
 def test_cheapest_and_pareto_are_consistent(result):
     rows = result["rows"]
     for t in TARGETS:
@@ -72,7 +83,7 @@ def test_report_files(result, tiny, tmp_path):
     assert (tmp_path / "tradeoff.png").stat().st_size > 1000
     assert json.loads((tmp_path / "tradeoff.json").read_text())[tiny.name]["pareto"] == result["pareto"]
     assert md == (tmp_path / "tradeoff.md").read_text()
-    assert md.count("| cbc ") == len(ESTIMATORS) and "tradeoff.png" in md
+    assert md.count("| cbc ") == len(ESTIMATORS) + 1 and "tradeoff.png" in md      # + the default, sparse
 
 
 def test_dispatcher_lists_tradeoff(capsys):

@@ -5,7 +5,8 @@ On the 3D phantom and the synthetic pelvis, in one run, every model answers the 
 - ``full``: the full model (ground truth, :class:`~cbc_ros.core.solve.LinearSolver` on ``K_full``);
 - ``exact C``: the paper's ROI with the exactly condensed compliance (``exact_compliance_matrix``);
 - ``cbc <name>``: the ROI with each registered CBC estimator, fitted from the experiments' observation
-  palpations (phantom: Table I row ``diff2``; pelvis: the three skin palpations of Table I(B));
+  palpations (phantom: Table I row ``diff2``; pelvis: the three skin palpations of Table I(B)), and
+  ``cbc <default> sparse``: the default estimator's model without the precomputed response matrix;
 - ``conv <name>``: the ROI with each of the paper's conventional boundary conditions;
 - ``grown s <bc>``: the paper's ROI grown towards the full model's bounding box by a fraction s (its
   bounding box moves s of the way to the full one; s = 1 is the whole mesh), with a conventional
@@ -24,11 +25,16 @@ estimation (fitting, or the exact condensation); query latency = wall time of on
 ``--queries`` needle loads (jittered needles, random magnitudes), the models taking turns in blocks of
 100 queries (each block after a short warm-up) so that other load on the machine affects all alike.
 Two regimes: *new* loads, each query adding a negligible load (1e-9 of the needle's) at two ROI nodes
-drawn so that no query repeats another's loaded DOF set, so every query is one sparse solve (the
-latency used for the targets, the Pareto front and "cheapest"); and *repeated* loads, the eight needles
+drawn so that no query repeats another's loaded DOF set, so no cache of earlier queries can answer:
+every query is one sparse solve, or, for a ``RoiSolver`` whose response matrix fits its budget
+(:data:`~cbc_ros.core.roi.PRECOMPUTE_BYTES`, built at set-up: every ROI model here, not the full model
+nor the larger grown ROIs), one product with the loaded rows of that matrix (the latency used for the
+targets, the Pareto front and "cheapest"); and *repeated* loads, the eight needles
 of the pool again and again, which ``RoiSolver`` answers from cached response columns from the second
 use of a DOF set on (``LinearSolver`` of the full model has no such cache; ``grown 1 fixed`` is the
-whole mesh through ``RoiSolver``, the like-for-like reference there); memory = nonzeros and bytes of the sparse LU factor (L + U, SuperLU, MMD_AT_PLUS_A, symmetric mode, as the core uses).
+whole mesh through ``RoiSolver``, the like-for-like reference there); memory = nonzeros and bytes of
+the sparse LU factor (L + U, SuperLU, MMD_AT_PLUS_A, symmetric mode, as the core uses) and bytes of the
+precomputed response matrix; its construction counts as factorisation time.
 
 Written to DIR: ``tradeoff.md`` (tables, cheapest model per accuracy target, the two target ratios),
 ``tradeoff.png`` (error against query latency with the Pareto front) and ``tradeoff.json``.
@@ -153,10 +159,10 @@ class _Model:
         self.setup, self.memory, self.meta = setup, memory, meta or {}
 
 
-def _roi_model(name, kind, scene, compliance, bc, assembly_s, estimation_s=0.0):
+def _roi_model(name, kind, scene, compliance, bc, assembly_s, estimation_s=0.0, **options):
     roi = scene.roi
-    solver, fact = _timed(lambda: RoiSolver(roi, compliance, **bc))
-    mem = factor_memory(solver.T.T @ solver.A @ solver.T)
+    solver, fact = _timed(lambda: RoiSolver(roi, compliance, **bc, **options))
+    mem = (*factor_memory(solver.T.T @ solver.A @ solver.T), 0 if solver.response is None else solver.response.nbytes)
     setup = {"assembly": assembly_s, "factorisation": fact, "estimation": estimation_s}
     return _Model(name, kind, lambda F: solver.solve(forces=F), scene.sub.node_map, setup, mem,
                   {"dofs": int(solver.T.shape[1])})
@@ -172,7 +178,7 @@ def build_models(exp, estimators) -> list:
     n = sc.full.n_nodes
     models = [_Model("full", "full", lambda F: full.solve(F.ravel())[0].reshape(n, -1), np.arange(n),
                      {"assembly": asm_full, "factorisation": fact, "estimation": 0.0},
-                     factor_memory(sc.K_full[full.free][:, full.free]), {"dofs": int(full.free.size)})]
+                     (*factor_memory(sc.K_full[full.free][:, full.free]), 0), {"dofs": int(full.free.size)})]
     _, asm = _timed(lambda: stiffness(roi.mesh, roi.materials, roi.plane, roi.thickness))
     roi.K  # noqa: B018
     C, est = _timed(lambda: exact_compliance_matrix(sc))
@@ -181,6 +187,8 @@ def build_models(exp, estimators) -> list:
     for name in estimators:
         C, est = _timed(lambda: fit(exp, name, obs))
         models.append(_roi_model(f"cbc {name}", "cbc", sc, C, {}, asm, est))
+        if name == DEFAULT:
+            models.append(_roi_model(f"cbc {name} sparse", "cbc", sc, C, {}, asm, est, precompute_bytes=0))
     for name, bc in exp.baselines.items():
         models.append(_roi_model(f"conv {name}", "conv", sc, None, bc, asm))
     for s in GROWTH:
@@ -201,7 +209,8 @@ def evaluate(exp, model, needle) -> dict:
             "err_all": float(np.linalg.norm(u - d, axis=1).mean()) / d0,
             "err_tip": float(np.linalg.norm(load.at_tip(u) - load.at_tip(d))) / d0,
             **{f"setup_{k}_s": v for k, v in model.setup.items()}, "setup_s": sum(model.setup.values()),
-            "factor_nnz": int(model.memory[0]), "factor_bytes": int(model.memory[1])}
+            "factor_nnz": int(model.memory[0]), "factor_bytes": int(model.memory[1]),
+            "response_bytes": int(model.memory[2])}
 
 
 def fresh_pairs(nodes, count: int, seed: int = 1) -> np.ndarray:
@@ -271,8 +280,10 @@ def targets(rows, default=DEFAULT) -> dict:
             and r["query_median_s"] <= EQUAL_LATENCY * cbc["query_median_s"]]
     best = min(conv, key=lambda r: r["err_all"]) if conv else None
     speedup = full["query_median_s"] / cbc["query_median_s"]
+    sparse = by.get(f"cbc {default} sparse")
     ratio = cbc["err_all"] / best["err_all"] if best else float("nan")
     return {"default": default, "speedup": speedup, "speedup_met": bool(speedup >= SPEEDUP_TARGET),
+            "speedup_sparse": full["query_median_s"] / sparse["query_median_s"] if sparse else float("nan"),
             "best_conventional": best["model"] if best else None, "error_ratio": ratio,
             "error_ratio_met": bool(ratio <= ERROR_RATIO_TARGET)}
 

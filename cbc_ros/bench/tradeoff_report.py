@@ -12,14 +12,14 @@ PLOT_FLOOR = 1e-4        # % : exact models (error at round-off) are drawn at th
 def table(rows, pareto=()) -> str:
     """Markdown table of one scene's rows (errors in %, times in ms / s, memory in MiB)."""
     head = ("| model | DOFs | error all % | error tip % | set-up s (asm + fact + est) | query median ms "
-            "| query p99 ms | repeated load median / p99 ms | factor nnz | factor MiB | Pareto |")
+            "| query p99 ms | repeated load median / p99 ms | factor nnz | factor MiB | response MiB | Pareto |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         lines.append(
             f"| {r['model']} | {r['dofs']} | {100 * r['err_all']:.3g} | {100 * r['err_tip']:.3g} "
             f"| {r['setup_s']:.3f} ({r['setup_assembly_s']:.3f} + {r['setup_factorisation_s']:.3f} + "
             f"{r['setup_estimation_s']:.3f}) | {1e3 * r['query_median_s']:.3f} | {1e3 * r['query_p99_s']:.3f} "
-            f"| {1e3 * r['query_repeat_median_s']:.3f} / {1e3 * r['query_repeat_p99_s']:.3f} | {r['factor_nnz']} | {r['factor_bytes'] / 2 ** 20:.2f} | {'*' if r['model'] in pareto else ''} |")
+            f"| {1e3 * r['query_repeat_median_s']:.3f} / {1e3 * r['query_repeat_p99_s']:.3f} | {r['factor_nnz']} | {r['factor_bytes'] / 2 ** 20:.2f} | {r['response_bytes'] / 2 ** 20:.2f} | {'*' if r['model'] in pareto else ''} |")
     return "\n".join(lines)
 
 
@@ -32,7 +32,8 @@ def summary(name, res) -> str:
     met = lambda ok: "met" if ok else "NOT met"  # noqa: E731
     return (f"- cheapest model (by median query latency) per all-node error target: {cheap}\n"
             f"- speed-up of `cbc {t['default']}` over `full` (median needle query at a new load set): {t['speedup']:.1f} x "
-            f"(target >= 20 x: {met(t['speedup_met'])})\n"
+            f"(target >= 20 x: {met(t['speedup_met'])}); without its precomputed response matrix (one sparse "
+            f"solve per query): {t['speedup_sparse']:.1f} x\n"
             f"- error of `cbc {t['default']}` / best conventional model at equal latency "
             f"(`{t['best_conventional']}`): {t['error_ratio']:.3f} (target <= 0.6: {met(t['error_ratio_met'])})")
 

@@ -8,20 +8,34 @@ the change of variables ``u = T v`` (tangent bases at constrained nodes), so the
 
 Force queries loaded at a few DOFs ``L`` (a load at a node, or a point load spread over an element's
 nodes) need only the columns ``R_L = T (T^T A T)^-1 T^T E_L`` of the model's inverse: ``u = R_L f_L``.
-Those columns are kept per loaded DOF set (least recently used first out, within a memory budget) from
-the second query at a set on; the first query of a set is one sparse solve, so loads that move on
-each query cost no more than without the cache.  A dense inverse (pelvis ROI, 960 DOFs: 7 MB, 0.15 s
-single-threaded, 3 s with OpenBLAS threads on two busy cores) would make every model swap 5 to 100 times
-slower than its factorisation (20-30 ms), so it is not built.
+When the whole response matrix ``R = T (T^T A T)^-1 T^T`` ((n d)^2 doubles) fits ``precompute_bytes``
+(default :data:`PRECOMPUTE_BYTES`, 64 MiB: up to about 2900 DOFs) it is built at construction by one
+dense Cholesky factorisation and inversion (LAPACK potrf + potri) of the reduced matrix: the 3D
+phantom's ROI (1323 DOFs, 13 MiB) in about 0.1 s, the pelvis ROI (960 DOFs, 8 MiB) in 0.03 s, single
+threaded, against 0.03-0.25 s for its sparse factorisation; every force query is then one product
+with the loaded rows (0.01 ms instead of 0.13-0.64 ms for a sparse solve; ``python -m cbc_ros.bench
+tradeoff``).  This is the precomputed response (Green's function) of real-time surgical simulators,
+affordable because the ROI is small: the full 3D phantom's would take 890 MiB.  Larger models keep
+columns per loaded DOF set instead (least recently used first out, within a memory budget) from the
+second query at a set on; the first query of a set is one sparse solve, so loads that move on each
+query cost no more than without the cache.  Prescribed-displacement queries (palpations) always use
+the sparse factor.
 """
 from __future__ import annotations
 
+import logging
+
 import numpy as np
+import scipy.linalg.lapack as lapack
 import scipy.sparse as sp
 
 from .compliance import Compliance
 from .scene import RoiModel
 from .solve import LinearSolver, ResponseCache, SolveError
+
+log = logging.getLogger(__name__)
+
+PRECOMPUTE_BYTES = 64 * 2**20     # largest precomputed response matrix (bytes); RoiSolver's default
 
 
 def rigid_modes(points: np.ndarray) -> np.ndarray:
@@ -52,10 +66,12 @@ class RoiSolver:
 
     roi: the ROI model (its own fixed nodes are always held); compliance: a :class:`Compliance`, a
     sparse/dense matrix over all ROI DOFs, or None; fixed: extra node sets held at zero; normal:
-    list of ``(nodes, axis_or_normals)`` with zero normal displacement.
+    list of ``(nodes, axis_or_normals)`` with zero normal displacement; precompute_bytes: the response
+    matrix is precomputed when it takes at most this many bytes (0: never; module docstring).
     """
 
-    def __init__(self, roi: RoiModel, compliance=None, fixed=(), normal=()):
+    def __init__(self, roi: RoiModel, compliance=None, fixed=(), normal=(),
+                 precompute_bytes: int = PRECOMPUTE_BYTES):
         self.roi = roi
         n, d = roi.mesh.n_nodes, roi.dim
         A = roi.K if compliance is None else roi.K + _compliance_matrix(compliance, n, d)
@@ -68,6 +84,22 @@ class RoiSolver:
         self.A = A
         self._Tt = self.T.T.tocsr()
         self._responses = ResponseCache()
+        self.response = self._precompute(Ar) if (n * d) ** 2 * 8 <= precompute_bytes else None
+
+    def _precompute(self, Ar):
+        """The dense response matrix ``R`` (n d, n d), or None when the reduced matrix is not numerically
+        positive definite for a dense Cholesky (the sparse factor answers then)."""
+        c, info = lapack.dpotrf(Ar.toarray(), lower=1, overwrite_a=1)
+        if info == 0:
+            inv, info = lapack.dpotri(c, lower=1, overwrite_c=1)
+        if info != 0:
+            log.info("response matrix not precomputed: dense Cholesky failed (LAPACK info %d)", info)
+            return None
+        inv = np.tril(inv) + np.tril(inv, -1).T
+        R = self.T @ (self.T @ inv).T                      # T inv T^T (inv symmetric)
+        if not np.all(np.isfinite(R)):
+            return None
+        return np.ascontiguousarray(0.5 * (R + R.T))
 
     def _transform(self, n, d, held, normal):
         normals = {}
@@ -139,7 +171,8 @@ class RoiSolver:
         """Displacements (q, n d) for loads F (q, n d): cached response columns at the loaded DOFs, else one
         sparse solve (see the module docstring)."""
         loaded = np.flatnonzero(F.any(axis=0))
-        R = self._responses.get(loaded, self._response_columns)
+        R = self.response[loaded] if self.response is not None else \
+            self._responses.get(loaded, self._response_columns)
         if R is None:
             u = (self.T @ self._solver.displacements(self._Tt @ F.T)).T
         else:

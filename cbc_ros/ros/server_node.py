@@ -14,7 +14,8 @@ An empty compliance cloud (the estimator was reset, see :mod:`.estimator_node`) 
 the server keeps answering with the last good model (or keeps rejecting queries if it never had
 one), logs that the estimate was reset and reports ``estimate_reset: true`` until a new one arrives.
 
-New estimates are factorised on a worker thread; the finished solver replaces the old one by a single
+New estimates are factorised on a worker thread (with the ROI's response matrix when it fits
+``precompute_mib``, see :mod:`cbc_ros.core.roi`); the finished solver replaces the old one by a single
 reference assignment, so every query is answered by one whole model, old or new.
 """
 from __future__ import annotations
@@ -27,7 +28,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
-from ..core.roi import RoiSolver
+from ..core.roi import PRECOMPUTE_BYTES, RoiSolver
 from ..core.scenes import CONVENTIONAL, conventional_boundary, scene_from_config
 from ..core.solve import SolveError
 from .locate import Locator
@@ -43,6 +44,8 @@ PARAMS = [
     Spec("model", "padding", "layout of the compliance received, as the estimator's model: 'padding' (padding "
          "moduli; the basis is rebuilt from this ROI) or node-wise springs 'diag' / 'block'"),
     Spec("free_set", "skin", "boundary 'all': the node set left free (every other ROI surface node is fixed)"),
+    Spec("precompute_mib", PRECOMPUTE_BYTES / 2**20, "MiB: largest ROI response matrix built with each model "
+         "(force queries then cost one small product; 0: never, every force query is a sparse solve)", 0.0, 1e6),
     SNAP,
 ]
 
@@ -72,6 +75,7 @@ class DeformationServer(Node):
         self._model_name = choice(p, "model", MODELS)
         self.roi = scene_from_config(scene_config(p)).roi
         self._frame, self._tol, self.snap = p["frame_id"], p["position_tolerance"], p["snap_distance"]
+        self._precompute = int(p["precompute_mib"] * 2**20)
         follow(self, {"snap_distance": "snap"})
         self.locator = Locator(self.roi.mesh)
         self._packer = DeformationPacker(self.roi.mesh.points)
@@ -86,7 +90,7 @@ class DeformationServer(Node):
             self.create_subscription(PointCloud2, "compliance", self._on_compliance, LATCHED)
         else:
             kw = conventional_boundary(self.roi, self.boundary, p["free_set"])
-            self.model = Model(RoiSolver(self.roi, **kw), 1, self.boundary)
+            self.model = Model(RoiSolver(self.roi, **kw, precompute_bytes=self._precompute), 1, self.boundary)
         self.create_subscription(PointCloud2, "force_query", self._on_force, RELIABLE)
         self.create_subscription(PointCloud2, "displacement_query", self._on_displacement, RELIABLE)
         self.create_service(Trigger, "~/status", self._on_status)
@@ -121,7 +125,7 @@ class DeformationServer(Node):
                 except MessageError:
                     self.n_rejected += 1              # it does not fit this ROI's basis
                     raise
-            solver = RoiSolver(self.roi, comp)
+            solver = RoiSolver(self.roi, comp, precompute_bytes=self._precompute)
             version = self.model.version + 1 if self.model else 1
             self.model = Model(solver, version, "cbc", tuple(comp.meta["stamp"]))
         self.estimate_reset = items[-1] is None
