@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from cbc_ros.bench import __main__ as bench
-from cbc_ros.bench.tradeoff import (GROWTH, NEEDLE_TIP_DISPLACEMENT, TARGETS, cheapest, needle_queries, pareto,
+from cbc_ros.bench.tradeoff import (GROWTH, LATENCY_TIE, NEEDLE_TIP_DISPLACEMENT, TARGETS, cheapest, needle_queries, pareto,
                                     phantom_needle, run)
 from cbc_ros.bench.tradeoff_report import write
 from cbc_ros.core.registry import ESTIMATORS
@@ -66,7 +66,10 @@ def test_cheapest_and_pareto_are_consistent(result):
     for t in TARGETS:
         c = cheapest(rows, t)
         assert c["model"] == result["cheapest"][f"{t:g}"] and c["err_all"] <= t
-        assert all(r["err_all"] > t for r in rows if r["query_median_s"] < c["query_median_s"])
+        ok = [r for r in rows if r["err_all"] <= t]
+        fastest = min(r["query_median_s"] for r in ok)
+        assert c["query_median_s"] <= LATENCY_TIE * fastest
+        assert all(r["setup_s"] >= c["setup_s"] for r in ok if r["query_median_s"] <= LATENCY_TIE * fastest)
     front = pareto(rows)
     errs = [r["err_all"] for r in front]
     assert errs == sorted(errs, reverse=True) and len(set(errs)) == len(errs)

@@ -163,6 +163,33 @@ def test_material_contrast_in_one_mesh(contrast):
     record(f"contrast E2/E1 = {contrast:g} (two-layer bar)", "accurate", f"tip error {err:.1e} vs series springs")
 
 
+@pytest.mark.parametrize("contrast, nu", [(1e6, 0.0), (1e-6, 0.0), (1.0, 0.4999)])
+def test_precomputed_response_matrix_at_the_extremes(contrast, nu):
+    """RoiSolver's dense response matrix (an explicit inverse, built by default for small ROIs) against
+    its sparse solve and, for nu = 0, against series springs (a clamped end does not matter then)."""
+    mesh = box_mesh((2.0, 1.0, 1.0), (8, 2, 2))
+    centroid = mesh.points[mesh.cells].mean(axis=1)
+    mesh.labels = np.where(centroid[:, 0] < 1.0, 1, 2)
+    E1, sigma = 1e3, 1.0
+    roi = RoiModel(mesh, {1: (E1, nu), 2: (E1 * contrast, nu)}, np.flatnonzero(mesh.points[:, 0] == 0.0), [])
+    F = end_face_loads(mesh, 0, 2.0, lambda p: np.full(len(p), sigma)).reshape(-1, 3)
+    dense, sparse = RoiSolver(roi), RoiSolver(roi, precompute_bytes=0)
+    assert dense.response is not None and sparse.response is None
+    u, v = dense.solve(forces=F), sparse.solve(forces=F)
+    diff = np.abs(u - v).max() / np.abs(v).max()
+    free = np.setdiff1d(np.arange(mesh.n_dofs), node_dofs(roi.fixed, 3))
+    res = residual(roi.K, u.ravel(), F.ravel(), free)
+    cond = max(contrast, 1 / contrast) * (1e4 if nu > 0.49 else 1.0)    # rough growth of kappa(K)
+    assert diff < 1e-12 * cond + 1e-12 and res < 1e-12 * cond + 1e-13
+    detail = f"vs sparse solve {diff:.1e}, residual {res:.1e}"
+    if nu == 0.0:
+        tip = u[np.isclose(mesh.points[:, 0], 2.0), 0]
+        err = np.abs(tip / (sigma * (1.0 / E1 + 1.0 / (E1 * contrast))) - 1).max()
+        assert err < 1e-12 * cond + 1e-12
+        detail += f", tip error {err:.1e} vs series springs"
+    record(f"precomputed ROI response, contrast {contrast:g}, nu = {nu:g}", "accurate", detail)
+
+
 # -- load magnitude: exact linearity ------------------------------------------------------------------------
 def test_prescribed_loads_from_1e9_to_0p1_m_scale_exactly():
     E, nu, L = 5e3, 0.3, 2.0

@@ -65,6 +65,7 @@ TARGETS = (0.05, 0.10, 0.20)          # accuracy targets on the all-node error (
 GROWTH = (0.25, 0.5, 0.75, 1.0)       # fractions of the way from the ROI's bounding box to the full one
 SPEEDUP_TARGET, ERROR_RATIO_TARGET = 20.0, 0.6
 EQUAL_LATENCY = 1.5                   # "equal latency": conventional models no slower than this x the CBC's
+LATENCY_TIE = 1.25                    # "cheapest": latencies within this factor are equal, set-up time decides
 
 
 def phantom_needle(exp):
@@ -256,9 +257,14 @@ def _positions(nodes_full, full_nodes):
 
 
 def cheapest(rows, target: float):
-    """The row with the smallest median query latency whose all-node error is at most ``target``."""
+    """Among rows whose all-node error is at most ``target``: those within ``LATENCY_TIE`` x the smallest
+    median query latency (equal to within timing noise: every ROI model with a precomputed response
+    matrix answers in the same product time), and of those the one with the least set-up time."""
     ok = [r for r in rows if r["err_all"] <= target]
-    return min(ok, key=lambda r: r["query_median_s"]) if ok else None
+    if not ok:
+        return None
+    fastest = min(r["query_median_s"] for r in ok)
+    return min((r for r in ok if r["query_median_s"] <= LATENCY_TIE * fastest), key=lambda r: r["setup_s"])
 
 
 def pareto(rows) -> list:
@@ -304,6 +310,7 @@ def run(scenes, queries: int = 1000, estimators=None, log=print) -> dict:
                      query_repeat_median_s=float(np.median(rep)), query_repeat_p99_s=float(np.percentile(rep, 99)))
         out[exp.name] = {"rows": rows, "pareto": [r["model"] for r in pareto(rows)],
                          "cheapest": {f"{t:g}": (c["model"] if (c := cheapest(rows, t)) else None) for t in TARGETS},
+                         "latency_tie": LATENCY_TIE,
                          "targets": targets(rows, DEFAULT if DEFAULT in estimators else estimators[0]),
                          "needle": {"entry_m": np.asarray(entry).tolist(), "tip_m": np.asarray(tip).tolist(),
                                     "force_N": needle["force_N"], "nodes": int(needle["load"].nodes.size)},

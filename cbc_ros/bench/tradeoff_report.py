@@ -30,7 +30,8 @@ def summary(name, res) -> str:
     cheap = ", ".join(f"{100 * float(k):g} %: {v or 'none'}"
                       + (f" ({1e3 * by[v]['query_median_s']:.3f} ms)" if v else "") for k, v in res["cheapest"].items())
     met = lambda ok: "met" if ok else "NOT met"  # noqa: E731
-    return (f"- cheapest model (by median query latency) per all-node error target: {cheap}\n"
+    return (f"- cheapest model (least median query latency, ties within {res['latency_tie']:g} x broken by set-up time) per "
+            f"all-node error target: {cheap}\n"
             f"- speed-up of `cbc {t['default']}` over `full` (median needle query at a new load set): {t['speedup']:.1f} x "
             f"(target >= 20 x: {met(t['speedup_met'])}); without its precomputed response matrix (one sparse "
             f"solve per query): {t['speedup_sparse']:.1f} x\n"

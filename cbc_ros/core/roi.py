@@ -84,6 +84,7 @@ class RoiSolver:
         self.A = A
         self._Tt = self.T.T.tocsr()
         self._responses = ResponseCache()
+        self._selection = None if normal else _selected_rows(self.T)
         self.response = self._precompute(Ar) if (n * d) ** 2 * 8 <= precompute_bytes else None
 
     def _precompute(self, Ar):
@@ -95,11 +96,16 @@ class RoiSolver:
         if info != 0:
             log.info("response matrix not precomputed: dense Cholesky failed (LAPACK info %d)", info)
             return None
-        inv = np.tril(inv) + np.tril(inv, -1).T
-        R = self.T @ (self.T @ inv).T                      # T inv T^T (inv symmetric)
-        if not np.all(np.isfinite(R)):
-            return None
-        return np.ascontiguousarray(0.5 * (R + R.T))
+        inv = np.tril(inv)
+        inv += np.tril(inv, -1).T                          # potri fills the lower triangle only
+        n_dofs = self.T.shape[0]
+        if self._selection is not None:                    # T only drops held DOFs: R is inv spread out
+            R = np.zeros((n_dofs, n_dofs))
+            R[np.ix_(self._selection, self._selection)] = inv
+        else:
+            R = self.T @ (self.T @ inv).T                  # T inv T^T, symmetric to round-off
+            R = 0.5 * (R + R.T)
+        return R if np.all(np.isfinite(R)) else None
 
     def _transform(self, n, d, held, normal):
         normals = {}
@@ -191,6 +197,15 @@ class RoiSolver:
         n, d = self.roi.mesh.n_nodes, self.roi.dim
         f = 0.0 if forces is None else np.asarray(forces, float).reshape(-1)
         return (self.A @ np.asarray(u, float).reshape(-1) - f).reshape(n, d)
+
+
+def _selected_rows(T) -> np.ndarray:
+    """Row of the single unit entry in each column of a selection matrix T (no normal constraints)."""
+    coo = T.tocoo()
+    unit = coo.data != 0.0                          # T stores the tangent bases' zeros explicitly
+    rows = np.empty(T.shape[1], np.int64)
+    rows[coo.col[unit]] = coo.row[unit]
+    return rows
 
 
 def _compliance_matrix(compliance, n: int, d: int) -> sp.csr_matrix:
