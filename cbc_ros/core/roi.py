@@ -11,7 +11,7 @@ nodes) need only the columns ``R_L = T (T^T A T)^-1 T^T E_L`` of the model's inv
 When the whole response matrix ``R = T (T^T A T)^-1 T^T`` ((n d)^2 doubles) fits ``precompute_bytes``
 (default :data:`PRECOMPUTE_BYTES`, 64 MiB: up to about 2900 DOFs) it is built at construction by one
 dense Cholesky factorisation and inversion (LAPACK potrf + potri) of the reduced matrix: the 3D
-phantom's ROI (1323 DOFs, 13 MiB) in about 0.1 s, the pelvis ROI (960 DOFs, 8 MiB) in 0.03 s, single
+phantom's ROI (1323 DOFs, 13 MiB) in about 0.13 s, the pelvis ROI (960 DOFs, 8 MiB) in 0.05 s, single
 threaded, against 0.03-0.25 s for its sparse factorisation; every force query is then one product
 with the loaded rows (0.01 ms instead of 0.13-0.64 ms for a sparse solve; ``python -m cbc_ros.bench
 tradeoff``).  This is the precomputed response (Green's function) of real-time surgical simulators,
