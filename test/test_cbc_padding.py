@@ -17,7 +17,7 @@ from cbc_ros.core.compliance import Compliance, CoupledCompliance
 from cbc_ros.core.estimators import ObservationError
 from cbc_ros.core.materials import Material
 from cbc_ros.core.mesh import box_mesh
-from cbc_ros.core.padding import face_groups, interface_faces, padding_basis, padding_layer
+from cbc_ros.core.padding import face_groups, interface_faces, padding_basis, padding_layer, shear_groups
 from cbc_ros.core.padding_fit import PaddingEstimator
 from cbc_ros.core.roi import RoiSolver
 from cbc_ros.core.scene import RoiModel
@@ -39,28 +39,49 @@ def test_flat_padding_resists_uniform_normal_translation_like_a_bar(dim):
     roi = slab(dim, thickness=thickness)
     basis = padding_basis(roi, thicknesses=(0.5,))
     H = 0.5 * 1.0                                           # fraction of the median extent (1 m)
-    assert [g for _, g in basis.labels] == [f"-{'xyz'[dim - 1]}", "all"]
+    base = f"-{'xyz'[dim - 1]}"
+    shear = [f"{base}:{a}" for a in "xyz"[:dim - 1]]
+    assert [g for _, g in basis.labels] == [base, "all"] + shear
     area = 1.0 * (thickness if dim == 2 else 1.0)
     delta = 1e-3
     u = np.zeros((basis.nodes.size, dim))
     u[:, -1] = delta
-    for C in basis.mats:
+    for C, (_, g) in zip(basis.mats, basis.labels):
         f = (C @ u.ravel()).reshape(-1, dim)
+        if g in shear:        # far face free in the normal direction: the padding translates, no force
+            assert np.abs(f).max() <= 1e-12 * np.abs(C).max() * delta
+            continue
         assert f[:, -1].sum() == pytest.approx(1.0 * area * delta / H, rel=1e-10)    # E = 1 Pa
         assert np.abs(f[:, :-1].sum(axis=0)).max() <= 1e-12 * np.abs(f).max()
+    for C, g in zip(basis.mats[2:], shear):          # ... and resists only the tangential component it holds
+        axis = "xyz".index(g[-1])
+        for a in range(dim):
+            t = np.zeros((basis.nodes.size, dim))
+            t[:, a] = delta
+            f = (C @ t.ravel()).reshape(-1, dim)
+            if a == axis:
+                assert f[:, a].sum() > 0.1 * area * delta / H      # a shear layer: of order G A delta / H
+            else:
+                assert np.abs(f).max() <= 1e-12 * np.abs(C).max() * delta
 
 
-def padding_reference(roi, H):
-    """The padding's condensation onto the interface with its far face held, by a dense inverse."""
+def padding_reference(roi, H, shear=None):
+    """The padding's condensation onto the interface with its far face held (``shear = (group, axis)``:
+    held only on that group's faces, in that component), by a dense inverse."""
     faces, normals, sizes = interface_faces(roi)
     mesh, iface, layers = padding_layer(roi, H, faces, normals, sizes)
     nu = float(np.median([roi.materials[int(k)].nu for k in roi.mesh.labels]))
     K = stiffness(mesh, {1: Material(1.0, nu)}, roi.plane, roi.thickness).toarray()
     m, d = iface.size, roi.dim
     moving = ~np.isin(iface, roi.fixed)
-    held = np.concatenate([~moving] * layers + [np.ones(m, bool)])     # fixed nodes' lines and the far face
+    far = np.ones((m, d), bool)
+    if shear is not None:
+        on_group = np.isin(iface, faces[face_groups(normals) == shear[0]])
+        far[:] = False
+        far[on_group, "xyz".index(shear[1])] = True
+    held = np.concatenate([np.repeat(~moving[:, None], d, 1)] * layers + [far | ~moving[:, None]]).ravel()
     keep = node_dofs(np.flatnonzero(moving), d)
-    inner = node_dofs(np.setdiff1d(np.flatnonzero(~held), np.flatnonzero(moving)), d)
+    inner = np.setdiff1d(np.flatnonzero(~held), keep)
     return iface[moving], K[np.ix_(keep, keep)] - K[np.ix_(keep, inner)] @ np.linalg.solve(K[np.ix_(inner, inner)],
                                                                                       K[np.ix_(inner, keep)])
 
@@ -75,7 +96,7 @@ def test_basis_is_symmetric_psd_on_the_interface_and_matches_a_dense_condensatio
     faces, normals, _ = interface_faces(roi)
     groups = sorted(set(face_groups(normals).tolist()))
     free = ["free"] if np.isin(faces, roi.fixed).any() else []          # held only along the fixed nodes
-    assert [g for _, g in basis.labels] == groups + ["all"] + free
+    assert [g for _, g in basis.labels] == groups + ["all"] + free + shear_groups(groups, roi.dim)
     held = basis.mats[len(groups)]
     for C in basis.mats:
         assert np.abs(C - C.T).max() <= 1e-12 * np.abs(C).max()
@@ -84,6 +105,9 @@ def test_basis_is_symmetric_psd_on_the_interface_and_matches_a_dense_condensatio
     iface, ref = padding_reference(roi, 0.5 * extent)
     assert np.array_equal(iface, basis.nodes)
     assert rel_err(held, ref) <= 1e-9
+    first = shear_groups(groups, roi.dim)[0]                 # a shear-held variant, condensed independently
+    _, ref = padding_reference(roi, 0.5 * extent, tuple(first.split(":")))
+    assert rel_err(basis.mats[[g for _, g in basis.labels].index(first)], ref) <= 1e-9
     assert np.linalg.eigvalsh(held).min() > 0                # held everywhere: resists every motion
     # holding only part of the far face is softer than holding all of it
     for C in basis.mats:

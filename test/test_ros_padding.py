@@ -89,7 +89,8 @@ def test_2d_phantom_round_trip():
     comp = est.estimate()
     msg = padding_to_cloud(Header(frame_id="phantom_roi"), comp, est.basis.labels)
     codes = set(cloud_to_arrays(msg, {"group": "uint"})["group"].tolist())
-    assert codes == {GROUP_CODES[g] for g in ("-x", "+x", "-y", "all")}    # the top centre: cut at sides, bottom
+    groups = ("-x", "+x", "-y")                                             # the top centre: cut at sides, bottom
+    assert codes == {GROUP_CODES[g] for g in (*groups, "all", "-x:y", "+x:y", "-y:x")}
     other = scene_from_config(cfg).roi
     got = padding_from_cloud(msg, other, "phantom_roi").compliance(other)
     np.testing.assert_array_equal(got.coupled, comp.coupled)
@@ -131,10 +132,10 @@ MALFORMED = {
     "NaN weight": (_set("weight", 2, np.nan), "point 2: field 'weight' = nan"),
     "infinite weight": (_set("weight", 0, np.inf), "point 0: field 'weight' = inf"),
     "group code 0": (_set("group", 1, 0), "point 1: field 'group' = 0: unknown group code"),
-    "group code 9": (_set("group", 4, 9), "point 4: field 'group' = 9: unknown group code"),
+    "group code 21": (_set("group", 4, 21), "point 4: field 'group' = 21: unknown group code"),
     "zero thickness": (_set("thickness", 5, 0.0), "point 5: field 'thickness' = 0.0"),
     "thickness of 100 extents": (_set("thickness", 5, 2.0), "point 5: field 'thickness' = 2.0"),
-    "duplicate entry": (lambda c: {k: np.append(v, v[2]) for k, v in c.items()}, "point 14 repeats point 2"),
+    "duplicate entry": (lambda c: {k: np.append(v, v[2]) for k, v in c.items()}, "repeats point 2: thickness"),
     "no weight field": (lambda c: {k: v for k, v in c.items() if k != "weight"}, "missing required field"),
     "five thicknesses": (lambda c: {k: v[:5] * (np.linspace(1.0, 1.4, 5) if k == "thickness" else 1)
                                     for k, v in c.items()}, "5 distinct thicknesses; at most 4"),

@@ -10,9 +10,14 @@ Each ``C_k`` is the exact static condensation onto the interface of a *virtual p
 linear elements extruded outward from the ROI's interface faces along smoothed vertex normals, of
 thickness ``H`` and unit Young's modulus (Poisson's ratio of the ROI), whose far face is held on one
 group of faces (faces grouped by the sign and axis of their outward normal, e.g. ``-z``) and free
-elsewhere, or held everywhere (group ``all``).  A padding held below and free at the sides carries a
-side's vertical load down to its base, as surrounding tissue does; the weights say how stiff each
-such path is.  The padding never enters the ROI solve: only its condensed ``C`` does.
+elsewhere, or held everywhere (group ``all``), or held on one group in a single displacement component
+tangential to it (*shear-held*, ``-x:z``: the far face of the ``-x`` faces keeps its z displacement at
+zero and slides freely in x and y).  A padding held below and free at the sides carries a side's
+vertical load down to its base, as surrounding tissue does; a shear-held side carries vertical load
+through shear without resisting the side's lateral bulging, which a fully held far face would (on the 3D
+phantom the shear-held variants took the deep needle's error from 13.2 % to 1.7 %, README "Choosing an
+estimator").  The weights say how stiff each such path is.  The padding never enters the ROI solve: only
+its condensed ``C`` does.
 
 One sparse factorisation per thickness condenses the padding onto interface + far-face DOFs; each
 group's ``C_k`` is then a small dense Schur complement of that.
@@ -163,8 +168,9 @@ def cached_basis(roi: RoiModel, thicknesses=THICKNESSES) -> PaddingBasis:
 def padding_basis(roi: RoiModel, thicknesses=THICKNESSES, groups=None) -> PaddingBasis:
     """The dictionary of condensed paddings of ``roi``: for each thickness (fraction of the ROI's median
     extent) one matrix per face group held (``groups``: default every group present), one held
-    everywhere (``all``) and, when the ROI has fixed nodes on its interface faces, one whose far face is
-    free (``free``: held only where it continues the ROI's fixed boundary).  Padding nodes extruded from the ROI's fixed nodes are held in every layer, so the
+    everywhere (``all``), when the ROI has fixed nodes on its interface faces one whose far face is free
+    (``free``: held only where it continues the ROI's fixed boundary), and one per group and tangential
+    axis held in that component only (:func:`shear_groups`: 12 in 3D with six groups, 4 in 2D).  Padding nodes extruded from the ROI's fixed nodes are held in every layer, so the
     padding continues the ROI's held boundary (a column standing on a fixed base gets side paddings that
     stand on it too).  Raises ValueError when the ROI has no interface faces."""
     faces, normals, sizes = interface_faces(roi)
@@ -193,14 +199,33 @@ def padding_basis(roi: RoiModel, thicknesses=THICKNESSES, groups=None) -> Paddin
         S = 0.5 * (S + S.T)
         local = np.full(roi.mesh.n_nodes, -1)
         local[iface] = np.arange(m)
-        variants = present + ["all"] + (["free"] if moving.size < m else [])
-        for g in variants:
-            held = np.isin(moving, local[faces[labels_f == g]]) if g in present else np.full(moving.size, g == "all")
-            mats.append(_hold(S, moving.size * d, node_dofs(np.flatnonzero(~held), d) + moving.size * d))
+        held_on = {g: np.isin(moving, local[faces[labels_f == g]]) for g in present}
+        for g in present + ["all"] + (["free"] if moving.size < m else []) + shear_groups(present, d):
+            mats.append(_hold(S, moving.size * d, _free_far(g, held_on, moving.size, d) + moving.size * d))
             labels.append((H, g))
         log.info("padding %.4g m: %d layers, %d elements, %d basis matrices", H, layers, len(mesh.cells),
-                 len(variants))
+                 sum(lb[0] == H for lb in labels))
     return PaddingBasis(iface[moving], np.stack(mats), labels)
+
+
+def shear_groups(present, d: int) -> list:
+    """Labels ``'<group>:<axis>'`` of the shear-held variants: the far face of ``group`` held in the one
+    displacement component ``axis`` tangential to it, free in the others (``'-x:z'``: the far face of the
+    ``-x`` faces slides freely in x and y but does not move in z)."""
+    return [f"{g}:{AXES[b]}" for g in present for b in range(d) if AXES[b] != g[1]]
+
+
+def _free_far(g: str, held_on: dict, n_moving: int, d: int) -> np.ndarray:
+    """Far-face DOFs (positions among the moving far nodes' DOFs) left free by variant ``g``."""
+    held = np.zeros((n_moving, d), bool)
+    if g == "all":
+        held[:] = True
+    elif ":" in g:
+        group, axis = g.split(":")
+        held[held_on[group], AXES.index(axis)] = True
+    elif g != "free":
+        held[held_on[g]] = True
+    return np.flatnonzero(~held.ravel())
 
 
 def _hold(S: np.ndarray, n_keep: int, free) -> np.ndarray:

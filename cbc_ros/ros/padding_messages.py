@@ -6,8 +6,10 @@ interface nodes) is never sent.  The ``compliance`` cloud carries the moduli onl
 
 - thickness float64 (m): the padding's thickness ``H`` (a fraction of the ROI's median extent times it)
 - group uint8: the far-face group held, by :data:`GROUP_CODES`: 1 ``-x``, 2 ``+x``, 3 ``-y``, 4 ``+y``,
-  5 ``-z``, 6 ``+z``, 7 ``all`` (held everywhere), 8 ``free`` (held only where the ROI is fixed);
-  0 and codes above 8 are refused
+  5 ``-z``, 6 ``+z``, 7 ``all`` (held everywhere), 8 ``free`` (held only where the ROI is fixed), and
+  the shear-held variants 9..20 ``-x:y``, ``-x:z``, ``+x:y``, ``+x:z``, ``-y:x``, ``-y:z``, ``+y:x``,
+  ``+y:z``, ``-z:x``, ``-z:y``, ``+z:x``, ``+z:y`` (group held in that one component); 0 and codes above
+  20 are refused
 - weight float64 (Pa): the modulus ``w_k >= 0``
 
 Header: frame_id = the ROI frame (checked), stamp = the newest observation in the estimate.  The same
@@ -29,7 +31,8 @@ from ..core.padding import THICKNESSES, cached_basis, label_key, median_extent
 from .messages import FLOAT, INT, MessageError, check_frame, header_stamp
 from .point_cloud import cloud_to_arrays, create_cloud
 
-GROUPS = ("-x", "+x", "-y", "+y", "-z", "+z", "all", "free")
+GROUPS = ("-x", "+x", "-y", "+y", "-z", "+z", "all", "free",
+          "-x:y", "-x:z", "+x:y", "+x:z", "-y:x", "-y:z", "+y:x", "+y:z", "-z:x", "-z:y", "+z:x", "+z:y")
 #: group label -> uint8 code of the ``group`` field (0 is no group: a zeroed field is refused).
 GROUP_CODES = {g: k + 1 for k, g in enumerate(GROUPS)}
 RTOL = 1e-9                                  # thicknesses match the rebuilt basis' to this, relative
