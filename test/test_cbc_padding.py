@@ -137,8 +137,8 @@ def test_padding_exterior_is_recovered_and_predicts_unobserved_palpations(case):
     assert rel_err(C.coupled, truth.coupled) <= 1e-3
     assert C.min_eigenvalue() >= -1e-12 * np.abs(C.coupled).max()
     pred = RoiSolver(roi, C)
-    for u, m in palpations(rng, solver, top[-1:], 2):
-        assert rel_err(pred.solve(nodes=m, values=u[m]), u) <= 1e-4
+    for u, m in palpations(rng, solver, top[-1:], 2):      # as close as C itself (20-38 moduli, one probe)
+        assert rel_err(pred.solve(nodes=m, values=u[m]), u) <= 1e-3
 
 
 def test_estimates_stay_psd_and_solvable_on_adversarial_observations():

@@ -25,8 +25,6 @@ group's ``C_k`` is then a small dense Schur complement of that.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
-
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
@@ -55,18 +53,38 @@ def median_extent(roi: RoiModel) -> float:
     return float(np.median(np.ptp(roi.mesh.points, axis=0)))
 
 
-@dataclass
 class PaddingBasis:
-    """Basis matrices ``mats[k]`` (m d x m d, N/m per Pa) on ``node_dofs(nodes)``, labelled ``labels[k]``
-    (``(thickness_m, group)``)."""
+    """Basis matrices (m d x m d, N/m per Pa) on ``node_dofs(nodes)``, labelled ``labels[k]``
+    (``(thickness_m, group)``), each symmetric and stored as its upper triangle (row-major
+    ``triu_indices``): ``packed`` (k, m d (m d + 1) / 2), half the memory of the full matrices."""
 
-    nodes: np.ndarray
-    mats: np.ndarray
-    labels: list
+    def __init__(self, nodes, packed, labels, size: int):
+        self.nodes, self.packed, self.labels, self.size = nodes, packed, labels, size
+        self._iu = np.triu_indices(size)
+
+    @staticmethod
+    def pack(C: np.ndarray) -> np.ndarray:
+        """The upper triangle of the symmetric C, in the order ``packed`` uses."""
+        return C[np.triu_indices(C.shape[0])]
 
     def matrix(self, weights) -> np.ndarray:
-        """``sum_k weights[k] mats[k]`` (dense, on the basis' interface DOFs)."""
-        return np.tensordot(np.asarray(weights, float), self.mats, axes=1)
+        """``sum_k weights[k] mats[k]`` (dense, on the basis' interface DOFs; exactly symmetric)."""
+        C = np.empty((self.size, self.size))
+        c = np.asarray(weights, float) @ self.packed
+        C[self._iu] = c
+        C.T[self._iu] = c
+        return C
+
+    def inner(self, G: np.ndarray) -> np.ndarray:
+        """``[<mats[k], G>]`` (Frobenius products with every basis matrix), from the packed triangles."""
+        g = (G + G.T)[self._iu]
+        g[self._iu[0] == self._iu[1]] *= 0.5
+        return self.packed @ g
+
+    @property
+    def mats(self) -> np.ndarray:
+        """Every basis matrix in full, (k, m d, m d): twice the memory of the basis; for inspection."""
+        return np.stack([self.matrix(np.eye(len(self.labels))[k]) for k in range(len(self.labels))])
 
 
 def interface_faces(roi: RoiModel):
@@ -201,11 +219,11 @@ def padding_basis(roi: RoiModel, thicknesses=THICKNESSES, groups=None) -> Paddin
         local[iface] = np.arange(m)
         held_on = {g: np.isin(moving, local[faces[labels_f == g]]) for g in present}
         for g in present + ["all"] + (["free"] if moving.size < m else []) + shear_groups(present, d):
-            mats.append(_hold(S, moving.size * d, _free_far(g, held_on, moving.size, d) + moving.size * d))
+            mats.append(PaddingBasis.pack(_hold(S, moving.size * d, _free_far(g, held_on, moving.size, d) + moving.size * d)))
             labels.append((H, g))
         log.info("padding %.4g m: %d layers, %d elements, %d basis matrices", H, layers, len(mesh.cells),
                  sum(lb[0] == H for lb in labels))
-    return PaddingBasis(iface[moving], np.stack(mats), labels)
+    return PaddingBasis(iface[moving], np.stack(mats), labels, moving.size * d)
 
 
 def shear_groups(present, d: int) -> list:

@@ -118,7 +118,7 @@ class PaddingEstimator:
             Xp[pf] = XI
             Q = Lp @ Xp.T
             gradC -= Q + Q.T
-        grad = self._E * np.tensordot(self.basis.mats, gradC, axes=([1, 2], [0, 1]))
+        grad = self._E * self.basis.inner(gradC)
         return loss / self._norm, grad / self._norm
 
     # -- fitting -------------------------------------------------------------------------------------
