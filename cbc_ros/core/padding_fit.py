@@ -7,7 +7,7 @@ displacements reproduces the observed fields (displacement space: no derivative 
 from the same streamed per-probe-set statistics ``G_s = sum g g^T``, ``H_s = sum u~ g^T``.  With ``K + C``
 dense on the ROI (its interface block is dense anyway) each loss evaluation is one Cholesky
 factorisation per probe set; the gradient is ``dL/dw_k = <-(Lam X^T + X Lam^T), C_k>`` with the adjoint
-``Lam``.  A dozen weights against thousands of observed displacements: the fit is well determined by
+``Lam``.  A few dozen weights against thousands of observed displacements: the fit is well determined by
 the d independent fields of a single probe node, and noise averages out instead of being fitted.
 """
 from __future__ import annotations
