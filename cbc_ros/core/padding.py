@@ -61,30 +61,29 @@ class PaddingBasis:
     def __init__(self, nodes, packed, labels, size: int):
         self.nodes, self.packed, self.labels, self.size = nodes, packed, labels, size
         self._iu = np.triu_indices(size)
+        self._on_diagonal = self._iu[0] == self._iu[1]
 
-    @staticmethod
-    def pack(C: np.ndarray) -> np.ndarray:
-        """The upper triangle of the symmetric C, in the order ``packed`` uses."""
-        return C[np.triu_indices(C.shape[0])]
-
-    def matrix(self, weights) -> np.ndarray:
-        """``sum_k weights[k] mats[k]`` (dense, on the basis' interface DOFs; exactly symmetric)."""
+    def _unpack(self, c: np.ndarray) -> np.ndarray:
+        """The symmetric matrix whose upper triangle is ``c`` (exactly symmetric)."""
         C = np.empty((self.size, self.size))
-        c = np.asarray(weights, float) @ self.packed
         C[self._iu] = c
         C.T[self._iu] = c
         return C
 
+    def matrix(self, weights) -> np.ndarray:
+        """``sum_k weights[k] mats[k]`` (dense, on the basis' interface DOFs; exactly symmetric)."""
+        return self._unpack(np.asarray(weights, float) @ self.packed)
+
     def inner(self, G: np.ndarray) -> np.ndarray:
         """``[<mats[k], G>]`` (Frobenius products with every basis matrix), from the packed triangles."""
         g = (G + G.T)[self._iu]
-        g[self._iu[0] == self._iu[1]] *= 0.5
+        g[self._on_diagonal] *= 0.5
         return self.packed @ g
 
     @property
     def mats(self) -> np.ndarray:
         """Every basis matrix in full, (k, m d, m d): twice the memory of the basis; for inspection."""
-        return np.stack([self.matrix(np.eye(len(self.labels))[k]) for k in range(len(self.labels))])
+        return np.stack([self._unpack(c) for c in self.packed])
 
 
 def interface_faces(roi: RoiModel):
@@ -218,8 +217,9 @@ def padding_basis(roi: RoiModel, thicknesses=THICKNESSES, groups=None) -> Paddin
         local = np.full(roi.mesh.n_nodes, -1)
         local[iface] = np.arange(m)
         held_on = {g: np.isin(moving, local[faces[labels_f == g]]) for g in present}
+        upper = np.triu_indices(moving.size * d)                     # PaddingBasis.packed's layout
         for g in present + ["all"] + (["free"] if moving.size < m else []) + shear_groups(present, d):
-            mats.append(PaddingBasis.pack(_hold(S, moving.size * d, _free_far(g, held_on, moving.size, d) + moving.size * d)))
+            mats.append(_hold(S, moving.size * d, _free_far(g, held_on, moving.size, d) + moving.size * d)[upper])
             labels.append((H, g))
         log.info("padding %.4g m: %d layers, %d elements, %d basis matrices", H, layers, len(mesh.cells),
                  sum(lb[0] == H for lb in labels))

@@ -84,12 +84,12 @@ class RoiSolver:
         self.A = A
         self._Tt = self.T.T.tocsr()
         self._responses = ResponseCache()
-        self._selection = None if normal else _selected_rows(self.T)
-        self.response = self._precompute(Ar) if (n * d) ** 2 * 8 <= precompute_bytes else None
+        self.response = self._precompute(Ar, bool(normal)) if (n * d) ** 2 * 8 <= precompute_bytes else None
 
-    def _precompute(self, Ar):
+    def _precompute(self, Ar, tangent_bases: bool):
         """The dense response matrix ``R`` (n d, n d), or None when the reduced matrix is not numerically
-        positive definite for a dense Cholesky (the sparse factor answers then)."""
+        positive definite for a dense Cholesky (the sparse factor answers then).  Without normal
+        constraints (``tangent_bases`` false) T only drops held DOFs and R is the inverse spread out."""
         c, info = lapack.dpotrf(Ar.toarray(), lower=1, overwrite_a=1)
         if info == 0:
             inv, info = lapack.dpotri(c, lower=1, overwrite_c=1)
@@ -99,9 +99,10 @@ class RoiSolver:
         inv = np.tril(inv)
         inv += np.tril(inv, -1).T                          # potri fills the lower triangle only
         n_dofs = self.T.shape[0]
-        if self._selection is not None:                    # T only drops held DOFs: R is inv spread out
+        if not tangent_bases:
+            rows = _selected_rows(self.T)
             R = np.zeros((n_dofs, n_dofs))
-            R[np.ix_(self._selection, self._selection)] = inv
+            R[np.ix_(rows, rows)] = inv
         else:
             R = self.T @ (self.T @ inv).T                  # T inv T^T, symmetric to round-off
             R = 0.5 * (R + R.T)
@@ -174,8 +175,8 @@ class RoiSolver:
         return u if q else u[0]
 
     def _force_response(self, F: np.ndarray) -> np.ndarray:
-        """Displacements (q, n d) for loads F (q, n d): cached response columns at the loaded DOFs, else one
-        sparse solve (see the module docstring)."""
+        """Displacements (q, n d) for loads F (q, n d): the precomputed response matrix's loaded rows, else
+        cached response columns at the loaded DOFs, else one sparse solve (see the module docstring)."""
         loaded = np.flatnonzero(F.any(axis=0))
         R = self.response[loaded] if self.response is not None else \
             self._responses.get(loaded, self._response_columns)
