@@ -17,7 +17,8 @@ from cbc_ros.core.compliance import Compliance, CoupledCompliance
 from cbc_ros.core.estimators import ObservationError
 from cbc_ros.core.materials import Material
 from cbc_ros.core.mesh import box_mesh
-from cbc_ros.core.padding import face_groups, interface_faces, padding_basis, padding_layer, shear_groups
+from cbc_ros.core.padding import face_groups, median_extent, padding_basis, padding_layer, shear_groups
+from cbc_ros.core.surface import Surface, interface_faces, interface_surface
 from cbc_ros.core.padding_fit import PaddingEstimator
 from cbc_ros.core.roi import RoiSolver
 from cbc_ros.core.scene import RoiModel
@@ -68,22 +69,25 @@ def test_flat_padding_resists_uniform_normal_translation_like_a_bar(dim):
 def padding_reference(roi, H, shear=None):
     """The padding's condensation onto the interface with its far face held (``shear = (group, axis)``:
     held only on that group's faces, in that component), by a dense inverse."""
-    faces, normals, sizes = interface_faces(roi)
-    mesh, iface, layers = padding_layer(roi, H, faces, normals, sizes)
+    surf, iface = interface_surface(roi)
+    faces, normals, F = surf.faces, surf.normals, surf.frame
+    mesh, layers = padding_layer(surf, H)
     nu = float(np.median([roi.materials[int(k)].nu for k in roi.mesh.labels]))
-    K = stiffness(mesh, {1: Material(1.0, nu)}, roi.plane, roi.thickness).toarray()
+    Q = np.kron(np.eye(mesh.n_nodes), F)                     # every padding DOF in the ROI frame's axes
+    K = Q.T @ stiffness(mesh, {1: Material(1.0, nu)}, roi.plane, roi.thickness).toarray() @ Q
     m, d = iface.size, roi.dim
     moving = ~np.isin(iface, roi.fixed)
     far = np.ones((m, d), bool)
     if shear is not None:
-        on_group = np.isin(iface, faces[face_groups(normals) == shear[0]])
+        on_group = np.isin(np.arange(m), faces[face_groups(normals, F) == shear[0]])
         far[:] = False
         far[on_group, "xyz".index(shear[1])] = True
     held = np.concatenate([np.repeat(~moving[:, None], d, 1)] * layers + [far | ~moving[:, None]]).ravel()
     keep = node_dofs(np.flatnonzero(moving), d)
     inner = np.setdiff1d(np.flatnonzero(~held), keep)
-    return iface[moving], K[np.ix_(keep, keep)] - K[np.ix_(keep, inner)] @ np.linalg.solve(K[np.ix_(inner, inner)],
-                                                                                      K[np.ix_(inner, keep)])
+    C = K[np.ix_(keep, keep)] - K[np.ix_(keep, inner)] @ np.linalg.solve(K[np.ix_(inner, inner)], K[np.ix_(inner, keep)])
+    Q0 = np.kron(np.eye(int(moving.sum())), F)              # back to the global axes at the interface
+    return iface[moving], Q0 @ C @ Q0.T
 
 
 @pytest.mark.parametrize("case", [(2, "top"), (3, "top"), (2, "bottom"), (3, "bottom")],
@@ -94,14 +98,14 @@ def test_basis_is_symmetric_psd_on_the_interface_and_matches_a_dense_condensatio
     assert np.array_equal(basis.nodes, np.setdiff1d(interface_faces(roi)[0], roi.fixed))
     assert np.isin(basis.nodes, roi.interface).all()
     faces, normals, _ = interface_faces(roi)
-    groups = sorted(set(face_groups(normals).tolist()))
+    groups = sorted(set(face_groups(normals, interface_surface(roi)[0].frame).tolist()))
     free = ["free"] if np.isin(faces, roi.fixed).any() else []          # held only along the fixed nodes
     assert [g for _, g in basis.labels] == groups + ["all"] + free + shear_groups(groups, roi.dim)
     held = basis.mats[len(groups)]
     for C in basis.mats:
         assert np.abs(C - C.T).max() <= 1e-12 * np.abs(C).max()
         assert np.linalg.eigvalsh(C).min() >= -1e-10 * np.abs(C).max()
-    extent = float(np.median(np.ptp(roi.mesh.points, axis=0)))
+    extent = median_extent(roi)
     iface, ref = padding_reference(roi, 0.5 * extent)
     assert np.array_equal(iface, basis.nodes)
     assert rel_err(held, ref) <= 1e-9
@@ -219,8 +223,8 @@ def test_cached_basis_is_built_once_and_bounded():
 
 def test_interface_without_an_outward_direction_is_a_clear_error():
     """Two interface edges meeting at node 1 with opposite outward normals: node 1 has no outward direction."""
-    roi = slab(2)
-    faces = np.array([[0, 1], [1, 2]])
-    normals = np.array([[0.0, 1.0], [0.0, -1.0]])
-    with pytest.raises(ValueError, match="ROI node 1 point in opposite directions"):
-        padding_layer(roi, 0.5, faces, normals, np.ones(2))
+    points = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+    surf = Surface(points, np.array([[0, 1], [1, 2]]), np.array([[0.0, 1.0], [0.0, -1.0]]), np.ones(2),
+                   np.zeros(3, bool), np.eye(2))
+    with pytest.raises(ValueError, match="interface point 1 point in opposite directions"):
+        padding_layer(surf, 0.5)

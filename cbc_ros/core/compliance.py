@@ -107,8 +107,10 @@ class Compliance:
                              f"in {d}D, got {blocks.shape}")
         model = data.get("model", "block")
         if model == "coupled":
-            return CoupledCompliance.from_matrix(nodes.astype(np.int64), _matrix_field(data, nodes.size * d), d,
-                                                 dict(data.get("meta", {})))
+            P = _restriction_field(data)
+            k = nodes.size * d if P is None else P.shape[0]
+            return CoupledCompliance.from_matrix(nodes.astype(np.int64), _matrix_field(data, k), d,
+                                                 dict(data.get("meta", {})), P)
         if model not in ("diag", "block"):
             raise ValueError(f"field 'model' must be 'diag', 'block' or 'coupled', got {model!r}")
         return cls(nodes.astype(np.int64), blocks, model, dict(data.get("meta", {})))
@@ -121,34 +123,56 @@ class Compliance:
 
 
 class CoupledCompliance(Compliance):
-    """A dense symmetric PSD stiffness ``coupled`` (N/m) on the DOFs of ``nodes``: springs that also
-    couple different interface nodes.  ``blocks`` holds its node-diagonal blocks."""
+    """A dense symmetric PSD stiffness ``coupled`` (N/m) that also couples different interface nodes.
+
+    Without ``restriction`` it acts on the DOFs of ``nodes`` (node-major, d |nodes| square).  With a
+    ``restriction`` P (sparse, c x ROI DOFs: coarse interface DOFs from the ROI's displacements) it is
+    c x c and the ROI sees ``P^T coupled P`` (low rank: :mod:`~cbc_ros.core.surface`); ``nodes`` are then
+    the ROI nodes P reads.  ``blocks`` holds the node-diagonal blocks of the stiffness on ``nodes``.
+    """
 
     _MODELS = ("coupled",)
 
-    def __init__(self, nodes, coupled, dim: int, meta: dict | None = None):
+    def __init__(self, nodes, coupled, dim: int, meta: dict | None = None, restriction=None):
         nodes = np.asarray(nodes, dtype=np.int64).ravel()
         coupled = np.asarray(coupled, dtype=float)
-        k = nodes.size * dim
+        P = None if restriction is None else sp.csr_matrix(restriction)
+        k = nodes.size * dim if P is None else P.shape[0]
         if coupled.shape != (k, k):
-            raise ValueError(f"coupled compliance must be ({k}, {k}) for {nodes.size} nodes in {dim}D, "
-                             f"got {coupled.shape}")
-        if not np.isfinite(coupled).all():
+            raise ValueError(f"coupled compliance must be ({k}, {k}) for {nodes.size} nodes in {dim}D"
+                             f"{'' if P is None else ' through its restriction'}, got {coupled.shape}")
+        if not np.isfinite(coupled).all() or (P is not None and not np.isfinite(P.data).all()):
             raise ValueError("coupled compliance has non-finite entries")
         scale = np.abs(coupled).max(initial=0.0)
         if np.abs(coupled - coupled.T).max(initial=0.0) > 1e-9 * scale:
             raise ValueError("coupled compliance is not symmetric")
         self.coupled = 0.5 * (coupled + coupled.T)
-        super().__init__(nodes, blocks_from_matrix(self.coupled, np.arange(nodes.size), dim), "coupled",
-                         dict(meta or {}))
+        self.restriction = P
+        if P is None:
+            blocks = blocks_from_matrix(self.coupled, np.arange(nodes.size), dim)
+        else:
+            cols = (nodes[:, None] * dim + np.arange(dim)).ravel()
+            Pn = P[:, cols].toarray().reshape(k, nodes.size, dim)
+            blocks = np.einsum("cna,ce,enb->nab", Pn, self.coupled, Pn)
+        super().__init__(nodes, blocks, "coupled", dict(meta or {}))
 
     @classmethod
-    def from_matrix(cls, nodes, coupled, dim: int, meta=None) -> "CoupledCompliance":
+    def from_matrix(cls, nodes, coupled, dim: int, meta=None, restriction=None) -> "CoupledCompliance":
         """The same as the constructor (named for symmetry with :meth:`Compliance.from_dict`)."""
-        return cls(nodes, coupled, dim, meta)
+        return cls(nodes, coupled, dim, meta, restriction)
+
+    @property
+    def low_rank(self) -> bool:
+        """True when the stiffness acts through a restriction (``P^T coupled P``)."""
+        return self.restriction is not None
 
     def matrix(self, n_nodes: int) -> sp.csr_matrix:
         """The coupled compliance as a sparse (n_nodes d, n_nodes d) matrix (dense on the interface)."""
+        if self.restriction is not None:
+            P = self.restriction
+            if P.shape[1] != n_nodes * self.dim:
+                raise ValueError(f"compliance restriction reads {P.shape[1]} DOFs but the ROI has {n_nodes * self.dim}")
+            return sp.csr_matrix(P.T @ sp.csr_matrix(self.coupled) @ P)
         dofs = element_dofs(self.nodes[:, None], self.dim).ravel()
         return scatter_blocks(dofs[None, :], self.coupled[None], n_nodes * self.dim)
 
@@ -157,8 +181,28 @@ class CoupledCompliance(Compliance):
         return float(np.linalg.eigvalsh(self.coupled).min()) if self.nodes.size else 0.0
 
     def to_dict(self) -> dict:
-        """JSON-ready dictionary: the node-wise format plus the field ``"matrix"``."""
-        return dict(super().to_dict(), matrix=self.coupled.tolist())
+        """JSON-ready dictionary: the node-wise format plus the field ``"matrix"`` (and ``"restriction"``:
+        ``{"shape", "rows", "cols", "values"}`` triplets, when low rank)."""
+        out = dict(super().to_dict(), matrix=self.coupled.tolist())
+        if self.restriction is not None:
+            coo = self.restriction.tocoo()
+            out["restriction"] = {"shape": list(coo.shape), "rows": coo.row.tolist(), "cols": coo.col.tolist(),
+                                  "values": coo.data.tolist()}
+        return out
+
+
+def _restriction_field(data: dict):
+    """The optional sparse restriction of a coupled compliance file (None when absent)."""
+    r = data.get("restriction")
+    if r is None:
+        return None
+    try:
+        shape = tuple(int(x) for x in r["shape"])
+        rows, cols = np.asarray(r["rows"], np.int64), np.asarray(r["cols"], np.int64)
+        vals = np.asarray(r["values"], float)
+        return sp.csr_matrix((vals, (rows, cols)), shape=shape)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"field 'restriction' must hold 'shape', 'rows', 'cols', 'values' ({exc})") from None
 
 
 def _matrix_field(data: dict, k: int) -> np.ndarray:

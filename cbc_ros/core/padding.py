@@ -30,11 +30,14 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 from .assembly import stiffness
+from .compliance import CoupledCompliance
 from .condensation import schur_complement
+from .frame import frame_extent
 from .materials import Material
 from .mesh import Mesh, MeshError, orient_cells
 from .scene import RoiModel
 from .solve import node_dofs
+from .surface import MAX_NODES, Surface, coarsen, interface_faces, interface_surface, nodal_areas, restriction  # noqa: F401
 
 log = logging.getLogger(__name__)
 
@@ -48,18 +51,28 @@ def label_key(label) -> str:
     return f"{label[0]:.4g} m {label[1]}"
 
 
-def median_extent(roi: RoiModel) -> float:
-    """The length the padding thicknesses are fractions of: the median of the ROI's bounding-box sides."""
-    return float(np.median(np.ptp(roi.mesh.points, axis=0)))
+def median_extent(roi: RoiModel, frame: np.ndarray | None = None) -> float:
+    """The length the padding thicknesses are fractions of: the median of the sides of the ROI's bounding
+    box in its frame (:func:`~cbc_ros.core.surface.interface_surface`; default: that frame)."""
+    if frame is None:
+        frame = interface_surface(roi)[0].frame
+    return float(np.median(frame_extent(roi.mesh.points, frame)))
 
 
 class PaddingBasis:
-    """Basis matrices (m d x m d, N/m per Pa) on ``node_dofs(nodes)``, labelled ``labels[k]``
-    (``(thickness_m, group)``), each symmetric and stored as its upper triangle (row-major
-    ``triu_indices``): ``packed`` (k, m d (m d + 1) / 2), half the memory of the full matrices."""
+    """Basis matrices (``size`` x ``size``, N/m per Pa), labelled ``labels[k]`` (``(thickness_m, group)``),
+    each symmetric and stored as its upper triangle (row-major ``triu_indices``): ``packed``
+    (k, size (size + 1) / 2), half the memory of the full matrices.
 
-    def __init__(self, nodes, packed, labels, size: int):
+    They act on the displacements of the ROI nodes ``nodes`` (moving interface nodes) directly
+    (``restriction`` None: size = |nodes| d, DOFs ``node_dofs(nodes)``), or on coarse interface DOFs that
+    ``restriction`` (sparse, size x ROI DOFs) takes from the ROI's displacements
+    (:mod:`~cbc_ros.core.surface`): ``C = P^T (sum_k w_k C_k) P``.
+    """
+
+    def __init__(self, nodes, packed, labels, size: int, restriction=None):
         self.nodes, self.packed, self.labels, self.size = nodes, packed, labels, size
+        self.restriction = restriction
         self._iu = np.triu_indices(size)
         self._on_diagonal = self._iu[0] == self._iu[1]
 
@@ -71,8 +84,12 @@ class PaddingBasis:
         return C
 
     def matrix(self, weights) -> np.ndarray:
-        """``sum_k weights[k] mats[k]`` (dense, on the basis' interface DOFs; exactly symmetric)."""
+        """``sum_k weights[k] mats[k]`` (dense, on the basis' DOFs; exactly symmetric)."""
         return self._unpack(np.asarray(weights, float) @ self.packed)
+
+    def compliance(self, weights, dim: int, meta=None) -> CoupledCompliance:
+        """The compliance of moduli ``weights`` (Pa) as a :class:`CoupledCompliance` on the ROI."""
+        return CoupledCompliance(self.nodes, self.matrix(weights), dim, meta, self.restriction)
 
     def inner(self, G: np.ndarray) -> np.ndarray:
         """``[<mats[k], G>]`` (Frobenius products with every basis matrix), from the packed triangles."""
@@ -82,34 +99,22 @@ class PaddingBasis:
 
     @property
     def mats(self) -> np.ndarray:
-        """Every basis matrix in full, (k, m d, m d): twice the memory of the basis; for inspection."""
+        """Every basis matrix in full, (k, size, size): twice the memory of the basis."""
         return np.stack([self._unpack(c) for c in self.packed])
 
-
-def interface_faces(roi: RoiModel):
-    """Boundary facets of the ROI shared with the exterior: every node an interface or fixed node, at
-    least one an interface node.  Returns ``(faces (f, d), normals (f, d) unit outward, sizes (f,))``
-    (sizes: edge length in 2D, triangle area in 3D)."""
-    d = roi.dim
-    faces, opposite = roi.mesh.boundary_facets(opposite=True)
-    keep = np.isin(faces, np.union1d(roi.interface, roi.fixed)).all(axis=1) & \
-        np.isin(faces, roi.interface).any(axis=1)
-    faces, opposite = faces[keep], opposite[keep]
-    p = roi.mesh.points
-    if d == 2:
-        t = p[faces[:, 1]] - p[faces[:, 0]]
-        n = np.stack([t[:, 1], -t[:, 0]], axis=1)
-    else:
-        n = 0.5 * np.cross(p[faces[:, 1]] - p[faces[:, 0]], p[faces[:, 2]] - p[faces[:, 0]])
-    n[np.einsum("ij,ij->i", n, p[faces[:, 0]] - p[opposite]) < 0] *= -1
-    size = np.linalg.norm(n, axis=1)
-    return faces, n / size[:, None], size
+    @property
+    def nbytes(self) -> int:
+        """Memory of the packed basis and its restriction."""
+        P = self.restriction
+        return self.packed.nbytes + (0 if P is None else P.data.nbytes + P.indices.nbytes + P.indptr.nbytes)
 
 
-def face_groups(normals: np.ndarray) -> np.ndarray:
-    """Group label of each face: the sign and axis of its normal's largest component (``'-z'``)."""
-    axis = np.argmax(np.abs(normals), axis=1)
-    sign = np.where(normals[np.arange(len(normals)), axis] > 0, "+", "-")
+def face_groups(normals: np.ndarray, frame: np.ndarray | None = None) -> np.ndarray:
+    """Group label of each face: the sign and axis of its normal's largest component in the ROI
+    ``frame`` (``'-z'``: facing away from ``up``; default frame: the coordinate axes)."""
+    local = normals if frame is None else normals @ frame
+    axis = np.argmax(np.abs(local), axis=1)
+    sign = np.where(local[np.arange(len(local)), axis] > 0, "+", "-")
     return np.char.add(sign, np.array(list(AXES))[axis])
 
 
@@ -145,24 +150,21 @@ def _prisms(faces_local, m: int, layers: int, d: int) -> np.ndarray:
     return np.concatenate(out)
 
 
-def padding_layer(roi: RoiModel, thickness: float, faces, normals, sizes):
-    """The extruded padding: ``(Mesh, iface (m,) ROI nodes = its layer 0, layers)``."""
-    d = roi.dim
-    iface = np.unique(faces)
-    vn = vertex_normals(faces, normals, sizes, roi.mesh.n_nodes)[iface]
+def padding_layer(surf: Surface, thickness: float):
+    """The padding extruded from ``surf``: ``(Mesh, layers)``; layer 0 is the surface's points."""
+    d = surf.points.shape[1]
+    vn = vertex_normals(surf.faces, surf.normals, surf.sizes, len(surf.points))
     flat = np.flatnonzero(~np.any(vn, axis=1))
     if flat.size:
-        raise ValueError(f"padding: the interface faces around ROI node {iface[flat[0]]} point in opposite "
-                         f"directions (no outward normal; {flat.size} such nodes): the interface is too thin "
+        raise ValueError(f"padding: the interface faces around interface point {flat[0]} point in opposite "
+                         f"directions (no outward normal; {flat.size} such points): the interface is too thin "
                          "there to extrude a padding")
-    local = np.full(roi.mesh.n_nodes, -1)
-    local[iface] = np.arange(iface.size)
-    spacing = float(np.median(sizes if d == 2 else np.sqrt(2.0 * sizes)))
+    spacing = float(np.median(surf.sizes if d == 2 else np.sqrt(2.0 * surf.sizes)))
     layers = max(2, int(np.ceil(thickness / spacing)))
     offsets = np.linspace(0.0, thickness, layers + 1)
-    points = np.concatenate([roi.mesh.points[iface] + s * vn for s in offsets])
-    cells = orient_cells(points, _prisms(local[faces], iface.size, layers, d))
-    return Mesh(points, cells, np.ones(len(cells), np.int64), {}), iface, layers
+    points = np.concatenate([surf.points + s * vn for s in offsets])
+    cells = orient_cells(points, _prisms(surf.faces, len(surf.points), layers, d))
+    return Mesh(points, cells, np.ones(len(cells), np.int64), {}), layers
 
 
 def _poisson(roi: RoiModel) -> float:
@@ -182,29 +184,34 @@ def cached_basis(roi: RoiModel, thicknesses=THICKNESSES) -> PaddingBasis:
     return cache[key]
 
 
-def padding_basis(roi: RoiModel, thicknesses=THICKNESSES, groups=None) -> PaddingBasis:
+def padding_basis(roi: RoiModel, thicknesses=THICKNESSES, groups=None, max_nodes: int = MAX_NODES) -> PaddingBasis:
     """The dictionary of condensed paddings of ``roi``: for each thickness (fraction of the ROI's median
-    extent) one matrix per face group held (``groups``: default every group present), one held
-    everywhere (``all``), when the ROI has fixed nodes on its interface faces one whose far face is free
-    (``free``: held only where it continues the ROI's fixed boundary), and one per group and tangential
-    axis held in that component only (:func:`shear_groups`: 12 in 3D with six groups, 4 in 2D).  Padding nodes extruded from the ROI's fixed nodes are held in every layer, so the
-    padding continues the ROI's held boundary (a column standing on a fixed base gets side paddings that
-    stand on it too).  Raises ValueError when the ROI has no interface faces."""
-    faces, normals, sizes = interface_faces(roi)
-    if faces.size == 0:
-        raise ValueError("the ROI has no interface faces (boundary facets whose nodes are interface or fixed "
-                         "nodes, at least one interface): a padding cannot be attached")
-    d = roi.dim
-    extent = median_extent(roi)
-    labels_f = face_groups(normals)
+    extent in its frame) one matrix per face group held (``groups``: default every group present), one
+    held everywhere (``all``), when the ROI has fixed nodes on its interface faces one whose far face is
+    free (``free``: held only where it continues the ROI's fixed boundary), and one per group and
+    tangential frame axis held in that component only (:func:`shear_groups`: 12 in 3D with six groups, 4
+    in 2D).  Padding nodes extruded from the ROI's fixed nodes are held in every layer, so the padding
+    continues the ROI's held boundary (a column standing on a fixed base gets side paddings that stand on
+    it too).  With more than ``max_nodes`` moving interface nodes the padding is built on a coarse
+    surface (:func:`~cbc_ros.core.surface.coarsen`).  Raises ValueError when the ROI has no interface faces."""
+    fine, nodes = interface_surface(roi)
+    surf, cluster = coarsen(fine, max_nodes)
+    d, frame = roi.dim, fine.frame
+    extent = median_extent(roi, frame)
+    labels_f = face_groups(surf.normals, frame)
     present = sorted(set(labels_f.tolist())) if groups is None else list(groups)
     material = {1: Material(1.0, _poisson(roi))}
+    moving = np.flatnonzero(~surf.held)                              # layer-0 points that are not held
+    m, k = len(surf.points), moving.size
+    position = np.full(m, -1)
+    position[moving] = np.arange(k)
+    held_on = {g: np.isin(moving, surf.faces[labels_f == g]) for g in present}
+    variants = present + ["all"] + (["free"] if k < m else []) + shear_groups(present, d)
+    upper = np.triu_indices(k * d)                                   # PaddingBasis.packed's layout
     mats, labels = [], []
     for frac in thicknesses:
         H = float(frac) * extent
-        mesh, iface, layers = padding_layer(roi, H, faces, normals, sizes)
-        m = iface.size
-        moving = np.flatnonzero(~np.isin(iface, roi.fixed))         # layer-0 positions that are not held
+        mesh, layers = padding_layer(surf, H)
         try:
             K = sp.csr_matrix(stiffness(mesh, material, roi.plane, roi.thickness))
         except MeshError as exc:
@@ -213,17 +220,31 @@ def padding_basis(roi: RoiModel, thicknesses=THICKNESSES, groups=None) -> Paddin
         inner = (np.arange(1, layers)[:, None] * m + moving).ravel()
         far = layers * m + moving
         S = schur_complement(K, node_dofs(np.concatenate([moving, far]), d), node_dofs(inner, d))
-        S = 0.5 * (S + S.T)
-        local = np.full(roi.mesh.n_nodes, -1)
-        local[iface] = np.arange(m)
-        held_on = {g: np.isin(moving, local[faces[labels_f == g]]) for g in present}
-        upper = np.triu_indices(moving.size * d)                     # PaddingBasis.packed's layout
-        for g in present + ["all"] + (["free"] if moving.size < m else []) + shear_groups(present, d):
-            mats.append(_hold(S, moving.size * d, _free_far(g, held_on, moving.size, d) + moving.size * d)[upper])
+        S = _far_in_frame(0.5 * (S + S.T), k * d, frame)
+        for g in variants:
+            mats.append(_hold(S, k * d, _free_far(g, held_on, k, d) + k * d)[upper])
             labels.append((H, g))
-        log.info("padding %.4g m: %d layers, %d elements, %d basis matrices", H, layers, len(mesh.cells),
-                 sum(lb[0] == H for lb in labels))
-    return PaddingBasis(iface[moving], np.stack(mats), labels, moving.size * d)
+        log.info("padding %.4g m: %d layers, %d elements, %d basis matrices on %d interface points", H, layers,
+                 len(mesh.cells), len(variants), k)
+    fine_moving = np.flatnonzero(~fine.held)
+    P = None
+    if cluster is not None:
+        c = cluster[fine_moving]
+        rows = np.where(c >= 0, position[np.maximum(c, 0)], -1)
+        P = restriction(rows, nodal_areas(fine)[fine_moving], nodes[fine_moving], d, (k * d, roi.mesh.n_dofs))
+    return PaddingBasis(nodes[fine_moving], np.stack(mats), labels, k * d, P)
+
+
+def _far_in_frame(S: np.ndarray, n0: int, frame: np.ndarray) -> np.ndarray:
+    """S with its far-face DOFs (after the first ``n0``) expressed in the frame's axes (``F^T u`` per node),
+    so that holding a frame component is holding a DOF.  The identity frame leaves S unchanged."""
+    if np.array_equal(frame, np.eye(len(frame))):
+        return S
+    d = len(frame)
+    S = S.copy()
+    S[:, n0:] = (S[:, n0:].reshape(len(S), -1, d) @ frame).reshape(len(S), -1)
+    S[n0:, :] = np.einsum("ba,nbj->naj", frame, S[n0:, :].reshape(-1, d, len(S))).reshape(-1, len(S))
+    return S
 
 
 def shear_groups(present, d: int) -> list:

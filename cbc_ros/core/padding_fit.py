@@ -18,6 +18,8 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.optimize as so
 
+import scipy.sparse as sp
+
 from .compliance import CoupledCompliance
 from .output_error import OutputErrorEstimator
 from .padding import THICKNESSES, cached_basis, label_key
@@ -26,14 +28,18 @@ from .solve import SolveError, factorize, node_dofs
 
 log = logging.getLogger(__name__)
 
+_GEOMETRY_SETS = 8   # probe sets whose reduction (one sparse factorisation and c solves each) is kept
 _FLOOR = 1e-6        # smallest weight, in units of the ROI's mean modulus: K + C stays positive definite
+_CEIL = 1e6          # largest weight (bone against soft tissue): data that no finite exterior explains (a
+                     # probe whose displacement does not spread) cannot drive K + C to round-off
 
 
 class PaddingEstimator:
     """Streaming estimate of a coupled compliance (padding moduli) on ``roi.interface``.
 
-    thicknesses: padding thicknesses as fractions of the ROI's median extent; max_iter: optimiser cap.
-    The basis is built on first use (a few seconds for a 3D ROI of a few hundred nodes).
+    thicknesses: padding thicknesses as fractions of the ROI's median extent; max_iter: bound on the
+    Gauss-Newton iterations (a fit that reaches it says so: ``meta['converged']`` false).  The basis is
+    built on first use (a few seconds for a 3D ROI of a few hundred interface nodes).
     """
 
     model = "coupled"
@@ -41,10 +47,9 @@ class PaddingEstimator:
     def __init__(self, roi: RoiModel, thicknesses=THICKNESSES, max_iter: int = 200):
         self.roi, self.thicknesses, self.max_iter = roi, tuple(thicknesses), max_iter
         self._stats = OutputErrorEstimator(roi, "diag")
-        self._basis = None
-        self._reduced_cache = {}
-        mods = [m.E for m in roi.materials.values()]
-        self._E = float(np.mean(mods)) if mods else 1.0
+        self._basis = self._mats = None
+        self._geometry_cache = {}
+        self._E = _mean_modulus(roi)
 
     @property
     def nodes(self) -> np.ndarray:
@@ -62,6 +67,11 @@ class PaddingEstimator:
         """The padding dictionary (:class:`~cbc_ros.core.padding.PaddingBasis`), built once."""
         if self._basis is None:
             self._basis = cached_basis(self.roi, self.thicknesses)
+            self._mats = self._basis.mats
+            diag = self._basis.packed[:, self._basis._on_diagonal].mean(axis=0)
+            self._alpha = self._E * float(np.median(diag))
+            self._P = self._basis.restriction if self._basis.restriction is not None else \
+                _selection(node_dofs(self._basis.nodes, self.roi.dim), self.roi.mesh.n_dofs)
         return self._basis
 
     def reset(self) -> None:
@@ -72,81 +82,139 @@ class PaddingEstimator:
         """Add one observation (validated first: a rejected one changes nothing)."""
         self._stats.update(u, manipulated)
 
-    # -- the objective -------------------------------------------------------------------------------
-    def _reduce(self, key):
-        """Per probe set: the ROI condensed onto its free interface DOFs (C enters only there).
-
-        With free DOFs split into interface I and the rest J, ``x_J = T x_I + W g`` and
-        ``(S + C_II) x_I = -(B + C_Im) g``; S, B, T, W come from one sparse factorisation of ``K_JJ``.
-        """
-        d, K = self.roi.dim, self.roi.K
+    # -- per probe set: the ROI reduced onto the compliance's DOFs ------------------------------------
+    def _geometry(self, key):
+        """What one probe set's reduction needs beyond the statistics (kept for ``_GEOMETRY_SETS`` sets):
+        ``(free, Z, X0, S, V0)`` with ``A = K_ff + alpha P_f^T P_f``, ``Z = A^-1 P_f^T``,
+        ``X0 = -A^-1 (K_fm + alpha P_f^T P_m)``, ``S = P_f Z``, ``V0 = P_f X0 + P_m``."""
+        if key in self._geometry_cache:
+            self._geometry_cache[key] = self._geometry_cache.pop(key)        # most recently used last
+            return self._geometry_cache[key]
+        d, K, P, alpha = self.roi.dim, self.roi.K, self._P, self._alpha
         m = node_dofs(np.asarray(key), d)
         free = self._stats.free_dofs(np.asarray(key))
-        P = node_dofs(self.basis.nodes, d)
-        pf, pm = np.flatnonzero(np.isin(P, free)), np.flatnonzero(np.isin(P, m))
-        I = P[pf]
-        J = np.setdiff1d(free, I)
-        K_J = K[J]
-        Z = factorize(K_J[:, J].tocsc())(K_J[:, np.concatenate([I, m])].toarray())
-        K_I = K[I]
-        coupling = K_I[:, J] @ Z
-        S = K_I[:, I].toarray() - coupling[:, :I.size]
-        B = K_I[:, m].toarray() - coupling[:, I.size:]
-        # rows of m that the basis' manipulated DOFs correspond to
-        sel = np.searchsorted(m, P[pm])
-        return {"I": I, "J": J, "pf": pf, "pm": pm, "sel": sel, "S": 0.5 * (S + S.T), "B": B,
-                "T": -Z[:, :I.size], "W": -Z[:, I.size:]}
+        Pf, Pm = P[:, free], P[:, m]
+        K_f = K[free]
+        solve = factorize((K_f[:, free] + alpha * (Pf.T @ Pf)).tocsc())
+        Z = solve(Pf.T.toarray())
+        X0 = solve(-(K_f[:, m] + alpha * (Pf.T @ Pm)).toarray())
+        S = Pf @ Z
+        entry = (free, Z, X0, 0.5 * (S + S.T), Pf @ X0 + Pm.toarray())
+        while len(self._geometry_cache) >= _GEOMETRY_SETS:
+            self._geometry_cache.pop(next(iter(self._geometry_cache)))
+        self._geometry_cache[key] = entry
+        return entry
 
-    def _loss(self, theta):
-        C = self._E * self.basis.matrix(theta)
-        gradC = np.zeros_like(C)
-        loss = 0.0
-        for r, G, HI, HJ, uu in self._fit_sets:
-            pf, pm = r["pf"], r["pm"]
+    def _reduce(self, key, stats):
+        """The small matrices of one probe set (module docstring): ``(a, j, D, B, La, q, V0, Gh, const)``."""
+        G, H, uu, _ = stats
+        free, Z, X0, S, V0 = self._geometry(key)
+        a = np.flatnonzero(np.abs(S).max(axis=1) > 0)                # j: coarse DOFs read only at the probe
+        j = np.setdiff1d(np.arange(len(S)), a)
+        Sinv = sla.cho_solve(sla.cho_factor(S[np.ix_(a, a)]), np.eye(a.size))
+        Sinv = 0.5 * (Sinv + Sinv.T)
+        lam, U = np.linalg.eigh(G)
+        keep = lam > 1e-12 * max(lam.max(), 1e-300)
+        Gh, Gi = U[:, keep] * np.sqrt(lam[keep]), U[:, keep] / np.sqrt(lam[keep])
+        HGi = H[free] @ Gi
+        R0 = X0 @ Gh - HGi
+        Za = Z[:, a]
+        w, Q = np.linalg.eigh(Za.T @ Za)
+        ok = w > 1e-12 * w.max()
+        Lt = np.sqrt(w[ok])[:, None] * Q[:, ok].T
+        La = (Q[:, ok].T @ (Za.T @ R0)) / np.sqrt(w[ok])[:, None]
+        const = float(np.sum(R0 * R0) - np.sum(La * La) - np.sum(HGi * HGi) + uu)
+        D = Sinv - self._alpha * np.eye(a.size)
+        return (a, j, D, Lt @ Sinv, La, Sinv @ V0[a], V0, Gh, const)
+
+    def _evaluate(self, theta, jacobian: bool):
+        """Residual (and its Jacobian in theta) of every probe set, stacked and scaled by 1/sqrt(norm):
+        ``r = La - B (V0_a - V_a) Gh`` with ``(S_aa^-1 - alpha I + C_aa) V_a = S_aa^-1 V0_a - C_aj V0_j``."""
+        C = self._E * np.tensordot(theta, self._mats, 1)
+        res, jac = [], []
+        for a, j, D, B, La, q, V0, Gh, _ in self._fit_sets:
+            whole = j.size == 0
+            Caa = C if whole else C[np.ix_(a, a)]
             try:
-                factor = sla.cho_factor(r["S"] + C[np.ix_(pf, pf)])
+                factor = sla.cho_factor(D + Caa)
             except np.linalg.LinAlgError:
                 raise SolveError("K + C is not positive definite for a padding weight vector") from None
-            Xp = np.zeros((C.shape[0], G.shape[0]))
-            Xp[pm, r["sel"]] = 1.0
-            XI = sla.cho_solve(factor, -(r["B"] + C[np.ix_(pf, pm)] @ Xp[pm]))
-            XJ = r["T"] @ XI + r["W"]
-            RI, RJ = XI @ G - HI, XJ @ G - HJ
-            loss += np.sum(XI * RI) + np.sum(XJ * RJ) - np.sum(XI * HI) - np.sum(XJ * HJ) + uu
-            Lp = np.zeros_like(Xp)
-            Lp[pf] = sla.cho_solve(factor, RI + r["T"].T @ RJ)
-            Xp[pf] = XI
-            Q = Lp @ Xp.T
-            gradC -= Q + Q.T
-        grad = self._E * self.basis.inner(gradC)
-        return loss / self._norm, grad / self._norm
+            rhs = q if whole else q - C[np.ix_(a, j)] @ V0[j]
+            Va = sla.cho_solve(factor, rhs)
+            res.append((La - B @ ((V0[a] - Va) @ Gh)).ravel())
+            if jacobian:
+                V = V0.copy()
+                V[a] = Va
+                CY = self._mats @ (V @ Gh)                               # (k, c, r): C_k V Gh
+                if not whole:
+                    CY = CY[:, a]
+                k, c, r = CY.shape
+                T = sla.cho_solve(factor, CY.transpose(1, 0, 2).reshape(c, k * r))
+                J = -self._E * (B @ T).reshape(-1, k, r)
+                jac.append(J.transpose(0, 2, 1).reshape(-1, k))
+        scale = 1.0 / np.sqrt(self._norm)
+        return np.concatenate(res) * scale, (np.concatenate(jac) * scale if jacobian else None)
+
+    def _loss(self, theta) -> float:
+        """The normalised output error at ``theta`` (the sum of squares the fit minimises, plus constants)."""
+        r, _ = self._evaluate(theta, False)
+        return float(r @ r) + self._offset
 
     # -- fitting -------------------------------------------------------------------------------------
     def estimate(self) -> CoupledCompliance:
-        """Fit the padding moduli to the accumulated statistics; raises ValueError with no probe
-        observation (nothing determines the moduli then)."""
+        """Fit the padding moduli to the accumulated statistics (bounded Gauss-Newton: trust-region
+        reflective least squares on the moduli); raises ValueError with no probe observation (nothing
+        determines the moduli then)."""
         sets = self._stats.sets
         if not sets:
             raise ValueError("the padding estimator needs at least one observation with manipulated nodes")
         basis = self.basis
         self._norm = sum(s[2] for s in sets.values()) or 1.0
-        self._reduced_cache = {key: self._reduced_cache.get(key) or self._reduce(key) for key in sets}
-        self._fit_sets = [(r, G, H[r["I"]], H[r["J"]], uu)          # H's rows sliced once per fit
-                          for r, (G, H, uu, _) in zip(self._reduced_cache.values(), sets.values())]
-        k = len(basis.labels)
-        res = so.minimize(self._loss, self._start(k), jac=True, method="L-BFGS-B", bounds=[(_FLOOR, None)] * k,
-                          options={"maxiter": self.max_iter, "ftol": 1e-12, "gtol": 1e-10})
-        weights = self._E * res.x
-        meta = {"estimator": "padding", "n_observations": self.n_observations, "iterations": int(res.nit),
-                "converged": bool(res.success), "loss": float(res.fun),
+        self._fit_sets = [self._reduce(key, stats) for key, stats in sets.items()]
+        self._offset = sum(entry[-1] for entry in self._fit_sets) / self._norm
+        theta, iterations, converged = self._gauss_newton(self._start(len(basis.labels)))
+        weights = self._E * theta
+        meta = {"estimator": "padding", "n_observations": self.n_observations, "iterations": iterations,
+                "converged": converged, "loss": self._loss(theta),
                 "weights_Pa": {label_key(lb): float(w) for lb, w in zip(basis.labels, weights)},
                 "rank_deficient_nodes": []}
-        return CoupledCompliance(basis.nodes, basis.matrix(weights), self.roi.dim, meta)
+        return basis.compliance(weights, self.roi.dim, meta)
+
+    def _gauss_newton(self, theta):
+        """Bounded Gauss-Newton with Levenberg-Marquardt damping: each step solves the linearised problem
+        ``min |J s + r|^2 + mu |D s|^2`` subject to ``theta + s >= floor`` exactly (bounded-variable least
+        squares, so the active bounds are found in one step), and is taken when it lowers the loss.
+        Stops when a step changes the loss by less than ``1e-10`` of it or moves theta by less than
+        ``1e-9`` of its size.  Returns ``(theta, iterations, converged)``."""
+        r, J = self._evaluate(theta, True)
+        f, mu = float(r @ r), 1e-3
+        for it in range(1, self.max_iter + 1):
+            D = np.sqrt(np.maximum(np.einsum("ij,ij->j", J, J), 1e-300))
+            while True:
+                A = np.vstack([J, np.sqrt(mu) * np.diag(D)])
+                b = np.concatenate([-r, np.zeros(len(theta))])
+                step = so.lsq_linear(A, b, bounds=(_FLOOR - theta, _CEIL - theta), method="bvls").x
+                trial = np.clip(theta + step, _FLOOR, _CEIL)
+                r_new, _ = self._evaluate(trial, False)
+                f_new = float(r_new @ r_new)
+                if f_new <= f or mu > 1e12:
+                    break
+                mu *= 8.0
+            if f_new > f:
+                return theta, it, True                      # no descent left at any damping: a minimum
+            small = f - f_new <= 1e-10 * max(f + self._offset, 1e-300) or \
+                np.linalg.norm(trial - theta) <= 1e-9 * np.linalg.norm(trial)
+            theta, mu = trial, max(mu / 4.0, 1e-12)
+            if small:
+                return theta, it, True
+            r, J = self._evaluate(theta, True)
+            f = float(r @ r)
+        return theta, self.max_iter, False
 
     def _start(self, k: int) -> np.ndarray:
         """Equal weights at the best of a few overall scales (the loss is far from convex in the scale)."""
         scales = 10.0 ** np.arange(-3.0, 1.5, 1.0)
-        losses = [self._loss(np.full(k, s / k))[0] for s in scales]
+        losses = [self._loss(np.full(k, s / k)) for s in scales]
         return np.full(k, scales[int(np.argmin(losses))] / k)
 
     # -- persistence ---------------------------------------------------------------------------------
@@ -164,3 +232,14 @@ class PaddingEstimator:
         stats = OutputErrorEstimator(self.roi, "diag")
         stats.load_state(state["stats"])
         self._stats = stats
+
+
+def _mean_modulus(roi: RoiModel) -> float:
+    """Mean Young's modulus over the ROI's own cells (materials of the scene with no ROI cell do not count)."""
+    labels = roi.mesh.labels
+    return float(np.mean([roi.materials[int(k)].E for k in labels])) if labels.size else 1.0
+
+
+def _selection(dofs: np.ndarray, n: int) -> sp.csr_matrix:
+    """The rows of the identity at ``dofs``: a restriction that reads those DOFs."""
+    return sp.csr_matrix((np.ones(dofs.size), (np.arange(dofs.size), dofs)), shape=(dofs.size, n))

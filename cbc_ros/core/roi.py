@@ -29,7 +29,10 @@ import numpy as np
 import scipy.linalg.lapack as lapack
 import scipy.sparse as sp
 
-from .compliance import Compliance
+import scipy.sparse.linalg as spla
+
+from .compliance import Compliance, CoupledCompliance
+from .lowrank import LowRankSolver
 from .scene import RoiModel
 from .solve import LinearSolver, ResponseCache, SolveError
 
@@ -74,17 +77,30 @@ class RoiSolver:
                  precompute_bytes: int = PRECOMPUTE_BYTES):
         self.roi = roi
         n, d = roi.mesh.n_nodes, roi.dim
-        A = roi.K if compliance is None else roi.K + _compliance_matrix(compliance, n, d)
+        small = (n * d) ** 2 * 8 <= precompute_bytes
+        low_rank = isinstance(compliance, CoupledCompliance) and compliance.low_rank and not small
+        if low_rank:
+            _check_compliance(compliance, n, d)
+            P, C = compliance.restriction, compliance.coupled
+            A = spla.LinearOperator((n * d, n * d), dtype=float,
+                                    matvec=lambda x: roi.K @ x + P.T @ (C @ (P @ x)),
+                                    matmat=lambda X: roi.K @ X + P.T @ (C @ (P @ X)))
+        else:
+            A = roi.K if compliance is None else roi.K + _compliance_matrix(compliance, n, d)
         held = np.unique(np.concatenate([roi.fixed] + [_nodes(f, n, "fixed") for f in fixed]))
         self.T, self.node_cols = self._transform(n, d, held, normal)
-        Ar = (self.T.T @ A @ self.T).tocsr()
         if held.size == 0 and not normal:
             self._check_held(A)
-        self._solver = LinearSolver(Ar, ())
+        if low_rank:
+            Ar = None
+            self._solver = LowRankSolver((self.T.T @ roi.K @ self.T).tocsr(), (self.T.T @ P.T).tocsc(), C)
+        else:
+            Ar = (self.T.T @ A @ self.T).tocsr()
+            self._solver = LinearSolver(Ar, ())
         self.A = A
         self._Tt = self.T.T.tocsr()
         self._responses = ResponseCache()
-        self.response = self._precompute(Ar, bool(normal)) if (n * d) ** 2 * 8 <= precompute_bytes else None
+        self.response = self._precompute(Ar, bool(normal)) if small else None
 
     def _precompute(self, Ar, tangent_bases: bool):
         """The dense response matrix ``R`` (n d, n d), or None when the reduced matrix is not numerically
@@ -209,14 +225,19 @@ def _selected_rows(T) -> np.ndarray:
     return rows
 
 
+def _check_compliance(compliance: Compliance, n: int, d: int) -> None:
+    """ValueError when a compliance does not fit the ROI (dimension, node range)."""
+    if compliance.nodes.size and compliance.dim != d:
+        raise ValueError(f"compliance has {compliance.dim}D blocks but the ROI is {d}D")
+    bad = compliance.nodes[compliance.nodes >= n]
+    if bad.size:
+        raise ValueError(f"compliance node(s) {bad[:10].tolist()} outside the ROI's nodes [0, {n})")
+
+
 def _compliance_matrix(compliance, n: int, d: int) -> sp.csr_matrix:
     """The compliance over all ROI DOFs, checked against the ROI (dimension, node range, shape)."""
     if isinstance(compliance, Compliance):
-        if compliance.nodes.size and compliance.dim != d:
-            raise ValueError(f"compliance has {compliance.dim}D blocks but the ROI is {d}D")
-        bad = compliance.nodes[compliance.nodes >= n]
-        if bad.size:
-            raise ValueError(f"compliance node(s) {bad[:10].tolist()} outside the ROI's nodes [0, {n})")
+        _check_compliance(compliance, n, d)
         return compliance.matrix(n)
     C = sp.csr_matrix(compliance)
     if C.shape != (n * d, n * d):

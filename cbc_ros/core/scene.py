@@ -12,6 +12,7 @@ from functools import cached_property
 import numpy as np
 
 from .assembly import stiffness
+from .frame import unit_up
 from .materials import as_materials
 from .mesh import Mesh, validate_mesh
 from .submodel import SubModel, extract_submodel
@@ -31,10 +32,12 @@ class RoiModel:
     interface: np.ndarray
     plane: str = "strain"
     thickness: float = 1.0
+    up: object = None                 # the scene's vertical (unit vector; None: the last coordinate axis)
 
     def __post_init__(self):
         self.materials = as_materials(self.materials)
         validate_mesh(self.mesh, self.materials)
+        self.up = unit_up(self.up, self.mesh.dim)
         n = self.mesh.n_nodes
         self.fixed = _node_array(self.fixed, n, "fixed")
         self.interface = np.setdiff1d(_node_array(self.interface, n, "interface"), self.fixed)
@@ -73,6 +76,7 @@ class Scene:
     roi_cells: np.ndarray
     plane: str = "strain"
     thickness: float = 1.0
+    up: object = None
     roi: RoiModel = field(init=False)
     sub: SubModel = field(init=False)
 
@@ -84,7 +88,8 @@ class Scene:
         roi_fixed = self.sub.full_to_sub[self.fixed]
         roi_fixed = roi_fixed[roi_fixed >= 0]
         interface = self.sub.interface_nodes(self.full)
-        self.roi = RoiModel(self.sub.mesh, self.materials, roi_fixed, interface, self.plane, self.thickness)
+        self.roi = RoiModel(self.sub.mesh, self.materials, roi_fixed, interface, self.plane, self.thickness,
+                           self.up)
 
     @property
     def dim(self) -> int:

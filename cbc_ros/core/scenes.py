@@ -11,6 +11,8 @@ A scene configuration is a flat dictionary (the ROS nodes fill it from their ``s
 ``roi_field``       integer cell-data field, nonzero = ROI cell; or else
 ``roi_box``         ``[lo_0, .., lo_d-1, hi_0, .., hi_d-1]`` (m): cells with every node in the box
 ``plane``, ``thickness``: 2D only (plane strain/stress, thickness in m)
+``up``              the scene's vertical, a vector (empty: the last coordinate axis); the ROI's frame
+                    (:mod:`.frame`) and the baselines' bottom face follow it
 """
 from __future__ import annotations
 
@@ -21,6 +23,7 @@ import numpy as np
 from .mesh import MeshError, box_mesh, load_mesh
 from .scene import RoiModel, Scene
 from .submodel import cells_in_box
+from .surface import interface_surface
 
 log = logging.getLogger(__name__)
 
@@ -30,7 +33,8 @@ CONVENTIONAL = ("only_bone", "bottom", "all_fix", "all")
 DEFAULTS = {"mesh_file": "", "mesh_scale": 1.0, "box_lengths": [0.14, 0.14, 0.16],
             "box_divisions": [14, 14, 16], "material_labels": [1], "youngs_modulus": [1e4],
             "poisson_ratio": [0.49], "fixed_sets": ["min2"], "roi_field": "",
-            "roi_box": [0.04, 0.04, 0.08, 0.10, 0.10, 0.16], "plane": "strain", "thickness": 1.0}
+            "roi_box": [0.04, 0.04, 0.08, 0.10, 0.10, 0.16], "plane": "strain", "thickness": 1.0,
+            "up": []}
 
 
 def scene_from_config(config: dict) -> Scene:
@@ -43,7 +47,8 @@ def scene_from_config(config: dict) -> Scene:
     materials = _materials(cfg)
     fixed = _fixed_nodes(mesh, cfg["fixed_sets"])
     roi = _roi_cells(mesh, cfg)
-    scene = Scene(mesh, materials, fixed, roi, cfg["plane"], float(cfg["thickness"]))
+    up = [float(x) for x in cfg["up"]] or None
+    scene = Scene(mesh, materials, fixed, roi, cfg["plane"], float(cfg["thickness"]), up)
     log.info("scene: %d nodes, %d cells; ROI %d nodes (%d interface)", mesh.n_nodes, len(mesh.cells),
              scene.roi.mesh.n_nodes, scene.roi.interface.size)
     return scene
@@ -105,14 +110,15 @@ def box_faces(points: np.ndarray, rel_tol: float = 1e-6) -> dict:
     return faces
 
 
-def conventional_boundary(roi: RoiModel, name: str, free_set: str = "skin", rel_tol: float = 1e-6) -> dict:
+def conventional_boundary(roi: RoiModel, name: str, free_set: str = "skin") -> dict:
     """``{'fixed': [...], 'normal': [...]}`` keyword arguments of ``RoiSolver`` for a conventional BC.
 
-    The one definition of the paper's baselines (NOTES item 9), for the nodes and the experiments.
-    only_bone: nothing beyond the ROI's own fixed nodes; bottom: the ROI's lowest face (minimum of the
-    last coordinate, :func:`box_faces`) fixed; all_fix: bottom plus zero normal displacement on the side
-    faces of the ROI's bounding box (bottom nodes left out of those); all: every ROI boundary node fixed
-    except those in node set ``free_set``.
+    The one definition of the paper's baselines (NOTES item 9), for the nodes and the experiments, in the
+    ROI's own frame (:mod:`.frame`: ``up`` and the interface faces, never the global axes).
+    only_bone: nothing beyond the ROI's own fixed nodes; bottom: the nodes of the interface faces that
+    face down (group ``-z`` of the frame) fixed; all_fix: bottom plus zero normal displacement (along the
+    frame axis) on the nodes of the side interface faces (bottom nodes left out of those); all: every ROI
+    boundary node fixed except those in node set ``free_set``.
     """
     if name not in CONVENTIONAL:
         raise ValueError(f"unknown conventional boundary {name!r}; known: {list(CONVENTIONAL)}")
@@ -123,10 +129,20 @@ def conventional_boundary(roi: RoiModel, name: str, free_set: str = "skin", rel_
             raise ValueError(f"boundary 'all' needs node set {free_set!r} (have {sorted(roi.mesh.node_sets)})")
         held = np.setdiff1d(roi.mesh.boundary_nodes(), roi.mesh.node_sets[free_set])
         return {"fixed": [held], "normal": []}
-    faces = box_faces(roi.mesh.points, rel_tol)
-    up = roi.dim - 1
-    bottom = faces[f"min{up}"]
+    from .padding import AXES, face_groups            # the padding's face groups (import: padding needs scenes' Scene)
+    surf, nodes = interface_surface(roi)
+    groups = face_groups(surf.normals, surf.frame)
+    d = roi.dim
+    bottom = nodes[np.unique(surf.faces[groups == f"-{AXES[d - 1]}"])]
+    if bottom.size == 0:
+        raise ValueError(f"boundary {name!r}: the ROI has no interface face facing down (against 'up' "
+                         f"{np.round(roi.up, 6).tolist()})")
     if name == "bottom":
         return {"fixed": [bottom], "normal": []}
-    normal = [(np.setdiff1d(faces[f"{end}{a}"], bottom), a) for a in range(up) for end in ("min", "max")]
+    normal = []
+    for a in range(d - 1):
+        for sign in "-+":
+            side = np.setdiff1d(nodes[np.unique(surf.faces[groups == f"{sign}{AXES[a]}"])], bottom)
+            if side.size:
+                normal.append((side, surf.frame[:, a]))
     return {"fixed": [bottom], "normal": normal}

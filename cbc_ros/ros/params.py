@@ -97,6 +97,8 @@ SCENE = [
     Spec("scene.roi_box", [0.04, 0.04, 0.08, 0.10, 0.10, 0.16], "ROI box lo..., hi... (m)"),
     Spec("scene.plane", "strain", "2D only: 'strain' or 'stress'"),
     Spec("scene.thickness", 1.0, "2D only: thickness (m)", 1e-9, 1e9),
+    Spec("scene.up", [0.0], "the scene's vertical (d components, any length; [0.0]: the last coordinate "
+         "axis): the ROI frame of the padding model and the baselines' bottom face follow it"),
     Spec("frame_id", "roi", "frame of every cloud (incoming ones are checked against it)"),
     Spec("position_tolerance", 1e-6, "distance (m) within which a point matches a node", 0.0, 1.0),
 ]
@@ -111,6 +113,8 @@ def scene_config(values: dict) -> dict:
     cfg = {k: (list(v) if isinstance(v, (list, tuple)) or hasattr(v, "tolist") else v) for k, v in cfg.items()}
     if cfg.get("mesh_file"):
         cfg["mesh_file"] = str(resolve_mesh(cfg["mesh_file"]))
+    if "up" in cfg and list(cfg["up"]) == [0.0]:
+        cfg["up"] = []                                  # the parameter's default: the last coordinate axis
     return cfg
 
 
