@@ -151,9 +151,7 @@ class CoupledCompliance(Compliance):
         if P is None:
             blocks = blocks_from_matrix(self.coupled, np.arange(nodes.size), dim)
         else:
-            cols = (nodes[:, None] * dim + np.arange(dim)).ravel()
-            Pn = P[:, cols].toarray().reshape(k, nodes.size, dim)
-            blocks = np.einsum("cna,ce,enb->nab", Pn, self.coupled, Pn)
+            blocks = _restricted_blocks(P, self.coupled, nodes, dim)
         super().__init__(nodes, blocks, "coupled", dict(meta or {}))
 
     @classmethod
@@ -189,6 +187,19 @@ class CoupledCompliance(Compliance):
             out["restriction"] = {"shape": list(coo.shape), "rows": coo.row.tolist(), "cols": coo.col.tolist(),
                                   "values": coo.data.tolist()}
         return out
+
+
+def _restricted_blocks(P: sp.csr_matrix, C: np.ndarray, nodes: np.ndarray, d: int) -> np.ndarray:
+    """Node-diagonal d x d blocks of ``P^T C P`` at ``nodes``: ``sum P[r, (n, a)] (C P)[r, (n, b)]`` over the
+    few nonzeros of each column of P, without forming the (n d)^2 matrix."""
+    cols = (nodes[:, None] * d + np.arange(d)).ravel()
+    Pn = P[:, cols].tocsc()
+    CP = np.asarray((Pn.T @ C).T)                     # (c, n d) dense: C times the selected columns of P
+    coo = Pn.tocoo()
+    node, a = np.divmod(coo.col, d)
+    blocks = np.zeros((nodes.size, d, d))
+    np.add.at(blocks, (node, a), coo.data[:, None] * CP[coo.row[:, None], node[:, None] * d + np.arange(d)])
+    return blocks
 
 
 def _restriction_field(data: dict):

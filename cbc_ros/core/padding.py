@@ -173,14 +173,15 @@ def _poisson(roi: RoiModel) -> float:
     return float(np.median(np.repeat([roi.materials[int(k)].nu for k in labels], counts)))
 
 
-def cached_basis(roi: RoiModel, thicknesses=THICKNESSES) -> PaddingBasis:
-    """:func:`padding_basis` of ``roi``, built once per ROI object and thicknesses (kept on the ROI)."""
+def cached_basis(roi: RoiModel, thicknesses=THICKNESSES, max_nodes: int = MAX_NODES) -> PaddingBasis:
+    """:func:`padding_basis` of ``roi``, built once per ROI object, thicknesses and ``max_nodes`` (kept on
+    the ROI)."""
     cache = roi.__dict__.setdefault("_padding_bases", {})
-    key = tuple(float(t) for t in thicknesses)
+    key = tuple(float(t) for t in thicknesses) + ((int(max_nodes),) if max_nodes != MAX_NODES else ())
     if key not in cache:
         while len(cache) >= _CACHED_BASES:            # oldest first out: a stream of other thickness sets
             cache.pop(next(iter(cache)))              # cannot grow the ROI's memory without bound
-        cache[key] = padding_basis(roi, key)
+        cache[key] = padding_basis(roi, tuple(float(t) for t in thicknesses), max_nodes=max_nodes)
     return cache[key]
 
 

@@ -1,14 +1,26 @@
 """Output-error fit of a coupled compliance: non-negative moduli of condensed virtual paddings.
 
-The model is ``C(w) = sum_k w_k C_k`` over the dictionary of :mod:`.padding` (each ``C_k`` symmetric PSD,
-``w_k >= 0`` in Pa), so every estimate is symmetric PSD and couples interface nodes as tissue does.  The
-weights are chosen, as in :mod:`.output_error`, so that the ROI model driven by the observed probe
-displacements reproduces the observed fields (displacement space: no derivative of noisy data is taken),
-from the same streamed per-probe-set statistics ``G_s = sum g g^T``, ``H_s = sum u~ g^T``.  With ``K + C``
-dense on the ROI (its interface block is dense anyway) each loss evaluation is one Cholesky
-factorisation per probe set; the gradient is ``dL/dw_k = <-(Lam X^T + X Lam^T), C_k>`` with the adjoint
-``Lam``.  A few dozen weights against thousands of observed displacements: the fit is well determined by
-the d independent fields of a single probe node, and noise averages out instead of being fitted.
+The model is ``C(w) = P^T (sum_k w_k C_k) P`` over the dictionary of :mod:`.padding` (each ``C_k``
+symmetric PSD on the compliance's c DOFs, ``P`` the restriction from the ROI's DOFs, the identity on the
+interface DOFs below :data:`~cbc_ros.core.surface.MAX_NODES` interface nodes; ``w_k >= 0`` in Pa), so every
+estimate is symmetric PSD and couples interface nodes as tissue does.  The weights are chosen, as in
+:mod:`.output_error`, so that the ROI model driven by the observed probe displacements reproduces the
+observed fields (displacement space: no derivative of noisy data is taken), from the same streamed
+per-probe-set statistics ``G_s = sum g g^T``, ``H_s = sum u~ g^T``.
+
+The ROI is reduced once per probe set onto the compliance's c DOFs, never assembled with a dense block
+(Woodbury): with free DOFs f, probe DOFs m, ``A = K_ff + a P_f^T P_f`` (``a`` > 0 keeps A positive definite
+where K_ff alone has rigid modes), ``Z = A^-1 P_f^T`` (one sparse factorisation and c solves),
+``X0 = -A^-1 (K_fm + a P_f^T P_m)``, ``S = P_f Z`` and ``V0 = P_f X0 + P_m``.  The coarse displacements of the
+unit probe fields are ``V = V0 - S W`` with ``W = (C - a I) V``, the fields ``X = X0 - Z W``.  With the
+coarse DOFs a that the free DOFs reach (j: read only at the probe) this is the SPD system
+``(S_aa^-1 - a I + C_aa) V_a = S_aa^-1 V0_a - C_aj V0_j``, and the output error is, up to a constant,
+``|La - B (V0_a - V_a) Gh|^2`` with ``G = Gh Gh^T``, ``B = Lt S_aa^-1``, ``Lt^T Lt = Z_a^T Z_a`` and ``La`` the
+projection of the observations onto Z's range: every loss evaluation is one c x c Cholesky factorisation,
+whatever the ROI's size.  The fit is a bounded Gauss-Newton (:meth:`PaddingEstimator._gauss_newton`),
+its Jacobian ``-B (S_aa^-1 - a I + C_aa)^-1 (C_k V Gh)_a`` per modulus.  A few dozen weights against
+thousands of observed displacements: the fit is well determined by the d independent fields of a single
+probe node, and noise averages out instead of being fitted.
 """
 from __future__ import annotations
 
@@ -23,6 +35,7 @@ import scipy.sparse as sp
 from .compliance import CoupledCompliance
 from .output_error import OutputErrorEstimator
 from .padding import THICKNESSES, cached_basis, label_key
+from .surface import MAX_NODES
 from .scene import RoiModel
 from .solve import SolveError, factorize, node_dofs
 
@@ -38,14 +51,15 @@ class PaddingEstimator:
     """Streaming estimate of a coupled compliance (padding moduli) on ``roi.interface``.
 
     thicknesses: padding thicknesses as fractions of the ROI's median extent; max_iter: bound on the
-    Gauss-Newton iterations (a fit that reaches it says so: ``meta['converged']`` false).  The basis is
+    Gauss-Newton iterations (a fit that reaches it says so: ``meta['converged']`` false); max_nodes: moving
+    interface nodes above which the padding is built on a coarse surface (:mod:`~cbc_ros.core.surface`).  The basis is
     built on first use (a few seconds for a 3D ROI of a few hundred interface nodes).
     """
 
     model = "coupled"
 
-    def __init__(self, roi: RoiModel, thicknesses=THICKNESSES, max_iter: int = 200):
-        self.roi, self.thicknesses, self.max_iter = roi, tuple(thicknesses), max_iter
+    def __init__(self, roi: RoiModel, thicknesses=THICKNESSES, max_iter: int = 200, max_nodes: int = MAX_NODES):
+        self.roi, self.thicknesses, self.max_iter, self.max_nodes = roi, tuple(thicknesses), max_iter, max_nodes
         self._stats = OutputErrorEstimator(roi, "diag")
         self._basis = self._mats = None
         self._geometry_cache = {}
@@ -66,7 +80,7 @@ class PaddingEstimator:
     def basis(self):
         """The padding dictionary (:class:`~cbc_ros.core.padding.PaddingBasis`), built once."""
         if self._basis is None:
-            self._basis = cached_basis(self.roi, self.thicknesses)
+            self._basis = cached_basis(self.roi, self.thicknesses, self.max_nodes)
             self._mats = self._basis.mats
             diag = self._basis.packed[:, self._basis._on_diagonal].mean(axis=0)
             self._alpha = self._E * float(np.median(diag))

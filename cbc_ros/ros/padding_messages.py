@@ -90,7 +90,7 @@ class PaddingEntries:
         if lack:
             raise MessageError(f"padding cloud lacks basis matrices {_names(lack)} of this ROI's basis")
         meta = {"stamp": list(self.stamp), "weights_Pa": {label_key(lb): float(x) for lb, x in zip(basis.labels, w)}}
-        return CoupledCompliance(basis.nodes, basis.matrix(w), roi.dim, meta)
+        return basis.compliance(w, roi.dim, meta)
 
 
 def _names(labels) -> list:

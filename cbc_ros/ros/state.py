@@ -58,7 +58,7 @@ def save(path: str, comp: Compliance, est, stamp) -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     meta = dict(comp.meta, estimator_state=estimator_state(est), stamp=list(stamp))
     if isinstance(comp, CoupledCompliance):
-        CoupledCompliance(comp.nodes, comp.coupled, comp.dim, meta).save(path)
+        CoupledCompliance(comp.nodes, comp.coupled, comp.dim, meta, comp.restriction).save(path)
     else:
         Compliance(comp.nodes, comp.blocks, comp.model, meta).save(path)
 
