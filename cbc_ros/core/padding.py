@@ -222,8 +222,8 @@ def padding_basis(roi: RoiModel, thicknesses=THICKNESSES, groups=None, max_nodes
         far = layers * m + moving
         S = schur_complement(K, node_dofs(np.concatenate([moving, far]), d), node_dofs(inner, d))
         S = _far_in_frame(0.5 * (S + S.T), k * d, frame)
-        for g in variants:
-            mats.append(_hold(S, k * d, _free_far(g, held_on, k, d) + k * d)[upper])
+        for g, C in zip(variants, _held_variants(S, k * d, [_held_far(g, held_on, k, d) for g in variants])):
+            mats.append(C[upper])
             labels.append((H, g))
         log.info("padding %.4g m: %d layers, %d elements, %d basis matrices on %d interface points", H, layers,
                  len(mesh.cells), len(variants), k)
@@ -255,8 +255,8 @@ def shear_groups(present, d: int) -> list:
     return [f"{g}:{AXES[b]}" for g in present for b in range(d) if AXES[b] != g[1]]
 
 
-def _free_far(g: str, held_on: dict, n_moving: int, d: int) -> np.ndarray:
-    """Far-face DOFs (positions among the moving far nodes' DOFs) left free by variant ``g``."""
+def _held_far(g: str, held_on: dict, n_moving: int, d: int) -> np.ndarray:
+    """Far-face DOFs (positions among the moving far nodes' DOFs) held by variant ``g``."""
     held = np.zeros((n_moving, d), bool)
     if g == "all":
         held[:] = True
@@ -265,14 +265,27 @@ def _free_far(g: str, held_on: dict, n_moving: int, d: int) -> np.ndarray:
         held[held_on[group], AXES.index(axis)] = True
     elif g != "free":
         held[held_on[g]] = True
-    return np.flatnonzero(~held.ravel())
+    return np.flatnonzero(held.ravel())
 
 
-def _hold(S: np.ndarray, n_keep: int, free) -> np.ndarray:
-    """Interface block of S with the far DOFs not in ``free`` held and those in ``free`` condensed out."""
-    keep = np.arange(n_keep)
-    C = S[np.ix_(keep, keep)]
-    if free.size:
-        factor = sla.cho_factor(S[np.ix_(free, free)])
-        C = C - S[np.ix_(keep, free)] @ sla.cho_solve(factor, S[np.ix_(free, keep)])
-    return 0.5 * (C + C.T)
+def _held_variants(S: np.ndarray, n_keep: int, helds):
+    """The interface block of S for each set of held far DOFs (the other far DOFs condensed out), from one
+    condensation of every far DOF: with ``Y = S_FF^-1`` and ``X = Y S_FI``, holding the far DOFs h adds
+    the constraint's energy, ``C_h = C_free + X_h^T (Y_hh)^-1 X_h`` (``C_free = S_II - S_IF X``): one
+    factorisation of the far block, then a small one of |h| per variant."""
+    I = np.arange(n_keep)
+    F = np.arange(n_keep, len(S))
+    S_II = S[np.ix_(I, I)]
+    factor = sla.cho_factor(S[np.ix_(F, F)])
+    Y = sla.cho_solve(factor, np.eye(F.size))
+    X = Y @ S[np.ix_(F, I)]
+    C_free = S_II - S[np.ix_(I, F)] @ X
+    for h in helds:
+        if h.size == F.size:
+            C = S_II.copy()                          # everything held: nothing condensed (no cancellation)
+        elif h.size == 0:
+            C = C_free.copy()
+        else:
+            Xh = X[h]
+            C = C_free + Xh.T @ sla.cho_solve(sla.cho_factor(Y[np.ix_(h, h)]), Xh)
+        yield 0.5 * (C + C.T)
