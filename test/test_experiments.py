@@ -64,8 +64,8 @@ def test_all_fix_baseline_holds_side_faces_in_their_normal_direction(small3d):
     rd = palpation_rows(small3d, (3, 3), (3, 3), ["diff1"])["diff1"]
     node, D, _ = rd["eval"]
     u = RoiSolver(small3d.roi, **kw).solve(nodes=[node], values=D[:, None, :])
-    for nodes, axis in kw["normal"]:
-        assert np.abs(u[:, nodes, axis]).max() < 1e-14
+    for nodes, normal in kw["normal"]:
+        assert np.abs(u[:, nodes] @ normal).max() < 1e-14
         assert np.abs(u[:, nodes]).max() > 1e-6                # tangential motion is free
     assert np.abs(u[:, kw["fixed"][0]]).max() == 0.0
 

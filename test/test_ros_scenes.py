@@ -47,9 +47,10 @@ def test_conventional_boundaries_hold_what_they_say():
     assert np.abs(u[bottom["fixed"][0]]).max() == 0 and np.abs(u).max() > 0
     allfix = conventional_boundary(roi, "all_fix")
     u = RoiSolver(roi, **allfix).solve(forces=f)
-    for nodes, axis in allfix["normal"]:                              # side faces: no normal motion
-        assert nodes.size and np.abs(u[nodes, axis]).max() == 0
-        assert np.abs(u[nodes][:, [a for a in range(3) if a != axis]]).max() > 0
+    for nodes, normal in allfix["normal"]:                            # side faces: no normal motion
+        assert nodes.size and np.abs(u[nodes] @ normal).max() == 0
+        assert np.isclose(np.abs(normal).max(), 1.0)                   # the box's own axes: the ROI's frame
+        assert np.abs(u[nodes] - np.outer(u[nodes] @ normal, normal)).max() > 0
     pelvis = scene_from_config(PELVIS).roi
     held = conventional_boundary(pelvis, "all")["fixed"][0]
     skin = pelvis.mesh.node_sets["skin"]

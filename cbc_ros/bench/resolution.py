@@ -30,10 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.registry import DEFAULT, ESTIMATORS
+from ..core.registry import DEFAULT, ESTIMATORS, make_estimator
 from ..core.roi import RoiSolver, delta
 from ..experiments import scenes
-from ..experiments.evaluation import fit, palpation_rows
+from ..experiments.evaluation import palpation_rows
 from ..resources import resolve_mesh
 from .tradeoff import needle_queries, observations, phantom_needle
 
@@ -44,7 +44,7 @@ BODY_MM, ROI_LO_MM = (140.0, 140.0, 160.0), (40.0, 40.0, 80.0)
 def phantom_at(h_mm: float):
     """The 3D phantom at mesh size h (mm): same body and ROI box; ValueError if the box is not whole cells."""
     div = [round(L / h_mm) for L in BODY_MM]
-    if any(abs(d * h_mm - L) > 1e-6 or abs(lo / h_mm - round(lo / h_mm)) > 1e-6
+    if any(abs(L / h_mm - d) > 0.01 or abs(lo / h_mm - round(lo / h_mm)) > 0.01
            for d, L, lo in zip(div, BODY_MM, ROI_LO_MM)):
         raise ValueError(f"h = {h_mm} mm does not divide the phantom's body and ROI box into whole cells")
     return scenes.phantom3d(divisions=tuple(div))
@@ -113,10 +113,33 @@ def _errors(exp, solver, truth):
     return out
 
 
+def _roi_observations(exp):
+    """Stand-in observations where the full model is not solved (costs only, no errors): the same probe and
+    palpations answered by the ROI itself with its bottom face held."""
+    rows = palpation_rows(_Unsolved(exp), (2, 2), (2, 2), ("diff1",))
+    return rows["diff1"]["obs"]
+
+
+class _Unsolved:
+    """An experiment scene whose palpations the ROI model answers (``bottom`` held) instead of the full one."""
+
+    def __init__(self, exp):
+        self._exp = exp
+        self._solver = RoiSolver(exp.roi, **exp.baselines["bottom"])
+
+    def __getattr__(self, name):
+        return getattr(self._exp, name)
+
+    def palpate(self, roi_nodes, values):
+        return self._solver.solve(nodes=roi_nodes, values=values)
+
+
 def _truth(exp, full_max_dofs):
     """Observations and, where the full model is affordable, the reference answers."""
     solvable = exp.scene.full.n_dofs <= full_max_dofs
     t0 = time.perf_counter()
+    if not solvable and exp.name != "pelvis":
+        return {"obs": _roi_observations(exp), "eval": None, "needle": None, "full_s": None}
     if exp.name == "pelvis":
         obs = observations(exp) if solvable else None
         entry, tip = (np.asarray(p) for p in exp.meta["needle_m"])
@@ -140,6 +163,9 @@ def run_scene(exp, label, estimators, args, history):
     if truth["obs"] is None:
         print(f"  {label}: full model ({exp.scene.full.n_dofs} DOFs) above --full-max-dofs: no observations", flush=True)
         return rows
+    if truth["full_s"] is None:
+        print(f"  {label}: full model ({exp.scene.full.n_dofs} DOFs) above --full-max-dofs: costs only, "
+              "observations from the ROI with its bottom held", flush=True)
     models = [(name, None) for name in estimators] + list(exp.baselines.items())
     for name, bc in models:
         kind = "baseline" if bc is not None else "estimator"
@@ -149,12 +175,13 @@ def run_scene(exp, label, estimators, args, history):
             continue
 
         def work():
-            C = fit(exp, name, truth["obs"]) if bc is None else None
+            C, refit = _estimate(exp, name, truth["obs"]) if bc is None else (None, None)
             t1 = time.perf_counter()
             solver = RoiSolver(roi, C, **(bc or {}))
             build = time.perf_counter() - t1
             new, rep = _query_times(solver, roi.classes["interior"], roi.dim, args.queries, np.random.default_rng(0))
             return {"build_s": build, "query_new_s": new, "query_repeated_s": rep, **_errors(exp, solver, truth),
+                    "refit_s": refit,
                     "converged": None if C is None else C.meta.get("converged"),
                     "iterations": None if C is None else C.meta.get("iterations")}
 
@@ -162,7 +189,8 @@ def run_scene(exp, label, estimators, args, history):
         if err:
             rows.append(dict(row, error=err))
             continue
-        row.update(out, total_s=sec, peak_mib=mib, estimate_s=sec - out["build_s"] - _query_share(out, args))
+        row.update(out, total_s=sec, peak_mib=mib,
+                   estimate_s=sec - out["build_s"] - _query_share(out, args) - (out["refit_s"] or 0.0))
         if kind == "estimator":
             history.setdefault(name, []).append((roi.mesh.n_dofs, row["estimate_s"]))
         rows.append(row)
@@ -170,6 +198,21 @@ def run_scene(exp, label, estimators, args, history):
               f"{1e3 * row['query_new_s']:.2f} ms, +{mib:.0f} MiB, "
               f"{ {k: round(v, 2) for k, v in row.items() if k.startswith('err_')} }", flush=True)
     return rows
+
+
+def _estimate(exp, name, observations):
+    """The estimate from ``observations``, and the seconds of a refit after one more observation (what a
+    running estimator node spends per new scan: the basis and the per-probe reductions are kept)."""
+    est = make_estimator(name, exp.roi)
+    for node, _, U in observations:
+        for u in U:
+            est.update(u, [node])
+    C = est.estimate()
+    node, _, U = observations[-1]
+    est.update(U[-1], [node])
+    t0 = time.perf_counter()
+    est.estimate()
+    return C, time.perf_counter() - t0
 
 
 def _query_share(out, args) -> float:
@@ -202,9 +245,10 @@ def write(rows, expo, out: Path, argv) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "resolution.json").write_text(json.dumps({"command": "python -m cbc_ros.bench resolution " + " ".join(argv),
                                                      "rows": rows, "exponents": expo}, indent=1))
-    cols = ["scene", "roi_nodes", "interface_nodes", "model", "estimate_s", "peak_mib", "build_s", "query_new_s",
+    cols = ["scene", "roi_nodes", "interface_nodes", "model", "estimate_s", "refit_s", "peak_mib", "build_s",
+            "query_new_s",
             "query_repeated_s", "err_diff1_pct", "err_needle_pct", "err_tip_pct"]
-    fmt = {"estimate_s": "{:.2f}", "peak_mib": "{:.0f}", "build_s": "{:.2f}", "query_new_s": "{:.2e}",
+    fmt = {"estimate_s": "{:.2f}", "refit_s": "{:.2f}", "peak_mib": "{:.0f}", "build_s": "{:.2f}", "query_new_s": "{:.2e}",
            "query_repeated_s": "{:.2e}", "err_diff1_pct": "{:.2f}", "err_needle_pct": "{:.2f}", "err_tip_pct": "{:.2f}"}
     lines = [f"# Resolution: `python -m cbc_ros.bench resolution {' '.join(argv)}`", "",
              "| " + " | ".join(cols) + " | note |", "|" + "---|" * (len(cols) + 1)]

@@ -9,8 +9,8 @@ weights (moduli, Pa): ``C = sum_k w_k C_k`` (:mod:`.padding_fit`).
 Each ``C_k`` is the exact static condensation onto the interface of a *virtual padding*: a layer of
 linear elements extruded outward from the ROI's interface faces along smoothed vertex normals, of
 thickness ``H`` and unit Young's modulus (Poisson's ratio of the ROI), whose far face is held on one
-group of faces (faces grouped by the sign and axis of their outward normal, e.g. ``-z``) and free
-elsewhere, or held everywhere (group ``all``), or held on one group in a single displacement component
+group of faces (faces grouped by the sign and axis of their outward normal in the ROI's own frame,
+:mod:`.frame`: ``-z`` faces away from the scene's ``up``) and free elsewhere, or held everywhere (group ``all``), or held on one group in a single displacement component
 tangential to it (*shear-held*, ``-x:z``: the far face of the ``-x`` faces keeps its z displacement at
 zero and slides freely in x and y).  A padding held below and free at the sides carries a side's
 vertical load down to its base, as surrounding tissue does; a shear-held side carries vertical load
@@ -19,8 +19,11 @@ phantom the shear-held variants took the deep needle's error from 13.2 % to 1.7 
 estimator").  The weights say how stiff each such path is.  The padding never enters the ROI solve: only
 its condensed ``C`` does.
 
-One sparse factorisation per thickness condenses the padding onto interface + far-face DOFs; each
-group's ``C_k`` is then a small dense Schur complement of that.
+One sparse factorisation per thickness condenses the padding onto interface + far-face DOFs, a second
+condensation eliminates every far DOF, and each variant's ``C_k`` adds the energy of holding its far DOFs
+(:func:`_held_variants`).  An ROI with more than :data:`~cbc_ros.core.surface.MAX_NODES` moving interface
+nodes gets its padding on a coarse surface, and ``C = P^T (sum_k w_k C_k) P`` through the restriction P
+(:mod:`.surface`): the basis' memory and the fit's dense algebra stay bounded whatever the ROI's size.
 """
 from __future__ import annotations
 
