@@ -37,7 +37,7 @@ from .core.roi import delta
 from .core.interactions import NEEDLE_TIP_DISPLACEMENT as TARGET, needle_load
 from .core.scenes import scene_from_config
 from .demo_plot import plot
-from .ros.client import DeformationClient, scan_until_observed, wait
+from .ros.client import GROUND_TRUTH, DeformationClient, scan_until_observed, topics, wait
 from .ros.params import config_file, read_params_file, scene_config
 from .ros.runtime import RELIABLE
 
@@ -123,13 +123,13 @@ class Demo:
     def __init__(self, frame_id: str, setups: dict):
         rclpy.init()
         self.node = Node("cbc_demo")
-        self.truth = DeformationClient(self.node, frame_id, answer_topic="ground_truth")
+        self.truth = DeformationClient(self.node, frame_id, **topics(GROUND_TRUTH))
         self.clients = {label: DeformationClient(self.node, frame_id, f"{ns}/force_query",
                                                  f"{ns}/displacement_query", f"{ns}/deformation")
                         for label, ns in setups.items()}
         self.status = {label: self.node.create_client(Trigger, f"{ns}/deformation_server/status")
                        for label, ns in setups.items()}
-        self.scan_client = self.node.create_client(Trigger, "scan")
+        self.scan_client = self.node.create_client(Trigger, "phantom_scanner/scan")
         self.estimators = [self.node.create_client(Trigger, name)
                            for name in ("compliance_estimator/status", "paper/compliance_estimator/status")]
         self.stamps = []
@@ -176,7 +176,7 @@ class Demo:
         """One force query to every server and to the scanner, same stamp; label -> u (n, 3)."""
         nodes = np.flatnonzero(np.abs(forces).sum(axis=1))
         stamp = self.truth.new_stamp()
-        futures = {"truth": self.truth.expect(stamp, timeout)}
+        futures = {"truth": self.truth.query_force(forces[nodes], nodes=nodes, timeout=timeout, stamp=stamp)}
         for label, client in self.clients.items():
             futures[label] = client.query_force(forces[nodes], nodes=nodes, timeout=timeout, stamp=stamp)
         return {label: _dense(wait(f, timeout + 1)) for label, f in futures.items()}

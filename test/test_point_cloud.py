@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from numpy.lib.recfunctions import structured_to_unstructured
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
@@ -22,7 +23,10 @@ from cbc_ros.ros.point_cloud import (CloudError, cloud_to_arrays, create_cloud,
 #    'unnamed_field_<i>'; count > 1 gives sub-fields '<name>_<a>' at offset + a * itemsize;
 #    dict dtype {names, formats, offsets} with itemsize = point_step when given.
 #  - read_points: np.ndarray(shape=(width*height,), dtype=dtype_from_fields(fields, point_step),
-#    buffer=data), byte-swapped when is_bigendian differs from the host.
+#    buffer=data), with field_names: points[list(field_names)] (names checked to exist), then
+#    byte-swapped when is_bigendian differs from the host.
+#  - read_points_numpy: asserts that every field after the first, among field_names when given, has
+#    the datatype of cloud.fields[0]; then numpy's structured_to_unstructured(read_points(...)).
 #  - create_cloud (structured array path): point_step = dtype.itemsize, row_step = that * width,
 #    height 1, is_bigendian = host is big-endian, is_dense False, data = the array's raw bytes.
 _REF_TYPES = {PointField.INT8: np.int8, PointField.UINT8: np.uint8, PointField.INT16: np.int16,
@@ -46,13 +50,26 @@ def ref_dtype_from_fields(fields, point_step=None):
     return np.dtype(spec)
 
 
-def ref_read_points(cloud):
+def ref_read_points(cloud, field_names=None):
     points = np.ndarray(shape=(cloud.width * cloud.height,),
                         dtype=ref_dtype_from_fields(cloud.fields, cloud.point_step),
                         buffer=cloud.data)
+    if field_names is not None:
+        assert all(name in points.dtype.names for name in field_names), \
+            'Requests field is not in the fields of the PointCloud!'
+        points = points[list(field_names)]  # a multi-field view: offsets and itemsize kept
     if (sys.byteorder != 'little') != bool(cloud.is_bigendian):
         points = points.byteswap()  # upstream swaps in place, i.e. inside cloud.data
     return points
+
+
+def ref_read_points_numpy(cloud, field_names=None):
+    # The check of upstream read_points_numpy: every requested field (all, without field_names) other than
+    # fields[0] must have fields[0]'s datatype, compared with the *first* field of the cloud.
+    assert all(cloud.fields[0].datatype == field.datatype for field in cloud.fields[1:]
+               if field_names is None or field.name in field_names), \
+        'All fields need to have the same datatype. Use `read_points()` otherwise.'
+    return structured_to_unstructured(ref_read_points(cloud, field_names))
 
 
 def ref_create_cloud(header, fields, points):

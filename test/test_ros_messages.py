@@ -211,19 +211,20 @@ def test_2d_clouds_need_zero_out_of_plane_components():
     np.testing.assert_array_equal(obs.u, u)
 
 
-def test_deformation_cloud_round_trip_and_deformed_positions():
-    msg = deformation_to_cloud(header(), PTS, U)
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_deformation_cloud_round_trip_and_deformed_positions(dtype):
+    msg = deformation_to_cloud(header(), PTS, U, dtype)
     nodes, u = deformation_from_cloud(msg)
     np.testing.assert_array_equal(nodes, np.arange(N))
-    np.testing.assert_array_equal(u, U)
-    empty_nodes, _ = deformation_from_cloud(deformation_to_cloud(header(), PTS[:0], U[:0]))
+    np.testing.assert_array_equal(u, U.astype(dtype))                   # each value rounded once to dtype
+    empty_nodes, _ = deformation_from_cloud(deformation_to_cloud(header(), PTS[:0], U[:0], dtype))
     assert empty_nodes.size == 0
     from cbc_ros.ros.point_cloud import read_structured
     xyz = np.stack([read_structured(msg)[k] for k in "xyz"], axis=1)
-    np.testing.assert_allclose(xyz, PTS + U, atol=1e-8)                 # float32 positions for RViz
+    np.testing.assert_array_equal(xyz, (PTS + U).astype(dtype))
 
 
-def reference_deformation(points, u):
+def reference_deformation(points, u, dtype=np.float32):
     """The deformation layout written out field by field with the generic packer."""
     X = np.zeros((len(points), 3))
     X[:, :points.shape[1]] = points
@@ -232,18 +233,19 @@ def reference_deformation(points, u):
     fields = {k: X[:, a] + V[:, a] for a, k in enumerate("xyz")}
     fields.update({k: V[:, a] for a, k in enumerate(("ux", "uy", "uz"))})
     fields["node"] = np.arange(len(points))
-    return create_cloud(header(), fields, dtypes={"x": np.float32, "y": np.float32, "z": np.float32,
+    return create_cloud(header(), fields, dtypes={**dict.fromkeys(("x", "y", "z", "ux", "uy", "uz"), dtype),
                                                   "node": np.uint32})
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
 @pytest.mark.parametrize("dim", [2, 3])
-def test_deformation_packer_writes_the_documented_layout_and_answers_do_not_share_data(dim):
+def test_deformation_packer_writes_the_documented_layout_and_answers_do_not_share_data(dim, dtype):
     points = PTS[:, :dim]
-    packer = DeformationPacker(points)
+    packer = DeformationPacker(points, dtype)
     first = packer.pack(header(), U[:, :dim])
     second = packer.pack(header(), -2 * U[:, :dim])
     for msg, u in ((first, U[:, :dim]), (second, -2 * U[:, :dim])):
-        ref = reference_deformation(points, u)
+        ref = reference_deformation(points, u, dtype)
         assert bytes(msg.data) == bytes(ref.data)
         assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields] == \
             [(f.name, f.offset, f.datatype, f.count) for f in ref.fields]
@@ -258,6 +260,12 @@ def test_deformation_packer_rejects_overflow_and_wrong_shapes_then_packs_again()
     huge[5, 1] = 1e300
     with pytest.raises(CloudError, match="field 'y': value .* at point 5 overflows float32"):
         packer.pack(header(), huge)
+    huge_u = U.copy()
+    huge_u[7, 2] = -1e39                       # fits float64, not float32: the displacement field says so too
+    with pytest.raises(CloudError, match="field 'z': value .* at point 7 overflows float32"):
+        packer.pack(header(), huge_u)
+    np.testing.assert_array_equal(deformation_from_cloud(DeformationPacker(PTS, np.float64)
+                                                         .pack(header(), huge_u))[1], huge_u)
     with pytest.raises(ValueError, match=r"shape \(%d, 3\)" % N):
         packer.pack(header(), U[:-1])
     assert bytes(packer.pack(header(), U).data) == bytes(reference_deformation(PTS, U).data)

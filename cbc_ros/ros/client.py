@@ -5,6 +5,8 @@
     future.add_done_callback(on_answer)                 # or: await future in an async callback
     ...
     answer = future.result()                            # Deformation(nodes, u, stamp)
+    truth = DeformationClient(node, **topics(GROUND_TRUTH))   # the phantom_scanner's full model
+
 
 The future is an ``rclpy.task.Future`` completed from the answer subscription's callback (answers are
 matched to questions by header stamp; every query gets a fresh one), or failed with
@@ -25,6 +27,17 @@ from std_msgs.msg import Header
 from .point_cloud import CloudError
 from .queries import deformation_from_cloud, query_to_cloud
 from .runtime import RELIABLE
+
+
+#: Prefix of the phantom_scanner's ground-truth topics (``ground_truth/force_query`` ...).
+GROUND_TRUTH = "ground_truth"
+
+
+def topics(prefix: str = "") -> dict:
+    """The DeformationClient topic arguments of a deformation interface under ``prefix`` ('' : the server's)."""
+    head = f"{prefix.rstrip('/')}/" if prefix else ""
+    return {"force_topic": f"{head}force_query", "displacement_topic": f"{head}displacement_query",
+            "answer_topic": f"{head}deformation"}
 
 
 class QueryTimeout(TimeoutError):

@@ -3,8 +3,10 @@
 Topics: ``observations`` (sub, PointCloud2), ``compliance`` (pub, transient local, depth 1; header stamp
 = the newest observation taken in; layout: node-wise springs for ``model`` 'diag' / 'block'
 (:func:`.messages.compliance_to_cloud`), padding moduli for the default 'padding'
-(:mod:`.padding_messages`)).  Services (std_srvs/Trigger): ``reset`` (forget every observation
-and delete the state file), ``~/status`` (JSON: observation count, rejected messages, estimator).
+(:mod:`.padding_messages`)).  Services (std_srvs/Trigger), node-private: ``~/reset`` (forget every
+observation and delete the state file; ``/compliance_estimator/reset`` by default), ``~/status`` (JSON:
+observation count, rejected messages, estimator).  An observation without a manipulated node, or with a
+fixed one, is rejected (:mod:`cbc_ros.core.assumptions`).
 Validation runs in the callback; updates and fits run on a worker thread, in arrival order (a burst
 of observations is fitted once).  A reset publishes an empty compliance cloud (the same fields, no
 points; stamp: the time of the reset), so that late joiners get "no estimate" rather than the
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 
 from rclpy.node import Node
 from scipy.spatial import cKDTree
@@ -24,8 +27,10 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
+from ..core.assumptions import check_assumptions
+from ..core.estimators import ObservationError
 from ..core.scenes import scene_from_config
-from . import state
+from . import diagnostics, state
 from .messages import compliance_to_cloud, observation_from_cloud
 from .padding_messages import padding_to_cloud, warm_up
 from .params import MODELS, SCENE, Spec, check_estimator_model, choice, declare, expand, scene_config
@@ -42,6 +47,7 @@ PARAMS = [
          "false: nothing is read or written (persist:=false; an empty state_file cannot be given with -p)"),
     Spec("state_file", "$ROS_HOME/cbc_ros/compliance.json",
          "where persist keeps the estimate + statistics ($ROS_HOME defaults to ~/.ros)"),
+    diagnostics.DIAGNOSTICS,
 ]
 
 
@@ -62,7 +68,7 @@ class ComplianceEstimator(Node):
         self._path = expand(p["state_file"]) if p["persist"] and p["state_file"] else ""
         self.estimator = state.make_estimator(self._kind, self.roi, model, p["alpha"])
         self._tree = cKDTree(self.roi.mesh.points)
-        self.n_received = self.n_rejected = 0
+        self.n_received = self.n_rejected = self.n_persist_errors = 0
         self.latest = None                      # (Compliance, stamp) last published
         self._pub = self.create_publisher(PointCloud2, "compliance", LATCHED)
         self._restore()
@@ -70,8 +76,9 @@ class ComplianceEstimator(Node):
         if self._padding:
             self._worker.put(("warm",))           # the padding basis (seconds in 3D) before the first fit
         self.create_subscription(PointCloud2, "observations", self._on_observation, RELIABLE)
-        self.create_service(Trigger, "reset", self._on_reset)
+        self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_service(Trigger, "~/status", self._on_status)
+        diagnostics.attach(self, p["diagnostics_period"], diagnostics.estimator_status)
         self.get_logger().info(f"estimating {p['model']} compliance ({self._kind}) on {self.roi.interface.size} "
                                f"interface nodes of a {self.roi.mesh.n_nodes}-node ROI")
 
@@ -93,7 +100,8 @@ class ComplianceEstimator(Node):
         self.n_received += 1
         try:
             obs = observation_from_cloud(msg, self.roi, self._tree, self._frame, self._tol)
-        except CloudError as exc:
+            check_assumptions(self.roi, obs.u, obs.manipulated)
+        except (CloudError, ObservationError) as exc:
             self.n_rejected += 1
             self.get_logger().warning(f"observation dropped: {exc}")
             return
@@ -124,15 +132,26 @@ class ComplianceEstimator(Node):
                 if self._path:
                     state.remove(self._path)
                 self._publish(None, self._now())
+                self.get_logger().info("reset: every observation forgotten, empty compliance published")
             else:
                 self.estimator.update(item[1].u, item[1].manipulated)
                 stamp, fresh = item[2], True
         if not fresh:
             return
+        t0 = time.monotonic()
         comp = self.estimator.estimate()
         self._publish(comp, stamp)
+        self.get_logger().info(f"estimate of {self.estimator.n_observations} observation(s) published (stamp "
+                               f"{list(stamp)}, fit {time.monotonic() - t0:.2f} s)", throttle_duration_sec=1.0)
         if self._path:
+            self._save(comp, stamp)
+
+    def _save(self, comp, stamp):
+        try:
             state.save(self._path, comp, self.estimator, stamp)
+        except OSError:
+            self.n_persist_errors += 1            # reported on /diagnostics; the estimate stays published
+            raise
 
     def _publish(self, comp, stamp):
         """Publish ``comp`` (None: the empty "no estimate" cloud) with ``stamp`` (sec, nanosec)."""

@@ -12,27 +12,48 @@ from std_msgs.msg import Header
 
 from .locate import OutsideMeshError
 from .messages import FLOAT, INT, XYZ, MessageError, check_frame, match_nodes, pad3, unique_nodes, vectors
+from .params import Spec, choice
 from .point_cloud import CloudError, cloud_to_arrays, create_cloud
+
+U_NAMES = ("ux", "uy", "uz")
+
+
+#: Datatype of the float fields of the clouds the server and the scanner send (deformation, roi).
+FLOAT_TYPES = {"float32": np.float32, "float64": np.float64}
+FLOAT_TYPE = Spec("float_type", "float32", "datatype of every float field (positions and displacements) of the "
+                  "deformation, ground_truth and roi clouds: 'float32' (all alike, so sensor_msgs_py's "
+                  "read_points_numpy decodes x y z and ux uy uz) or 'float64' (full precision)")
+
+
+def float_type(values: dict):
+    """The numpy type of the declared ``float_type`` parameter (ParameterError for another name)."""
+    return FLOAT_TYPES[choice(values, "float_type", FLOAT_TYPES)]
 
 
 class DeformationPacker:
     """Deformation clouds of one ROI, packed fast: the layout, the node column and the rest positions are
     laid out once; each answer writes only the deformed positions and the displacements into a buffer.
 
+    Layout: x y z (deformed position, m), ux uy uz (m), all of ``dtype`` (float32 or float64), then node
+    uint32; x first, so that ``read_points_numpy`` of sensor_msgs_py (which compares every requested field
+    with the first one) decodes ``['x', 'y', 'z']`` and ``['ux', 'uy', 'uz']``.
     Byte for byte the cloud of :func:`deformation_to_cloud`; every answer gets its own message and data.
     """
 
-    def __init__(self, points):
+    def __init__(self, points, dtype=np.float32):
         self._rest = pad3(points)
         n, self._shape = len(self._rest), np.shape(np.atleast_2d(points))
+        self._dtype = np.dtype(dtype)
         zero = np.zeros(n)
         fields = {k: self._rest[:, a] for a, k in enumerate(XYZ)}
-        fields.update({k: zero for k in ("ux", "uy", "uz")})
+        fields.update({k: zero for k in U_NAMES})
         fields["node"] = np.arange(n)
-        self._template = create_cloud(Header(), fields, dtypes={**dict.fromkeys(XYZ, np.float32), "node": np.uint32})
+        types = {**dict.fromkeys(XYZ + U_NAMES, self._dtype), "node": np.uint32}
+        self._template = create_cloud(Header(), fields, dtypes=types)
         self._buf = np.frombuffer(self._template.data, np.uint8).copy()
         offsets = {f.name: f.offset for f in self._template.fields}
-        view = self._buf.view(np.dtype({"names": ["xyz", "u"], "formats": [("<f4", 3), ("<f8", 3)],
+        fmt = self._dtype.newbyteorder("<").str
+        view = self._buf.view(np.dtype({"names": ["xyz", "u"], "formats": [(fmt, 3), (fmt, 3)],
                                         "offsets": [offsets["x"], offsets["ux"]],
                                         "itemsize": self._template.point_step}))
         self._xyz, self._u = view["xyz"], view["u"]
@@ -40,18 +61,19 @@ class DeformationPacker:
     def pack(self, header, u) -> object:
         """The cloud of every node at ``points + u`` with its displacement ``u`` (n, d) in m.
 
-        Raises CloudError when a deformed position overflows float32.
+        Raises CloudError when a deformed position or a displacement overflows the float type.
         """
         u = np.asarray(u, float)
         if u.shape != self._shape:
             raise ValueError(f"displacements must have shape {self._shape}, got {u.shape}")
         d = u.shape[1]
-        self._u[:, :d] = u
         with np.errstate(over="ignore", invalid="ignore"):
+            self._u[:, :d] = u
             np.add(self._rest[:, :d], u, out=self._xyz[:, :d], casting="same_kind")
-        finite = bool(np.isfinite(self._xyz).all())
+        finite = bool(np.isfinite(self._xyz).all() and np.isfinite(self._u).all())
         if not finite:
-            _check_overflow(self._xyz, self._rest + self._u)
+            _check_overflow(self._xyz, self._rest[:, :d] + u, XYZ, self._dtype)
+            _check_overflow(self._u, u, U_NAMES, self._dtype)
         t = self._template
         cloud = PointCloud2(header=header, height=1, width=t.width, fields=list(t.fields), is_bigendian=False,
                             point_step=t.point_step, row_step=t.row_step, is_dense=finite)
@@ -61,23 +83,24 @@ class DeformationPacker:
         return cloud
 
 
-def _check_overflow(xyz32, xyz):
-    """Raise CloudError for the first deformed position that is finite in float64 but not in float32."""
-    lost = np.argwhere(~np.isfinite(xyz32) & np.isfinite(xyz))
+def _check_overflow(packed, values, names, dtype):
+    """Raise CloudError for the first value that is finite in float64 but not once packed as ``dtype``."""
+    d = values.shape[1]
+    lost = np.argwhere(~np.isfinite(packed[:, :d]) & np.isfinite(values))
     if lost.size:
         i, a = lost[0]
-        raise CloudError(f"field {XYZ[a]!r}: value {xyz[i, a]} at point {i} overflows float32")
+        raise CloudError(f"field {names[a]!r}: value {values[i, a]} at point {i} overflows {np.dtype(dtype)}")
 
 
-def deformation_to_cloud(header, points, u) -> object:
+def deformation_to_cloud(header, points, u, dtype=np.float32) -> object:
     """Deformation cloud: every ROI node at its deformed position, with its displacement."""
-    return DeformationPacker(np.asarray(points, float)).pack(header, u)
+    return DeformationPacker(np.asarray(points, float), dtype).pack(header, u)
 
 
 def deformation_from_cloud(msg):
     """``(node (q,), u (q, 3))`` from a deformation cloud (an empty cloud: a rejected query)."""
-    cols = cloud_to_arrays(msg, {"node": INT, "ux": FLOAT, "uy": FLOAT, "uz": FLOAT}, allow_empty=True)
-    return cols["node"], np.stack([cols[k] for k in ("ux", "uy", "uz")], axis=1)
+    cols = cloud_to_arrays(msg, {"node": INT, **dict.fromkeys(U_NAMES, FLOAT)}, allow_empty=True)
+    return cols["node"], np.stack([cols[k] for k in U_NAMES], axis=1)
 
 
 def _query_cols(msg, frame_id, names):

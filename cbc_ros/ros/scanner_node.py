@@ -1,11 +1,14 @@
 """The phantom_scanner node: the full model standing in for imaging and motion tracking.
 
-Service ``scan`` (Trigger): apply the next palpation of the configured list to the full model and
-publish the ROI's displacements on ``observations`` (noise per NOTES item 8 when ``snr`` > 0; the probe
-node, flagged ``manipulated``, and the fixed nodes stay exact).  Ground truth: subscribes
-``force_query`` and ``displacement_query`` (ROI nodes or points, read by the server's code with the
-same ``snap_distance`` rule, so a query the server rejects gets no ground truth either) and publishes
-the full model's ROI displacements on ``ground_truth`` with the query's stamp (an empty cloud: no answer).
+Service ``~/scan`` (Trigger; ``/phantom_scanner/scan`` by default): apply the next palpation of the
+configured list to the full model and publish the ROI's displacements on ``observations`` (noise per
+NOTES item 8 when ``snr`` > 0; the probe node, flagged ``manipulated``, and the fixed nodes stay exact).
+Ground truth: the server's query interface under ``ground_truth/``: subscribes
+``ground_truth/force_query`` and ``ground_truth/displacement_query`` (ROI nodes or points, read by the
+server's code with the same ``snap_distance`` rule, so a query the server rejects gets no ground truth
+either) and publishes the full model's ROI displacements on ``ground_truth/deformation`` with the query's
+stamp (an empty cloud: no answer).  Its own topics, so that the planner's queries to the server do not
+cost a full-model solve each: send a query to both to compare.
 """
 from __future__ import annotations
 
@@ -20,9 +23,10 @@ from ..core.scenes import scene_from_config
 from ..core.solve import LinearSolver, SolveError, node_dofs
 from .locate import Locator
 from .messages import observation_to_cloud
+from . import diagnostics
 from .params import SCENE, SNAP, Spec, declare, follow, scene_config
 from .point_cloud import CloudError
-from .queries import deformation_to_cloud, displacements_from_cloud, forces_from_cloud
+from .queries import FLOAT_TYPE, deformation_to_cloud, displacements_from_cloud, float_type, forces_from_cloud
 from .runtime import RELIABLE
 
 PARAMS = [
@@ -32,7 +36,7 @@ PARAMS = [
     Spec("palpation_magnitude", 4.8e-4, "probe displacement d0 (m)", 0.0, 1.0, read_only=False),
     Spec("snr", 0.0, "signal-to-noise ratio of uniform observation noise; 0: no noise", 0.0, 1e9, read_only=False),
     Spec("seed", 0, "noise seed", 0, 2**31 - 1),
-    SNAP,
+    SNAP, FLOAT_TYPE, diagnostics.DIAGNOSTICS,
 ]
 
 
@@ -53,7 +57,7 @@ class PhantomScanner(Node):
         super().__init__(self.NAME, **kwargs)
         p = declare(self, SCENE + PARAMS)
         self.scene = scene = scene_from_config(scene_config(p))
-        self._frame, self._tol = p["frame_id"], p["position_tolerance"]
+        self._frame, self._tol, self._dtype = p["frame_id"], p["position_tolerance"], float_type(p)
         d = scene.dim
         self.solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, d))
         self.locator = Locator(scene.roi.mesh)
@@ -64,10 +68,11 @@ class PhantomScanner(Node):
         self._rng = np.random.default_rng(p["seed"])
         self.n_scans = self.n_received = 0
         self._obs = self.create_publisher(PointCloud2, "observations", RELIABLE)
-        self._truth = self.create_publisher(PointCloud2, "ground_truth", RELIABLE)
-        self.create_service(Trigger, "scan", self._on_scan)
-        self.create_subscription(PointCloud2, "force_query", self._on_force, RELIABLE)
-        self.create_subscription(PointCloud2, "displacement_query", self._on_displacement, RELIABLE)
+        self._truth = self.create_publisher(PointCloud2, "ground_truth/deformation", RELIABLE)
+        self.create_service(Trigger, "~/scan", self._on_scan)
+        self.create_subscription(PointCloud2, "ground_truth/force_query", self._on_force, RELIABLE)
+        self.create_subscription(PointCloud2, "ground_truth/displacement_query", self._on_displacement, RELIABLE)
+        diagnostics.attach(self, p["diagnostics_period"], diagnostics.scanner_status)
         self.get_logger().info(f"full model of {scene.full.n_nodes} nodes; {len(self.probes)} probe node(s), "
                                f"{len(self.directions)} directions")
 
@@ -93,6 +98,7 @@ class PhantomScanner(Node):
         response.message = (f"scan {self.n_scans}: ROI node {probe} (full node {node}) moved by "
                             f"{np.round(value, 9).tolist()} m; stamp {header.stamp.sec}.{header.stamp.nanosec:09d}; "
                             f"{listeners} subscriber(s)")
+        self.get_logger().info(response.message, throttle_duration_sec=1.0)
         return response
 
     def _on_force(self, msg):
@@ -117,9 +123,9 @@ class PhantomScanner(Node):
         pts = self.scene.roi.mesh.points
         try:
             u = solve().reshape(-1, self.scene.dim)[self.scene.sub.node_map]
-            answer = deformation_to_cloud(header, pts, u)                  # packing can fail too (float32)
+            answer = deformation_to_cloud(header, pts, u, self._dtype)     # packing can fail too (float32)
         except (CloudError, ValueError, SolveError) as exc:
             self.get_logger().warning(f"no ground truth for query: {exc}")
-            answer = deformation_to_cloud(header, pts[:0], pts[:0])
+            answer = deformation_to_cloud(header, pts[:0], pts[:0], self._dtype)
         self._truth.publish(answer)
 

@@ -21,6 +21,7 @@ reference assignment, so every query is answered by one whole model, old or new.
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass
 
 from rclpy.node import Node
@@ -34,9 +35,13 @@ from ..core.solve import SolveError
 from .locate import Locator
 from .messages import compliance_from_cloud
 from .padding_messages import MessageError, PaddingEntries, padding_from_cloud, warm_up
+from . import diagnostics
+from .marker import MARKER, MarkerPublisher
 from .params import MODELS, SCENE, SNAP, Spec, choice, declare, follow, scene_config
 from .point_cloud import CloudError
-from .queries import DeformationPacker, deformation_to_cloud, displacements_from_cloud, forces_from_cloud
+from .queries import (FLOAT_TYPE, DeformationPacker, deformation_to_cloud, displacements_from_cloud, float_type,
+                      forces_from_cloud)
+from .roi_cloud import roi_to_cloud
 from .runtime import LATCHED, RELIABLE, BatchWorker
 
 PARAMS = [
@@ -46,7 +51,7 @@ PARAMS = [
     Spec("free_set", "skin", "boundary 'all': the node set left free (every other ROI surface node is fixed)"),
     Spec("precompute_mib", PRECOMPUTE_BYTES / 2**20, "MiB: largest ROI response matrix built with each model "
          "(force queries then cost one small product; 0: never, every force query is a sparse solve)", 0.0, 1e6),
-    SNAP,
+    SNAP, FLOAT_TYPE, MARKER, diagnostics.DIAGNOSTICS,
 ]
 
 
@@ -78,7 +83,9 @@ class DeformationServer(Node):
         self._precompute = int(p["precompute_mib"] * 2**20)
         follow(self, {"snap_distance": "snap"})
         self.locator = Locator(self.roi.mesh)
-        self._packer = DeformationPacker(self.roi.mesh.points)
+        self._dtype = float_type(p)
+        self._packer = DeformationPacker(self.roi.mesh.points, self._dtype)
+        self._marker = MarkerPublisher(self, self.roi.mesh) if p["marker"] else None
         self.model = None                        # replaced whole, never mutated
         self.n_received = self.n_rejected = 0
         self.estimate_reset = False
@@ -94,7 +101,12 @@ class DeformationServer(Node):
         self.create_subscription(PointCloud2, "force_query", self._on_force, RELIABLE)
         self.create_subscription(PointCloud2, "displacement_query", self._on_displacement, RELIABLE)
         self.create_service(Trigger, "~/status", self._on_status)
-        self.get_logger().info(f"ROI of {self.roi.mesh.n_nodes} nodes, boundary {self.boundary!r}")
+        self._roi_pub = self.create_publisher(PointCloud2, "roi", LATCHED)
+        self._roi_pub.publish(roi_to_cloud(Header(stamp=self.get_clock().now().to_msg(), frame_id=self._frame),
+                                           self.roi, self._dtype))
+        diagnostics.attach(self, p["diagnostics_period"], diagnostics.server_status)
+        self.get_logger().info(f"ROI of {self.roi.mesh.n_nodes} nodes, boundary {self.boundary!r}"
+                               + (": ready" if self.model else ": waiting for a compliance estimate"))
 
     def _on_compliance(self, msg):
         self.n_received += 1
@@ -112,7 +124,9 @@ class DeformationServer(Node):
 
     def _build(self, items):
         if any(i is _WARM for i in items):
+            t0 = time.monotonic()
             warm_up(self.roi)
+            self.get_logger().info(f"padding basis built in {time.monotonic() - t0:.2f} s")
             items = [i for i in items if i is not _WARM]
             if not items:
                 return
@@ -125,9 +139,16 @@ class DeformationServer(Node):
                 except MessageError:
                     self.n_rejected += 1              # it does not fit this ROI's basis
                     raise
+            t0 = time.monotonic()
             solver = RoiSolver(self.roi, comp, precompute_bytes=self._precompute)
-            version = self.model.version + 1 if self.model else 1
+            first, version = self.model is None, self.model.version + 1 if self.model else 1
             self.model = Model(solver, version, "cbc", tuple(comp.meta["stamp"]))
+            text = (f"model version {version} in use (estimate stamp {list(comp.meta['stamp'])}, built in "
+                    f"{time.monotonic() - t0:.2f} s)")
+            if first:
+                self.get_logger().info(text + ": ready")
+            else:
+                self.get_logger().info(text, throttle_duration_sec=1.0)
         self.estimate_reset = items[-1] is None
         if self.estimate_reset:
             model = self.model
@@ -156,14 +177,17 @@ class DeformationServer(Node):
         try:
             if model is None:
                 raise CloudError("no compliance estimate received yet")
-            answer = self._packer.pack(header, solve(model))              # packing can fail too (float32)
+            u = solve(model)
+            answer = self._packer.pack(header, u)                          # packing can fail too (float32)
         except (CloudError, ValueError, SolveError) as exc:
             self.n_rejected += 1
             self.get_logger().warning(f"query at t={msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d} "
                                       f"not answered: {exc}")
             empty = self.roi.mesh.points[:0]
-            answer = deformation_to_cloud(header, empty, empty)
+            answer, u = deformation_to_cloud(header, empty, empty, self._dtype), None
         self._pub.publish(answer)
+        if self._marker is not None and u is not None:
+            self._marker.publish(header, u)
 
     def _on_status(self, request, response):
         model = self.model

@@ -1,0 +1,98 @@
+"""Health on ``/diagnostics`` (diagnostic_msgs/DiagnosticArray), the way ROS tools (rqt_robot_monitor,
+diagnostic_aggregator) read it: one DiagnosticStatus per node every ``diagnostics_period`` seconds.
+
+Status ``name`` ``<node's fully qualified name without the leading slash>: <task>``, ``hardware_id`` the
+frame id, ``level`` OK or WARN, a one-line ``message`` and string ``values`` (key/value); the keys of each
+node are listed in docs/interfaces.md and built by :func:`server_status`, :func:`estimator_status` and
+:func:`scanner_status` from the node's counters.
+"""
+from __future__ import annotations
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Header
+
+from .params import Spec
+
+DIAGNOSTICS = Spec("diagnostics_period", 1.0, "s between health reports on /diagnostics "
+                   "(diagnostic_msgs/DiagnosticArray); 0: none", 0.0, 3600.0)
+#: /diagnostics as diagnostic_updater publishes it: reliable, volatile, depth 10.
+QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+OK, WARN = DiagnosticStatus.OK, DiagnosticStatus.WARN
+
+
+def attach(node, period: float, collect):
+    """Publish ``collect(node)`` -> ``(task, level, message, values)`` every ``period`` s (0: never)."""
+    if period <= 0:
+        return None
+    pub = node.create_publisher(DiagnosticArray, "/diagnostics", QOS)
+    name = node.get_fully_qualified_name().lstrip("/")
+    frame = node.get_parameter("frame_id").value
+
+    def publish():
+        task, level, message, values = collect(node)
+        status = DiagnosticStatus(level=level, name=f"{name}: {task}", message=message, hardware_id=frame,
+                                  values=[KeyValue(key=k, value=_text(v)) for k, v in values.items()])
+        pub.publish(DiagnosticArray(header=_header(node), status=[status]))
+    return node.create_timer(period, publish)
+
+
+def _header(node):
+    return Header(stamp=node.get_clock().now().to_msg())
+
+
+def _text(value) -> str:
+    if value is None:
+        return "none"
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return str(value)
+
+
+def age(node, stamp):
+    """Seconds from ``stamp`` ([sec, nanosec]) to the node's clock now; None without a stamp."""
+    if stamp is None:
+        return None
+    return node.get_clock().now().nanoseconds * 1e-9 - (stamp[0] + stamp[1] * 1e-9)
+
+
+def _counts(node) -> dict:
+    return {"received": node.n_received, "rejected": node.n_rejected,
+            "overloaded": getattr(node, "n_overloaded", 0)}
+
+
+def server_status(node):
+    """deformation_server: the model in use, its estimate's age, the query counters."""
+    model = node.model
+    stamp = list(model.stamp) if model and model.stamp is not None else None
+    values = {"boundary": node.boundary, "model_version": model.version if model else 0,
+              "estimate_stamp": stamp and f"{stamp[0]}.{stamp[1]:09d}", "estimate_age_s": age(node, stamp),
+              "estimate_reset": node.estimate_reset, **_counts(node)}
+    if model is None:
+        return "model", WARN, "no compliance estimate yet: queries are rejected", values
+    if node.estimate_reset:
+        return "model", WARN, f"estimate reset upstream; serving model version {model.version}", values
+    return "model", OK, f"serving model version {model.version} ({model.source})", values
+
+
+def estimator_status(node):
+    """compliance_estimator: observations in the estimate, its age, persistence errors."""
+    stamp = node.latest[1] if node.latest else None
+    errors = getattr(node, "n_persist_errors", 0)
+    values = {"n_observations": node.estimator.n_observations,
+              "estimate_stamp": stamp and f"{stamp[0]}.{stamp[1]:09d}", "estimate_age_s": age(node, stamp),
+              **_counts(node), "persistence_errors": errors, "state_file": node._path or "none"}
+    if errors:
+        return "estimate", WARN, f"{errors} state file write(s) failed", values
+    if stamp is None:
+        return "estimate", OK, "no estimate yet: waiting for observations", values
+    return "estimate", OK, f"estimate of {node.estimator.n_observations} observation(s)", values
+
+
+def scanner_status(node):
+    """phantom_scanner: scans taken, ground-truth queries answered."""
+    values = {"scans": node.n_scans, "ground_truth_queries": node.n_received,
+              "overloaded": getattr(node, "n_overloaded", 0)}
+    return "scanner", OK, f"{node.n_scans} scan(s) taken", values
