@@ -41,6 +41,8 @@ def rig(tmp_path_factory):
     node = h.plain_node("fuzzer")
     r.pubs = {t: node.create_publisher(PointCloud2, t, LATCHED if t == "compliance" else RELIABLE)
               for t in TOPIC_FIELDS}
+    r.truth_pubs = {t: node.create_publisher(PointCloud2, f"ground_truth/{t}", RELIABLE)   # the scanner's own
+                    for t in TOPIC_FIELDS if t.endswith("query")}
     r.client = DeformationClient(node)
     roi = r.srv.roi
     r.roi, r.points = roi, roi.mesh.points
@@ -48,8 +50,8 @@ def rig(tmp_path_factory):
     h.wait_matched(r.pubs["compliance"])
     r.pubs["compliance"].publish(compliance_to_cloud(Header(frame_id="roi"), comp, r.points))
     assert h.spin_until(lambda: r.srv.model is not None and r.srv.wait_idle(0))
-    for t in TOPIC_FIELDS:
-        h.wait_matched(r.pubs[t])
+    for pub in [*r.pubs.values(), *r.truth_pubs.values()]:
+        h.wait_matched(pub)
     yield r
     h.close()
 
@@ -62,6 +64,8 @@ def send(rig, topic, msg):
     before, scanned = node.n_received, rig.scanner.n_received
     future = rig.client.expect(stamp, timeout=10.0) if topic.endswith("query") else None
     rig.pubs[topic].publish(msg)
+    if topic in rig.truth_pubs:
+        rig.truth_pubs[topic].publish(msg)
     done = lambda: node.n_received > before and (future is None or future.done())  # noqa: E731
     assert rig.h.spin_until(done), f"{topic}: message not processed"
     if topic.endswith("query"):

@@ -20,7 +20,7 @@ from cbc_ros.core.output_error import OutputErrorEstimator
 from cbc_ros.core.roi import RoiSolver
 from cbc_ros.core.scenes import conventional_boundary
 from cbc_ros.core.solve import LinearSolver, node_dofs
-from cbc_ros.ros.client import DeformationClient, QueryRejected, QueryTimeout, wait
+from cbc_ros.ros.client import GROUND_TRUTH, DeformationClient, QueryRejected, QueryTimeout, topics, wait
 from cbc_ros.ros.estimator_node import ComplianceEstimator
 from cbc_ros.ros.messages import compliance_from_cloud, compliance_to_cloud, observation_from_cloud
 from cbc_ros.ros.params import ParameterError, config_file
@@ -28,6 +28,8 @@ from cbc_ros.ros.runtime import LATCHED, RELIABLE
 from cbc_ros.ros.scanner_node import PhantomScanner
 from cbc_ros.ros.server_node import DeformationServer
 from ros_harness import SMALL, TINY, Harness
+
+F32 = {"rtol": 1.2e-7, "atol": 1e-15}            # answers carry float32 values (one rounding, 2**-24 relative)
 
 
 @pytest.fixture
@@ -51,8 +53,8 @@ class Rig:
         self.compliance = []
         self.node.create_subscription(PointCloud2, "compliance", self.compliance.append, LATCHED)
         self.client = DeformationClient(self.node)
-        self.truth = DeformationClient(self.node, answer_topic="ground_truth")
-        self.scan_client = self.node.create_client(Trigger, "scan")
+        self.truth = DeformationClient(self.node, **topics(GROUND_TRUTH))
+        self.scan_client = self.node.create_client(Trigger, "phantom_scanner/scan")
 
     def scan(self):
         """One palpation; waits until the estimator took it in and the server swapped the model."""
@@ -88,18 +90,19 @@ def test_estimate_and_answers_match_the_core(h, tmp_path):
     forces = np.array([[0.0, 0.0, -0.02], [0.01, 0.0, 0.0]])
     points = np.array([[0.031, 0.029, 0.055], [0.024, 0.036, 0.043]])            # between nodes
     stamp = rig.client.new_stamp()
-    truth, answer = rig.ask(rig.truth.expect(stamp), rig.client.query_force(forces, points=points, stamp=stamp))
+    truth, answer = rig.ask(rig.truth.query_force(forces, points=points, stamp=stamp),
+                            rig.client.query_force(forces, points=points, stamp=stamp))
     assert answer.stamp == truth.stamp == stamp
     f_nodal = rig.server.locator.spread(points, forces, roi.mesh.n_nodes)
-    np.testing.assert_allclose(answer.u, solver.solve(forces=f_nodal), rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(answer.u, solver.solve(forces=f_nodal), **F32)
     scene = rig.scanner.scene                                         # ground truth: the full model
     f_full = np.zeros((scene.full.n_nodes, 3))
     f_full[scene.sub.node_map] = f_nodal
     u_full = LinearSolver(scene.K_full, node_dofs(scene.fixed, 3)).solve(f_full.ravel())[0].reshape(-1, 3)
-    np.testing.assert_allclose(truth.u, u_full[scene.sub.node_map], rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(truth.u, u_full[scene.sub.node_map], **F32)
     (disp,) = rig.ask(rig.client.query_displacement([[0.0, 0.0, -1e-3]], nodes=[51]))
-    np.testing.assert_allclose(disp.u, solver.solve(nodes=[51], values=[[0.0, 0.0, -1e-3]]), rtol=1e-9, atol=1e-15)
-    np.testing.assert_allclose(disp.u[51], [0.0, 0.0, -1e-3], atol=1e-15)
+    np.testing.assert_allclose(disp.u, solver.solve(nodes=[51], values=[[0.0, 0.0, -1e-3]]), **F32)
+    np.testing.assert_allclose(disp.u[51], [0.0, 0.0, -1e-3], **F32)
 
 
 def config_overrides(name: str) -> dict:
@@ -124,7 +127,7 @@ def test_2d_phantom_config_end_to_end(h, tmp_path):
     point = roi.mesh.points.mean(axis=0)
     (answer,) = rig.ask(rig.client.query_force([[0.0, -0.05]], points=[point]))
     f = rig.server.locator.spread(point[None], [[0.0, -0.05]], roi.mesh.n_nodes)
-    np.testing.assert_allclose(answer.u[:, :2], solver.solve(forces=f), rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(answer.u[:, :2], solver.solve(forces=f), **F32)
     assert np.all(answer.u[:, 2] == 0)
 
 
@@ -163,7 +166,7 @@ def test_restart_restores_the_estimate_and_late_joiners_get_it(h, tmp_path):
         core.update(o.u, o.manipulated)
     np.testing.assert_allclose(again.latest[0].blocks, core.estimate().blocks, rtol=1e-12,
                                atol=1e-12 * np.abs(before.blocks).max())
-    reset = h.call(rig.node.create_client(Trigger, "reset"), Trigger.Request())
+    reset = h.call(rig.node.create_client(Trigger, "compliance_estimator/reset"), Trigger.Request())
     assert reset.success and h.spin_until(lambda: again.wait_idle(0) and again.estimator.n_observations == 0)
     assert not path.exists() and again.latest is None
 
@@ -171,7 +174,7 @@ def test_restart_restores_the_estimate_and_late_joiners_get_it(h, tmp_path):
 def test_scan_nobody_hears_is_refused(h):
     scanner = h.add(PhantomScanner, SMALL)
     node = h.plain_node("tester")
-    response = h.call(node.create_client(Trigger, "scan"), Trigger.Request())
+    response = h.call(node.create_client(Trigger, "phantom_scanner/scan"), Trigger.Request())
     assert not response.success and "nobody subscribes" in response.message and scanner.n_scans == 0
 
 
@@ -194,7 +197,7 @@ def test_conventional_server_matches_core_baseline(h):
     expected = RoiSolver(server.roi, **conventional_boundary(server.roi, "all_fix"))
     f = np.zeros((server.roi.mesh.n_nodes, 3))
     f[60] = [0.0, 0.0, -0.05]
-    np.testing.assert_allclose(fut.result().u, expected.solve(forces=f), rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(fut.result().u, expected.solve(forces=f), **F32)
     bottom = conventional_boundary(server.roi, "bottom")["fixed"][0]
     assert np.abs(fut.result().u[bottom]).max() == 0.0
     status = json.loads(h.call(node.create_client(Trigger, "deformation_server/status"), Trigger.Request()).message)
@@ -206,7 +209,7 @@ def test_reset_tells_late_joiners_there_is_no_estimate(h, tmp_path):
     rig.scan()
     served = rig.server.model
     fields = [(f.name, f.datatype) for f in rig.compliance[-1].fields]
-    assert h.call(rig.node.create_client(Trigger, "reset"), Trigger.Request()).success
+    assert h.call(rig.node.create_client(Trigger, "compliance_estimator/reset"), Trigger.Request()).success
     assert h.spin_until(lambda: rig.estimator.wait_idle(0) and rig.server.wait_idle(0) and rig.server.estimate_reset)
     late = []
     rig.node.create_subscription(PointCloud2, "compliance", late.append, LATCHED)
@@ -230,7 +233,7 @@ def test_persist_false_neither_reads_nor_writes_the_state_file(h, tmp_path):
     rig = Rig(h, SMALL, path, persist=False)
     rig.scan()
     assert rig.estimator.estimator.n_observations == 1 and path.read_text() == "not a state file"
-    assert h.call(rig.node.create_client(Trigger, "reset"), Trigger.Request()).success
+    assert h.call(rig.node.create_client(Trigger, "compliance_estimator/reset"), Trigger.Request()).success
     assert h.spin_until(lambda: rig.estimator.wait_idle(0) and rig.estimator.latest is None)
     assert path.read_text() == "not a state file"
     assert "persist:=false" in rig.estimator.describe_parameter("persist").description
@@ -240,7 +243,7 @@ def test_scanner_and_server_read_displacement_queries_with_the_same_snap_distanc
     scanner = h.add(PhantomScanner, SMALL, snap_distance=2e-3)
     server = h.add(DeformationServer, SMALL, boundary="bottom", snap_distance=2e-3)
     node = h.plain_node("tester")
-    client, truth = DeformationClient(node), DeformationClient(node, answer_topic="ground_truth")
+    client, truth = DeformationClient(node), DeformationClient(node, **topics(GROUND_TRUTH))
     assert h.spin_until(lambda: client.server_ready() and truth.server_ready())
     roi = server.roi
     target = int(np.argmin(np.linalg.norm(roi.mesh.points - [0.03, 0.03, 0.05], axis=1)))
@@ -249,7 +252,8 @@ def test_scanner_and_server_read_displacement_queries_with_the_same_snap_distanc
 
     def ask():
         stamp = client.new_stamp()
-        futures = truth.expect(stamp), client.query_displacement(value, points=[point], stamp=stamp)
+        futures = (truth.query_displacement(value, points=[point], stamp=stamp),
+                   client.query_displacement(value, points=[point], stamp=stamp))
         assert h.spin_until(lambda: all(f.done() for f in futures))
         return futures
 
@@ -300,8 +304,7 @@ def test_blocking_wait_for_scripts_that_spin_elsewhere(h):
     top = int(np.argmax(p[:, 2] - np.abs(p[:, 0] - 0.03) - np.abs(p[:, 1] - 0.03)))     # top centre
     answer = wait(client.query_displacement([[0.0, 0.0, -1e-3]], nodes=[top]), timeout=5)
     expected = RoiSolver(server.roi, **conventional_boundary(server.roi, "bottom"))
-    np.testing.assert_allclose(answer.u, expected.solve(nodes=[top], values=[[0.0, 0.0, -1e-3]]), rtol=1e-9,
-                               atol=1e-15)
+    np.testing.assert_allclose(answer.u, expected.solve(nodes=[top], values=[[0.0, 0.0, -1e-3]]), **F32)
     h.executor.shutdown()
     spinner.join(5)
 
@@ -326,7 +329,7 @@ def test_unanswerable_queries_are_rejected_and_unheard_ones_time_out(h):
 
 def test_model_swap_is_atomic(h):
     """Queries answered while new estimates are built get the old model or the new one, never a mix."""
-    server = h.add(DeformationServer, SMALL)
+    server = h.add(DeformationServer, SMALL, float_type="float64")          # exact answers tell the models apart
     node = h.plain_node("tester")
     pub = node.create_publisher(PointCloud2, "compliance", LATCHED)
     client = DeformationClient(node)

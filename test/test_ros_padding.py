@@ -220,7 +220,7 @@ class Rig:
         self.observed, self.compliance = [], []
         self.node.create_subscription(PointCloud2, "observations", self.observed.append, RELIABLE)
         self.node.create_subscription(PointCloud2, "compliance", self.compliance.append, LATCHED)
-        self.scan_client = self.node.create_client(Trigger, "scan")
+        self.scan_client = self.node.create_client(Trigger, "phantom_scanner/scan")
         self.force = self.node.create_publisher(PointCloud2, "force_query", RELIABLE)
         self.answers = []
         self.node.create_subscription(PointCloud2, "deformation", self.answers.append, RELIABLE)
@@ -245,7 +245,7 @@ class Rig:
     def answer(self, node, force):
         """The server's displacements (n, 3) for ``force`` at ROI ``node``."""
         n = len(self.answers)
-        self.h.wait_matched(self.force, 2)                                 # the scanner and the server
+        self.h.wait_matched(self.force)                          # the server (the scanner listens on ground_truth/)
         self.force.publish(query_to_cloud(Header(frame_id="roi"), "force", [force], nodes=[node]))
         assert self.h.spin_until(lambda: len(self.answers) > n)
         nodes, u = deformation_from_cloud(self.answers[-1])
@@ -273,7 +273,7 @@ def test_padding_estimate_over_ros_answers_as_the_core_and_survives_a_restart(h,
     f[_top(roi)] = [0.002, 0.0, -0.03]
     u_core = RoiSolver(roi, rig.estimator.estimator.estimate()).solve(forces=f)
     u_ros = rig.answer(_top(roi), f[_top(roi)])
-    np.testing.assert_allclose(u_ros, u_core, rtol=1e-9, atol=1e-9 * np.abs(u_core).max())
+    np.testing.assert_allclose(u_ros, u_core, rtol=2e-7, atol=1e-9 * np.abs(u_core).max())
 
     # a malformed cloud (callback) and one the basis does not fit (worker): the model in use stays
     served, received, rejected = rig.server.model, rig.server.n_received, rig.server.n_rejected
@@ -285,7 +285,7 @@ def test_padding_estimate_over_ros_answers_as_the_core_and_survives_a_restart(h,
     assert h.spin_until(lambda: rig.server.n_received == received + 2)
     assert h.spin_until(lambda: rig.server.wait_idle(0)) and rig.server.model is served
     assert rig.server.n_rejected == rejected + 2                          # counted, though found on the worker
-    np.testing.assert_allclose(rig.answer(_top(roi), f[_top(roi)]), u_ros, rtol=1e-9, atol=1e-9 * np.abs(u_ros).max())
+    np.testing.assert_allclose(rig.answer(_top(roi), f[_top(roi)]), u_ros, rtol=2e-7, atol=1e-9 * np.abs(u_ros).max())
     rig.node.destroy_publisher(pub)                  # its latched cloud would reach the late server below
 
     # restart: the estimate and the statistics come back, a late server builds the same model
@@ -298,13 +298,13 @@ def test_padding_estimate_over_ros_answers_as_the_core_and_survives_a_restart(h,
     assert h.spin_until(lambda: late.model is not None and late.wait_idle(0), 30)
     rig.estimator, rig.server = again, late
     assert h.spin_until(lambda: rig.node.count_subscribers("observations") >= 2)
-    np.testing.assert_allclose(rig.answer(_top(roi), f[_top(roi)]), u_core, rtol=1e-9,
+    np.testing.assert_allclose(rig.answer(_top(roi), f[_top(roi)]), u_core, rtol=2e-7,
                                atol=1e-9 * np.abs(u_core).max())
     rig.scan()                                                              # the restored statistics carry on
     np.testing.assert_allclose(again.latest[0].coupled, rig.core_estimate().coupled, rtol=1e-9,
                                atol=1e-9 * np.abs(comp.coupled).max())
 
     # reset: an empty padding cloud, the server keeps its model and says the estimate was reset
-    assert h.call(rig.node.create_client(Trigger, "reset"), Trigger.Request()).success
+    assert h.call(rig.node.create_client(Trigger, "compliance_estimator/reset"), Trigger.Request()).success
     assert h.spin_until(lambda: again.wait_idle(0) and late.wait_idle(0) and late.estimate_reset)
     assert rig.compliance[-1].width == 0 and late.model is not None and not path.exists()
