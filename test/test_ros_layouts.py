@@ -9,10 +9,11 @@ import pytest
 from sensor_msgs.msg import PointField
 from std_msgs.msg import Header
 
-from cbc_ros.core.assumptions import check_assumptions
+from cbc_ros.core.assumptions import check_assumptions, unloaded_residual
 from cbc_ros.core.estimators import ObservationError
 from cbc_ros.core.mesh import signed_volumes
 from cbc_ros.core.scenes import scene_from_config
+from cbc_ros.core.solve import LinearSolver, node_dofs
 from cbc_ros.ros.marker import deformation_marker, marker_arrays, surface_triangles
 from cbc_ros.ros.point_cloud import create_cloud, read_structured
 from cbc_ros.ros.queries import DeformationPacker, deformation_from_cloud
@@ -144,3 +145,29 @@ def test_observation_without_a_manipulated_node_or_with_a_fixed_one_is_rejected(
         check_assumptions(roi, u, [5, fixed])
     free = np.setdiff1d(np.arange(roi.mesh.n_nodes), roi.fixed)[:2]
     check_assumptions(roi, u, free)                                   # a probe on free nodes is fine
+
+
+def test_optional_load_check_rejects_an_unflagged_load_on_clean_data_only():
+    sc, roi = SCENE3, SCENE3.roi
+    solver = LinearSolver(sc.K_full, node_dofs(sc.fixed, 3))
+    skin = roi.classes["surface"]
+    probe, other = int(skin[len(skin) // 2]), int(skin[0])                 # both on the free top surface
+    full = sc.sub.node_map
+
+    def observe(load):
+        f = np.zeros((sc.full.n_nodes, 3))
+        f[full[other]] = load
+        u = solver.solve(f.ravel(), extra_dofs=node_dofs([full[probe]], 3), extra_values=[0.0, 0.0, -4e-4])[0]
+        return u.reshape(-1, 3)[full]
+
+    clean = observe([0.0, 0.0, 0.0])
+    ratio, _ = unloaded_residual(roi, clean, [probe])
+    assert ratio < 1e-9                                                      # equilibrium: K u = 0 off the probe
+    check_assumptions(roi, clean, [probe], load_tolerance=1e-6)
+    loaded = observe([0.0, 0.0, -0.01])                                      # a second, unflagged contact
+    ratio, node = unloaded_residual(roi, loaded, [probe])
+    assert node == other and ratio > 1e-3
+    with pytest.raises(ObservationError, match=rf"node {other} .* out of equilibrium"):
+        check_assumptions(roi, loaded, [probe], load_tolerance=1e-6)
+    check_assumptions(roi, loaded, [probe])                                  # off by default (noise)
+    check_assumptions(roi, loaded, [probe, other], load_tolerance=1e-6)      # flagged: fine

@@ -47,6 +47,9 @@ PARAMS = [
          "false: nothing is read or written (persist:=false; an empty state_file cannot be given with -p)"),
     Spec("state_file", "$ROS_HOME/cbc_ros/compliance.json",
          "where persist keeps the estimate + statistics ($ROS_HOME defaults to ~/.ros)"),
+    Spec("load_tolerance", 0.0, "reject an observation whose free-surface or interior nodes carry a load: largest "
+         "|K u| there relative to the manipulated nodes' (noise-free data: ~1e-13; SNR 20: 2-8); 0: off",
+         0.0, 1e9),
     diagnostics.DIAGNOSTICS,
 ]
 
@@ -64,7 +67,7 @@ class ComplianceEstimator(Node):
         check_estimator_model(self._kind, model)
         self._padding = model == "padding"
         self.roi = scene_from_config(scene_config(p)).roi
-        self._frame, self._tol = p["frame_id"], p["position_tolerance"]
+        self._frame, self._tol, self._load_tol = p["frame_id"], p["position_tolerance"], p["load_tolerance"]
         self._path = expand(p["state_file"]) if p["persist"] and p["state_file"] else ""
         self.estimator = state.make_estimator(self._kind, self.roi, model, p["alpha"])
         self._tree = cKDTree(self.roi.mesh.points)
@@ -100,7 +103,7 @@ class ComplianceEstimator(Node):
         self.n_received += 1
         try:
             obs = observation_from_cloud(msg, self.roi, self._tree, self._frame, self._tol)
-            check_assumptions(self.roi, obs.u, obs.manipulated)
+            check_assumptions(self.roi, obs.u, obs.manipulated, self._load_tol)
         except (CloudError, ObservationError) as exc:
             self.n_rejected += 1
             self.get_logger().warning(f"observation dropped: {exc}")
