@@ -11,10 +11,11 @@ from catkin_pkg.package import parse_package
 
 ROOT = Path(__file__).resolve().parents[1]
 NAME = 'cbc_ros'
-EXEC_DEPENDS = {'rclpy', 'sensor_msgs', 'std_msgs', 'std_srvs', 'geometry_msgs',
-                'python3-numpy', 'python3-scipy', 'python3-meshio'}
+EXEC_DEPENDS = {'rclpy', 'sensor_msgs', 'std_msgs', 'std_srvs', 'geometry_msgs', 'visualization_msgs',
+                'diagnostic_msgs', 'python3-numpy', 'python3-scipy', 'python3-meshio'}
 NODES = {'compliance_estimator', 'deformation_server', 'phantom_scanner'}
-ROS_MODULES = {'rclpy', 'sensor_msgs', 'std_msgs', 'std_srvs', 'geometry_msgs', 'builtin_interfaces'}
+ROS_MODULES = {'rclpy', 'sensor_msgs', 'std_msgs', 'std_srvs', 'geometry_msgs', 'builtin_interfaces',
+               'visualization_msgs', 'diagnostic_msgs'}
 
 
 @pytest.fixture(scope='module')
