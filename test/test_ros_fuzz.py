@@ -11,7 +11,9 @@ from hypothesis import strategies as st
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
+from cbc_ros.core.assumptions import check_assumptions
 from cbc_ros.core.compliance import Compliance
+from cbc_ros.core.estimators import ObservationError
 from cbc_ros.ros.client import DeformationClient, QueryRejected
 from cbc_ros.ros.estimator_node import ComplianceEstimator
 from cbc_ros.ros.messages import K_NAMES, compliance_from_cloud, compliance_to_cloud, observation_from_cloud
@@ -76,10 +78,11 @@ def send(rig, topic, msg):
 def check_unchanged_or_taken(rig, topic, msg, state_before):
     """State unchanged unless the node's own conversion accepts the message (then it was taken in)."""
     if topic == "observations":
-        try:
-            observation_from_cloud(msg, rig.roi, rig.srv.locator.nodes, "roi", 1e-6)
+        try:                                    # the node's checks: the layout, then the assumption
+            obs = observation_from_cloud(msg, rig.roi, rig.srv.locator.nodes, "roi", 1e-6)
+            check_assumptions(rig.roi, obs.u, obs.manipulated)
             valid = True
-        except CloudError:
+        except (CloudError, ObservationError):
             valid = False
         assert rig.est.wait_idle(10)
         assert rig.est.estimator.n_observations == state_before[0] + valid
@@ -120,6 +123,7 @@ MALFORMED = {
     "duplicate nodes": lambda f: {k: np.where(np.arange(v.size) == 1, v[0], v) for k, v in f.items()},
     "wrong count": lambda f: {k: v[:-3] for k, v in f.items()},
     "every node manipulated": lambda f: f | {"manipulated": np.ones_like(f["manipulated"])},
+    "no node manipulated": lambda f: f | {"manipulated": np.zeros_like(f["manipulated"])},
     "empty": lambda f: {k: v[:0] for k, v in f.items()},
 }
 

@@ -170,7 +170,7 @@ def test_info_lines_tell_when_each_node_is_ready_and_what_it_did(h, tmp_path, ca
     scan = node.create_client(Trigger, "phantom_scanner/scan")
     assert h.spin_until(lambda: node.count_subscribers("/observations") >= 1)
     assert h.call(scan, Trigger.Request()).success
-    assert h.spin_until(lambda: server.model is not None and est.wait_idle(0), 30)
+    assert h.spin_until(lambda: server.model is not None and server.wait_idle(0) and est.wait_idle(0), 30)
     lines = [line for line in capfd.readouterr().err.splitlines() if "[INFO]" in line]
     assert any("[deformation_server]" in line and "waiting for a compliance estimate" in line for line in lines)
     assert any("[phantom_scanner]" in line and "scan 1:" in line for line in lines)
@@ -178,3 +178,26 @@ def test_info_lines_tell_when_each_node_is_ready_and_what_it_did(h, tmp_path, ca
                for line in lines)
     assert any("[deformation_server]" in line and "model version 1 in use" in line and line.endswith("ready")
                for line in lines)
+
+
+def test_a_failed_state_file_write_is_counted_and_reported(h, tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")                                    # the state file's parent is a file: saves fail
+    est = h.add(ComplianceEstimator, SMALL, state_file=str(blocker / "s.json"), diagnostics_period=0.1)
+    node = h.plain_node("tracker")
+    arrays = []
+    node.create_subscription(DiagnosticArray, "/diagnostics", arrays.append, DIAGNOSTICS_QOS)
+    pub = node.create_publisher(PointCloud2, "observations", RELIABLE)
+    h.wait_matched(pub)
+    roi = est.roi
+    probe = int(roi.classes["surface"][0])
+    u = np.zeros((roi.mesh.n_nodes, 3))
+    u[:, 2] = -1e-4 * roi.mesh.points[:, 2] / roi.mesh.points[:, 2].max()
+    pub.publish(observation_to_cloud(Header(frame_id="roi"), roi.mesh.points, u, [probe]))
+    assert h.spin_until(lambda: est.latest is not None and est.wait_idle(0))      # published all the same
+    arrays.clear()
+    name = "compliance_estimator: estimate"
+    assert h.spin_until(lambda: _status(arrays, name) is not None)
+    status = _status(arrays, name)
+    assert status.level == DiagnosticStatus.WARN and "state file write" in status.message
+    assert {kv.key: kv.value for kv in status.values}["persistence_errors"] == "1"

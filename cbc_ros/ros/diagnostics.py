@@ -58,9 +58,17 @@ def age(node, stamp):
     return node.get_clock().now().nanoseconds * 1e-9 - (stamp[0] + stamp[1] * 1e-9)
 
 
+def overloaded(node) -> int:
+    """Messages the node lost because it was busy: the sum of ``node.meter.lost`` (messages lost per topic
+    before the callback) where the node keeps such a meter, else ``node.n_overloaded``, else 0."""
+    meter = getattr(node, "meter", None)
+    if meter is not None:
+        return int(sum(meter.lost.values()))
+    return int(getattr(node, "n_overloaded", 0))
+
+
 def _counts(node) -> dict:
-    return {"received": node.n_received, "rejected": node.n_rejected,
-            "overloaded": getattr(node, "n_overloaded", 0)}
+    return {"received": node.n_received, "rejected": node.n_rejected, "overloaded": overloaded(node)}
 
 
 def server_status(node):
@@ -94,5 +102,5 @@ def estimator_status(node):
 def scanner_status(node):
     """phantom_scanner: scans taken, ground-truth queries answered."""
     values = {"scans": node.n_scans, "ground_truth_queries": node.n_received,
-              "overloaded": getattr(node, "n_overloaded", 0)}
+              "overloaded": overloaded(node)}
     return "scanner", OK, f"{node.n_scans} scan(s) taken", values

@@ -2,8 +2,8 @@
 
 Layout: x y z (rest position, m; the server's ``float_type``), node uint32, node_class uint8 (see
 :data:`CLASSES`), one point per ROI node in node order.  A client learns from it the rest positions
-(exact with ``float_type`` float64), which nodes may be loaded or prescribed (not ``fixed``), and where
-the estimated compliance acts (``interface``).  Plain functions, no Node.
+(exact with ``float_type`` float64), which nodes may be prescribed (not ``fixed``), and where the
+estimated compliance acts (``interface``).  Plain functions; :func:`publish_roi` takes the node.
 """
 from __future__ import annotations
 
@@ -11,8 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Header
+
 from .messages import FLOAT, INT, XYZ, MessageError, pad3
 from .point_cloud import cloud_to_arrays, create_cloud
+from .runtime import LATCHED
 
 #: node_class codes: interior (inside the ROI), interface (shared with the rest of the body: where the
 #: compliance acts), surface (free surface, skin: no load from the body), fixed (held at zero, bone).
@@ -47,6 +51,14 @@ def roi_to_cloud(header, roi, dtype=np.float32):
     fields["node"] = np.arange(roi.mesh.n_nodes)
     fields["node_class"] = node_classes(roi)
     return create_cloud(header, fields, dtypes={**dict.fromkeys(XYZ, dtype), "node": np.uint32})
+
+
+def publish_roi(node, roi, frame_id: str, dtype=np.float32):
+    """Publish the ``roi`` cloud once on ``node``'s latched ``roi`` topic (stamp: now); returns the publisher,
+    which the node keeps so that late subscribers still get the cloud."""
+    pub = node.create_publisher(PointCloud2, "roi", LATCHED)
+    pub.publish(roi_to_cloud(Header(stamp=node.get_clock().now().to_msg(), frame_id=frame_id), roi, dtype))
+    return pub
 
 
 def roi_from_cloud(msg) -> RoiNodes:

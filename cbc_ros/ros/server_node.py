@@ -32,16 +32,16 @@ from std_srvs.srv import Trigger
 from ..core.roi import PRECOMPUTE_BYTES, RoiSolver
 from ..core.scenes import CONVENTIONAL, conventional_boundary, scene_from_config
 from ..core.solve import SolveError
+from . import diagnostics
 from .locate import Locator
+from .marker import MARKER, MarkerPublisher
 from .messages import compliance_from_cloud
 from .padding_messages import MessageError, PaddingEntries, padding_from_cloud, warm_up
-from . import diagnostics
-from .marker import MARKER, MarkerPublisher
 from .params import MODELS, SCENE, SNAP, Spec, choice, declare, follow, scene_config
 from .point_cloud import CloudError
 from .queries import (FLOAT_TYPE, DeformationPacker, deformation_to_cloud, displacements_from_cloud, float_type,
                       forces_from_cloud)
-from .roi_cloud import roi_to_cloud
+from .roi_cloud import publish_roi
 from .runtime import LATCHED, RELIABLE, BatchWorker
 
 PARAMS = [
@@ -101,9 +101,7 @@ class DeformationServer(Node):
         self.create_subscription(PointCloud2, "force_query", self._on_force, RELIABLE)
         self.create_subscription(PointCloud2, "displacement_query", self._on_displacement, RELIABLE)
         self.create_service(Trigger, "~/status", self._on_status)
-        self._roi_pub = self.create_publisher(PointCloud2, "roi", LATCHED)
-        self._roi_pub.publish(roi_to_cloud(Header(stamp=self.get_clock().now().to_msg(), frame_id=self._frame),
-                                           self.roi, self._dtype))
+        self._roi_pub = publish_roi(self, self.roi, self._frame, self._dtype)          # latched, once
         diagnostics.attach(self, p["diagnostics_period"], diagnostics.server_status)
         self.get_logger().info(f"ROI of {self.roi.mesh.n_nodes} nodes, boundary {self.boundary!r}"
                                + (": ready" if self.model else ": waiting for a compliance estimate"))
@@ -143,12 +141,9 @@ class DeformationServer(Node):
             solver = RoiSolver(self.roi, comp, precompute_bytes=self._precompute)
             first, version = self.model is None, self.model.version + 1 if self.model else 1
             self.model = Model(solver, version, "cbc", tuple(comp.meta["stamp"]))
-            text = (f"model version {version} in use (estimate stamp {list(comp.meta['stamp'])}, built in "
-                    f"{time.monotonic() - t0:.2f} s)")
-            if first:
-                self.get_logger().info(text + ": ready")
-            else:
-                self.get_logger().info(text, throttle_duration_sec=1.0)
+            text = f"model version {version} in use (estimate stamp {list(comp.meta['stamp'])}, built in " \
+                   f"{time.monotonic() - t0:.2f} s)"
+            self.get_logger().info(text + ": ready") if first else self.get_logger().info(text, throttle_duration_sec=1)
         self.estimate_reset = items[-1] is None
         if self.estimate_reset:
             model = self.model
