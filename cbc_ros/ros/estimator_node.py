@@ -6,7 +6,7 @@ Topics: ``observations`` (sub, PointCloud2), ``compliance`` (pub, transient loca
 (:mod:`.padding_messages`)).  Services (std_srvs/Trigger), node-private: ``~/reset`` (forget every
 observation and delete the state file; ``/compliance_estimator/reset`` by default), ``~/status`` (JSON:
 observation count, rejected messages, estimator).  An observation without a manipulated node, or with a
-fixed one, is rejected (:mod:`cbc_ros.core.assumptions`).
+fixed one, is rejected (:mod:`cbc_ros.core.assumptions`).  Health on ``/diagnostics`` (:mod:`.diagnostics`).
 Validation runs in the callback; updates and fits run on a worker thread, in arrival order (a burst
 of observations is fitted once).  A reset publishes an empty compliance cloud (the same fields, no
 points; stamp: the time of the reset), so that late joiners get "no estimate" rather than the

@@ -1,7 +1,9 @@
 """The deformation_server node: the ROI model answering force and displacement queries.
 
 Topics: ``compliance`` (sub, transient local; only with boundary 'cbc'), ``force_query`` and
-``displacement_query`` (sub), ``deformation`` (pub; header stamp copied from the query).  A query that
+``displacement_query`` (sub), ``deformation`` (pub; header stamp copied from the query; float fields of
+``float_type``), ``roi`` (pub once, transient local: :mod:`.roi_cloud`), ``deformation_marker`` (pub after
+each answer while subscribed: :mod:`.marker`), ``/diagnostics`` (:mod:`.diagnostics`).  A query that
 cannot be answered gets one warning naming the reason and an empty deformation cloud with its stamp.
 A compliance that cannot be used gets one warning and is dropped; the model in use stays.
 Parameter ``model`` picks the layout of the compliance topic, as the estimator's: 'padding' (default;
