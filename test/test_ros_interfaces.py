@@ -18,7 +18,7 @@ from cbc_ros.ros.estimator_node import ComplianceEstimator
 from cbc_ros.ros.marker import QOS as MARKER_QOS
 from cbc_ros.ros.marker import marker_arrays, surface_triangles
 from cbc_ros.ros.messages import observation_to_cloud
-from cbc_ros.ros.roi_cloud import roi_from_cloud
+from cbc_ros.ros.roi_cloud import RoiListener, roi_from_cloud
 from cbc_ros.ros.runtime import LATCHED, RELIABLE
 from cbc_ros.ros.scanner_node import PhantomScanner
 from cbc_ros.ros.server_node import DeformationServer
@@ -63,9 +63,11 @@ def test_roi_cloud_is_latched_and_gives_exact_rest_positions_and_classes(h):
     node = h.plain_node("late_joiner")
     got = []
     node.create_subscription(PointCloud2, "roi", got.append, LATCHED)
-    assert h.spin_until(lambda: got)
+    listener = RoiListener(node)
+    assert h.spin_until(lambda: got and listener.roi is not None)
     roi = roi_from_cloud(got[0])
-    assert got[0].header.frame_id == "roi"
+    assert got[0].header.frame_id == "roi" and listener.error is None
+    np.testing.assert_array_equal(listener.roi.node_class, roi.node_class)
     np.testing.assert_array_equal(roi.points, server.roi.mesh.points)            # float64: no rounding
     for name, nodes in server.roi.classes.items():
         np.testing.assert_array_equal(roi.of_class(name), nodes)

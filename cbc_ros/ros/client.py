@@ -6,6 +6,7 @@
     ...
     answer = future.result()                            # Deformation(nodes, u, stamp)
     truth = DeformationClient(node, **topics(GROUND_TRUTH))   # the phantom_scanner's full model
+    roi = RoiListener(node)                             # cbc_ros.ros.roi_cloud: the server's ROI, .roi
 
 
 The future is an ``rclpy.task.Future`` completed from the answer subscription's callback (answers are

@@ -73,3 +73,19 @@ def roi_from_cloud(msg) -> RoiNodes:
         raise MessageError(f"unknown node_class {unknown[0]}; known: {CLASSES}")
     points = np.stack([cols[k][order] for k in XYZ], axis=1)
     return RoiNodes(points, nodes, codes.astype(np.uint8))
+
+
+class RoiListener:
+    """Keeps the latest ``roi`` cloud of a server, decoded: ``RoiListener(node).roi`` is a :class:`RoiNodes`
+    once the latched cloud arrived (at once after discovery, however late the client starts), else None."""
+
+    def __init__(self, node, topic: str = "roi"):
+        self.roi = None
+        self.error = None                      # why the last cloud could not be decoded (None: fine)
+        self._sub = node.create_subscription(PointCloud2, topic, self._on_roi, LATCHED)
+
+    def _on_roi(self, msg):
+        try:
+            self.roi, self.error = roi_from_cloud(msg), None
+        except MessageError as exc:
+            self.error = str(exc)
