@@ -82,23 +82,29 @@ def test_roi_cloud_is_latched_and_gives_exact_rest_positions_and_classes(h):
     np.testing.assert_allclose(fut.result().u, expected, rtol=1e-9, atol=1e-15)
 
 
-def test_marker_follows_each_answer_while_subscribed(h):
-    server = h.add(DeformationServer, SMALL, boundary="bottom")
+@pytest.mark.parametrize("period", [0.0, 0.1])
+def test_marker_draws_the_newest_answer_while_subscribed(h, period):
+    server = h.add(DeformationServer, SMALL, boundary="bottom", marker_period=period)
     node = h.plain_node("rviz")
-    markers, answers = [], []
+    markers = []
     node.create_subscription(Marker, "deformation_marker", markers.append, MARKER_QOS)
-    node.create_subscription(PointCloud2, "deformation", answers.append, RELIABLE)
     client = DeformationClient(node)
-    assert h.spin_until(lambda: client.server_ready() and node.count_publishers("deformation_marker") == 1)
-    assert h.spin_until(lambda: server._marker._pub.get_subscription_count() == 1)
-    fut = client.query_force([[0.0, 0.0, -0.02]], nodes=[51])
-    assert h.spin_until(lambda: fut.done() and markers)
-    answer = fut.result()
+    assert h.spin_until(lambda: client.server_ready() and server._marker._pub.get_subscription_count() == 1)
+    futures = [client.query_force([[0.0, 0.0, -0.01 * (k + 1)]], nodes=[51]) for k in range(4)]
+    assert h.spin_until(lambda: all(f.done() for f in futures))
+    answers = [f.result() for f in futures]
+    newest = max(answers, key=lambda a: a.stamp)
+    stamp = lambda m: (m.header.stamp.sec, m.header.stamp.nanosec)  # noqa: E731
+    assert h.spin_until(lambda: markers and stamp(markers[-1]) == newest.stamp)
+    if period == 0:                                               # one built per answer
+        assert server._marker.n_sent == len(answers)
+    assert 1 <= server._marker.n_sent <= len(answers)
+    got = [stamp(m) for m in markers]                             # keep-last 1: a slow reader may miss some
+    assert got == sorted(got) and set(got) <= {a.stamp for a in answers}
     marker = markers[-1]
-    assert (marker.header.stamp.sec, marker.header.stamp.nanosec) == answer.stamp
     tri = surface_triangles(server.roi.mesh)
     pts, rgba = marker_arrays(marker)
-    u = answer.u[np.argsort(answer.nodes)]
+    u = newest.u[np.argsort(newest.nodes)]
     np.testing.assert_allclose(pts, (server.roi.mesh.points + u)[tri.ravel()], rtol=1e-7, atol=1e-12)
     mag = np.linalg.norm(u, axis=1)
     np.testing.assert_allclose(rgba[:, 0], (mag / mag.max())[tri.ravel()], atol=1e-6)   # red: |u| / max |u|

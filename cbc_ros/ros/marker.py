@@ -22,7 +22,9 @@ NAMESPACE = "cbc_ros/deformation"
 #: Reliable, volatile, depth 1: a slow viewer gets the newest surface, not a backlog.
 QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 MARKER = Spec("marker", True, "publish the deformed ROI surface on deformation_marker (visualization_msgs/Marker) "
-              "after each answer, while something subscribes to it")
+              "while something subscribes to it")
+MARKER_PERIOD = Spec("marker_period", 0.1, "s: shortest interval between two markers (the newest answer's is "
+                     "sent); 0: one after every answer", 0.0, 60.0)
 
 
 def surface_triangles(mesh) -> np.ndarray:
@@ -68,15 +70,36 @@ def marker_arrays(marker):
 
 
 class MarkerPublisher:
-    """Publishes the marker of each answer on ``deformation_marker``, only while it has subscribers."""
+    """Publishes the marker of the answers on ``deformation_marker``, only while it has subscribers.
 
-    def __init__(self, node, mesh, topic: str = "deformation_marker"):
+    Building one costs milliseconds (a Point per triangle corner: ~10 ms for the 3D phantom's 528
+    triangles), so with ``period`` > 0 only the newest answer's marker is sent, by a timer, at most once per
+    ``period`` s (a viewer's rate); ``period`` 0: after every answer.
+    """
+
+    def __init__(self, node, mesh, period: float = 0.1, topic: str = "deformation_marker"):
         self._points, self._triangles = mesh.points, surface_triangles(mesh)
         self._pub = node.create_publisher(Marker, topic, QOS)
+        self._pending = None                       # (header, u) of the newest answer not drawn yet
+        self.n_sent = 0
+        self._timer = node.create_timer(period, self._flush) if period > 0 else None
 
     def publish(self, header, u) -> bool:
-        """Publish the marker of ``u`` (n, d) with ``header``; False when nobody listens (nothing built)."""
+        """Draw ``u`` (n, d) with ``header`` (now, or at the next tick); False when nobody listens."""
         if self._pub.get_subscription_count() == 0:
             return False
-        self._pub.publish(deformation_marker(header, self._points, self._triangles, u))
+        if self._timer is None:
+            self._send(header, u)
+        else:
+            self._pending = (header, u)
         return True
+
+    def _flush(self):
+        if self._pending is not None:
+            header, u = self._pending
+            self._pending = None
+            self._send(header, u)
+
+    def _send(self, header, u):
+        self._pub.publish(deformation_marker(header, self._points, self._triangles, u))
+        self.n_sent += 1

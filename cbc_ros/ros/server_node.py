@@ -2,8 +2,8 @@
 
 Topics: ``compliance`` (sub, transient local; only with boundary 'cbc'), ``force_query`` and
 ``displacement_query`` (sub), ``deformation`` (pub; header stamp copied from the query; float fields of
-``float_type``), ``roi`` (pub once, transient local: :mod:`.roi_cloud`), ``deformation_marker`` (pub after
-each answer while subscribed: :mod:`.marker`), ``/diagnostics`` (:mod:`.diagnostics`).  A query that
+``float_type``), ``roi`` (pub once, transient local: :mod:`.roi_cloud`), ``deformation_marker`` (pub, the
+newest answer at most every ``marker_period`` s, while subscribed: :mod:`.marker`), ``/diagnostics`` (:mod:`.diagnostics`).  A query that
 cannot be answered gets one warning naming the reason and an empty deformation cloud with its stamp.
 A compliance that cannot be used gets one warning and is dropped; the model in use stays.
 Parameter ``model`` picks the layout of the compliance topic, as the estimator's: 'padding' (default;
@@ -36,7 +36,7 @@ from ..core.scenes import CONVENTIONAL, conventional_boundary, scene_from_config
 from ..core.solve import SolveError
 from . import diagnostics
 from .locate import Locator
-from .marker import MARKER, MarkerPublisher
+from .marker import MARKER, MARKER_PERIOD, MarkerPublisher
 from .messages import compliance_from_cloud
 from .padding_messages import MessageError, PaddingEntries, padding_from_cloud, warm_up
 from .params import MODELS, SCENE, SNAP, Spec, choice, declare, follow, scene_config
@@ -53,7 +53,7 @@ PARAMS = [
     Spec("free_set", "skin", "boundary 'all': the node set left free (every other ROI surface node is fixed)"),
     Spec("precompute_mib", PRECOMPUTE_BYTES / 2**20, "MiB: largest ROI response matrix built with each model "
          "(force queries then cost one small product; 0: never, every force query is a sparse solve)", 0.0, 1e6),
-    SNAP, FLOAT_TYPE, MARKER, diagnostics.DIAGNOSTICS,
+    SNAP, FLOAT_TYPE, MARKER, MARKER_PERIOD, diagnostics.DIAGNOSTICS,
 ]
 
 
@@ -87,7 +87,7 @@ class DeformationServer(Node):
         self.locator = Locator(self.roi.mesh)
         self._dtype = float_type(p)
         self._packer = DeformationPacker(self.roi.mesh.points, self._dtype)
-        self._marker = MarkerPublisher(self, self.roi.mesh) if p["marker"] else None
+        self._marker = MarkerPublisher(self, self.roi.mesh, p["marker_period"]) if p["marker"] else None
         self.model = None                        # replaced whole, never mutated
         self.n_received = self.n_rejected = 0
         self.estimate_reset = False
