@@ -1,7 +1,9 @@
 """The deformation_server node: the ROI model answering force and displacement queries.
 
 Topics: ``compliance`` (sub, transient local; only with boundary 'cbc'), ``force_query`` and
-``displacement_query`` (sub), ``deformation`` (pub; header stamp copied from the query).  A query that
+``displacement_query`` (sub), ``deformation`` (pub; header stamp copied from the query; float fields of
+``float_type``), ``roi`` (pub once, transient local: :mod:`.roi_cloud`), ``deformation_marker`` (pub, the
+newest answer at most every ``marker_period`` s, while subscribed: :mod:`.marker`), ``/diagnostics`` (:mod:`.diagnostics`).  A query that
 cannot be answered gets one warning naming the reason and an empty deformation cloud with its stamp.
 A compliance that cannot be used gets one warning and is dropped; the model in use stays.
 Parameter ``model`` picks the layout of the compliance topic, as the estimator's: 'padding' (default;
@@ -21,6 +23,7 @@ reference assignment, so every query is answered by one whole model, old or new.
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass
 
 from rclpy.node import Node
@@ -31,12 +34,16 @@ from std_srvs.srv import Trigger
 from ..core.roi import PRECOMPUTE_BYTES, RoiSolver
 from ..core.scenes import CONVENTIONAL, conventional_boundary, scene_from_config
 from ..core.solve import SolveError
+from . import diagnostics
 from .locate import Locator
+from .marker import MARKER, MARKER_PERIOD, MarkerPublisher
 from .messages import compliance_from_cloud
 from .padding_messages import MessageError, PaddingEntries, padding_from_cloud, warm_up
 from .params import MODELS, SCENE, SNAP, Spec, choice, declare, follow, scene_config
 from .point_cloud import CloudError
-from .queries import DeformationPacker, deformation_to_cloud, displacements_from_cloud, forces_from_cloud
+from .queries import (FLOAT_TYPE, DeformationPacker, deformation_to_cloud, displacements_from_cloud, float_type,
+                      forces_from_cloud)
+from .roi_cloud import publish_roi
 from .runtime import LATCHED, RELIABLE, BatchWorker
 
 PARAMS = [
@@ -46,7 +53,7 @@ PARAMS = [
     Spec("free_set", "skin", "boundary 'all': the node set left free (every other ROI surface node is fixed)"),
     Spec("precompute_mib", PRECOMPUTE_BYTES / 2**20, "MiB: largest ROI response matrix built with each model "
          "(force queries then cost one small product; 0: never, every force query is a sparse solve)", 0.0, 1e6),
-    SNAP,
+    SNAP, FLOAT_TYPE, MARKER, MARKER_PERIOD, diagnostics.DIAGNOSTICS,
 ]
 
 
@@ -78,7 +85,9 @@ class DeformationServer(Node):
         self._precompute = int(p["precompute_mib"] * 2**20)
         follow(self, {"snap_distance": "snap"})
         self.locator = Locator(self.roi.mesh)
-        self._packer = DeformationPacker(self.roi.mesh.points)
+        self._dtype = float_type(p)
+        self._packer = DeformationPacker(self.roi.mesh.points, self._dtype)
+        self._marker = MarkerPublisher(self, self.roi.mesh, p["marker_period"]) if p["marker"] else None
         self.model = None                        # replaced whole, never mutated
         self.n_received = self.n_rejected = 0
         self.estimate_reset = False
@@ -94,7 +103,10 @@ class DeformationServer(Node):
         self.create_subscription(PointCloud2, "force_query", self._on_force, RELIABLE)
         self.create_subscription(PointCloud2, "displacement_query", self._on_displacement, RELIABLE)
         self.create_service(Trigger, "~/status", self._on_status)
-        self.get_logger().info(f"ROI of {self.roi.mesh.n_nodes} nodes, boundary {self.boundary!r}")
+        self._roi_pub = publish_roi(self, self.roi, self._frame, self._dtype)          # latched, once
+        diagnostics.attach(self, p["diagnostics_period"], diagnostics.server_status)
+        self.get_logger().info(f"ROI of {self.roi.mesh.n_nodes} nodes, boundary {self.boundary!r}"
+                               + (": ready" if self.model else ": waiting for a compliance estimate"))
 
     def _on_compliance(self, msg):
         self.n_received += 1
@@ -112,7 +124,9 @@ class DeformationServer(Node):
 
     def _build(self, items):
         if any(i is _WARM for i in items):
+            t0 = time.monotonic()
             warm_up(self.roi)
+            self.get_logger().info(f"padding basis built in {time.monotonic() - t0:.2f} s")
             items = [i for i in items if i is not _WARM]
             if not items:
                 return
@@ -125,9 +139,13 @@ class DeformationServer(Node):
                 except MessageError:
                     self.n_rejected += 1              # it does not fit this ROI's basis
                     raise
+            t0 = time.monotonic()
             solver = RoiSolver(self.roi, comp, precompute_bytes=self._precompute)
-            version = self.model.version + 1 if self.model else 1
+            first, version = self.model is None, self.model.version + 1 if self.model else 1
             self.model = Model(solver, version, "cbc", tuple(comp.meta["stamp"]))
+            text = f"model version {version} in use (estimate stamp {list(comp.meta['stamp'])}, built in " \
+                   f"{time.monotonic() - t0:.2f} s)"
+            self.get_logger().info(text + ": ready") if first else self.get_logger().info(text, throttle_duration_sec=1)
         self.estimate_reset = items[-1] is None
         if self.estimate_reset:
             model = self.model
@@ -156,14 +174,17 @@ class DeformationServer(Node):
         try:
             if model is None:
                 raise CloudError("no compliance estimate received yet")
-            answer = self._packer.pack(header, solve(model))              # packing can fail too (float32)
+            u = solve(model)
+            answer = self._packer.pack(header, u)                          # packing can fail too (float32)
         except (CloudError, ValueError, SolveError) as exc:
             self.n_rejected += 1
             self.get_logger().warning(f"query at t={msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d} "
                                       f"not answered: {exc}")
             empty = self.roi.mesh.points[:0]
-            answer = deformation_to_cloud(header, empty, empty)
+            answer, u = deformation_to_cloud(header, empty, empty, self._dtype), None
         self._pub.publish(answer)
+        if self._marker is not None and u is not None:
+            self._marker.publish(header, u)
 
     def _on_status(self, request, response):
         model = self.model
