@@ -42,6 +42,7 @@ from .solve import SolveError, factorize, node_dofs
 log = logging.getLogger(__name__)
 
 _GEOMETRY_SETS = 8   # probe sets whose reduction (one sparse factorisation and c solves each) is kept
+_RTOL = 1e-6         # a Gauss-Newton step that lowers the loss by less than this fraction of it ends the fit
 _FLOOR = 1e-6        # smallest weight, in units of the ROI's mean modulus: K + C stays positive definite
 _CEIL = 1e6          # largest weight (bone against soft tissue): data that no finite exterior explains (a
                      # probe whose displacement does not spread) cannot drive K + C to round-off
@@ -61,7 +62,7 @@ class PaddingEstimator:
     def __init__(self, roi: RoiModel, thicknesses=THICKNESSES, max_iter: int = 200, max_nodes: int = MAX_NODES):
         self.roi, self.thicknesses, self.max_iter, self.max_nodes = roi, tuple(thicknesses), max_iter, max_nodes
         self._stats = OutputErrorEstimator(roi, "diag")
-        self._basis = self._mats = None
+        self._basis = self._mats = self._last = None
         self._geometry_cache = {}
         self._E = _mean_modulus(roi)
 
@@ -99,8 +100,9 @@ class PaddingEstimator:
     # -- per probe set: the ROI reduced onto the compliance's DOFs ------------------------------------
     def _geometry(self, key):
         """What one probe set's reduction needs beyond the statistics (kept for ``_GEOMETRY_SETS`` sets):
-        ``(free, Z, X0, S, V0)`` with ``A = K_ff + alpha P_f^T P_f``, ``Z = A^-1 P_f^T``,
-        ``X0 = -A^-1 (K_fm + alpha P_f^T P_m)``, ``S = P_f Z``, ``V0 = P_f X0 + P_m``."""
+        ``(free, Z_a, X0, a, j, D, B, proj, q, V0)`` (module docstring) with ``A = K_ff + alpha P_f^T P_f``,
+        ``Z = A^-1 P_f^T``, ``X0 = -A^-1 (K_fm + alpha P_f^T P_m)``, ``S = P_f Z``, ``V0 = P_f X0 + P_m``,
+        ``D = S_aa^-1 - alpha I``, ``B = Lt S_aa^-1``, ``q = S_aa^-1 V0_a``."""
         if key in self._geometry_cache:
             self._geometry_cache[key] = self._geometry_cache.pop(key)        # most recently used last
             return self._geometry_cache[key]
@@ -113,7 +115,18 @@ class PaddingEstimator:
         Z = solve(Pf.T.toarray())
         X0 = solve(-(K_f[:, m] + alpha * (Pf.T @ Pm)).toarray())
         S = Pf @ Z
-        entry = (free, Z, X0, 0.5 * (S + S.T), Pf @ X0 + Pm.toarray())
+        S = 0.5 * (S + S.T)
+        a = np.flatnonzero(np.abs(S).max(axis=1) > 0)                # j: coarse DOFs read only at the probe
+        j = np.setdiff1d(np.arange(len(S)), a)
+        Sinv = sla.cho_solve(sla.cho_factor(S[np.ix_(a, a)]), np.eye(a.size))
+        Sinv = 0.5 * (Sinv + Sinv.T)
+        Za = Z[:, a]
+        w, Q = np.linalg.eigh(Za.T @ Za)
+        ok = w > 1e-12 * w.max()
+        Lt = np.sqrt(w[ok])[:, None] * Q[:, ok].T
+        proj = Q[:, ok].T / np.sqrt(w[ok])[:, None]                  # La = proj Za^T R0
+        V0 = Pf @ X0 + Pm.toarray()
+        entry = (free, Za, X0, a, j, Sinv - alpha * np.eye(a.size), Lt @ Sinv, proj, Sinv @ V0[a], V0)
         while len(self._geometry_cache) >= _GEOMETRY_SETS:
             self._geometry_cache.pop(next(iter(self._geometry_cache)))
         self._geometry_cache[key] = entry
@@ -122,52 +135,52 @@ class PaddingEstimator:
     def _reduce(self, key, stats):
         """The small matrices of one probe set (module docstring): ``(a, j, D, B, La, q, V0, Gh, const)``."""
         G, H, uu, _ = stats
-        free, Z, X0, S, V0 = self._geometry(key)
-        a = np.flatnonzero(np.abs(S).max(axis=1) > 0)                # j: coarse DOFs read only at the probe
-        j = np.setdiff1d(np.arange(len(S)), a)
-        Sinv = sla.cho_solve(sla.cho_factor(S[np.ix_(a, a)]), np.eye(a.size))
-        Sinv = 0.5 * (Sinv + Sinv.T)
+        free, Za, X0, a, j, D, B, proj, q, V0 = self._geometry(key)
         lam, U = np.linalg.eigh(G)
         keep = lam > 1e-12 * max(lam.max(), 1e-300)
         Gh, Gi = U[:, keep] * np.sqrt(lam[keep]), U[:, keep] / np.sqrt(lam[keep])
         HGi = H[free] @ Gi
         R0 = X0 @ Gh - HGi
-        Za = Z[:, a]
-        w, Q = np.linalg.eigh(Za.T @ Za)
-        ok = w > 1e-12 * w.max()
-        Lt = np.sqrt(w[ok])[:, None] * Q[:, ok].T
-        La = (Q[:, ok].T @ (Za.T @ R0)) / np.sqrt(w[ok])[:, None]
+        La = proj @ (Za.T @ R0)
         const = float(np.sum(R0 * R0) - np.sum(La * La) - np.sum(HGi * HGi) + uu)
-        D = Sinv - self._alpha * np.eye(a.size)
-        return (a, j, D, Lt @ Sinv, La, Sinv @ V0[a], V0, Gh, const)
+        return (a, j, D, B, La, q, V0, Gh, const)
 
     def _evaluate(self, theta, jacobian: bool):
         """Residual (and its Jacobian in theta) of every probe set, stacked and scaled by 1/sqrt(norm):
-        ``r = La - B (V0_a - V_a) Gh`` with ``(S_aa^-1 - alpha I + C_aa) V_a = S_aa^-1 V0_a - C_aj V0_j``."""
-        C = self._E * np.tensordot(theta, self._mats, 1)
-        res, jac = [], []
-        for a, j, D, B, La, q, V0, Gh, _ in self._fit_sets:
-            whole = j.size == 0
-            Caa = C if whole else C[np.ix_(a, a)]
-            try:
-                factor = sla.cho_factor(D + Caa)
-            except np.linalg.LinAlgError:
-                raise SolveError("K + C is not positive definite for a padding weight vector") from None
-            rhs = q if whole else q - C[np.ix_(a, j)] @ V0[j]
-            Va = sla.cho_solve(factor, rhs)
-            res.append((La - B @ ((V0[a] - Va) @ Gh)).ravel())
-            if jacobian:
-                V = V0.copy()
-                V[a] = Va
-                CY = self._mats @ (V @ Gh)                               # (k, c, r): C_k V Gh
-                if not whole:
-                    CY = CY[:, a]
-                k, c, r = CY.shape
-                T = sla.cho_solve(factor, CY.transpose(1, 0, 2).reshape(c, k * r))
-                J = -self._E * (B @ T).reshape(-1, k, r)
-                jac.append(J.transpose(0, 2, 1).reshape(-1, k))
+        ``r = La - B (V0_a - V_a) Gh`` with ``(S_aa^-1 - alpha I + C_aa) V_a = S_aa^-1 V0_a - C_aj V0_j``.
+        The factorisations of the last theta are kept: its Jacobian, asked for after its residual (an
+        accepted Gauss-Newton step), costs no second factorisation."""
+        key = theta.tobytes()
+        if self._last is None or self._last[0] != key:
+            C = self._E * np.tensordot(theta, self._mats, 1)
+            solved = []
+            for a, j, D, B, La, q, V0, Gh, _ in self._fit_sets:
+                whole = j.size == 0
+                try:
+                    factor = sla.cho_factor(D + (C if whole else C[np.ix_(a, a)]), check_finite=False)
+                except np.linalg.LinAlgError:
+                    raise SolveError("K + C is not positive definite for a padding weight vector") from None
+                rhs = q if whole else q - C[np.ix_(a, j)] @ V0[j]
+                solved.append((factor, sla.cho_solve(factor, rhs, check_finite=False)))
+            self._last = (key, solved)
+        solved = self._last[1]
         scale = 1.0 / np.sqrt(self._norm)
-        return np.concatenate(res) * scale, (np.concatenate(jac) * scale if jacobian else None)
+        res = [(La - B @ ((V0[a] - Va) @ Gh)).ravel()
+               for (a, j, D, B, La, q, V0, Gh, _), (_, Va) in zip(self._fit_sets, solved)]
+        if not jacobian:
+            return np.concatenate(res) * scale, None
+        jac = []
+        for (a, j, D, B, La, q, V0, Gh, _), (factor, Va) in zip(self._fit_sets, solved):
+            V = V0.copy()
+            V[a] = Va
+            CY = self._mats @ (V @ Gh)                                   # (k, c, r): C_k V Gh
+            if j.size:
+                CY = CY[:, a]
+            k, c, r = CY.shape
+            T = sla.cho_solve(factor, CY.transpose(1, 0, 2).reshape(c, k * r), check_finite=False)
+            J = -self._E * (B @ T).reshape(-1, k, r)
+            jac.append(J.transpose(0, 2, 1).reshape(-1, k))
+        return np.concatenate(res) * scale, np.concatenate(jac) * scale
 
     def _loss(self, theta) -> float:
         """The normalised output error at ``theta`` (the sum of squares the fit minimises, plus constants)."""
@@ -185,6 +198,7 @@ class PaddingEstimator:
         basis = self.basis
         self._norm = sum(s[2] for s in sets.values()) or 1.0
         self._fit_sets = [self._reduce(key, stats) for key, stats in sets.items()]
+        self._last = None
         self._offset = sum(entry[-1] for entry in self._fit_sets) / self._norm
         theta, iterations, converged = self._gauss_newton(self._start(len(basis.labels)))
         weights = self._E * theta
@@ -216,7 +230,7 @@ class PaddingEstimator:
                 mu *= 8.0
             if f_new > f:
                 return theta, it, True                      # no descent left at any damping: a minimum
-            small = f - f_new <= 1e-10 * max(f + self._offset, 1e-300) or \
+            small = f - f_new <= _RTOL * max(f + self._offset, 1e-300) or \
                 np.linalg.norm(trial - theta) <= 1e-9 * np.linalg.norm(trial)
             theta, mu = trial, max(mu / 4.0, 1e-12)
             if small:
