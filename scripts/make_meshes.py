@@ -1,8 +1,10 @@
-"""Regenerate the shipped meshes ``meshes/pelvis.vtu`` and ``meshes/phantom2d.vtu`` with gmsh.
+"""Regenerate the shipped meshes in ``meshes/`` with gmsh.
 
-Usage: ``python scripts/make_meshes.py [--out DIR]``.  Development only: needs gmsh (the package
-reads the results with meshio).  gmsh runs single-threaded with a fixed seed, so a rerun writes the
-same files.  Prints node/cell counts and quality figures for both meshes.
+Usage: ``python scripts/make_meshes.py [--out DIR]`` writes ``pelvis.vtu``, ``pelvis_fine.vtu`` (the same
+anatomy at about 3x the nodes) and ``phantom2d.vtu``; ``--pelvis-size MM`` writes only a pelvis at that
+largest element size, as ``pelvis_<MM>mm.vtu``.  Development only: needs gmsh (the package reads the
+results with meshio).  gmsh runs single-threaded with a fixed seed, so a rerun writes the same files.
+Prints node/cell counts and quality figures for every mesh.
 """
 from __future__ import annotations
 
@@ -20,14 +22,27 @@ def _print(name: str, report: dict) -> None:
         print(f"  {key:30s} {value:.4g}" if isinstance(value, float) else f"  {key:30s} {value}")
 
 
+def shipped(out: Path) -> None:
+    """Write every shipped mesh into ``out`` and print the reports."""
+    _print("pelvis (synthetic)", make_pelvis_mesh.make(out / "pelvis.vtu"))
+    _print("pelvis_fine (synthetic)", make_pelvis_mesh.make(out / "pelvis_fine.vtu", make_pelvis_mesh.FINE_MESH_SIZE))
+    _print("phantom2d", make_phantom2d_mesh.make(out / "phantom2d.vtu"))
+
+
 def main(argv=None) -> None:
-    """Write both meshes into ``--out`` (default: the repository's ``meshes/``) and print reports."""
+    """Write the meshes into ``--out`` (default: the repository's ``meshes/``) and print reports."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=ROOT / "meshes")
+    parser.add_argument("--pelvis-size", type=float, metavar="MM",
+                        help=f"only a pelvis with this largest element size (shipped: {make_pelvis_mesh.MESH_SIZE} "
+                             f"and {make_pelvis_mesh.FINE_MESH_SIZE} mm)")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    _print("pelvis (synthetic)", make_pelvis_mesh.make(args.out / "pelvis.vtu"))
-    _print("phantom2d", make_phantom2d_mesh.make(args.out / "phantom2d.vtu"))
+    if args.pelvis_size:
+        name = f"pelvis_{args.pelvis_size:g}mm.vtu"
+        _print(f"{name} (synthetic)", make_pelvis_mesh.make(args.out / name, args.pelvis_size))
+    else:
+        shipped(args.out)
 
 
 if __name__ == "__main__":

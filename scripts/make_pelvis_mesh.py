@@ -18,7 +18,8 @@ from pelvis_anatomy import (BLADDER, EXTENT, NEEDLE, PROSTATE, ROI_BOX, bone_dis
                             bone_primitives, check_layout)
 
 MESH_SIZE = 11.0            # mm; gives about the paper's node and element counts
-ELEMENTS_PER_2PI = 6        # curvature refinement (bone)
+FINE_MESH_SIZE = 6.8         # mm; meshes/pelvis_fine.vtu: about 3x the nodes (node count ~ size^-2.4 here)
+ELEMENTS_PER_2PI = 6        # curvature refinement (bone) at MESH_SIZE; scaled with 1 / mesh size
 MIN_CURVE = 1.0             # mm; shorter CAD curves mean a near-tangent contact in the layout
 SOFT, PROSTATE_ID, BLADDER_ID = 1, 2, 3
 
@@ -77,14 +78,15 @@ def _build_geometry(gmsh):
     return tags(pieces[1:2]), tags(pieces[2:3]), tags(pieces[3:])
 
 
-def build():
-    """Mesh the pelvis; returns (points mm, tets with positive volume, material, roi)."""
+def build(mesh_size: float = MESH_SIZE):
+    """Mesh the pelvis with largest element size ``mesh_size`` (mm; curvature refinement scaled alike);
+    returns (points mm, tets with positive volume, material, roi)."""
     check_layout()
     gmsh = init_gmsh("pelvis")
     try:
         prostate, bladder, roi = _build_geometry(gmsh)
-        gmsh.option.setNumber("Mesh.MeshSizeMax", MESH_SIZE)
-        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", ELEMENTS_PER_2PI)
+        gmsh.option.setNumber("Mesh.MeshSizeMax", mesh_size)
+        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", round(ELEMENTS_PER_2PI * MESH_SIZE / mesh_size))
         gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
         gmsh.model.mesh.generate(3)
         points, blocks = extract_simplices(gmsh, 3)
@@ -153,11 +155,11 @@ def _near_needle(points: np.ndarray, radius: float) -> np.ndarray:
     return np.linalg.norm(points - a - np.outer(t, b - a), axis=1) <= radius
 
 
-def make(path) -> dict:
-    """Build, check and write the pelvis mesh to ``path`` (.vtu); return the report figures."""
+def make(path, mesh_size: float = MESH_SIZE) -> dict:
+    """Build, check and write the pelvis mesh at ``mesh_size`` (mm) to ``path`` (.vtu); return the report."""
     import meshio
 
-    points, cells, material, roi = build()
+    points, cells, material, roi = build(mesh_size)
     bone, skin = node_sets(points, cells)
     report = check(points, cells, material, roi, bone, skin)
     meshio.Mesh(points, [("tetra", cells)], point_data={"bone": bone, "skin": skin},

@@ -1,8 +1,11 @@
-"""The shipped meshes (meshes/pelvis.vtu, meshes/phantom2d.vtu) against their documentation.
+"""The shipped meshes (meshes/pelvis.vtu, pelvis_fine.vtu, phantom2d.vtu) against their documentation.
 
 Only meshio and numpy (plus the package's own loader).  Every figure below is a documented target
-from meshes/README.md or the paper, with a tolerance; none is copied from a generator run.
+from meshes/README.md or the paper, with a tolerance; none is copied from a generator run.  The last
+test regenerates every file with the mesh scripts (needs gmsh) and compares the bytes.
 """
+import subprocess
+import sys
 from pathlib import Path
 
 import meshio
@@ -19,9 +22,17 @@ PHANTOM_ROI = (np.array([40.0, 80.0]), np.array([100.0, 160.0]))
 TOL = 1e-6   # mm; box-face coordinates are exact in the files
 
 
+PELVES = ("pelvis", "pelvis_fine")
+
+
 @pytest.fixture(scope="module")
 def pelvis():
     return meshio.read(MESHES / "pelvis.vtu")
+
+
+@pytest.fixture(scope="module")
+def pelvis_fine():
+    return meshio.read(MESHES / "pelvis_fine.vtu")
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +76,7 @@ def _in_box(points, box, strict=False):
 
 @pytest.mark.parametrize("name, kind, cell_keys, point_keys", [
     ("pelvis", "tetra", {"material", "roi"}, {"bone", "skin"}),
+    ("pelvis_fine", "tetra", {"material", "roi"}, {"bone", "skin"}),
     ("phantom", "triangle", {"material", "roi"}, {"bottom", "top"}),
 ])
 def test_documented_arrays(request, name, kind, cell_keys, point_keys):
@@ -80,7 +92,7 @@ def test_documented_arrays(request, name, kind, cell_keys, point_keys):
     assert _n_pieces(len(m.points), cells) == 1, "one connected piece"
 
 
-@pytest.mark.parametrize("name, kind", [("pelvis", "tetra"), ("phantom", "triangle")])
+@pytest.mark.parametrize("name, kind", [("pelvis", "tetra"), ("pelvis_fine", "tetra"), ("phantom", "triangle")])
 def test_positive_volumes_fill_the_domain(request, name, kind):
     m = request.getfixturevalue(name)
     vol = _volumes(m.points, _cells(m, kind))
@@ -105,7 +117,7 @@ def test_counts_near_paper(pelvis, phantom):
     assert abs(len(np.unique(tri[roi2])) / 111 - 1) < 0.05
 
 
-@pytest.mark.parametrize("name, kind, box", [("pelvis", "tetra", PELVIS_ROI),
+@pytest.mark.parametrize("name, kind, box", [("pelvis", "tetra", PELVIS_ROI), ("pelvis_fine", "tetra", PELVIS_ROI),
                                              ("phantom", "triangle", PHANTOM_ROI)])
 def test_roi_is_conforming_box(request, name, kind, box):
     m = request.getfixturevalue(name)
@@ -120,7 +132,9 @@ def test_roi_is_conforming_box(request, name, kind, box):
         assert 0.95 * np.prod(box[1] - box[0]) < roi_vol < np.prod(box[1] - box[0])
 
 
-def test_prostate_conforms_inside_roi(pelvis):
+@pytest.mark.parametrize("name", PELVES)
+def test_prostate_conforms_inside_roi(request, name):
+    pelvis = request.getfixturevalue(name)
     cells, mat = _cells(pelvis, "tetra"), pelvis.cell_data["material"][0]
     roi = pelvis.cell_data["roi"][0] == 1
     assert set(np.unique(mat)) == {1, 2, 3}
@@ -133,7 +147,9 @@ def test_prostate_conforms_inside_roi(pelvis):
     assert 0.75 * exact < _volumes(pelvis.points, cells[prostate]).sum() <= exact
 
 
-def test_anatomical_order(pelvis):
+@pytest.mark.parametrize("name", PELVES)
+def test_anatomical_order(request, name):
+    pelvis = request.getfixturevalue(name)
     p, cells, mat = pelvis.points, _cells(pelvis, "tetra"), pelvis.cell_data["material"][0]
     prostate, bladder = np.unique(cells[mat == 2]), np.unique(cells[mat == 3])
     assert p[prostate, 2].mean() < p[bladder, 2].mean()
@@ -147,7 +163,9 @@ def test_anatomical_order(pelvis):
     assert not ((midline[:, 1] >= ylo) & (midline[:, 1] <= yhi)).any()
 
 
-def test_skin_is_the_inferior_face(pelvis):
+@pytest.mark.parametrize("name", PELVES)
+def test_skin_is_the_inferior_face(request, name):
+    pelvis = request.getfixturevalue(name)
     p, cells, skin = pelvis.points, _cells(pelvis, "tetra"), pelvis.point_data["skin"] == 1
     assert np.array_equal(skin, p[:, 2] == 0.0)
     faces = _boundary_facets(cells)
@@ -157,7 +175,9 @@ def test_skin_is_the_inferior_face(pelvis):
     assert area == pytest.approx(PELVIS_EXTENT[0] * PELVIS_EXTENT[1], rel=1e-9)
 
 
-def test_bone_is_the_cavity_surface_and_holds(pelvis):
+@pytest.mark.parametrize("name", PELVES)
+def test_bone_is_the_cavity_surface_and_holds(request, name):
+    pelvis = request.getfixturevalue(name)
     p, cells = pelvis.points, _cells(pelvis, "tetra")
     boundary = np.unique(_boundary_facets(cells))
     on_box = ((p[boundary] == 0.0) | (p[boundary] == PELVIS_EXTENT)).any(axis=1)
@@ -171,7 +191,9 @@ def test_bone_is_the_cavity_surface_and_holds(pelvis):
     assert spread(p[roi_nodes[bone[roi_nodes]]]) >= 2, "ROI touches bone (baseline 'only bone')"
 
 
-def test_needle_path_runs_through_tissue_into_prostate(pelvis):
+@pytest.mark.parametrize("name", PELVES)
+def test_needle_path_runs_through_tissue_into_prostate(request, name):
+    pelvis = request.getfixturevalue(name)
     p, cells, mat = pelvis.points, _cells(pelvis, "tetra"), pelvis.cell_data["material"][0]
     samples = NEEDLE[0] + np.linspace(0.0, 1.0, 61)[:, None] * (NEEDLE[1] - NEEDLE[0])
     x0 = p[cells[:, 0]]
@@ -182,6 +204,21 @@ def test_needle_path_runs_through_tissue_into_prostate(pelvis):
     assert inside.any(axis=0).all(), "every point of the needle path lies in tissue, none in bone"
     assert (pelvis.cell_data["roi"][0][inside.any(axis=1)] == 1).all(), "needle stays in the ROI"
     assert (mat[inside[:, -1]] == 2).all(), "tip in the prostate"
+
+
+def test_fine_pelvis_is_the_same_anatomy_at_about_three_times_the_nodes(pelvis, pelvis_fine):
+    ratio = len(pelvis_fine.points) / len(pelvis.points)
+    assert 2.5 < ratio < 3.5, f"{ratio:.2f}x the nodes"
+    assert set(pelvis_fine.cell_data) == set(pelvis.cell_data) and set(pelvis_fine.point_data) == set(pelvis.point_data)
+    for key in pelvis.cell_data:
+        assert set(np.unique(pelvis_fine.cell_data[key][0])) == set(np.unique(pelvis.cell_data[key][0]))
+    for key in pelvis.point_data:
+        coarse, fine = pelvis.point_data[key] == 1, pelvis_fine.point_data[key] == 1
+        assert 2.0 < fine.sum() / coarse.sum() < 3.5, key                 # a surface set: ~ ratio^(2/3)
+    roi = lambda m: np.unique(_cells(m, "tetra")[m.cell_data["roi"][0] == 1])  # noqa: E731
+    assert len(roi(pelvis_fine)) > 2 * len(roi(pelvis))
+    bone_in_roi = pelvis_fine.point_data["bone"][roi(pelvis_fine)] == 1
+    assert 0 < bone_in_roi.sum() < 0.1 * len(roi(pelvis_fine)), "the ROI touches the pubic arch, as the coarse one"
 
 
 def test_phantom_node_sets(phantom):
@@ -200,3 +237,14 @@ def test_core_loader_reads_both():
     assert np.allclose(pelvis.points.max(axis=0), PELVIS_EXTENT * 1e-3)
     phantom = load_mesh(MESHES / "phantom2d.vtu", scale=1e-3)
     assert phantom.dim == 2 and {"bottom", "top"} <= set(phantom.node_sets)
+
+
+def test_mesh_scripts_regenerate_every_shipped_file_byte_for_byte(tmp_path):
+    pytest.importorskip("gmsh")
+    script = MESHES.parent / "scripts" / "make_meshes.py"
+    subprocess.run([sys.executable, str(script), "--out", str(tmp_path)], check=True, capture_output=True, timeout=400)
+    written = sorted(p.name for p in tmp_path.iterdir())
+    shipped = sorted(p.name for p in MESHES.glob("*.vtu"))
+    assert written == shipped
+    for name in written:
+        assert (tmp_path / name).read_bytes() == (MESHES / name).read_bytes(), name

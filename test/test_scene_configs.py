@@ -1,0 +1,55 @@
+"""The shipped parameter files (config/*.yaml): every key is a parameter of a node, every scene builds.
+
+The fine variants (issue: resolution studies) keep the body, ROI and palpation of their coarse files.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cbc_ros.core.scenes import scene_from_config
+from cbc_ros.experiments import scenes as experiments
+from cbc_ros.ros import estimator_node, scanner_node, server_node
+from cbc_ros.ros.params import SCENE, config_file, read_params_file, resolve_mesh, scene_config
+
+CONFIGS = sorted(p.name for p in config_file("phantom3d.yaml").parent.glob("*.yaml"))
+DECLARED = {s.name for s in SCENE + estimator_node.PARAMS + server_node.PARAMS + scanner_node.PARAMS}
+
+
+@pytest.mark.parametrize("name", CONFIGS)
+def test_every_key_is_a_node_parameter(name):
+    values = read_params_file(config_file(name))
+    assert set(values) <= DECLARED, sorted(set(values) - DECLARED)
+
+
+def _scene(name):
+    return scene_from_config(scene_config(read_params_file(config_file(name))))
+
+
+def test_fine_phantom_is_the_phantom_at_half_the_spacing():
+    coarse, fine = _scene("phantom3d.yaml"), _scene("phantom3d_fine.yaml")
+    assert fine.full.n_nodes == 29 * 29 * 33 and fine.full.n_dofs == 83259
+    assert fine.roi.mesh.n_nodes == 13 * 13 * 17 == 2873
+    for s in (coarse, fine):                  # same body and ROI box
+        assert np.allclose(s.full.points.max(axis=0), [0.14, 0.14, 0.16])
+        assert np.allclose(s.roi.mesh.points.min(axis=0), [0.04, 0.04, 0.08])
+        assert np.allclose(s.roi.mesh.points.max(axis=0), [0.10, 0.10, 0.16])
+    # interface: the ROI's bottom and side faces (the top face's inner 11 x 11 nodes are free skin)
+    assert fine.roi.interface.size == 2873 - 11 * 11 * 15 - 11 * 11
+    a, b = (read_params_file(config_file(n)) for n in ("phantom3d.yaml", "phantom3d_fine.yaml"))
+    differ = {k for k in a.keys() | b.keys() if a.get(k) != b.get(k)}
+    assert differ == {"scene.box_divisions", "state_file"}
+
+
+def test_fine_pelvis_is_the_pelvis_with_more_nodes():
+    coarse, fine = _scene("pelvis.yaml"), _scene("pelvis_fine.yaml")
+    assert 2.5 < fine.full.n_nodes / coarse.full.n_nodes < 3.5
+    assert set(fine.full.node_sets) == set(coarse.full.node_sets)
+    assert np.array_equal(np.unique(fine.full.labels), np.unique(coarse.full.labels))
+    lo, hi = coarse.roi.mesh.points.min(axis=0), coarse.roi.mesh.points.max(axis=0)
+    np.testing.assert_allclose(fine.roi.mesh.points.min(axis=0), lo, atol=1e-9)   # the same ROI box
+    np.testing.assert_allclose(fine.roi.mesh.points.max(axis=0), hi, atol=1e-9)
+    assert fine.roi.fixed.size > coarse.roi.fixed.size > 0              # the ROI touches the pubic arch
+    exp = experiments.pelvis(mesh_path=resolve_mesh("pelvis_fine.vtu"))
+    assert exp.roi.mesh.n_nodes == fine.roi.mesh.n_nodes and exp.probe_surface.size > 0
+    np.testing.assert_array_equal(exp.scene.sub.cell_map, fine.sub.cell_map)
