@@ -1,7 +1,8 @@
 """Regenerate the shipped meshes in ``meshes/`` with gmsh.
 
 Usage: ``python scripts/make_meshes.py [--out DIR]`` writes ``pelvis.vtu``, ``pelvis_fine.vtu`` (the same
-anatomy at about 3x the nodes) and ``phantom2d.vtu``; ``--pelvis-size MM`` writes only a pelvis at that
+anatomy at about 3x the nodes), ``phantom2d.vtu`` and the ROI models of the shipped scenes as files of
+their own (``*_roi.vtu``, :mod:`make_roi_meshes`); ``--pelvis-size MM`` writes only a pelvis at that
 largest element size, as ``pelvis_<MM>mm.vtu``.  Development only: needs gmsh (the package reads the
 results with meshio).  gmsh runs single-threaded with a fixed seed, so a rerun writes the same files.
 Prints node/cell counts and quality figures for every mesh.
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import make_pelvis_mesh
 import make_phantom2d_mesh
+import make_roi_meshes
 from meshgen_common import ROOT
 
 
@@ -27,6 +29,8 @@ def shipped(out: Path) -> None:
     _print("pelvis (synthetic)", make_pelvis_mesh.make(out / "pelvis.vtu"))
     _print("pelvis_fine (synthetic)", make_pelvis_mesh.make(out / "pelvis_fine.vtu", make_pelvis_mesh.FINE_MESH_SIZE))
     _print("phantom2d", make_phantom2d_mesh.make(out / "phantom2d.vtu"))
+    for name, report in make_roi_meshes.make(out, out).items():
+        _print(f"{name} (ROI model alone)", report)
 
 
 def main(argv=None) -> None:

@@ -259,7 +259,7 @@ def test_inverted_file_cells_rejected_or_oriented(tmp_path):
 def test_surface_triangles_in_3d_are_not_a_volume_mesh(tmp_path):
     path = tmp_path / "surface.vtu"
     meshio.write(path, meshio.Mesh(UNIT_TET[:4], [("triangle", np.array([[0, 1, 2], [0, 1, 3]]))]))
-    with pytest.raises(MeshError, match=re.escape("3D mesh needs cells with 4 nodes, got shape (2, 3)")):
+    with pytest.raises(MeshError, match=re.escape(f"{path}: triangles in 3D space (a surface mesh) and no tetra")):
         load_mesh(path)
 
 

@@ -13,8 +13,6 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-_SIMPLEX = {"triangle": 2, "tetra": 3}
-_LOWER = {"vertex": 0, "line": 1, "triangle": 2}           # lower-dimensional cell type -> dim
 
 
 class MeshError(ValueError):
@@ -140,72 +138,18 @@ def check_materials(mesh: Mesh, materials) -> None:
         raise MeshError(f"label(s) {missing} have no material (first at element {first})")
 
 
-def _point_dim(points: np.ndarray, cell_type: str) -> int:
-    if cell_type == "tetra" or points.shape[1] == 2:
-        return points.shape[1]
-    z = points[:, 2]
-    return 2 if np.ptp(z) == 0.0 else 3
-
-
 def load_mesh(path, scale: float = 1.0, label_key: str | None = None, orient: bool = False) -> Mesh:
     """Read a meshio file of first-order triangles or tetrahedra.
 
     scale: factor from file units to metres (1e-3 for mm).  Labels come from cell data ``label_key``
     (default: ``gmsh:physical``, else ``material``, else all 1).  Node sets come from integer or
     boolean point data (nonzero = member) and from named lower-dimensional gmsh physical groups.
-    orient: flip inverted cells instead of rejecting them.
+    orient: flip inverted cells instead of rejecting them.  Every failure, a file meshio cannot read
+    included, is a :class:`MeshError` naming the file and the reason.
     """
-    import meshio
+    from .mesh_io import mesh_from_meshio, read_file
 
-    m = meshio.read(path)
-    types = {b.type for b in m.cells}
-    vol = types & set(_SIMPLEX)
-    if "tetra" in vol:
-        vol = {"tetra"}
-    unsupported = types - set(_SIMPLEX) - set(_LOWER)
-    if not vol or unsupported:
-        raise MeshError(f"{path}: unsupported cell types {sorted(unsupported or types)}; "
-                        "need first-order 'triangle' or 'tetra'")
-    ctype = vol.pop()
-    dim = _point_dim(m.points, ctype)
-    blocks = [i for i, b in enumerate(m.cells) if b.type == ctype]
-    cells = np.concatenate([m.cells[i].data for i in blocks]).astype(np.int64)
-    keys = [label_key] if label_key else ["gmsh:physical", "material"]
-    labels = None
-    for key in keys:
-        if key in m.cell_data:
-            labels = np.concatenate([np.asarray(m.cell_data[key][i]).ravel() for i in blocks])
-            break
-    else:
-        if label_key:
-            raise MeshError(f"{path}: no cell data field '{label_key}' (have {sorted(m.cell_data)})")
-    points = np.asarray(m.points[:, :dim], dtype=np.float64) * scale
-    node_sets = _node_sets(m, ctype)
-    if orient:
-        cells = orient_cells(points, cells)
-    mesh = Mesh(points, cells, labels, node_sets)
-    validate_mesh(mesh)
-    return mesh
-
-
-def _node_sets(m, ctype: str) -> dict:
-    sets = {}
-    for name, arr in m.point_data.items():
-        arr = np.asarray(arr)
-        if arr.ndim == 1 and (arr.dtype.kind in "biu"):
-            sets[name] = np.flatnonzero(arr)
-    # gmsh physical tags are unique per dimension only: look names up by (tag, dim).
-    names = {(int(v[0]), int(v[1])): k for k, v in m.field_data.items() if len(v) >= 2}
-    phys = m.cell_data.get("gmsh:physical")
-    if phys is not None:
-        for i, block in enumerate(m.cells):
-            if block.type == ctype:
-                continue
-            for tag in np.unique(phys[i]):
-                name = names.get((int(tag), _LOWER[block.type]), f"physical_{int(tag)}")
-                nodes = np.unique(block.data[np.asarray(phys[i]) == tag])
-                sets[name] = np.union1d(sets.get(name, np.empty(0, np.int64)), nodes)
-    return sets
+    return mesh_from_meshio(read_file(path), path, scale, label_key, orient)
 
 
 def orient_cells(points: np.ndarray, cells: np.ndarray) -> np.ndarray:

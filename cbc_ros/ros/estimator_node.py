@@ -29,7 +29,7 @@ from std_srvs.srv import Trigger
 
 from ..core.assumptions import check_assumptions
 from ..core.estimators import ObservationError
-from ..core.scenes import scene_from_config
+from ..core.scenes import roi_from_config
 from . import diagnostics, state
 from .messages import compliance_to_cloud, observation_from_cloud
 from .padding_messages import padding_to_cloud, warm_up
@@ -66,7 +66,7 @@ class ComplianceEstimator(Node):
         self._kind, model = choice(p, "estimator", state.ESTIMATORS), choice(p, "model", MODELS)
         check_estimator_model(self._kind, model)
         self._padding = model == "padding"
-        self.roi = scene_from_config(scene_config(p)).roi
+        self.roi = roi_from_config(scene_config(p), need_interface=True)
         self._frame, self._tol, self._load_tol = p["frame_id"], p["position_tolerance"], p["load_tolerance"]
         self._path = expand(p["state_file"]) if p["persist"] and p["state_file"] else ""
         self.estimator = state.make_estimator(self._kind, self.roi, model, p["alpha"])

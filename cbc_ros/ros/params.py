@@ -7,6 +7,7 @@ from pathlib import Path
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.exceptions import ParameterException
+from rclpy.parameter import Parameter
 
 from ..resources import config_file, resolve_mesh, share_dir  # noqa: F401  (part of this module's API)
 
@@ -87,14 +88,24 @@ SCENE = [
     Spec("scene.mesh_file", "", "mesh file (meshio): absolute, or relative to the working directory or to "
          "share/cbc_ros/meshes; empty: a structured box (scene.box_*)"),
     Spec("scene.mesh_scale", 1.0, "factor from mesh file units to metres (1e-3 for mm)", 1e-9, 1e9),
+    Spec("scene.label_field", "", "cell data holding the material labels; empty: gmsh:physical, else material, "
+         "else all cells 1"),
     Spec("scene.box_lengths", [0.14, 0.14, 0.16], "box edge lengths (m) when no mesh file is given"),
     Spec("scene.box_divisions", [14, 14, 16], "box cells per axis when no mesh file is given"),
     Spec("scene.material_labels", [1], "cell labels with a material (same order as the moduli)"),
     Spec("scene.youngs_modulus", [1e4], "Young's modulus per label (Pa)"),
     Spec("scene.poisson_ratio", [0.49], "Poisson's ratio per label"),
-    Spec("scene.fixed_sets", ["min2"], "node sets held at zero displacement in the full model"),
-    Spec("scene.roi_field", "", "integer cell-data field marking ROI cells (nonzero); empty: scene.roi_box"),
-    Spec("scene.roi_box", [0.04, 0.04, 0.08, 0.10, 0.10, 0.16], "ROI box lo..., hi... (m)"),
+    Spec("scene.node_sets", Parameter.Type.STRING_ARRAY, "node sets defined here, added to the mesh file's: "
+         "'NAME: KIND ARGS...' with KIND box, halfspace, sphere, boundary (boundary nodes; m), facets FIELD V..., "
+         "point_data FIELD V..., set NAME...; 'NAME: not ...' removes (docs/roi_mesh.md)"),
+    Spec("scene.fixed_sets", ["min2"], "node sets held at zero displacement (in the full model, or in the ROI)"),
+    Spec("scene.roi_only", False, "true: the mesh is the ROI model alone, its interface scene.interface_sets; "
+         "false: a full model with the ROI selected by scene.roi_field / scene.roi_box"),
+    Spec("scene.interface_sets", Parameter.Type.STRING_ARRAY, "roi_only: node sets where the rest of the body "
+         "attaches (the interface)"),
+    Spec("scene.roi_field", "", "full model: integer cell-data field marking ROI cells (nonzero); empty: "
+         "scene.roi_box"),
+    Spec("scene.roi_box", [0.04, 0.04, 0.08, 0.10, 0.10, 0.16], "full model: ROI box lo..., hi... (m)"),
     Spec("scene.plane", "strain", "2D only: 'strain' or 'stress'"),
     Spec("scene.thickness", 1.0, "2D only: thickness (m)", 1e-9, 1e9),
     Spec("scene.up", [0.0], "the scene's vertical (d components, any length; [0.0]: the last coordinate "

@@ -32,7 +32,7 @@ from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
 from ..core.roi import PRECOMPUTE_BYTES, RoiSolver
-from ..core.scenes import CONVENTIONAL, conventional_boundary, scene_from_config
+from ..core.scenes import CONVENTIONAL, conventional_boundary, roi_from_config
 from ..core.solve import SolveError
 from . import diagnostics
 from .locate import Locator
@@ -80,7 +80,7 @@ class DeformationServer(Node):
         p = declare(self, SCENE + PARAMS)
         self.boundary = choice(p, "boundary", ("cbc",) + CONVENTIONAL)
         self._model_name = choice(p, "model", MODELS)
-        self.roi = scene_from_config(scene_config(p)).roi
+        self.roi = roi_from_config(scene_config(p), need_interface=self.boundary == "cbc")
         self._frame, self._tol, self.snap = p["frame_id"], p["position_tolerance"], p["snap_distance"]
         self._precompute = int(p["precompute_mib"] * 2**20)
         follow(self, {"snap_distance": "snap"})
