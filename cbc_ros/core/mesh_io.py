@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +37,7 @@ def read_file(path):
         raise MeshError(f"{path}: no such file" if not path.exists() else f"{path}: not a regular file")
     out, err = io.StringIO(), io.StringIO()
     try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), _unwrapped():
             mesh = meshio.read(path)
     except SystemExit:
         raise MeshError(f"{path}: meshio cannot read it: {_said(out, err) or 'no reader accepted it'}") from None
@@ -115,9 +116,23 @@ def _node_sets(m, ctype: str) -> dict:
     return sets
 
 
+@contextlib.contextmanager
+def _unwrapped():
+    """meshio prints through rich, which wraps at 80 columns unless COLUMNS says otherwise."""
+    old = os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = "100000"
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("COLUMNS", None)
+        else:
+            os.environ["COLUMNS"] = old
+
+
 def _said(*streams) -> str:
-    lines = [line.strip() for s in streams for line in s.getvalue().splitlines() if line.strip()]
-    return "; ".join(lines)
+    lines = [line.strip().removeprefix("Error: ") for s in streams for line in s.getvalue().splitlines()]
+    return "; ".join(line for line in lines if line)
 
 
 def facet_nodes(m, field: str, values, volume_type: str) -> np.ndarray:
