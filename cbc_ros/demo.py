@@ -1,6 +1,8 @@
 """``make demo``: palpate, estimate, insert a needle, and compare every model with the ground truth.
 
-Starts the nodes as processes on loopback DDS: ``phantom_scanner`` (the full model), two
+Starts the nodes as processes on loopback DDS, wired as a real deployment is: ``phantom_scanner``, the
+simulation's stand-in for imaging and the only node that reads the full mesh (``config/<scene>.yaml``),
+and on the ROI mesh alone (``config/<scene>_roi.yaml``, ``meshes/<scene>_roi.vtu``) two
 ``compliance_estimator`` s (the default output-error fit of the coupled padding model; the paper's
 equation-error fit of diagonal springs, ``model: diag``, in namespace
 /paper) and one ``deformation_server`` per boundary condition (CBC with each estimate; each conventional
@@ -35,17 +37,18 @@ from std_srvs.srv import Trigger
 
 from .core.roi import delta
 from .core.interactions import NEEDLE_TIP_DISPLACEMENT as TARGET, needle_load
-from .core.scenes import scene_from_config
+from .core.scenes import roi_from_config, scene_from_config
 from .demo_plot import plot
 from .ros.client import GROUND_TRUTH, DeformationClient, scan_until_observed, topics, wait
 from .ros.params import config_file, read_params_file, scene_config
 from .ros.runtime import RELIABLE
 
+# config: the full model (the scanner's); roi_config: the ROI model alone (the estimators' and servers').
 SCENES = {
-    "pelvis": {"config": "pelvis.yaml", "baselines": ("only_bone", "all"), "mesh": "pelvis.vtu",
-               "entry": (0.0655, 0.085, 0.0), "tip": (0.0655, 0.085, 0.060)},
-    "phantom3d": {"config": "phantom3d.yaml", "baselines": ("bottom", "all_fix"), "mesh": None,
-                  "entry": (0.07, 0.07, 0.16), "tip": (0.07, 0.07, 0.10)},
+    "pelvis": {"config": "pelvis.yaml", "roi_config": "pelvis_roi.yaml", "baselines": ("only_bone", "all"),
+               "mesh": "pelvis.vtu", "entry": (0.0655, 0.085, 0.0), "tip": (0.0655, 0.085, 0.060)},
+    "phantom3d": {"config": "phantom3d.yaml", "roi_config": "phantom3d_roi.yaml", "baselines": ("bottom", "all_fix"),
+                  "mesh": None, "entry": (0.07, 0.07, 0.16), "tip": (0.07, 0.07, 0.10)},
 }
 
 
@@ -96,9 +99,10 @@ def _settle(condition, timeout: float) -> None:
         time.sleep(0.1)
 
 
-def start(scene: dict, params: Path, tmp: Path, logs: Path, snr: float) -> list:
-    """The node processes; returns them (scanner first)."""
-    procs = [Proc("phantom_scanner", "phantom_scanner", params, logs, "-p", f"snr:={snr}"),
+def start(scene: dict, full: Path, params: Path, tmp: Path, logs: Path, snr: float) -> list:
+    """The node processes: the scanner on the full model ``full``, the others on the ROI model ``params``;
+    returns them (scanner first)."""
+    procs = [Proc("phantom_scanner", "phantom_scanner", full, logs, "-p", f"snr:={snr}"),
              Proc("estimator_oe", "compliance_estimator", params, logs, "-p", f"state_file:={tmp / 'oe.json'}"),
              Proc("estimator_paper", "compliance_estimator", params, logs, "-r", "__ns:=/paper", "-r",
                   "observations:=/observations", "-p", "estimator:=equation_error", "-p", "model:=diag",
@@ -111,10 +115,16 @@ def start(scene: dict, params: Path, tmp: Path, logs: Path, snr: float) -> list:
     return procs
 
 
-def load_scene(params: Path):
-    """The scene of a parameter file (the same one the nodes build)."""
-    values = read_params_file(params)
-    return scene_from_config(scene_config(values)), values["frame_id"]
+def load_roi(full: Path, params: Path):
+    """The ROI model of ``params`` (the one the CBC nodes build) and its frame; RuntimeError unless it is
+    the ROI of the full model ``full`` the scanner observes (same nodes, same frame)."""
+    values, full_values = read_params_file(params), read_params_file(full)
+    roi = roi_from_config(scene_config(values), need_interface=True)
+    seen = scene_from_config(scene_config(full_values)).roi.mesh.points
+    if values["frame_id"] != full_values["frame_id"] or not np.array_equal(seen, roi.mesh.points):
+        raise RuntimeError(f"{params.name} is not the ROI of {full.name} (nodes or frame differ): the scanner's "
+                           "observations would not match")
+    return roi, values["frame_id"]
 
 
 class Demo:
@@ -212,15 +222,14 @@ def run(args) -> int:
     """The whole demo; returns the exit code."""
     t_start = time.monotonic()
     scene_def = SCENES[args.scene]
-    params = config_file(scene_def["config"])
-    scene, frame_id = load_scene(params)
-    roi = scene.roi
+    full, params = config_file(scene_def["config"]), config_file(scene_def["roi_config"])
+    roi, frame_id = load_roi(full, params)
     out = Path(args.out)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     setups = {"CBC output-error padding": "", "CBC paper diag": "/paper"}
     setups.update({f"conventional {b}": f"/{b}" for b in scene_def["baselines"]})
     with tempfile.TemporaryDirectory(prefix="cbc_demo_") as tmp:
-        procs = start(scene_def, params, Path(tmp), out / "logs", args.snr)
+        procs = start(scene_def, full, params, Path(tmp), out / "logs", args.snr)
         demo = Demo(frame_id, setups)
         try:
             return report(demo, scene_def, roi, procs, out, args, t_start)
