@@ -108,3 +108,30 @@ def test_the_scanner_needs_the_full_model():
         scene_from_config(ROI_ONLY)
     with pytest.raises(ValueError, match="interface_sets .'interface'. needs scene.roi_only"):
         scene_from_config({"interface_sets": ["interface"]})
+
+
+def test_a_gmsh_file_with_physical_surfaces_and_volumes(tmp_path):
+    full = box_mesh([0.02, 0.02, 0.02], [2, 2, 2])
+    facets = full.boundary_facets()
+    low = np.all(full.points[facets][:, :, 2] == 0, axis=1)
+    zone = (full.points[full.cells].mean(axis=1)[:, 0] > 0.01).astype(int) + 5     # labels 5 and 6
+    m = meshio.Mesh(full.points, [("tetra", full.cells), ("triangle", facets[low]), ("triangle", facets[~low])],
+                    cell_data={"gmsh:physical": [zone, np.full(low.sum(), 11), np.full((~low).sum(), 12)],
+                               "gmsh:geometrical": [np.ones(len(full.cells), int), np.ones(low.sum(), int),
+                                                    np.full((~low).sum(), 2)]})
+    path = tmp_path / "third_party.msh"
+    meshio.write(path, m, file_format="gmsh22", binary=False)
+    cfg = {"mesh_file": str(path), "roi_only": True, "material_labels": [5, 6],
+           "youngs_modulus": [1e4, 2e4], "poisson_ratio": [0.45, 0.49],
+           "node_sets": ["held: facets gmsh:physical 11", "cut: facets gmsh:physical 12"],
+           "fixed_sets": ["held"], "interface_sets": ["cut"]}
+    roi = roi_from_config(cfg, need_interface=True)
+    assert np.array_equal(roi.fixed, np.flatnonzero(full.points[:, 2] == 0))
+    assert np.array_equal(roi.interface, np.setdiff1d(full.boundary_nodes(), roi.fixed))
+    assert np.array_equal(roi.mesh.labels, zone) and roi.materials[6].E == 2e4
+    with pytest.raises(ValueError, match=r"label\(s\) \[6\] have no material"):
+        roi_from_config(dict(cfg, material_labels=[5], youngs_modulus=[1e4], poisson_ratio=[0.45]))
+    with pytest.raises(ValueError, match=r"label\(s\) \[1\] have no material"):     # the volume's entity tag
+        roi_from_config(dict(cfg, label_field="gmsh:geometrical"))
+    with pytest.raises(ValueError, match=r"no cell data field 'zone'"):
+        roi_from_config(dict(cfg, label_field="zone"))
