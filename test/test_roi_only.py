@@ -7,6 +7,8 @@ phantom scanner makes them.
 """
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -91,8 +93,13 @@ def test_conventional_boundaries_are_the_same(pair):
     for bc in CONVENTIONAL:
         if bc == "only_bone" and alone.fixed.size == 0:
             continue                                          # nothing holds the ROI: singular by design
-        a, b = (conventional_boundary(roi, bc, free) for roi in (full.roi, alone))
+        try:
+            a, b = (conventional_boundary(roi, bc, free) for roi in (full.roi, alone))
+        except ValueError as exc:                             # e.g. the pelvis' ROI has no interface face below
+            with pytest.raises(ValueError, match=re.escape(str(exc))):
+                conventional_boundary(alone, bc, free)
+            continue
         assert all(np.array_equal(x, y) for x, y in zip(a["fixed"], b["fixed"]))
-        assert all(np.array_equal(x[0], y[0]) and x[1] == y[1] for x, y in zip(a["normal"], b["normal"]))
+        assert all(np.array_equal(x[0], y[0]) and np.array_equal(x[1], y[1]) for x, y in zip(a["normal"], b["normal"]))
         ua, ub = (RoiSolver(roi, **kw).solve(forces=forces) for roi, kw in ((full.roi, a), (alone, b)))
         assert np.array_equal(ua, ub), bc
