@@ -9,9 +9,9 @@
     scene:
       mesh_file: pelvis_roi.vtu         # found in share/cbc_ros/meshes
       mesh_scale: 0.001                 # mm -> m
-      material_labels: [1, 2, 3]        # soft tissue, prostate, bladder (no ROI cell; as in pelvis.yaml)
-      youngs_modulus: [15000.0, 20000.0, 10000.0]
-      poisson_ratio: [0.49, 0.49, 0.49]
+      material_labels: [1, 2]           # soft tissue, prostate (the bladder lies outside the ROI)
+      youngs_modulus: [15000.0, 20000.0]
+      poisson_ratio: [0.49, 0.49]
       roi_only: true                    # the mesh is the ROI
       fixed_sets: [bone]                # held: the ROI's bone nodes (pubic arch)
       interface_sets: [interface]       # where the rest of the body attaches

@@ -62,7 +62,9 @@ def test_the_roi_model_is_the_same(pair):
         assert a.dtype == b.dtype and np.array_equal(a, b)
     assert all(np.array_equal(roi.classes[k], alone.classes[k]) for k in roi.classes)
     assert roi.interface.size > 0 and (roi.K != alone.K).nnz == 0
-    assert roi.materials == alone.materials and (roi.plane, roi.thickness) == (alone.plane, alone.thickness)
+    used = np.unique(roi.mesh.labels).tolist()               # pelvis_roi.yaml lists no bladder: no ROI cell
+    assert {k: roi.materials[k] for k in used} == alone.materials
+    assert (roi.plane, roi.thickness) == (alone.plane, alone.thickness) and np.array_equal(roi.up, alone.up)
     for key, nodes in roi.mesh.node_sets.items():             # the file keeps the sets with ROI nodes
         if nodes.size:
             assert np.array_equal(nodes, alone.mesh.node_sets[key]), key
