@@ -11,7 +11,7 @@ from std_srvs.srv import Trigger
 
 from cbc_ros.core.estimators import EquationErrorEstimator
 from cbc_ros.core.roi import RoiSolver
-from cbc_ros.core.scenes import scene_from_config
+from cbc_ros.core.scenes import conventional_boundary, scene_from_config
 from cbc_ros.ros.client import DeformationClient
 from cbc_ros.ros.estimator_node import ComplianceEstimator
 from cbc_ros.ros.messages import observation_from_cloud
@@ -65,3 +65,21 @@ def test_nodes_on_the_roi_mesh_alone_serve_the_full_configurations_model(h, tmp_
     answer = future.result()
     f = server.locator.spread(point[None], [[0.0, -0.05]], full.mesh.n_nodes)
     np.testing.assert_allclose(answer.u[:, :2], RoiSolver(full, expected).solve(forces=f), rtol=1e-12, atol=1e-18)
+
+
+@pytest.mark.parametrize("roi_file, full_file, boundary", [
+    ("phantom3d_roi.yaml", "phantom3d.yaml", "bottom"), ("phantom3d_roi.yaml", "phantom3d.yaml", "all_fix"),
+    ("pelvis_roi.yaml", "pelvis.yaml", "only_bone"), ("pelvis_roi.yaml", "pelvis.yaml", "all"),
+])
+def test_conventional_servers_on_the_roi_mesh_alone(h, roi_file, full_file, boundary):
+    server = h.add(DeformationServer, overrides(roi_file), boundary=boundary, frame_id="roi")
+    client = DeformationClient(h.plain_node("tester"))
+    full = scene_from_config(scene_config(read_params_file(config_file(full_file)))).roi
+    node = int(full.classes["surface"][len(full.classes["surface"]) // 2])
+    future = client.query_force([[0.01, 0.0, -0.05]], nodes=[node])
+    assert h.spin_until(future.done)
+    f = np.zeros((full.mesh.n_nodes, 3))
+    f[node] = [0.01, 0.0, -0.05]
+    expected = RoiSolver(full, **conventional_boundary(full, boundary, "skin")).solve(forces=f)
+    np.testing.assert_allclose(future.result().u, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
+    assert server.model.source == boundary
