@@ -1,5 +1,6 @@
 """Reading mesh files: every file meshio rejects is a MeshError naming the file and the reason (no SystemExit,
-nothing printed), and a node started on one exits 2 with the FATAL line; facet labels and point data."""
+nothing printed), and a node started on one, or on a misnamed or empty node set, exits 2 with the FATAL
+line; facet labels and point data."""
 from __future__ import annotations
 
 import os
@@ -100,3 +101,18 @@ def test_a_node_on_a_file_meshio_rejects_exits_2_with_the_fatal_line(tmp_path, n
     assert run.returncode == 2 and len(lines) == 1 and "Traceback" not in run.stderr, run.stderr
     assert "[FATAL]" in lines[0] and f"MeshError: {path}: meshio cannot read it" in lines[0], lines[0]
     assert "Couldn't read file" not in run.stdout
+
+
+@pytest.mark.skipif(LIB_MISSING, reason="no colcon install space: run `make setup`")
+@pytest.mark.parametrize("name, override, words", [
+    ("deformation_server", "scene.interface_sets:=[intrface]", "interface_sets ['intrface'] are not node sets"),
+    ("compliance_estimator", "scene.node_sets:=['cut: box 9 9 9 10 10 10']", "['cut'] select no nodes"),
+    ("phantom_scanner", "scene.roi_only:=true", "scene.roi_only is true"),
+])
+def test_a_misnamed_or_empty_set_stops_start_up_naming_it(name, override, words):
+    params = ROOT / "config" / "phantom3d_roi.yaml"
+    run = subprocess.run([str(LIB / name), "--ros-args", "--params-file", str(params), "-p", override,
+                          "-p", "persist:=false"], capture_output=True, text=True, timeout=60, env=os.environ)
+    lines = [line for line in run.stderr.splitlines() if "cannot start" in line]
+    assert run.returncode == 2 and len(lines) == 1 and "Traceback" not in run.stderr, run.stderr
+    assert "[FATAL]" in lines[0] and words in lines[0], lines[0]
