@@ -40,11 +40,11 @@ def test_nodes_on_the_roi_mesh_alone_serve_the_full_configurations_model(h, tmp_
     alone = dict(overrides("phantom2d_roi.yaml"), estimator="equation_error", model="diag", frame_id="roi")
     scanner = h.add(PhantomScanner, overrides("phantom2d.yaml"), frame_id="roi")
     estimator = h.add(ComplianceEstimator, alone, state_file=str(tmp_path / "state.json"))
-    server = h.add(DeformationServer, alone)
+    server = h.add(DeformationServer, alone, float_type="float64")          # exactness is the point
     node = h.plain_node("tester")
     observed = []
     node.create_subscription(PointCloud2, "observations", observed.append, RELIABLE)
-    scan, client = node.create_client(Trigger, "scan"), DeformationClient(node)
+    scan, client = node.create_client(Trigger, "phantom_scanner/scan"), DeformationClient(node)
     for k in range(3):
         assert h.call(scan, Trigger.Request()).success
         assert h.spin_until(lambda: len(observed) > k and estimator.estimator.n_observations > k
@@ -72,7 +72,7 @@ def test_nodes_on_the_roi_mesh_alone_serve_the_full_configurations_model(h, tmp_
     ("pelvis_roi.yaml", "pelvis.yaml", "only_bone"), ("pelvis_roi.yaml", "pelvis.yaml", "all"),
 ])
 def test_conventional_servers_on_the_roi_mesh_alone(h, roi_file, full_file, boundary):
-    server = h.add(DeformationServer, overrides(roi_file), boundary=boundary, frame_id="roi")
+    server = h.add(DeformationServer, overrides(roi_file), boundary=boundary, frame_id="roi", float_type="float64")
     client = DeformationClient(h.plain_node("tester"))
     full = scene_from_config(scene_config(read_params_file(config_file(full_file)))).roi
     node = int(full.classes["surface"][len(full.classes["surface"]) // 2])
