@@ -42,7 +42,7 @@ from .solve import SolveError, factorize, node_dofs
 log = logging.getLogger(__name__)
 
 _GEOMETRY_SETS = 8   # probe sets whose reduction (one sparse factorisation and c solves each) is kept
-_RTOL = 1e-6         # a Gauss-Newton step that lowers the loss by less than this fraction of it ends the fit
+_RTOL = 1e-5         # a Gauss-Newton step that lowers the loss by less than this fraction of it ends the fit
 _FLOOR = 1e-6        # smallest weight, in units of the ROI's mean modulus: K + C stays positive definite
 _CEIL = 1e6          # largest weight (bone against soft tissue): data that no finite exterior explains (a
                      # probe whose displacement does not spread) cannot drive K + C to round-off
@@ -212,7 +212,7 @@ class PaddingEstimator:
         """Bounded Gauss-Newton with Levenberg-Marquardt damping: each step solves the linearised problem
         ``min |J s + r|^2 + mu |D s|^2`` subject to ``theta + s >= floor`` exactly (bounded-variable least
         squares, so the active bounds are found in one step), and is taken when it lowers the loss.
-        Stops when a step changes the loss by less than ``1e-10`` of it or moves theta by less than
+        Stops when a step changes the loss by less than ``_RTOL`` of it or moves theta by less than
         ``1e-9`` of its size.  Returns ``(theta, iterations, converged)``."""
         r, J = self._evaluate(theta, True)
         f, mu = float(r @ r), 1e-3
@@ -233,6 +233,7 @@ class PaddingEstimator:
             small = f - f_new <= _RTOL * max(f + self._offset, 1e-300) or \
                 np.linalg.norm(trial - theta) <= 1e-9 * np.linalg.norm(trial)
             theta, mu = trial, max(mu / 4.0, 1e-12)
+            log.debug('gauss-newton %d: loss %.12g', it, f_new + self._offset)
             if small:
                 return theta, it, True
             r, J = self._evaluate(theta, True)

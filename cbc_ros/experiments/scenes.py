@@ -34,6 +34,8 @@ def _shipped(name: str):
         return resolve_mesh(name)
     except FileNotFoundError:
         return None
+
+
 PHANTOM_STRAIN = 0.003                     # palpation magnitude: 0.3 % of the full depth (NOTES item 6)
 # The paper's baseline labels -> conventional_boundary names (NOTES item 9).
 BASELINES = {"phantom": {"bottom": "bottom", "all fix": "all_fix"},
@@ -93,6 +95,12 @@ class ExperimentScene:
         return u[..., self.scene.sub.node_map, :]
 
 
+def _mesh_name(path) -> str:
+    """A mesh file as results name it: ``meshes/<file>`` for the package's own meshes (no machine paths)."""
+    name = Path(path).name
+    return f"meshes/{name}" if _shipped(name) is not None else name
+
+
 def paper_baselines(roi, kind: str) -> dict:
     """Paper label -> RoiSolver keyword arguments of the ``kind`` ('phantom' or 'pelvis') baselines."""
     return {label: conventional_boundary(roi, name) for label, name in BASELINES[kind].items()}
@@ -133,7 +141,7 @@ def phantom2d(mesh_path=None, lengths=(0.14, 0.16), divisions=(21, 24), roi_box=
         full = load_mesh(path, scale=1e-3, label_key="material")
         roi_cells = load_mesh(path, scale=1e-3, label_key="roi").labels == 1
         fixed = full.node_sets["bottom"]
-        desc = str(path)
+        desc = _mesh_name(path)
     else:
         if mesh_path not in (None, "box"):
             raise FileNotFoundError(f"2D phantom mesh {mesh_path} not found")
@@ -172,7 +180,7 @@ def pelvis(mesh_path=None, nu: float = 0.49, moduli=None, needle_mm=NEEDLE_MM) -
     skin = roi.mesh.node_sets["skin"]
     probe = np.intersect1d(skin, roi.classes["surface"])
     depth = float(np.ptp(full.points[:, 2]))
-    meta = {"mesh": str(path), "nu": nu, "E_Pa": {int(k): float(v) for k, v in moduli.items()},
+    meta = {"mesh": _mesh_name(path), "nu": nu, "E_Pa": {int(k): float(v) for k, v in moduli.items()},
             "full_nodes": full.n_nodes, "roi_nodes": roi.mesh.n_nodes, "interface_nodes": int(roi.interface.size),
             "roi_bone_nodes": int(roi.fixed.size), "roi_skin_nodes": int(skin.size), "depth_m": depth,
             "needle_m": (np.asarray(needle_mm, float) * 1e-3).tolist()}
