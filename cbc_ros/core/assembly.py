@@ -102,8 +102,26 @@ def scatter_blocks(dofs: np.ndarray, blocks: np.ndarray, n: int) -> sp.csr_matri
 
 
 def assemble(mesh: Mesh, blocks: np.ndarray) -> sp.csr_matrix:
-    """Sum element matrices ``blocks`` (m, k, k) into a sparse (n_dofs, n_dofs) CSR matrix."""
-    return scatter_blocks(element_dofs(mesh.cells, mesh.dim), blocks, mesh.n_dofs)
+    """Sum element matrices ``blocks`` (m, k, k) into a sparse (n_dofs, n_dofs) CSR matrix.
+
+    Sums node-pair blocks (dim x dim) rather than single entries: one sort of the (dim + 1)^2 node
+    pairs per element instead of the (dim (dim + 1))^2 DOF pairs, then one weighted count per block
+    entry.  Same matrix as :func:`scatter_blocks` (pattern: every DOF pair of a node pair that shares
+    an element, explicit zeros kept; values equal up to the order of summation).
+    """
+    cells, dim, n = mesh.cells, mesh.dim, mesh.n_nodes
+    m, k = cells.shape
+    if m == 0:
+        return sp.csr_matrix((mesh.n_dofs, mesh.n_dofs))
+    pairs, where = np.unique((cells[:, :, None] * n + cells[:, None, :]).ravel(), return_inverse=True)
+    local = np.ascontiguousarray(np.asarray(blocks, dtype=float).reshape(m, k, dim, k, dim).transpose(2, 4, 0, 1, 3))
+    local = local.reshape(dim * dim, m * k * k)   # row c: entry c of every node-pair block, contiguous
+    data = np.empty((pairs.size, dim * dim))
+    for c in range(dim * dim):
+        data[:, c] = np.bincount(where, weights=local[c], minlength=pairs.size)
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(pairs // n, minlength=n))])
+    K = sp.bsr_matrix((data.reshape(-1, dim, dim), pairs % n, indptr), shape=(mesh.n_dofs, mesh.n_dofs))
+    return K.tocsr()
 
 
 def stiffness(mesh: Mesh, materials, plane: str = "strain", thickness: float = 1.0) -> sp.csr_matrix:

@@ -5,6 +5,10 @@ With the constrained DOFs c (prescribed values g) and the free DOFs f, the solve
 that vary from query to query reuse the same factorisation through a small Schur complement:
 ``u = A^-1 (f + E lam)`` with ``E^T A^-1 E lam = g_p - E^T A^-1 f`` (A = K_ff, E selects p).
 :class:`ResponseCache` keeps such columns per DOF set for hot query loops (see :mod:`.roi`).
+
+Above :data:`DIRECT_MAX_DOFS` free DOFs, :class:`LinearSolver` solves by preconditioned conjugate
+gradients instead (:mod:`.iterative`: smoothed-aggregation AMG when pyamg is installed, block Jacobi
+otherwise); extra prescribed DOFs are then eliminated inside CG (lifted right-hand side).
 """
 from __future__ import annotations
 
@@ -15,6 +19,8 @@ from collections import OrderedDict
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+
+from .iterative import RTOL, PcgError, PcgSolver, near_null_space
 
 log = logging.getLogger(__name__)
 
@@ -62,14 +68,24 @@ def _lowest_energy(A, solve) -> float:
     return float(x @ (A @ x)) / float(A.diagonal().max())
 
 
+#: Free DOFs above which :class:`LinearSolver` uses conjugate gradients rather than SuperLU (whose fill and
+#: time grow as about DOFs^1.6 and DOFs^2 on 3D meshes: 9 s at 32k DOFs, minutes at 80k; docs/bench/scaling.md).
+DIRECT_MAX_DOFS = 40_000
+
+
 class LinearSolver:
     """Factorise K once with a fixed set of constrained DOFs and solve for many loads.
 
     K: (n, n) sparse stiffness; fixed_dofs: DOF indices whose displacement is prescribed in every
-    solve (value 0 unless given to :meth:`solve`).
+    solve (value 0 unless given to :meth:`solve`).  Models of more than ``direct_max_dofs`` free DOFs
+    (default :data:`DIRECT_MAX_DOFS`) are solved by preconditioned CG to the relative residual ``rtol``
+    (:mod:`.iterative`); ``points`` (n_nodes, dim), the node coordinates, give its AMG the rigid-body
+    modes (without them it uses the nodal translations only, and converges more slowly).
+    ``method``: 'direct', 'amg-pcg', 'block-jacobi-pcg' or 'jacobi-pcg'.
     """
 
-    def __init__(self, K: sp.spmatrix, fixed_dofs=()):
+    def __init__(self, K: sp.spmatrix, fixed_dofs=(), *, points=None, direct_max_dofs: int | None = None,
+                 rtol: float = RTOL):
         K = sp.csr_matrix(K)
         n = K.shape[0]
         self.K = K
@@ -81,11 +97,20 @@ class LinearSolver:
         self.free = np.flatnonzero(mask)
         self._free_pos = np.full(n, -1)
         self._free_pos[self.free] = np.arange(self.free.size)
+        self._extra_cache = self._pcg = None
+        if self.free.size > (DIRECT_MAX_DOFS if direct_max_dofs is None else direct_max_dofs):
+            modes, block = near_null_space(K, points)
+            try:
+                self._pcg = PcgSolver(K, ~mask, modes, block, rtol)
+            except PcgError as exc:
+                raise SolveError(str(exc)) from exc
+            self.method = self._pcg.method
+            return
+        self.method = "direct"
         K_f = K[self.free]
         self._Kff = K_f[:, self.free]
         self._Kfc = K_f[:, self.fixed]
         self._solve = factorize(self._Kff)
-        self._extra_cache = None
 
     @property
     def n(self) -> int:
@@ -114,14 +139,17 @@ class LinearSolver:
         g = np.zeros((self.fixed.size, k)) if prescribed is None else \
             _columns(prescribed, self.fixed.size, k, "prescribed")
         _check_finite(g, "prescribed displacement", self.fixed)
-        rhs = F[self.free] - self._Kfc @ g
-        uf = self._solve(rhs)
         extra = np.asarray(extra_dofs, np.int64) if extra_dofs is not None and len(extra_dofs) else None
-        if extra is not None:
-            uf = self._extra(uf, extra, extra_values, k)
-        u = np.zeros((self.n, k))
-        u[self.free] = uf
-        u[self.fixed] = g
+        if self._pcg is not None:
+            u = self._iterative(F, g, extra, extra_values, k)
+        else:
+            rhs = F[self.free] - self._Kfc @ g
+            uf = self._solve(rhs)
+            if extra is not None:
+                uf = self._extra(uf, extra, extra_values, k)
+            u = np.zeros((self.n, k))
+            u[self.free] = uf
+            u[self.fixed] = g
         r = self.K @ u - F
         r[self.free if extra is None else np.setdiff1d(self.free, extra)] = 0.0
         if not np.all(np.isfinite(u)):
@@ -134,13 +162,43 @@ class LinearSolver:
         No reactions and no input checks beyond finiteness of the result: for hot query loops whose loads
         were validated upstream.
         """
-        u = np.zeros((self.n, F.shape[1]))
-        u[self.free] = self._solve(F[self.free])
+        if self._pcg is not None:
+            u = self._cg(F)
+        else:
+            u = np.zeros((self.n, F.shape[1]))
+            u[self.free] = self._solve(F[self.free])
         if not np.all(np.isfinite(u)):
             raise SolveError("solve produced non-finite displacements")
         return u
 
+    @property
+    def iterations(self) -> list[int]:
+        """CG iterations per right-hand side of the last solve (empty for the direct method)."""
+        return list(self._pcg.iterations) if self._pcg is not None else []
+
+    def _cg(self, b, pinned=None):
+        try:
+            return self._pcg.solve(b, pinned)
+        except PcgError as exc:
+            raise SolveError(str(exc)) from exc
+
+    def _iterative(self, F, g, extra, values, k):
+        """Displacements (n, k) by CG: every prescribed value lifted to the right-hand side."""
+        u = np.zeros((self.n, k))
+        u[self.fixed] = g
+        if extra is not None:
+            pos, vals = self._check_extra(extra, values, k)
+            u[extra] = vals
+        return u + self._cg(F - self.K @ u, extra)
+
     def _extra(self, uf, dofs, values, k):
+        pos, vals = self._check_extra(dofs, values, k)
+        AE, S = self._extra_operators(pos)
+        lam = np.linalg.solve(S, vals - uf[pos])
+        return uf + AE @ lam
+
+    def _check_extra(self, dofs, values, k):
+        """Free positions and (len(dofs), k) values of extra prescribed DOFs; ValueError naming a bad one."""
         if np.any((dofs < 0) | (dofs >= self.n)):
             raise ValueError(f"extra prescribed DOF(s) {dofs[(dofs < 0) | (dofs >= self.n)].tolist()} "
                              f"outside [0, {self.n})")
@@ -151,9 +209,7 @@ class LinearSolver:
             raise ValueError("extra prescribed DOFs repeat")
         vals = np.zeros((len(dofs), k)) if values is None else _columns(values, len(dofs), k, "extra_values")
         _check_finite(vals, "prescribed displacement", dofs)
-        AE, S = self._extra_operators(pos)
-        lam = np.linalg.solve(S, vals - uf[pos])
-        return uf + AE @ lam
+        return pos, vals
 
     def _extra_operators(self, pos):
         """``A^-1 E`` and ``S = E^T A^-1 E`` for the extra DOFs at free positions ``pos``; the last set is
