@@ -18,6 +18,7 @@ setup(
         ('share/' + PACKAGE + '/meshes', [p for p in sorted(glob('meshes/*')) if os.path.isfile(p)]),
     ],
     install_requires=['setuptools'],
+    extras_require={'amg': ['pyamg']},   # optional: AMG preconditioner for large full models
     zip_safe=True,
     maintainer='cbc_ros developers',
     maintainer_email='cbc-ros-dev@example.com',

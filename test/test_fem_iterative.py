@@ -1,4 +1,4 @@
-"""LinearSolver above its direct-solve size: preconditioned CG (AMG, or block Jacobi without pyamg) agrees
+"""LinearSolver above its direct-solve size: preconditioned CG (AMG; without pyamg two-level or block Jacobi) agrees
 with the factorisation, handles prescribed and per-solve pinned DOFs and many loads, and fails loudly
 (SolveError) on singular or indefinite systems and when CG does not converge.  The size threshold is
 forced small here; the node-pair assembly is checked against the entry-wise one."""
@@ -18,11 +18,19 @@ AMG = pytest.param("amg", marks=pytest.mark.skipif(not iterative.amg_available()
 AGREE = 1e-6
 
 
-@pytest.fixture(params=[AMG, "block-jacobi"])
+METHODS = {"amg": "amg-pcg", "two-level": "two-level-pcg", "block-jacobi": "block-jacobi-pcg"}
+
+
+@pytest.fixture(params=[AMG, "two-level", "block-jacobi"])
 def preconditioner(request, monkeypatch):
-    if request.param == "block-jacobi":
+    if request.param != "amg":
         monkeypatch.setattr(iterative, "pyamg", None)
     return request.param
+
+
+def coords(mesh, preconditioner):
+    """Node coordinates as the solver gets them: none for plain block Jacobi (the fallback without them)."""
+    return None if preconditioner == "block-jacobi" else mesh.points
 
 
 @pytest.fixture(scope="module", params=[(3, 0.45), (3, 0.49), (2, 0.45)], ids=["3d-0.45", "3d-0.49", "2d"])
@@ -45,9 +53,9 @@ def rel(a, b):
 def test_cg_agrees_with_the_direct_solve(box, preconditioner):
     mesh, K, fixed = box
     direct = LinearSolver(K, fixed)
-    cg = LinearSolver(K, fixed, points=mesh.points, direct_max_dofs=0)
+    cg = LinearSolver(K, fixed, points=coords(mesh, preconditioner), direct_max_dofs=0)
     assert direct.method == "direct"
-    assert cg.method == ("amg-pcg" if preconditioner == "amg" else "block-jacobi-pcg")
+    assert cg.method == METHODS[preconditioner]
     F = load(mesh)[:, 0]
     (u, r), (u0, r0) = cg.solve(F), direct.solve(F)
     assert rel(u, u0) <= AGREE and rel(r, r0) <= AGREE
@@ -63,7 +71,8 @@ def test_cg_handles_prescribed_and_pinned_dofs_and_many_loads(box, preconditione
     F, G = load(mesh, k, seed=3), rng.standard_normal((fixed.size, k)) * 1e-3
     probe = node_dofs(mesh.node_sets[f"max{dim - 1}"][[0, 5]], dim)          # a palpation: pinned per solve
     vals = rng.standard_normal((probe.size, k)) * 1e-3
-    cg = LinearSolver(K, fixed, points=mesh.points, direct_max_dofs=0)
+    cg = LinearSolver(K, fixed, points=coords(mesh, preconditioner), direct_max_dofs=0)
+    assert cg.method == METHODS[preconditioner]
     U, R = cg.solve(F, prescribed=G, extra_dofs=probe, extra_values=vals)
     U0, R0 = LinearSolver(K, fixed).solve(F, prescribed=G, extra_dofs=probe, extra_values=vals)
     assert U.shape == R.shape == (mesh.n_dofs, k) and len(cg.iterations) == k
@@ -152,3 +161,14 @@ def test_node_pair_assembly_equals_entrywise_scatter(dim):
     assert K.has_sorted_indices
     assert np.array_equal(K.indptr, K0.indptr) and np.array_equal(K.indices, K0.indices)
     assert np.abs(K.data - K0.data).max() <= 1e-14 * np.abs(K0.data).max()
+
+
+def test_aggregates_are_compact_groups_of_neighbouring_nodes():
+    from cbc_ros.core.twolevel import aggregates
+    mesh = box_mesh((0.1, 0.2, 0.1), (8, 17, 8))                           # 9 x 18 x 9 nodes
+    agg = aggregates(mesh.points, width=3.0)
+    counts = np.bincount(agg)
+    assert agg.shape == (mesh.n_nodes,) and counts.min() > 0                # every index used
+    assert counts.size == 3 * 6 * 3 and np.all(counts == 27)                # 3 x 3 x 3 nodes each
+    size = np.array([np.ptp(mesh.points[agg == a], axis=0) for a in range(counts.size)])
+    assert np.all(size <= 2 * np.array([0.1 / 8, 0.2 / 17, 0.1 / 8]) + 1e-12)

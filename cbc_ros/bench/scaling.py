@@ -11,10 +11,11 @@ residual ``|K u - f| / |f|``:
 - ``splu COLAMD``: SuperLU with scipy's default column ordering and partial pivoting; memory = L + U;
 - ``cg jacobi``: conjugate gradients with the diagonal preconditioner to a relative residual of
   ``--rtol``; set-up = extracting the diagonal; memory = the matrix and the preconditioner;
-- ``pcg amg`` / ``pcg block-jacobi``: the core's iterative path, :class:`~cbc_ros.core.solve.LinearSolver`
-  with its size threshold forced to 0 (:mod:`cbc_ros.core.iterative`: CG preconditioned by one V-cycle
-  of smoothed-aggregation AMG with the rigid-body modes, pyamg; or by the nodal 3 x 3 block inverses, the
-  fallback without pyamg) to ``--rtol``; set-up = building ``LinearSolver`` on the full stiffness (held DOFs
+- ``pcg amg`` / ``pcg two-level``: the core's iterative path, :class:`~cbc_ros.core.solve.LinearSolver`
+  with its size threshold forced to 0 and the node coordinates given (:mod:`cbc_ros.core.iterative`: CG
+  preconditioned by one V-cycle of smoothed-aggregation AMG with the rigid-body modes, pyamg; or, the
+  fallback without pyamg, by the two-level cycle of :mod:`cbc_ros.core.twolevel`; without coordinates
+  either the fallback is block Jacobi, about as fast as ``cg jacobi``); set-up = building ``LinearSolver`` on the full stiffness (held DOFs
   decoupled, hierarchy); query = ``LinearSolver.solve``, to the core's relative residual
   (:data:`~cbc_ros.core.iterative.RTOL`, not ``--rtol``); memory = operator and hierarchy (or blocks);
   ``vs direct`` = |u - u_splu| / |u_splu| where SuperLU ran at that size.
@@ -44,7 +45,7 @@ from ..core.mesh import box_mesh
 from ..core.solve import LinearSolver, node_dofs
 
 DIVISIONS = (6, 9, 14, 21, 31, 46)            # 3 (n + 1)^3 DOFs: 1029 ... 311469
-SOLVERS = ("splu MMD_AT_PLUS_A", "splu COLAMD", "cg jacobi", "pcg amg", "pcg block-jacobi")
+SOLVERS = ("splu MMD_AT_PLUS_A", "splu COLAMD", "cg jacobi", "pcg amg", "pcg two-level")
 FIT_MIN_DOFS = 3000
 TARGET_S, TARGET_DOFS = 120.0, 300_000
 
@@ -71,7 +72,7 @@ def _pcg_solver(name: str, full, rtol: float):
     """The core's CG path on the full model; solve(b) takes and returns free-DOF vectors."""
     K, fixed, points, free = full
     saved = iterative.pyamg
-    if name == "pcg block-jacobi":
+    if name == "pcg two-level":
         iterative.pyamg = None
     elif saved is None:
         raise RuntimeError("pyamg is not installed")
@@ -88,10 +89,7 @@ def _pcg_solver(name: str, full, rtol: float):
         info["iterations"] = solver.iterations[0]
         return x
     solve.info = info
-    mats = [solver._pcg.A]
-    mats += [getattr(lvl, k) for lvl in solver._pcg.hierarchy.levels for k in "APR" if hasattr(lvl, k)] \
-        if solver._pcg.amg else [solver._pcg._precondition.__self__]
-    return solve, sum(m.nnz for m in mats), solver._pcg.memory_bytes()
+    return solve, sum(m.nnz for m in solver._pcg.matrices()), solver._pcg.memory_bytes()
 
 
 def setup_solver(name: str, A, rtol: float, full=None):

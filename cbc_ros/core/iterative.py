@@ -7,8 +7,9 @@ search direction, the residual and the preconditioned residual stay zero, which 
 remaining DOFs with the lifted right-hand side the caller passes.
 
 Preconditioner: one V-cycle of smoothed-aggregation algebraic multigrid (pyamg, optional) with the
-rigid-body modes as near-null space; without pyamg, the inverses of the nodal diagonal blocks
-(block Jacobi), which converges too but needs many more iterations (docs/bench/scaling.md).
+rigid-body modes as near-null space; without pyamg, a two-level cycle on geometric aggregates when the
+node coordinates are known (:mod:`.twolevel`), else the inverses of the nodal diagonal blocks (block
+Jacobi), which converges too but needs many more iterations (docs/bench/scaling.md).
 """
 from __future__ import annotations
 
@@ -17,6 +18,8 @@ import logging
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
+
+from .twolevel import two_level
 
 try:                                        # optional: the core works without it
     import pyamg
@@ -65,11 +68,12 @@ class PcgSolver:
     """CG on ``K`` with the DOFs where ``held`` (bool, (n,)) is True kept at zero.
 
     modes: near-null space (n, r) for the aggregation (rigid-body modes) or None; block: DOFs per node;
-    amg: use pyamg (default: when importable); maxiter: CG iterations per right-hand side.
+    amg: use pyamg (default: when importable); points: node coordinates (n / block, block) for the
+    two-level preconditioner used without pyamg; maxiter: CG iterations per right-hand side.
     """
 
     def __init__(self, K: sp.spmatrix, held: np.ndarray, modes=None, block: int = 1, rtol: float = RTOL,
-                 amg: bool | None = None, maxiter: int | None = None):
+                 amg: bool | None = None, maxiter: int | None = None, points=None):
         n = K.shape[0]
         if not rtol > 0:
             raise ValueError(f"rtol must be > 0, got {rtol}")
@@ -85,9 +89,19 @@ class PcgSolver:
         self.amg = amg_available() if amg is None else bool(amg)
         if self.amg and pyamg is None:
             raise ValueError("amg=True needs pyamg, which is not importable")
-        self.method = "amg-pcg" if self.amg else ("block-jacobi-pcg" if block > 1 else "jacobi-pcg")
-        self._precondition = self._amg(modes, block) if self.amg else _block_jacobi(A, block)
-        self.maxiter = maxiter or (1000 if self.amg else 20000)
+        coarse = not self.amg and points is not None and block > 1 and np.shape(points) == (n // block, block)
+        self.method = "amg-pcg" if self.amg else "two-level-pcg" if coarse else \
+            "block-jacobi-pcg" if block > 1 else "jacobi-pcg"
+        if self.amg:
+            self._precondition = self._amg(modes, block)
+        else:
+            self._precondition = _block_jacobi(A, block)
+            if coarse:
+                try:
+                    self._precondition = two_level(A, self._precondition.__self__, np.asarray(points, float), keep)
+                except RuntimeError as exc:
+                    raise PcgError(str(exc)) from exc
+        self.maxiter = maxiter or (1000 if self.amg or coarse else 20000)
         self.iterations: list[int] = []
         self.residuals: list[float] = []
 
@@ -113,13 +127,19 @@ class PcgSolver:
 
     def memory_bytes(self) -> int:
         """Bytes of the operator and the preconditioner (the AMG hierarchy's matrices)."""
+        return int(sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes for m in self.matrices()))
+
+    def matrices(self) -> list:
+        """The sparse matrices CG and its preconditioner keep (operator, hierarchy or factor)."""
         mats = [self.A]
         if self.amg:
             for lvl in self.hierarchy.levels:
-                mats += [getattr(lvl, k) for k in ("A", "P", "R") if hasattr(lvl, k)]
+                mats += [getattr(lvl, k) for k in ("A", "P", "R") if getattr(lvl, k, None) is not None]
+        elif hasattr(self._precondition, "matrices"):
+            mats += [*self._precondition.matrices, self._precondition.factor.L, self._precondition.factor.U]
         else:
             mats.append(self._precondition.__self__)
-        return int(sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes for m in mats if m is not None))
+        return mats
 
     def solve(self, b: np.ndarray, pinned=None) -> np.ndarray:
         """Solutions (n,) or (n, k) for right-hand sides ``b``, zero at the held DOFs and at the DOF indices

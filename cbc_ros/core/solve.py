@@ -81,7 +81,8 @@ class LinearSolver:
     (default :data:`DIRECT_MAX_DOFS`) are solved by preconditioned CG to the relative residual ``rtol``
     (:mod:`.iterative`); ``points`` (n_nodes, dim), the node coordinates, give its AMG the rigid-body
     modes (without them it uses the nodal translations only, and converges more slowly).
-    ``method``: 'direct', 'amg-pcg', 'block-jacobi-pcg' or 'jacobi-pcg'.
+    Without pyamg, ``points`` also give a two-level preconditioner (else block Jacobi, many more iterations).
+    ``method``: 'direct', 'amg-pcg', 'two-level-pcg', 'block-jacobi-pcg' or 'jacobi-pcg'.
     """
 
     def __init__(self, K: sp.spmatrix, fixed_dofs=(), *, points=None, direct_max_dofs: int | None = None,
@@ -101,7 +102,7 @@ class LinearSolver:
         if self.free.size > (DIRECT_MAX_DOFS if direct_max_dofs is None else direct_max_dofs):
             modes, block = near_null_space(K, points)
             try:
-                self._pcg = PcgSolver(K, ~mask, modes, block, rtol)
+                self._pcg = PcgSolver(K, ~mask, modes, block, rtol, points=points)
             except PcgError as exc:
                 raise SolveError(str(exc)) from exc
             self.method = self._pcg.method
