@@ -107,6 +107,12 @@ def test_threshold_dispatch(box, monkeypatch):
     assert LinearSolver(K, fixed).iterations == []                          # none yet
     monkeypatch.setattr(solve_mod, "DIRECT_MAX_DOFS", n_free)
     assert LinearSolver(K, fixed).method == "direct"
+    # Springs to ground (an ROI's compliance): no near-null space, so the default threshold factorises it.
+    springs = K + sp.diags(np.full(K.shape[0], 1e-3 * K.diagonal().max()))
+    monkeypatch.setattr(solve_mod, "DIRECT_MAX_DOFS", 10)
+    assert LinearSolver(springs, ()).method == "direct"
+    assert LinearSolver(springs, (), direct_max_dofs=10).method.endswith("pcg")
+    assert LinearSolver(springs, (), points=mesh.points).method.endswith("pcg")
 
 
 def test_unheld_model_is_singular(preconditioner):

@@ -80,7 +80,9 @@ class LinearSolver:
     solve (value 0 unless given to :meth:`solve`).  Models of more than ``direct_max_dofs`` free DOFs
     (default :data:`DIRECT_MAX_DOFS`) are solved by preconditioned CG to the relative residual ``rtol``
     (:mod:`.iterative`); ``points`` (n_nodes, dim), the node coordinates, give its AMG the rigid-body
-    modes (without them it uses the nodal translations only, and converges more slowly).
+    modes (without them it uses the nodal translations only, and converges more slowly).  Under the
+    default threshold a matrix with neither (one that resists nodal translations, e.g. with springs, or
+    whose DOFs are not node-major) is factorised at any size; an explicit ``direct_max_dofs`` forces CG.
     Without pyamg, ``points`` also give a two-level preconditioner (else block Jacobi, many more iterations).
     ``method``: 'direct', 'amg-pcg', 'two-level-pcg', 'block-jacobi-pcg' or 'jacobi-pcg'.
     """
@@ -99,8 +101,11 @@ class LinearSolver:
         self._free_pos = np.full(n, -1)
         self._free_pos[self.free] = np.arange(self.free.size)
         self._extra_cache = self._pcg = None
-        if self.free.size > (DIRECT_MAX_DOFS if direct_max_dofs is None else direct_max_dofs):
-            modes, block = near_null_space(K, points)
+        modes, block = near_null_space(K, points) if self.free.size > (
+            DIRECT_MAX_DOFS if direct_max_dofs is None else direct_max_dofs) else (None, 0)
+        # The default threshold switches to CG only with a near-null space for its preconditioner (points, or
+        # a stiffness that does not resist nodal translations); other matrices are factorised at any size.
+        if block and (modes is not None or direct_max_dofs is not None):
             try:
                 self._pcg = PcgSolver(K, ~mask, modes, block, rtol, points=points)
             except PcgError as exc:

@@ -59,7 +59,7 @@ class PhantomScanner(Node):
         self.scene = scene = scene_from_config(scene_config(p))
         self._frame, self._tol, self._dtype = p["frame_id"], p["position_tolerance"], float_type(p)
         d = scene.dim
-        self.solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, d))
+        self.solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, d), points=scene.full.points)
         self.locator = Locator(scene.roi.mesh)
         self.probes = probe_nodes(scene, p["palpation_points"])
         self.directions = palpation_directions(d, p["palpation_grid"])
