@@ -141,11 +141,13 @@ def measure(name: str, A, b, rtol: float, repeat: int = 5, full=None, reference=
 
 def _predict(solver: str, points, dofs: int, nnz: int) -> float:
     """Set-up + query seconds at (dofs, nnz) from the last measured (dofs, nnz, seconds) points: for cg,
-    work ~ nnz x iterations with iterations ~ sqrt(condition) ~ 1/h ~ DOFs^(1/3); for splu, the power law
-    through the last two sizes (at least linear)."""
+    work ~ nnz x iterations with iterations ~ sqrt(condition) ~ 1/h ~ DOFs^(1/3); for pcg, work ~ nnz;
+    for splu, the power law through the last two sizes (at least linear)."""
     if not points:
         return 0.0
     n2, z2, t2 = points[-1]
+    if solver.startswith("pcg"):                # iterations about constant in size (multilevel)
+        return t2 * nnz / z2
     if solver.startswith("cg"):
         return t2 * (nnz / z2) * (dofs / n2) ** (1.0 / 3.0)
     if len(points) < 2:
