@@ -24,7 +24,7 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-meshio</exec_depend>
   <!-- Optional, so not declared: python3-pyamg (Debian/Ubuntu package) speeds up full models above
-       core.solve.DIRECT_MAX_DOFS free DOFs (AMG-preconditioned CG; without it block-Jacobi CG).
+       core.solve.DIRECT_MAX_DOFS free DOFs (AMG-preconditioned CG; without it the core's own two-level CG).
        rosdistro has no rosdep key for it, and format 3 has no optional dependency tag. -->
 
   <test_depend>python3-pytest</test_depend>
