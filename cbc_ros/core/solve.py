@@ -87,6 +87,10 @@ class LinearSolver:
     ``method``: 'direct', 'amg-pcg', 'two-level-pcg', 'block-jacobi-pcg' or 'jacobi-pcg'.
     """
 
+    # Class defaults, so that subclasses that set up their own direct solve (LowRankSolver) need not call __init__.
+    _pcg = None
+    method = "direct"
+
     def __init__(self, K: sp.spmatrix, fixed_dofs=(), *, points=None, direct_max_dofs: int | None = None,
                  rtol: float = RTOL):
         K = sp.csr_matrix(K)
@@ -112,7 +116,6 @@ class LinearSolver:
                 raise SolveError(str(exc)) from exc
             self.method = self._pcg.method
             return
-        self.method = "direct"
         K_f = K[self.free]
         self._Kff = K_f[:, self.free]
         self._Kfc = K_f[:, self.fixed]
