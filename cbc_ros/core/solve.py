@@ -196,8 +196,7 @@ class LinearSolver:
         u = np.zeros((self.n, k))
         u[self.fixed] = g
         if extra is not None:
-            pos, vals = self._check_extra(extra, values, k)
-            u[extra] = vals
+            u[extra] = self._check_extra(extra, values, k)[1]
         return u + self._cg(F - self.K @ u, extra)
 
     def _extra(self, uf, dofs, values, k):
