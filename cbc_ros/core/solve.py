@@ -7,8 +7,8 @@ that vary from query to query reuse the same factorisation through a small Schur
 :class:`ResponseCache` keeps such columns per DOF set for hot query loops (see :mod:`.roi`).
 
 Above :data:`DIRECT_MAX_DOFS` free DOFs, :class:`LinearSolver` solves by preconditioned conjugate
-gradients instead (:mod:`.iterative`: smoothed-aggregation AMG when pyamg is installed, block Jacobi
-otherwise); extra prescribed DOFs are then eliminated inside CG (lifted right-hand side).
+gradients instead (:mod:`.iterative`: smoothed-aggregation AMG when pyamg is installed, else a two-level
+cycle of :mod:`.twolevel` or block Jacobi); extra prescribed DOFs are then held inside CG (lifted right-hand side).
 """
 from __future__ import annotations
 
