@@ -230,7 +230,7 @@ def load_scene(params_file: Path):
     from ..ros.scanner_node import probe_nodes
     p = read_params_file(params_file)
     scene = scene_from_config(scene_config(p))
-    solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, scene.dim))
+    solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, scene.dim), points=scene.full.points)
     fields = []
     for probe in probe_nodes(scene, p["palpation_points"]):
         for direction in palpation_directions(scene.dim, p["palpation_grid"]):

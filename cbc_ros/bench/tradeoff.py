@@ -175,7 +175,7 @@ def build_models(exp, estimators) -> list:
     _, asm_full = _timed(lambda: stiffness(sc.full, sc.materials, sc.plane, sc.thickness))
     sc.K_full  # noqa: B018  (cached; its assembly is timed above)
     fixed = node_dofs(sc.fixed, exp.dim)
-    full, fact = _timed(lambda: LinearSolver(sc.K_full, fixed))
+    full, fact = _timed(lambda: LinearSolver(sc.K_full, fixed, points=sc.full.points))
     n = sc.full.n_nodes
     models = [_Model("full", "full", lambda F: full.solve(F.ravel())[0].reshape(n, -1), np.arange(n),
                      {"assembly": asm_full, "factorisation": fact, "estimation": 0.0},

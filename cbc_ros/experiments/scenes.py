@@ -70,7 +70,7 @@ class ExperimentScene:
     @cached_property
     def full_solver(self) -> LinearSolver:
         """The full model, factorised once with its fixed nodes held."""
-        return LinearSolver(self.scene.K_full, node_dofs(self.scene.fixed, self.dim))
+        return LinearSolver(self.scene.K_full, node_dofs(self.scene.fixed, self.dim), points=self.scene.full.points)
 
     def palpate(self, roi_nodes, values) -> np.ndarray:
         """Full-model ROI displacements (q, n_roi, d) for prescribed displacements ``values`` (q, k, d)
