@@ -30,7 +30,8 @@ def result(tmp_path_factory):
     params = out / "tiny.yaml"
     params.write_text(yaml.safe_dump({"/**": {"ros__parameters": PARAMS}}))
     code = bench.main(["ros", "--out", str(out), "--params-file", str(params), "--queries", "20", "--warmup", "5",
-                       "--duration", "1", "--obs-seconds", "0.5", "--fits", "1"])
+                       "--duration", "1", "--obs-seconds", "0.5", "--fits", "1",
+                       "--combined-seconds", "1"])
     assert code == 0
     return json.loads((out / "ros.json").read_text())
 
@@ -65,3 +66,13 @@ def test_estimator_takes_every_observation_and_fits_the_last(result):
 def test_every_process_exited_on_sigint(result):
     assert result["exit_codes"] == {"deformation_server": 0, "compliance_estimator": 0, "echo": 0}
     assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+
+
+def test_combined_load_accounts_for_every_message(result):
+    c = result["combined"]
+    for topic in ("observations", "force_query"):
+        t = c[topic]
+        assert t["sent"] > 0 and t["received"] + t["lost_counted"] + t["unaccounted"] == t["sent"]
+        assert t["answered"] + t["rejected"] <= t["received"]
+    q = c["force_query"]
+    assert q["answered"] + q["rejected"] + q["no_answer"] == q["sent"]

@@ -78,8 +78,9 @@ def send(rig, topic, msg):
 def check_unchanged_or_taken(rig, topic, msg, state_before):
     """State unchanged unless the node's own conversion accepts the message (then it was taken in)."""
     if topic == "observations":
-        try:                                    # the node's checks: the layout, then the assumption
+        try:                                    # the node's checks: the layout, the bound, the assumption
             obs = observation_from_cloud(msg, rig.roi, rig.srv.locator.nodes, "roi", 1e-6)
+            rig.est.bounds.check_displacements(obs.u)
             check_assumptions(rig.roi, obs.u, obs.manipulated)
             valid = True
         except (CloudError, ObservationError):
@@ -158,8 +159,9 @@ def test_malformed_query_and_compliance_leave_the_model(rig):
     assert rig.srv.model is before[2]
 
 
-def test_answers_that_do_not_fit_a_cloud_are_rejected_not_fatal(rig, capfd):
-    """1e300 m prescribed: the solve is fine, the deformed float32 positions overflow; both nodes answer empty."""
+def test_absurd_prescribed_displacement_is_rejected_not_fatal(rig, capfd):
+    """1e300 m prescribed: beyond the plausibility bound (without it the float32 positions would overflow,
+    see test_hardening); both nodes answer empty."""
     before = snapshot(rig)
     capfd.readouterr()
     msg = query_to_cloud(Header(frame_id="roi"), "displacement", [[0.0, 0.0, 1e300]], nodes=[60])
@@ -167,7 +169,7 @@ def test_answers_that_do_not_fit_a_cloud_are_rejected_not_fatal(rig, capfd):
     with pytest.raises(QueryRejected):
         future.result()
     err = capfd.readouterr().err
-    assert "overflows float32" in err and "no ground truth for query" in err
+    assert "plausibility bound" in err and "no ground truth for query" in err
     assert rig.srv.model is before[2]
 
 

@@ -190,3 +190,86 @@ def test_sigterm_before_rclpy_is_up_exits_0(tmp_path):
         code, err = proc.stop(signal.SIGTERM)
     assert early, "the process only handled SIGTERM once rclpy was loaded"
     assert code == 0 and "Traceback" not in err and "estimating" not in err, f"exit {code}\n{err}"
+
+
+@pytest.mark.parametrize("name", ["compliance_estimator", "deformation_server", "phantom_scanner"])
+def test_a_signal_at_any_moment_of_start_up_ends_the_process_cleanly(tmp_path, name):
+    """SIGINT/SIGTERM during the imports, the model build (the 3D phantom's default scene) and the first
+    seconds of spinning: exit 0, no traceback, no "Exception ignored", well within the 5 s after which
+    launch escalates to SIGTERM (the figures: docs/robustness.md).  Moments count from the first one the
+    package can act on (its ``main`` installs the handlers); the interpreter's own start comes before."""
+    params = tmp_path / "params.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    persist: false\n")
+    for delay, sig in ((0.05, signal.SIGINT), (0.4, signal.SIGTERM), (1.2, signal.SIGINT), (2.5, signal.SIGTERM)):
+        proc = Proc(name, params, tmp_path)
+        deadline = time.monotonic() + 30
+        while proc.popen.poll() is None and not _catches_sigterm(proc.popen.pid) and time.monotonic() < deadline:
+            time.sleep(0.001)
+        time.sleep(delay)                      # a moment in the process' life, not a wait for a condition
+        t0 = time.monotonic()
+        code, err = proc.stop(sig)
+        took = time.monotonic() - t0
+        assert code == 0, f"{name}, {sig.name} after {delay} s: exit {code}\n{err}"
+        assert "Traceback" not in err and "Exception ignored" not in err, err
+        assert took < 3.0, f"{name}, {sig.name} after {delay} s: {took:.2f} s to stop"
+
+
+def test_kill_9_loops_around_the_saves_never_lose_the_saved_estimate(h, tmp_path):
+    """The estimator under a stream of observations, killed with SIGKILL at random moments (among its saves
+    and journal appends), restarted: every restart restores the state file (never "ignoring state file"), and
+    the observation count it restores never goes down."""
+    from std_msgs.msg import Header
+    from cbc_ros.ros.messages import observation_to_cloud
+    params = write_params(tmp_path / "params.yaml", tmp_path / "state.json")
+    scene = scene_from_config({k[6:]: v for k, v in SMALL.items() if k.startswith("scene.")})
+    pts = scene.roi.mesh.points
+    node = h.plain_node("killer")
+    pub = node.create_publisher(PointCloud2, "observations", RELIABLE)
+    status = node.create_client(Trigger, "compliance_estimator/status")
+    rng, restored = np.random.default_rng(9), []
+    for round_ in range(4):
+        proc = Proc("compliance_estimator", params, tmp_path)
+        try:
+            assert h.spin_until(lambda: pub.get_subscription_count() > 0 and status.service_is_ready(), 30)
+            info = json.loads(h.call(status, Trigger.Request(), attempts=3).message)
+            restored.append(info["n_observations"])
+            t_end = time.monotonic() + rng.uniform(0.3, 1.2)
+            k = 0
+            while time.monotonic() < t_end:                     # about 200 observations/s
+                u = rng.normal(scale=1e-4, size=pts.shape)
+                msg = observation_to_cloud(Header(frame_id="roi"), pts, u, [5])
+                msg.header.stamp.sec, msg.header.stamp.nanosec = 100 + round_, k
+                pub.publish(msg)
+                k += 1
+                h.spin_until(lambda: False, 0.005)
+        finally:
+            code, err = proc.stop(signal.SIGKILL)
+        assert "ignoring state file" not in err and "Traceback" not in err, err
+    assert restored == sorted(restored) and restored[-1] > 0, restored
+
+
+def test_stop_under_a_query_flood_is_clean_and_prompt(h, tmp_path):
+    """SIGINT / SIGTERM while queries arrive faster than the server answers them."""
+    from std_msgs.msg import Header
+    from cbc_ros.ros.queries import query_to_cloud
+    params = write_params(tmp_path / "params.yaml", tmp_path / "state.json")
+    node = h.plain_node("flooder")
+    pub = node.create_publisher(PointCloud2, "force_query", RELIABLE)
+    msg = query_to_cloud(Header(frame_id="roi"), "force", [[0.0, 0.0, -0.01]], nodes=[60])
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        proc = Proc("deformation_server", params, tmp_path, "-p", "boundary:=bottom")
+        try:
+            assert h.spin_until(lambda: pub.get_subscription_count() > 0, 30)
+            t_end = time.monotonic() + 1.0
+            while time.monotonic() < t_end:                     # as fast as this process can publish
+                pub.publish(msg)
+            t0 = time.monotonic()
+            proc.popen.send_signal(sig)
+            for _ in range(200):                                # the flood goes on during the stop
+                pub.publish(msg)
+            code, err = proc.stop(None)
+            took = time.monotonic() - t0
+        finally:
+            proc.stop(signal.SIGKILL)
+        assert code == 0 and "Traceback" not in err and "Exception ignored" not in err, f"{sig.name}: {code}\n{err}"
+        assert took < 3.0, f"{sig.name}: {took:.2f} s to stop under a flood"

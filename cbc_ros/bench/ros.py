@@ -14,6 +14,8 @@ with the scene's parameter file, and a bare rclpy echo node (a small python subp
   queries each, interleaved in blocks so machine load affects both alike.  Target: median <= 1.5 x echo.
 - sustained: queries at 1 kHz for ``--duration`` s; sent / answered / out of order, latency, the server's
   VmRSS at the start and at the end.
+- combined (:mod:`.ros_load`): observations at 200/s while queries run at 1 kHz for ``--combined-seconds``
+  s; per topic sent / received / answered / rejected / lost (as the nodes count it) / unaccounted.
 Writes ``ros.json`` to --out and prints a markdown table.  Every process is stopped with SIGINT.
 """
 from __future__ import annotations
@@ -380,6 +382,8 @@ def table(res: dict) -> str:
         ("last observation's lag / longest interval between estimates",
          f"{f(c['last_lag_ms'])} / {f(c['max_fit_interval_ms'])} ms", "lag <= 2 intervals: no backlog"),
     ]
+    from .ros_load import rows as load_rows
+    rows += load_rows(res)
     lines = ["| figure | value | target |", "|---|---|---|"] + [f"| {r} | {v} | {t} |" for r, v, t in rows]
     return "\n".join(lines)
 
@@ -421,6 +425,9 @@ def run(args) -> dict:
             pr.reset()
         res["round_trip"] = round_trip(executor, srv, echo, args.queries)
         res["sustained"] = sustained(executor, srv, server.pid, args.duration)
+        if args.combined_seconds > 0:
+            from .ros_load import combined
+            res["combined"] = combined(executor, node, srv, scene, p, fields, spin_until, args.combined_seconds)
     finally:
         node.destroy_node()
         executor.shutdown()
@@ -441,6 +448,8 @@ def main(argv=None) -> int:
     parser.add_argument("--duration", type=float, default=60.0, help="seconds of 1 kHz queries")
     parser.add_argument("--obs-seconds", type=float, default=10.0, help="seconds of 100 Hz observations")
     parser.add_argument("--fits", type=int, default=5, help="in-process estimator fits timed")
+    parser.add_argument("--combined-seconds", type=float, default=30.0,
+                        help="seconds of 200/s observations with 1 kHz queries together (0: skip)")
     args = parser.parse_args(argv)
     res = run(args)
     (args.out / "ros.json").write_text(json.dumps(res, indent=2) + "\n")

@@ -12,14 +12,14 @@ of observations is fitted once).  A reset publishes an empty compliance cloud (t
 points; stamp: the time of the reset), so that late joiners get "no estimate" rather than the
 pre-reset one; the next observation brings a new estimate.
 Persistence (``persist``, default true): the estimate and the statistics are written to ``state_file``
-after every fit and reloaded at start-up; ``-p persist:=false`` keeps nothing (rcl cannot parse an empty
-``-p state_file:=``; in a parameter file ``state_file: ''`` also turns it off).
+after every fit, before the estimate is published (:mod:`.fit_loop`; observations are journaled before
+their fit, :mod:`.journal`), and reloaded at start-up; ``-p persist:=false`` keeps nothing (rcl cannot
+parse an empty ``-p state_file:=``; in a parameter file ``state_file: ''`` also turns it off).
 """
 from __future__ import annotations
 
 import json
 import os
-import time
 
 from rclpy.node import Node
 from scipy.spatial import cKDTree
@@ -30,9 +30,13 @@ from std_srvs.srv import Trigger
 from ..core.assumptions import check_assumptions
 from ..core.estimators import ObservationError
 from ..core.scenes import roi_from_config
-from . import diagnostics, state
+from . import diagnostics, persist, state
+from .bounds import PARAMS as BOUNDS, Bounds
+from .fit_loop import FitLoop
+from .journal import Journal, replay_items
 from .messages import compliance_to_cloud, observation_from_cloud
 from .padding_messages import padding_to_cloud, warm_up
+from .overload import LossMeter
 from .params import MODELS, SCENE, Spec, check_estimator_model, choice, declare, expand, scene_config
 from .point_cloud import CloudError
 from .runtime import LATCHED, RELIABLE, BatchWorker
@@ -62,7 +66,7 @@ class ComplianceEstimator(Node):
     def __init__(self, **kwargs):
         super().__init__(self.NAME, **kwargs)
         os.environ.setdefault("ROS_HOME", os.path.expanduser("~/.ros"))
-        p = declare(self, SCENE + PARAMS)
+        p = declare(self, SCENE + PARAMS + BOUNDS)
         self._kind, model = choice(p, "estimator", state.ESTIMATORS), choice(p, "model", MODELS)
         check_estimator_model(self._kind, model)
         self._padding = model == "padding"
@@ -71,42 +75,78 @@ class ComplianceEstimator(Node):
         self._path = expand(p["state_file"]) if p["persist"] and p["state_file"] else ""
         self.estimator = state.make_estimator(self._kind, self.roi, model, p["alpha"])
         self._tree = cKDTree(self.roi.mesh.points)
-        self.n_received = self.n_rejected = self.n_persist_errors = 0
+        self.bounds = Bounds.from_params(self.roi, p)
+        self.n_received = self.n_rejected = 0
         self.latest = None                      # (Compliance, stamp) last published
         self._pub = self.create_publisher(PointCloud2, "compliance", LATCHED)
-        self._restore()
-        self._worker = BatchWorker(self._handle, self._on_error, "compliance-fit")
+        self.meter = LossMeter(self.get_logger())
+        self._journal = Journal(self._path) if self._path else None
+        replay = self._restore()
+        warm = (lambda: warm_up(self.roi, self.estimator.thicknesses)) if self._padding else None
+        self._loop = FitLoop(self.estimator, self._path, self._publish, self.get_logger(), warm, self._journal)
+        self._worker = BatchWorker(self._loop.handle, self._on_error, "compliance-fit")
         if self._padding:
             self._worker.put(("warm",))           # the padding basis (seconds in 3D) before the first fit
-        self.create_subscription(PointCloud2, "observations", self._on_observation, RELIABLE)
+        if replay:
+            self._worker.put(("replay", replay))
+        self.create_subscription(PointCloud2, "observations", self.meter.wrap("observations", self._on_observation),
+                                 RELIABLE)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_service(Trigger, "~/status", self._on_status)
         diagnostics.attach(self, p["diagnostics_period"], diagnostics.estimator_status)
         self.get_logger().info(f"estimating {p['model']} compliance ({self._kind}) on {self.roi.interface.size} "
                                f"interface nodes of a {self.roi.mesh.n_nodes}-node ROI")
 
-    def _restore(self):
+    def _restore(self) -> list:
+        """Load the state file, publish its estimate; the journal's newer observations to replay."""
         if not self._path:
-            return
+            return []
+        if persist.clean_stale(self._path):
+            self.get_logger().warning(f"removed {persist.tmp_path(self._path)}, left by an interrupted save")
         try:
             comp = state.load(self._path, self.estimator)
-        except (ValueError, KeyError, TypeError, OSError) as exc:
-            self.get_logger().warning(f"ignoring state file {self._path}: {exc}")
+            msg = comp is not None and self._cloud(comp, comp.meta["stamp"])   # a file the cloud refuses: ignored
+        except Exception as exc:  # noqa: BLE001  (whatever is wrong with the file, the node starts without it)
+            self.get_logger().warning(f"ignoring state file {self._path}: {type(exc).__name__}: {exc}")
             self.estimator.reset()
-            return
+            comp = None
+        else:
+            self._restored(comp, msg)
+        return self._replayable(comp)
+
+    def _restored(self, comp, msg):
         if comp is not None:
-            stamp = comp.meta.get("stamp", [0, 0])
-            self._publish(comp, stamp)
+            self._pub.publish(msg)
+            self.latest = (comp, list(comp.meta["stamp"]))
             self.get_logger().info(f"restored {self.estimator.n_observations} observations from {self._path}")
+
+    def _replayable(self, comp) -> list:
+        after = comp.meta.get("journal_seq", 0) if comp is not None else 0
+        try:
+            records, problem = self._journal.read(self.roi.mesh.n_nodes, self.roi.dim, after)
+        except OSError as exc:
+            records, problem = [], f"unreadable ({exc})"
+        items, bad = replay_items(records, self.bounds, self.roi.mesh.n_nodes)
+        if problem or bad:
+            self.get_logger().warning(f"journal {self._journal.path}: {bad} record(s) left out"
+                                      f"{'; ' + problem if problem else ''}")
+        if items:
+            self.get_logger().info(f"replaying {len(items)} journaled observation(s) not yet in {self._path}")
+        return items
 
     def _on_observation(self, msg):
         self.n_received += 1
         try:
             obs = observation_from_cloud(msg, self.roi, self._tree, self._frame, self._tol)
+            self.bounds.check_displacements(obs.u)
             check_assumptions(self.roi, obs.u, obs.manipulated, self._load_tol)
         except (CloudError, ObservationError) as exc:
             self.n_rejected += 1
             self.get_logger().warning(f"observation dropped: {exc}")
+            return
+        except Exception as exc:  # noqa: BLE001  (whatever a parser raises, the node stays up)
+            self.n_rejected += 1
+            self.get_logger().warning(f"observation dropped: {type(exc).__name__}: {exc}")
             return
         self._worker.put(("obs", obs, (msg.header.stamp.sec, msg.header.stamp.nanosec)))
 
@@ -121,58 +161,36 @@ class ComplianceEstimator(Node):
         response.message = json.dumps({"n_observations": self.estimator.n_observations,
                                        "received": self.n_received, "rejected": self.n_rejected,
                                        "estimator": self._kind, "model": self.estimator.model,
-                                       "stamp": latest, "interface_nodes": int(self.roi.interface.size)})
+                                       "stamp": latest, "interface_nodes": int(self.roi.interface.size),
+                                       **self._loop.status(), "bounds": self.bounds.as_dict(),
+                                       **self.meter.status()})
         return response
 
-    def _handle(self, items):
-        stamp, fresh = None, False
-        for item in items:
-            if item[0] == "warm":
-                warm_up(self.roi, self.estimator.thicknesses)
-            elif item[0] == "reset":
-                self.estimator.reset()
-                stamp, fresh = None, False
-                if self._path:
-                    state.remove(self._path)
-                self._publish(None, self._now())
-                self.get_logger().info("reset: every observation forgotten, empty compliance published")
-            else:
-                self.estimator.update(item[1].u, item[1].manipulated)
-                stamp, fresh = item[2], True
-        if not fresh:
-            return
-        t0 = time.monotonic()
-        comp = self.estimator.estimate()
-        self._publish(comp, stamp)
-        self.get_logger().info(f"estimate of {self.estimator.n_observations} observation(s) published (stamp "
-                               f"{list(stamp)}, fit {time.monotonic() - t0:.2f} s)", throttle_duration_sec=1.0)
-        if self._path:
-            self._save(comp, stamp)
-
-    def _save(self, comp, stamp):
-        try:
-            state.save(self._path, comp, self.estimator, stamp)
-        except OSError:
-            self.n_persist_errors += 1            # reported on /diagnostics; the estimate stays published
-            raise
-
-    def _publish(self, comp, stamp):
-        """Publish ``comp`` (None: the empty "no estimate" cloud) with ``stamp`` (sec, nanosec)."""
+    def _cloud(self, comp, stamp):
         header = Header(frame_id=self._frame)
         header.stamp.sec, header.stamp.nanosec = int(stamp[0]), int(stamp[1])
         if self._padding:
             labels = self.estimator.basis.labels if comp is not None else ()
-            self._pub.publish(padding_to_cloud(header, comp, labels))
-        else:
-            self._pub.publish(compliance_to_cloud(header, comp, self.roi.mesh.points))
+            return padding_to_cloud(header, comp, labels)
+        return compliance_to_cloud(header, comp, self.roi.mesh.points)
+
+    def _publish(self, comp, stamp):
+        """Publish ``comp`` (None: the empty "no estimate" cloud) with ``stamp`` (sec, nanosec; None: now)."""
+        stamp = self._now() if stamp is None else stamp
+        self._pub.publish(self._cloud(comp, stamp))
         self.latest = (comp, list(stamp)) if comp is not None else None
+
+    @property
+    def n_persist_errors(self) -> int:
+        """Failed saves (and journal appends) so far, for /diagnostics."""
+        return self._loop.n_persist_errors
 
     def _now(self):
         t = self.get_clock().now().nanoseconds
         return t // 10**9, t % 10**9
 
     def _on_error(self, exc):
-        self.get_logger().error(f"estimate not updated: {type(exc).__name__}: {exc}")
+        self.get_logger().error(f"compliance worker failed, estimate unchanged: {type(exc).__name__}: {exc}")
 
     def wait_idle(self, timeout=None) -> bool:
         """Block until every accepted observation is in the estimate (tests, scripts)."""

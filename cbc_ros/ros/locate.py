@@ -30,6 +30,7 @@ class Locator:
         self._k = min(k, len(mesh.cells))
         self.nodes = cKDTree(mesh.points)
         self.size = float(np.ptp(mesh.points, axis=0).max())
+        self._lo, self._hi = mesh.points.min(axis=0), mesh.points.max(axis=0)
 
     def weights(self, cells: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Barycentric weights (..., d + 1) of ``points`` in ``cells`` (broadcast together)."""
@@ -39,8 +40,9 @@ class Locator:
     def locate(self, points, rel_tol: float = 1e-9):
         """Containing element (q,) and weights (q, d + 1); raises OutsideMeshError for the first outside point."""
         points = np.atleast_2d(np.asarray(points, float))
+        self._check_box(points, rel_tol)
         _, cand = self._tree.query(points, k=self._k)
-        cand = cand.reshape(len(points), -1)
+        cand = np.minimum(cand.reshape(len(points), -1), len(self.cells) - 1)  # a missing neighbour is index m
         cell, best = self._best(cand, points)
         miss = np.flatnonzero(best < -rel_tol)
         for i in miss:                                         # rare: a point far from any centroid
@@ -53,6 +55,18 @@ class Locator:
             raise OutsideMeshError(f"point {i} at {points[i].tolist()} m lies outside the ROI mesh "
                                    f"({outside.size} such points)")
         return cell, np.clip(self.weights(cell, points), 0.0, None)
+
+    def _check_box(self, points, rel_tol):
+        """OutsideMeshError for the first point outside the mesh's bounding box (or not finite), before the
+        k-d tree sees it: the tree answers an infinite distance (|x| >= 1e154) with an index past the end."""
+        pad = rel_tol * max(self.size, 1.0)
+        with np.errstate(invalid="ignore"):
+            inside = np.all((points >= self._lo - pad) & (points <= self._hi + pad), axis=1)
+        if not inside.all():
+            out = np.flatnonzero(~inside)
+            i = int(out[0])
+            raise OutsideMeshError(f"point {i} at {points[i].tolist()} m lies outside the ROI mesh "
+                                   f"({out.size} such points)")
 
     def _best(self, cand, points):
         w = self.weights(cand, points[:, None, :])            # (q, k, d+1)

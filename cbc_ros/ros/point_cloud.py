@@ -22,6 +22,11 @@ _NAMES = {getattr(PointField, name): name for name, _ in _TYPES}
 _CODES = {dt.newbyteorder('='): code for code, dt in DATATYPES.items()}
 _KINDS = {'f': 'float', 'u': 'uint', 'i': 'int'}
 DUMMY_FIELD_PREFIX = 'unnamed_field'
+#: Caps on a cloud's layout, checked before anything is allocated from it: sub-fields (the sum of the
+#: fields' counts), characters of one field name, bytes of one point.
+MAX_ELEMENTS = 1024
+MAX_NAME = 256
+MAX_POINT_STEP = 1 << 16
 
 
 class CloudError(ValueError):
@@ -38,6 +43,7 @@ def dtype_from_fields(fields, point_step=None, is_bigendian=False):
     Raises CloudError for an unsupported datatype, count 0, a duplicate name, a field reaching
     past ``point_step`` or two fields sharing bytes.
     """
+    _check_layout_size(fields, point_step)
     names, formats, offsets, spans = [], [], [], []
     for i, field in enumerate(fields):
         name = field.name or f'{DUMMY_FIELD_PREFIX}_{i}'
@@ -52,9 +58,11 @@ def dtype_from_fields(fields, point_step=None, is_bigendian=False):
             names.append(f'{name}_{a}' if field.count > 1 else name)
             formats.append(base)
             offsets.append(field.offset + a * base.itemsize)
-    if len(set(names)) != len(names):
-        dup = next(n for n in names if names.count(n) > 1)
-        raise CloudError(f'duplicate field name {dup!r}')
+    seen = set()
+    for n in names:                                   # linear: a set, not names.count per name
+        if n in seen:
+            raise CloudError(f'duplicate field name {n!r}')
+        seen.add(n)
     spans.sort()
     for (_, end, name), (start, _, other) in zip(spans, spans[1:]):
         if start < end:
@@ -66,7 +74,26 @@ def dtype_from_fields(fields, point_step=None, is_bigendian=False):
     spec = {'names': names, 'formats': formats, 'offsets': offsets}
     if point_step is not None:
         spec['itemsize'] = point_step
-    return np.dtype(spec)
+    try:
+        return np.dtype(spec)
+    except (ValueError, TypeError) as exc:                 # whatever numpy refuses in a layout
+        raise CloudError(f'unusable field layout: {exc}') from exc
+
+
+def _check_layout_size(fields, point_step):
+    """Refuse a layout whose dtype would be huge before building it (cost: one pass over ``fields``)."""
+    if len(fields) > MAX_ELEMENTS:
+        raise CloudError(f'cloud has {len(fields)} fields; at most {MAX_ELEMENTS} are accepted')
+    total = 0
+    for i, field in enumerate(fields):
+        if len(field.name) > MAX_NAME:
+            raise CloudError(f'field {i} has a name of {len(field.name)} characters; at most {MAX_NAME}')
+        total += max(int(field.count), 0)
+        if total > MAX_ELEMENTS:
+            raise CloudError(f'field {field.name or i!r} has count {field.count}: the fields\' counts add up to '
+                             f'more than {MAX_ELEMENTS}')
+    if point_step is not None and point_step > MAX_POINT_STEP:
+        raise CloudError(f'point_step {point_step} exceeds {MAX_POINT_STEP} bytes')
 
 
 def _cast_column(name, values, target):
@@ -158,6 +185,8 @@ def read_structured(msg):
     The layout is validated; the result is a read-only view of ``msg.data`` in the message's
     byte order, so copy it before keeping it beyond the message.
     """
+    if msg.width * msg.height and msg.point_step < 1:
+        raise CloudError(f'point_step {msg.point_step} for {msg.width} x {msg.height} points; need at least 1')
     if msg.row_step != msg.point_step * msg.width:
         raise CloudError(f'row_step {msg.row_step} != point_step {msg.point_step} * width '
                          f'{msg.width}')

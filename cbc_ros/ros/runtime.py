@@ -21,6 +21,8 @@ RELIABLE = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST, reliability=Re
 
 _STOP = object()
 _POLL = 0.1           # s: longest wait of the spin loop before it looks at the stop flag again
+_BUILD_POLL = 0.05    # s: the same while the node is built
+STOP_WAIT = 0.3       # s: how long a stop waits for a worker's current batch
 
 
 class BatchWorker:
@@ -70,26 +72,55 @@ class BatchWorker:
         with self._idle:
             return self._idle.wait_for(lambda: self._busy == 0, timeout)
 
-    def stop(self, timeout: float = 5.0) -> None:
-        """Finish the current batch and end the thread."""
+    def stop(self, timeout: float = STOP_WAIT) -> None:
+        """End the thread after its current batch, waiting at most ``timeout`` s (a daemon: a longer batch
+        is abandoned with the process)."""
         self._queue.put(_STOP)
         self._thread.join(timeout)
 
 
+def _build(node_class):
+    """``node_class()`` on a thread, the main thread polling for a stop (a model build takes seconds and sits in
+    numpy/scipy calls that a signal handler cannot interrupt).  Returns the node, or None after a stop request
+    (the half-built node is abandoned)."""
+    result = {}
+
+    def target():
+        try:
+            result["node"] = node_class()
+        except BaseException as exc:  # noqa: BLE001  (re-raised on the main thread)
+            result["error"] = exc
+    thread = threading.Thread(target=target, name=f"{node_class.NAME}-start-up", daemon=True)
+    thread.start()
+    while thread.is_alive():
+        if startup.stop_requested():
+            return None
+        thread.join(_BUILD_POLL)
+    if "error" in result:
+        raise result["error"]
+    return result["node"]
+
+
 def run(node_class, args=None) -> int:
-    """Init rclpy, spin ``node_class()`` until SIGINT/SIGTERM or shutdown, then clean up.
+    """Init rclpy, build and spin ``node_class()`` until SIGINT/SIGTERM or shutdown, then clean up.
 
     Returns the exit code: 0 after a signal or shutdown, 2 when the node cannot start (bad parameters:
     a wrong type, out of range, an unknown choice; a missing mesh: one fatal log line with the reason,
     no traceback).  SIGINT and SIGTERM set :func:`.startup.stop_requested` (rclpy's own handlers are
-    off, see :mod:`.startup`), which the spin loop checks at least every ``_POLL`` seconds; before
-    ``rclpy.init`` a SIGTERM is handled by :mod:`.startup` (exit 0).
+    off, see :mod:`.startup`), which is polled every ``_BUILD_POLL`` s while the node is built (on a thread:
+    a stop then abandons the build and the process ends at once) and every ``_POLL`` s while it spins; before
+    ``rclpy.init`` a signal is handled by :mod:`.startup` (exit 0).  A worker still busy ``STOP_WAIT`` s after
+    the stop (a fit, a model build) is abandoned: the process then ends without the interpreter's
+    finalisation.  The state file is written atomically, so abandoning a save loses that save only.
     """
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     startup.release()
     node, code = None, 0
     try:
-        node = node_class()
+        node = _build(node_class)
+        if node is None:
+            rclpy.try_shutdown()
+            startup.exit_now(0)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while rclpy.ok() and not startup.stop_requested():
@@ -103,4 +134,6 @@ def run(node_class, args=None) -> int:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+    if any(t.is_alive() for t in threading.enumerate() if t is not threading.main_thread()):
+        startup.exit_now(code)                   # an abandoned worker: do not finalise under it
     return code

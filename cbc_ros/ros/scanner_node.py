@@ -25,6 +25,8 @@ from .locate import Locator
 from .messages import observation_to_cloud
 from . import diagnostics
 from .params import SCENE, SNAP, Spec, declare, follow, scene_config
+from .bounds import PARAMS as BOUNDS, Bounds
+from .overload import LossMeter
 from .point_cloud import CloudError
 from .queries import FLOAT_TYPE, deformation_to_cloud, displacements_from_cloud, float_type, forces_from_cloud
 from .runtime import RELIABLE
@@ -55,12 +57,13 @@ class PhantomScanner(Node):
 
     def __init__(self, **kwargs):
         super().__init__(self.NAME, **kwargs)
-        p = declare(self, SCENE + PARAMS)
+        p = declare(self, SCENE + PARAMS + BOUNDS)
         self.scene = scene = scene_from_config(scene_config(p))
         self._frame, self._tol, self._dtype = p["frame_id"], p["position_tolerance"], float_type(p)
         d = scene.dim
         self.solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, d), points=scene.full.points)
         self.locator = Locator(scene.roi.mesh)
+        self.bounds = Bounds.from_params(scene.roi, p)
         self.probes = probe_nodes(scene, p["palpation_points"])
         self.directions = palpation_directions(d, p["palpation_grid"])
         self.d0, self.snr, self.snap = p["palpation_magnitude"], p["snr"], p["snap_distance"]
@@ -68,10 +71,11 @@ class PhantomScanner(Node):
         self._rng = np.random.default_rng(p["seed"])
         self.n_scans = self.n_received = 0
         self._obs = self.create_publisher(PointCloud2, "observations", RELIABLE)
+        self.meter = LossMeter(self.get_logger())
         self._truth = self.create_publisher(PointCloud2, "ground_truth/deformation", RELIABLE)
         self.create_service(Trigger, "~/scan", self._on_scan)
-        self.create_subscription(PointCloud2, "ground_truth/force_query", self._on_force, RELIABLE)
-        self.create_subscription(PointCloud2, "ground_truth/displacement_query", self._on_displacement, RELIABLE)
+        for kind, callback in (("force_query", self._on_force), ("displacement_query", self._on_displacement)):
+            self.create_subscription(PointCloud2, f"ground_truth/{kind}", self.meter.wrap(kind, callback), RELIABLE)
         diagnostics.attach(self, p["diagnostics_period"], diagnostics.scanner_status)
         self.get_logger().info(f"full model of {scene.full.n_nodes} nodes; {len(self.probes)} probe node(s), "
                                f"{len(self.directions)} directions")
@@ -104,6 +108,7 @@ class PhantomScanner(Node):
     def _on_force(self, msg):
         def solve():
             f_roi = forces_from_cloud(msg, self.scene.roi, self.locator, self._frame, self._tol)
+            self.bounds.check_forces(f_roi, "nodal force")
             f = np.zeros((self.scene.full.n_nodes, self.scene.dim))
             f[self.scene.sub.node_map] = f_roi
             return self.solver.solve(f.ravel())[0]
@@ -113,6 +118,7 @@ class PhantomScanner(Node):
         def solve():
             nodes, values = displacements_from_cloud(msg, self.scene.roi, self.locator, self._frame, self._tol,
                                                     self.snap)
+            self.bounds.check_displacements(values)
             full = self.scene.sub.node_map[nodes]
             return self.solver.solve(extra_dofs=node_dofs(full, self.scene.dim), extra_values=values.ravel())[0]
         self._answer(msg, solve)
@@ -124,8 +130,9 @@ class PhantomScanner(Node):
         try:
             u = solve().reshape(-1, self.scene.dim)[self.scene.sub.node_map]
             answer = deformation_to_cloud(header, pts, u, self._dtype)     # packing can fail too (float32)
-        except (CloudError, ValueError, SolveError) as exc:
-            self.get_logger().warning(f"no ground truth for query: {exc}")
+        except Exception as exc:  # noqa: BLE001  (whatever a query raises: one warning, an empty answer)
+            reason = exc if isinstance(exc, (CloudError, ValueError, SolveError)) else f"{type(exc).__name__}: {exc}"
+            self.get_logger().warning(f"no ground truth for query: {reason}")
             answer = deformation_to_cloud(header, pts[:0], pts[:0], self._dtype)
         self._truth.publish(answer)
 

@@ -40,6 +40,8 @@ from .marker import MARKER, MARKER_PERIOD, MarkerPublisher
 from .messages import compliance_from_cloud
 from .padding_messages import MessageError, PaddingEntries, padding_from_cloud, warm_up
 from .params import MODELS, SCENE, SNAP, Spec, choice, declare, follow, scene_config
+from .bounds import PARAMS as BOUNDS, Bounds
+from .overload import LossMeter
 from .point_cloud import CloudError
 from .queries import (FLOAT_TYPE, DeformationPacker, deformation_to_cloud, displacements_from_cloud, float_type,
                       forces_from_cloud)
@@ -77,7 +79,7 @@ class DeformationServer(Node):
 
     def __init__(self, **kwargs):
         super().__init__(self.NAME, **kwargs)
-        p = declare(self, SCENE + PARAMS)
+        p = declare(self, SCENE + PARAMS + BOUNDS)
         self.boundary = choice(p, "boundary", ("cbc",) + CONVENTIONAL)
         self._model_name = choice(p, "model", MODELS)
         self.roi = roi_from_config(scene_config(p), need_interface=self.boundary == "cbc")
@@ -85,6 +87,7 @@ class DeformationServer(Node):
         self._precompute = int(p["precompute_mib"] * 2**20)
         follow(self, {"snap_distance": "snap"})
         self.locator = Locator(self.roi.mesh)
+        self.bounds = Bounds.from_params(self.roi, p)
         self._dtype = float_type(p)
         self._packer = DeformationPacker(self.roi.mesh.points, self._dtype)
         self._marker = MarkerPublisher(self, self.roi.mesh, p["marker_period"]) if p["marker"] else None
@@ -92,16 +95,18 @@ class DeformationServer(Node):
         self.n_received = self.n_rejected = 0
         self.estimate_reset = False
         self._pub = self.create_publisher(PointCloud2, "deformation", RELIABLE)
+        self.meter = LossMeter(self.get_logger())
         self._worker = BatchWorker(self._build, self._on_error, "model-build")
         if self.boundary == "cbc":
             if self._model_name == "padding":
                 self._worker.put(_WARM)           # the padding basis (seconds in 3D), before the first estimate
-            self.create_subscription(PointCloud2, "compliance", self._on_compliance, LATCHED)
+            self.create_subscription(PointCloud2, "compliance", self._on_compliance, LATCHED)  # depth 1: newest wins
         else:
             kw = conventional_boundary(self.roi, self.boundary, p["free_set"])
             self.model = Model(RoiSolver(self.roi, **kw, precompute_bytes=self._precompute), 1, self.boundary)
-        self.create_subscription(PointCloud2, "force_query", self._on_force, RELIABLE)
-        self.create_subscription(PointCloud2, "displacement_query", self._on_displacement, RELIABLE)
+        self.create_subscription(PointCloud2, "force_query", self.meter.wrap("force_query", self._on_force), RELIABLE)
+        self.create_subscription(PointCloud2, "displacement_query",
+                                 self.meter.wrap("displacement_query", self._on_displacement), RELIABLE)
         self.create_service(Trigger, "~/status", self._on_status)
         self._roi_pub = publish_roi(self, self.roi, self._frame, self._dtype)          # latched, once
         diagnostics.attach(self, p["diagnostics_period"], diagnostics.server_status)
@@ -158,12 +163,16 @@ class DeformationServer(Node):
         self.get_logger().warning(f"compliance not used, model unchanged: {type(exc).__name__}: {exc}")
 
     def _on_force(self, msg):
-        self._answer(msg, lambda model: model.solver.solve(
-            forces=forces_from_cloud(msg, self.roi, self.locator, self._frame, self._tol)))
+        def solve(model):
+            forces = forces_from_cloud(msg, self.roi, self.locator, self._frame, self._tol)
+            self.bounds.check_forces(forces, "nodal force")
+            return model.solver.solve(forces=forces)
+        self._answer(msg, solve)
 
     def _on_displacement(self, msg):
         def solve(model):
             nodes, values = displacements_from_cloud(msg, self.roi, self.locator, self._frame, self._tol, self.snap)
+            self.bounds.check_displacements(values)
             return model.solver.solve(nodes=nodes, values=values)
         self._answer(msg, solve)
 
@@ -176,10 +185,11 @@ class DeformationServer(Node):
                 raise CloudError("no compliance estimate received yet")
             u = solve(model)
             answer = self._packer.pack(header, u)                          # packing can fail too (float32)
-        except (CloudError, ValueError, SolveError) as exc:
+        except Exception as exc:  # noqa: BLE001  (whatever a query raises: one warning, an empty answer)
             self.n_rejected += 1
+            reason = exc if isinstance(exc, (CloudError, ValueError, SolveError)) else f"{type(exc).__name__}: {exc}"
             self.get_logger().warning(f"query at t={msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d} "
-                                      f"not answered: {exc}")
+                                      f"not answered: {reason}")
             empty = self.roi.mesh.points[:0]
             answer, u = deformation_to_cloud(header, empty, empty, self._dtype), None
         self._pub.publish(answer)
@@ -192,7 +202,8 @@ class DeformationServer(Node):
         stamp = list(model.stamp) if model and model.stamp is not None else None
         response.message = json.dumps({"boundary": self.boundary, "version": model.version if model else 0,
                                        "stamp": stamp, "estimate_reset": self.estimate_reset,
-                                       "received": self.n_received, "rejected": self.n_rejected})
+                                       "received": self.n_received, "rejected": self.n_rejected,
+                                       **self.meter.status()})
         return response
 
     def wait_idle(self, timeout=None) -> bool:
