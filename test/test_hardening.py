@@ -52,12 +52,13 @@ def rig(tmp_path_factory):
     r.scanner = h.add(PhantomScanner, SMALL)
     node = h.plain_node("attacker")
     r.pubs = {t: node.create_publisher(PointCloud2, t, LATCHED if t == "compliance" else RELIABLE) for t in TOPICS}
+    r.truth_pubs = {t: node.create_publisher(PointCloud2, f"ground_truth/{t}", RELIABLE)   # the scanner's own
+                    for t in TOPICS if t.endswith("query")}
     r.client = DeformationClient(node)
-    r.status = node.create_client(Trigger, "/t7/compliance_estimator/status")
     r.roi, r.points = r.srv.roi, r.srv.roi.mesh.points
     comp = Compliance(r.roi.interface, np.eye(3) * 200.0 * np.ones((r.roi.interface.size, 1, 1)))
-    for t in TOPICS:
-        h.wait_matched(r.pubs[t])
+    for pub in [*r.pubs.values(), *r.truth_pubs.values()]:
+        h.wait_matched(pub)
     r.pubs["compliance"].publish(compliance_to_cloud(Header(frame_id="roi"), comp, r.points))
     assert h.spin_until(lambda: r.srv.model is not None and r.srv.wait_idle(0))
     yield r
@@ -82,6 +83,8 @@ def deliver(rig, topic, msg, timeout=10.0):
     future = rig.client.expect(stamp, timeout=timeout) if topic.endswith("query") else None
     t0 = time.monotonic()
     rig.pubs[topic].publish(msg)
+    if topic in rig.truth_pubs:
+        rig.truth_pubs[topic].publish(msg)
     assert rig.h.spin_until(lambda: node.n_received > before and (future is None or future.done()), timeout), \
         f"{topic}: message not processed within {timeout} s"
     return time.monotonic() - t0, future

@@ -177,8 +177,10 @@ def rig(tmp_path_factory):
     node = h.plain_node("bytefuzzer")
     r.pubs = {t: node.create_publisher(PointCloud2, t, LATCHED if t == "compliance" else RELIABLE)
               for t in ("observations", "compliance", "force_query", "displacement_query")}
-    for p in r.pubs.values():
-        h.wait_matched(p, 2 if p.topic_name.endswith("query") else 1)
+    r.truth_pubs = {t: node.create_publisher(PointCloud2, f"ground_truth/{t}", RELIABLE)   # the scanner's own
+                    for t in r.pubs if t.endswith("query")}
+    for p in [*r.pubs.values(), *r.truth_pubs.values()]:
+        h.wait_matched(p)
     yield r
     h.close()
 
@@ -205,6 +207,12 @@ def _settle(rig):
         (rig.est.latest[1], rig.srv.model and rig.srv.model.stamp, rig.srv.n_rejected)
 
 
+def _publish(rig, topic, payload):
+    rig.pubs[topic].publish(payload)
+    if topic in rig.truth_pubs:
+        rig.truth_pubs[topic].publish(payload)
+
+
 UNDECODABLE = {}                         # topic -> raw messages sent that DDS cannot deserialize
 
 
@@ -221,13 +229,13 @@ def _send(rig, rng, base, topic, n, k0, taken):
             payload = cdr_bytes(rng, msg)
             msg = decode(payload)
         if msg is None:                          # DDS drops it before any callback: nothing to wait for
-            rig.pubs[topic].publish(payload)
+            _publish(rig, topic, payload)
             UNDECODABLE[topic] = UNDECODABLE.get(topic, 0) + 1
             continue
         expected += 1
         taken = taken or (not topic.endswith("query") and _accepted(rig, topic, msg))
         before = node.n_received
-        rig.pubs[topic].publish(payload)
+        _publish(rig, topic, payload)
         if topic == "compliance":               # a depth-1 topic: the newest sample replaces an unread one
             assert rig.h.spin_until(lambda: node.n_received > before, PER_MESSAGE_S), f"message {k0 + i}: {msg}"
     assert rig.h.spin_until(lambda: node.n_received - start >= expected, n * PER_MESSAGE_S), \
