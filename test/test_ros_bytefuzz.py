@@ -198,13 +198,14 @@ def _accepted(rig, topic, msg) -> bool:
         return False
 
 
-def _settle(rig):
-    """After accepted observations: spin until their estimate is in the server (or its fit was dropped)."""
-    dropped = rig.est._loop.n_dropped
+def _settle(rig, latest, srv_received):
+    """After accepted observations: spin until the server has handled the estimate they brought (taken, or
+    refused if its model cannot be built), unless their fit was dropped."""
     assert rig.est.wait_idle(10)
-    assert rig.h.spin_until(lambda: rig.est._loop.n_dropped > dropped or rig.est.latest is None or (
-        rig.srv.model is not None and rig.srv.model.stamp == tuple(rig.est.latest[1]) and rig.srv.wait_idle(0)), 10), \
-        (rig.est.latest[1], rig.srv.model and rig.srv.model.stamp, rig.srv.n_rejected)
+    if rig.est.latest is latest:                  # no new estimate (the fit failed and was rolled back)
+        return
+    assert rig.h.spin_until(lambda: rig.srv.n_received > srv_received and rig.srv.wait_idle(0), 10), \
+        (rig.est.latest[1], rig.srv.model and rig.srv.model.stamp)
 
 
 def _publish(rig, topic, payload):
@@ -255,9 +256,10 @@ def test_bytefuzz_every_subscribed_topic(rig):
                         "displacement_query": 25}
     rss0, worst, sent, k = rss(), 0.0, dict.fromkeys(base, 0), 0
     while k < N_MESSAGES:
-        t0, n_obs = time.monotonic(), rig.est.estimator.n_observations
+        t0, n_obs, latest, srv_received = (time.monotonic(), rig.est.estimator.n_observations, rig.est.latest,
+                                           rig.srv.n_received)
         if _send(rig, rng, base, "observations", sizes["observations"], k, False):
-            _settle(rig)                          # taken in: its estimate reaches the server first
+            _settle(rig, latest, srv_received)    # taken in: its estimate reaches the server first
         else:
             assert rig.est.estimator.n_observations == n_obs, f"round from message {k} changed the estimate"
         k += sizes["observations"]

@@ -25,7 +25,8 @@ class FitLoop:
         self.journal = journal
         self.n_dropped = 0                       # observations rolled back because their fit failed
         self.persist_error = None                # the last save's failure (None: the file is current)
-        self.n_saves = self.n_persist_errors = 0
+        self.n_saves = self.n_persist_errors = 0     # n_persist_errors: batches whose journal or save failed
+        self._failed = False
         self.last_save_s = None                  # duration of the last good save
 
     def handle(self, items) -> None:
@@ -58,6 +59,7 @@ class FitLoop:
         self._log.info("reset: every observation forgotten, empty compliance published")
 
     def _take(self, pending, journaled: bool = False) -> None:
+        self._failed = False
         if self.journal is not None and not journaled:
             self._journal(pending)
         t0 = time.monotonic()
@@ -81,7 +83,7 @@ class FitLoop:
             self.journal.append([(it[1].u, it[1].manipulated, it[2]) for it in pending])
         except Exception as exc:  # noqa: BLE001  (the fit goes on; the state file still follows it)
             self.persist_error = f"journal: {type(exc).__name__}: {exc}"
-            self.n_persist_errors += 1
+            self._count_failure()
             self._log.error(f"observations not journaled to {self.journal.path}: {self.persist_error}")
 
     def _save(self, comp, stamp) -> None:
@@ -93,7 +95,7 @@ class FitLoop:
             state.save(self._path, comp, self.estimator, stamp, seq)
         except Exception as exc:  # noqa: BLE001  (a full disk must not stop the estimator)
             self.persist_error = f"{type(exc).__name__}: {exc}"
-            self.n_persist_errors += 1
+            self._count_failure()
             self._log.error(f"estimate published but not saved to {self._path}: {self.persist_error}; a restart "
                             "would go back to the last saved estimate")
             return
@@ -102,6 +104,11 @@ class FitLoop:
             self.journal.clear()
         self.n_saves += 1
         self.last_save_s = time.monotonic() - t0
+
+    def _count_failure(self) -> None:
+        if not self._failed:
+            self.n_persist_errors += 1
+        self._failed = True
 
     def status(self) -> dict:
         """Fields for the node's ~/status."""
