@@ -225,12 +225,13 @@ def test_guard_bisects_a_batch_and_keeps_every_good_observation():
     assert guard.apply(est, [(1e300, ())]).estimate is None and sorted(est.obs) == [1.0, 2.0, 4.0, 8.0]
 
 
-def _saved_file(tmp_path, name="s.json"):
+def _fresh_roi():
     from cbc_ros.core.scenes import scene_from_config
-    from cbc_ros.ros.params import SCENE, scene_config
-    p = {s.name: s.default for s in SCENE}
-    p.update({k: v for k, v in SMALL.items() if k.startswith("scene.") or k in ("frame_id",)})
-    roi = scene_from_config(scene_config(p)).roi
+    return scene_from_config({k[6:]: v for k, v in SMALL.items() if k.startswith("scene.")}).roi
+
+
+def _saved_file(tmp_path, name="s.json"):
+    roi = _fresh_roi()
     est = state.make_estimator("equation_error", roi, "diag", 0.0)
     est.update(np.random.default_rng(2).normal(scale=1e-4, size=roi.mesh.points.shape), [5])
     path = tmp_path / name
@@ -267,14 +268,6 @@ def test_case6_every_field_of_the_state_file_is_validated(tmp_path, case):
     est = state.make_estimator("equation_error", _fresh_roi(), "diag", 0.0)
     with pytest.raises(ValueError):
         state.load(str(path), est)
-
-
-def _fresh_roi():
-    from cbc_ros.core.scenes import scene_from_config
-    from cbc_ros.ros.params import SCENE, scene_config
-    p = {s.name: s.default for s in SCENE}
-    p.update({k: v for k, v in SMALL.items() if k.startswith("scene.")})
-    return scene_from_config(scene_config(p)).roi
 
 
 def test_case6_estimator_with_a_bad_stamp_in_its_state_file_starts_empty(tmp_path, capfd):
