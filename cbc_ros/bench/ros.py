@@ -401,7 +401,9 @@ def run(args) -> dict:
     procs = Procs(args.out)
     ros_args = ["--ros-args", "--params-file", str(params)]
     rclpy.init()
-    node, res = Node("cbc_bench_ros"), {"params_file": str(params), "domain_id": os.environ["ROS_DOMAIN_ID"]}
+    shipped = params.parent == share                   # results name a shipped file by its package path only
+    node, res = Node("cbc_bench_ros"), {"params_file": f"config/{params.name}" if shipped else params.name,
+                                        "domain_id": os.environ["ROS_DOMAIN_ID"]}
     res["loadavg_start"] = os.getloadavg()
     executor = SingleThreadedExecutor()
     executor.add_node(node)

@@ -17,7 +17,7 @@ coarse DOFs a that the free DOFs reach (j: read only at the probe) this is the S
 ``(S_aa^-1 - a I + C_aa) V_a = S_aa^-1 V0_a - C_aj V0_j``, and the output error is, up to a constant,
 ``|La - B (V0_a - V_a) Gh|^2`` with ``G = Gh Gh^T``, ``B = Lt S_aa^-1``, ``Lt^T Lt = Z_a^T Z_a`` and ``La`` the
 projection of the observations onto Z's range: every loss evaluation is one c x c Cholesky factorisation,
-whatever the ROI's size.  The fit is a bounded Gauss-Newton (:meth:`PaddingEstimator._gauss_newton`),
+whatever the ROI's size.  The fit is a bounded Gauss-Newton (:func:`~cbc_ros.core.gauss_newton.bounded_gauss_newton`),
 its Jacobian ``-B (S_aa^-1 - a I + C_aa)^-1 (C_k V Gh)_a`` per modulus.  A few dozen weights against
 thousands of observed displacements: the fit is well determined by the d independent fields of a single
 probe node, and noise averages out instead of being fitted.
@@ -28,11 +28,11 @@ import logging
 
 import numpy as np
 import scipy.linalg as sla
-import scipy.optimize as so
 
 import scipy.sparse as sp
 
 from .compliance import CoupledCompliance
+from .gauss_newton import bounded_gauss_newton
 from .output_error import OutputErrorEstimator
 from .padding import THICKNESSES, cached_basis, label_key
 from .surface import MAX_NODES
@@ -200,45 +200,14 @@ class PaddingEstimator:
         self._fit_sets = [self._reduce(key, stats) for key, stats in sets.items()]
         self._last = None
         self._offset = sum(entry[-1] for entry in self._fit_sets) / self._norm
-        theta, iterations, converged = self._gauss_newton(self._start(len(basis.labels)))
+        theta, iterations, converged = bounded_gauss_newton(self._evaluate, self._start(len(basis.labels)),
+                                                            _FLOOR, _CEIL, _RTOL, self.max_iter, self._offset)
         weights = self._E * theta
         meta = {"estimator": "padding", "n_observations": self.n_observations, "iterations": iterations,
                 "converged": converged, "loss": self._loss(theta),
                 "weights_Pa": {label_key(lb): float(w) for lb, w in zip(basis.labels, weights)},
                 "rank_deficient_nodes": []}
         return basis.compliance(weights, self.roi.dim, meta)
-
-    def _gauss_newton(self, theta):
-        """Bounded Gauss-Newton with Levenberg-Marquardt damping: each step solves the linearised problem
-        ``min |J s + r|^2 + mu |D s|^2`` subject to ``theta + s >= floor`` exactly (bounded-variable least
-        squares, so the active bounds are found in one step), and is taken when it lowers the loss.
-        Stops when a step changes the loss by less than ``_RTOL`` of it or moves theta by less than
-        ``1e-9`` of its size.  Returns ``(theta, iterations, converged)``."""
-        r, J = self._evaluate(theta, True)
-        f, mu = float(r @ r), 1e-3
-        for it in range(1, self.max_iter + 1):
-            D = np.sqrt(np.maximum(np.einsum("ij,ij->j", J, J), 1e-300))
-            while True:
-                A = np.vstack([J, np.sqrt(mu) * np.diag(D)])
-                b = np.concatenate([-r, np.zeros(len(theta))])
-                step = so.lsq_linear(A, b, bounds=(_FLOOR - theta, _CEIL - theta), method="bvls").x
-                trial = np.clip(theta + step, _FLOOR, _CEIL)
-                r_new, _ = self._evaluate(trial, False)
-                f_new = float(r_new @ r_new)
-                if f_new <= f or mu > 1e12:
-                    break
-                mu *= 8.0
-            if f_new > f:
-                return theta, it, True                      # no descent left at any damping: a minimum
-            small = f - f_new <= _RTOL * max(f + self._offset, 1e-300) or \
-                np.linalg.norm(trial - theta) <= 1e-9 * np.linalg.norm(trial)
-            theta, mu = trial, max(mu / 4.0, 1e-12)
-            log.debug('gauss-newton %d: loss %.12g', it, f_new + self._offset)
-            if small:
-                return theta, it, True
-            r, J = self._evaluate(theta, True)
-            f = float(r @ r)
-        return theta, self.max_iter, False
 
     def _start(self, k: int) -> np.ndarray:
         """Equal weights at the best of a few overall scales (the loss is far from convex in the scale)."""

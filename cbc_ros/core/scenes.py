@@ -33,6 +33,7 @@ from .mesh_io import mesh_from_meshio, read_file
 from .node_sets import with_node_sets
 from .scene import RoiModel, Scene
 from .submodel import cells_in_box
+from .padding import AXES, face_groups
 from .surface import interface_surface
 
 log = logging.getLogger(__name__)
@@ -197,7 +198,6 @@ def conventional_boundary(roi: RoiModel, name: str, free_set: str = "skin") -> d
             raise ValueError(f"boundary 'all' needs node set {free_set!r} (have {sorted(roi.mesh.node_sets)})")
         held = np.setdiff1d(roi.mesh.boundary_nodes(), roi.mesh.node_sets[free_set])
         return {"fixed": [held], "normal": []}
-    from .padding import AXES, face_groups            # the padding's face groups (import: padding needs scenes' Scene)
     surf, nodes = interface_surface(roi)
     groups = face_groups(surf.normals, surf.frame)
     d = roi.dim
