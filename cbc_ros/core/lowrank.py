@@ -21,17 +21,18 @@ from .solve import LinearSolver, SolveError, factorize
 class LowRankSolver(LinearSolver):
     """:class:`~cbc_ros.core.solve.LinearSolver` (no fixed DOFs) for ``A + U C U^T``.
 
-    A: (n, n) sparse SPD or PSD; U: (n, c) sparse; C: (c, c) dense symmetric PSD.  Extra prescribed DOFs
-    and reactions work as in the base class.
+    A: (n, n) sparse SPD or PSD; U: (n, c) sparse; C: (c, c) dense symmetric PSD; coords: (n, dim)
+    positions of the unknowns, for the factorisation's ordering (:func:`~cbc_ros.core.solve.factorize`).
+    Extra prescribed DOFs and reactions work as in the base class.
     """
 
-    def __init__(self, A: sp.spmatrix, U: sp.spmatrix, C: np.ndarray):
+    def __init__(self, A: sp.spmatrix, U: sp.spmatrix, C: np.ndarray, coords=None):
         A, U = sp.csr_matrix(A), sp.csc_matrix(U)
         n, c = U.shape
         self.alpha = float(np.median(np.diag(C))) if c else 0.0
         if not self.alpha > 0.0:
             raise SolveError("low-rank compliance has no positive diagonal entry")
-        base = factorize((A + self.alpha * (U @ U.T)).tocsc())
+        base = factorize((A + self.alpha * (U @ U.T)).tocsc(), coords=coords)
         self._Z = base(U.toarray())
         self._U = U
         E = C - self.alpha * np.eye(c)

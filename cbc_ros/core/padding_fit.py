@@ -111,7 +111,7 @@ class PaddingEstimator:
         free = self._stats.free_dofs(np.asarray(key))
         Pf, Pm = P[:, free], P[:, m]
         K_f = K[free]
-        solve = factorize((K_f[:, free] + alpha * (Pf.T @ Pf)).tocsc())
+        solve = factorize((K_f[:, free] + alpha * (Pf.T @ Pf)).tocsc(), coords=self.roi.mesh.points[free // d])
         Z = solve(Pf.T.toarray())
         X0 = solve(-(K_f[:, m] + alpha * (Pf.T @ Pm)).toarray())
         S = Pf @ Z

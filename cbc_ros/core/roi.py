@@ -93,7 +93,9 @@ class RoiSolver:
             self._check_held(A)
         if low_rank:
             Ar = None
-            self._solver = LowRankSolver((self.T.T @ roi.K @ self.T).tocsr(), (self.T.T @ P.T).tocsc(), C)
+            node_of_col = self.T.tocsc().indices[self.T.tocsc().indptr[:-1]] // d     # each reduced DOF's node
+            self._solver = LowRankSolver((self.T.T @ roi.K @ self.T).tocsr(), (self.T.T @ P.T).tocsc(), C,
+                                         roi.mesh.points[node_of_col])
         else:
             Ar = (self.T.T @ A @ self.T).tocsr()
             self._solver = LinearSolver(Ar, ())

@@ -21,6 +21,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .iterative import RTOL, PcgError, PcgSolver, near_null_space
+from .ordering import ND_MIN_DOFS, nested_dissection
 
 log = logging.getLogger(__name__)
 
@@ -29,14 +30,25 @@ class SolveError(RuntimeError):
     """A system that cannot be solved (singular, not positive definite, non-finite result)."""
 
 
-def factorize(A: sp.spmatrix, ordering: str = "MMD_AT_PLUS_A"):
+def factorize(A: sp.spmatrix, ordering: str = "MMD_AT_PLUS_A", coords=None):
     """Sparse LU of a symmetric positive definite matrix; returns a callable ``solve(b)``.
 
     Symmetric mode with no pivoting keeps the fill of a Cholesky-like factorisation; a zero or
-    non-finite pivot raises :class:`SolveError`.
+    non-finite pivot raises :class:`SolveError`.  With ``coords`` (n, dim: each unknown's position) and
+    at least :data:`~cbc_ros.core.ordering.ND_MIN_DOFS` unknowns, the unknowns are put in geometric
+    nested-dissection order first (:mod:`.ordering`: less fill than minimum degree on large 3D meshes).
     """
     if A.shape[0] == 0:
         return lambda b: np.zeros_like(b, dtype=float)
+    if coords is not None and A.shape[0] >= ND_MIN_DOFS:
+        p = nested_dissection(A, np.asarray(coords, float))
+        inner = factorize(sp.csr_matrix(A)[p][:, p], "NATURAL")
+
+        def solve(b):
+            x = np.empty_like(np.asarray(b, dtype=float))
+            x[p] = inner(np.asarray(b, dtype=float)[p])
+            return x
+        return solve
     try:
         lu = spla.splu(sp.csc_matrix(A), permc_spec=ordering, diag_pivot_thresh=0.0,
                        options={"SymmetricMode": True})
