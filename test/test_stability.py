@@ -374,7 +374,7 @@ def check_estimate(c: Compliance):
 # Error bars relative to a free interface: (node-wise estimators, the padding model).  Node-wise springs
 # have a parameter per interface DOF and fit one observation almost exactly; the dozen padding moduli
 # cannot follow this small scene's two-material exterior as closely (measured: 0.32 and 0.49 of free),
-# which is the price of a model that transfers to unobserved probes (README, "Choosing an estimator").
+# which is the price of a model that transfers to unobserved probes (docs/results.md, "Choosing an estimator").
 FIT_BAR = (0.1, 0.5)
 HELD_OUT_BAR = (0.3, 0.6)
 

@@ -2,7 +2,7 @@
 
 Node-wise springs cannot carry load from one interface node to another, and with the few independent
 observations a probe gives (one node: d fields) no fit can make them transfer to another probe site
-(README, "Choosing an estimator").  This module builds a small dictionary of coupled, symmetric PSD
+(docs/results.md, "Choosing an estimator").  This module builds a small dictionary of coupled, symmetric PSD
 interface stiffnesses ``C_k`` (N/m per Pa of modulus) that an estimator combines with non-negative
 weights (moduli, Pa): ``C = sum_k w_k C_k`` (:mod:`.padding_fit`).
 
@@ -15,7 +15,7 @@ tangential to it (*shear-held*, ``-x:z``: the far face of the ``-x`` faces keeps
 zero and slides freely in x and y).  A padding held below and free at the sides carries a side's
 vertical load down to its base, as surrounding tissue does; a shear-held side carries vertical load
 through shear without resisting the side's lateral bulging, which a fully held far face would (on the 3D
-phantom the shear-held variants took the deep needle's error from 13.2 % to 1.7 %, README "Choosing an
+phantom the shear-held variants took the deep needle's error from 13.2 % to 1.7 %, docs/results.md "Choosing an
 estimator").  The weights say how stiff each such path is.  The padding never enters the ROI solve: only
 its condensed ``C`` does.
 

@@ -3,7 +3,7 @@
 ``paper_diag`` / ``paper_block``: the paper's equation-error fit (PSD-constrained);
 ``oe_diag`` / ``oe_block``: the output-error (displacement-space) fit of node-wise springs;
 ``oe_padding``: the output-error fit of a coupled compliance (moduli of condensed virtual paddings).  ``DEFAULT`` is the package's
-default estimator (see README, "Choosing an estimator").
+default estimator (see docs/results.md, "Choosing an estimator").
 """
 from __future__ import annotations
 

@@ -129,7 +129,7 @@ def _jsonable(x):
 
 def differences(tables: dict, pelvis: dict | None, fraction: float = 1 / 3) -> list:
     """Figures differing from the paper's by more than ``fraction`` of the paper's figure:
-    ``[{"where", "ours", "paper"}]`` (the README explains each)."""
+    ``[{"where", "ours", "paper"}]`` (docs/results.md explains each)."""
     out = []
 
     def add(where, ours, paper):
