@@ -1,4 +1,4 @@
-"""Stability at the extremes (issue 6): every case gives an accurate answer or a clear error.
+"""Stability at the extremes: every case gives an accurate answer or a clear error.
 
 Accuracy is checked against exact answers: linear fields that linear simplices reproduce exactly (patch
 tests), the St. Venant pure-bending field, series springs, exact linearity and unit scaling, and the exact
