@@ -37,7 +37,7 @@ from std_srvs.srv import Trigger
 
 from .core.roi import delta
 from .core.interactions import NEEDLE_TIP_DISPLACEMENT as TARGET, needle_load
-from .core.scenes import roi_from_config, scene_from_config
+from .core.scene_config import roi_from_config, scene_from_config
 from .demo_plot import plot
 from .ros.client import GROUND_TRUTH, DeformationClient, scan_until_observed, topics, wait
 from .ros.params import config_file, read_params_file, scene_config

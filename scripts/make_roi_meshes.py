@@ -18,7 +18,7 @@ import numpy as np
 
 from meshgen_common import ROOT
 
-from cbc_ros.core.scenes import scene_from_config
+from cbc_ros.core.scene_config import scene_from_config
 from cbc_ros.ros.params import read_params_file, scene_config
 
 #: ROI file -> (full configuration, full mesh file or None for a box built in code).

@@ -15,7 +15,7 @@ from cbc_ros.core.padding import padding_basis
 from cbc_ros.core.padding_fit import PaddingEstimator
 from cbc_ros.core.roi import RoiSolver, delta
 from cbc_ros.core.scene import RoiModel, Scene
-from cbc_ros.core.scenes import conventional_boundary
+from cbc_ros.core.scene_config import conventional_boundary
 from cbc_ros.core.solve import LinearSolver, node_dofs
 from cbc_ros.core.surface import interface_faces
 from test_cbc_helpers import MATS, rel_err, scene, top_nodes

@@ -2,7 +2,7 @@
 import re
 
 from cbc_ros.bench import __main__ as bench
-from cbc_ros.bench.assembly import build_mesh, run
+from cbc_ros.bench.assembly_speed import build_mesh, run
 
 
 def test_dispatcher_lists_and_rejects(capsys):

@@ -226,7 +226,7 @@ def test_guard_bisects_a_batch_and_keeps_every_good_observation():
 
 
 def _fresh_roi():
-    from cbc_ros.core.scenes import scene_from_config
+    from cbc_ros.core.scene_config import scene_from_config
     return scene_from_config({k[6:]: v for k, v in SMALL.items() if k.startswith("scene.")}).roi
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from cbc_ros.core.mesh import box_mesh
 from cbc_ros.core.node_sets import with_node_sets
-from cbc_ros.core.scenes import roi_from_config, scene_from_config
+from cbc_ros.core.scene_config import roi_from_config, scene_from_config
 from cbc_ros.ros.params import resolve_mesh
 
 ROI3D = str(resolve_mesh("phantom3d_roi.vtu"))           # metres; ROI box [0.04, 0.10]^2 x [0.08, 0.16]

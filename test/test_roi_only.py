@@ -15,7 +15,7 @@ import pytest
 from cbc_ros.core import registry
 from cbc_ros.core.interactions import palpation_directions
 from cbc_ros.core.roi import RoiSolver
-from cbc_ros.core.scenes import CONVENTIONAL, conventional_boundary, roi_from_config, scene_from_config
+from cbc_ros.core.scene_config import CONVENTIONAL, conventional_boundary, roi_from_config, scene_from_config
 from cbc_ros.core.solve import LinearSolver, node_dofs
 from cbc_ros.ros.params import config_file, read_params_file, scene_config
 from cbc_ros.ros.scanner_node import probe_nodes

@@ -11,7 +11,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker
 
 from cbc_ros.core.roi import RoiSolver
-from cbc_ros.core.scenes import conventional_boundary
+from cbc_ros.core.scene_config import conventional_boundary
 from cbc_ros.ros.client import GROUND_TRUTH, DeformationClient, topics
 from cbc_ros.ros.diagnostics import QOS as DIAGNOSTICS_QOS
 from cbc_ros.ros.estimator_node import ComplianceEstimator

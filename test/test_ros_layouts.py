@@ -12,7 +12,7 @@ from std_msgs.msg import Header
 from cbc_ros.core.assumptions import check_assumptions, unloaded_residual
 from cbc_ros.core.estimators import ObservationError
 from cbc_ros.core.mesh import signed_volumes
-from cbc_ros.core.scenes import scene_from_config
+from cbc_ros.core.scene_config import scene_from_config
 from cbc_ros.core.solve import LinearSolver, node_dofs
 from cbc_ros.ros.marker import deformation_marker, marker_arrays, surface_triangles
 from cbc_ros.ros.point_cloud import create_cloud, read_structured

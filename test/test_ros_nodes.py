@@ -18,7 +18,7 @@ from cbc_ros.core.compliance import Compliance
 from cbc_ros.core.estimators import EquationErrorEstimator
 from cbc_ros.core.output_error import OutputErrorEstimator
 from cbc_ros.core.roi import RoiSolver
-from cbc_ros.core.scenes import conventional_boundary
+from cbc_ros.core.scene_config import conventional_boundary
 from cbc_ros.core.solve import LinearSolver, node_dofs
 from cbc_ros.ros.client import GROUND_TRUTH, DeformationClient, QueryRejected, QueryTimeout, topics, wait
 from cbc_ros.ros.estimator_node import ComplianceEstimator

@@ -14,7 +14,7 @@ from std_srvs.srv import Trigger
 from cbc_ros.core.compliance import CoupledCompliance
 from cbc_ros.core.padding_fit import PaddingEstimator
 from cbc_ros.core.roi import RoiSolver
-from cbc_ros.core.scenes import scene_from_config
+from cbc_ros.core.scene_config import scene_from_config
 from cbc_ros.core.solve import LinearSolver, node_dofs
 from cbc_ros.ros.estimator_node import ComplianceEstimator
 from cbc_ros.ros.messages import MessageError, compliance_to_cloud, observation_from_cloud

@@ -20,7 +20,7 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
 from cbc_ros.core.roi import RoiSolver
-from cbc_ros.core.scenes import scene_from_config
+from cbc_ros.core.scene_config import scene_from_config
 from cbc_ros.core.solve import LinearSolver, node_dofs
 from cbc_ros.ros.client import GROUND_TRUTH, DeformationClient, scan_until_observed, topics
 from cbc_ros.ros.messages import compliance_from_cloud

@@ -11,7 +11,7 @@ from std_srvs.srv import Trigger
 
 from cbc_ros.core.estimators import EquationErrorEstimator
 from cbc_ros.core.roi import RoiSolver
-from cbc_ros.core.scenes import conventional_boundary, scene_from_config
+from cbc_ros.core.scene_config import conventional_boundary, scene_from_config
 from cbc_ros.ros.client import DeformationClient
 from cbc_ros.ros.estimator_node import ComplianceEstimator
 from cbc_ros.ros.messages import observation_from_cloud

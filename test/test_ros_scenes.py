@@ -1,4 +1,4 @@
-"""cbc_ros.core.scenes (used by the nodes and the experiments; no ROS): config -> Scene, conventional BCs.
+"""cbc_ros.core.scene_config (used by the nodes and the experiments; no ROS): config -> Scene, conventional BCs.
 
 Palpation directions, noise and the needle load: test_core_interactions."""
 from __future__ import annotations
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from cbc_ros.core.roi import RoiSolver
-from cbc_ros.core.scenes import conventional_boundary, scene_from_config
+from cbc_ros.core.scene_config import conventional_boundary, scene_from_config
 from cbc_ros.ros.params import resolve_mesh
 
 PELVIS = {"mesh_file": str(resolve_mesh("pelvis.vtu")), "mesh_scale": 1e-3, "material_labels": [1, 2, 3],

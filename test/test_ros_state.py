@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from cbc_ros.core.scenes import scene_from_config
+from cbc_ros.core.scene_config import scene_from_config
 from cbc_ros.core.solve import LinearSolver, node_dofs
 from cbc_ros.ros import state
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cbc_ros.core.scenes import scene_from_config
+from cbc_ros.core.scene_config import scene_from_config
 from cbc_ros.experiments import scenes as experiments
 from cbc_ros.ros import estimator_node, scanner_node, server_node
 from cbc_ros.ros.params import SCENE, config_file, read_params_file, resolve_mesh, scene_config

@@ -17,7 +17,7 @@ import sys  # noqa: E402
 
 # name: (module with main(argv), one-line description)
 SUBCOMMANDS = {
-    "assembly": ("cbc_ros.bench.assembly", "stiffness assembly of a ~100k-tetrahedron box"),
+    "assembly": ("cbc_ros.bench.assembly_speed", "stiffness assembly of a ~100k-tetrahedron box"),
     "tradeoff": ("cbc_ros.bench.tradeoff", "speed against accuracy: full, condensed, CBC, conventional, grown ROIs"),
     "scaling": ("cbc_ros.bench.scaling", "set-up/query cost and memory against mesh size; splu orderings against cg"),
     "resolution": ("cbc_ros.bench.resolution", "every model at real resolution: estimate, memory, build, query, error"),

@@ -226,7 +226,7 @@ def sustained(executor, prober, pid, duration, rate=1000.0) -> dict:
 def load_scene(params_file: Path):
     """The scene, the parameters and the scanner's palpation fields (ROI displacements, probe node)."""
     from ..core.interactions import palpation_directions
-    from ..core.scenes import scene_from_config
+    from ..core.scene_config import scene_from_config
     from ..core.solve import LinearSolver, node_dofs
     from ..ros.params import read_params_file, scene_config
     from ..ros.scanner_node import probe_nodes

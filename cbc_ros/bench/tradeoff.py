@@ -57,7 +57,7 @@ from ..core.roi import RoiSolver
 from ..core.scene import Scene
 from ..core.solve import LinearSolver, node_dofs
 from ..core.submodel import cells_in_box
-from ..experiments import interactions as ia
+from ..experiments import probes as ia
 from ..experiments.evaluation import fit, palpation_rows
 from .tradeoff_report import write
 

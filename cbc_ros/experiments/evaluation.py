@@ -17,7 +17,7 @@ import numpy as np
 from ..core.interactions import add_noise, palpation_directions
 from ..core.registry import make_estimator
 from ..core.roi import RoiSolver, delta
-from . import interactions as ia
+from . import probes as ia
 
 log = logging.getLogger(__name__)
 

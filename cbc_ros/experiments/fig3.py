@@ -13,7 +13,7 @@ import numpy as np
 
 from ..core.registry import ESTIMATORS
 from ..core.roi import RoiSolver
-from . import interactions as ia
+from . import probes as ia
 from .evaluation import fit, map_tasks, noise_rng, palpation_error, palpation_rows
 
 DEFAULT_MS = (1, 2, 3, 4, 5, 6, 8, 10)

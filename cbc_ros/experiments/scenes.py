@@ -2,7 +2,7 @@
 
 An :class:`ExperimentScene` wraps a core :class:`~cbc_ros.core.scene.Scene` with what the experiments
 need besides: the conventional boundary conditions of the paper (NOTES item 9) as keyword arguments of
-:class:`~cbc_ros.core.roi.RoiSolver` (from :func:`~cbc_ros.core.scenes.conventional_boundary`, under the
+:class:`~cbc_ros.core.roi.RoiSolver` (from :func:`~cbc_ros.core.scene_config.conventional_boundary`, under the
 paper's labels ``BASELINES``), the probe surface, and ground truth from the full model through one
 factorisation of ``K_full`` (palpation: prescribed displacement of a probe node via the solver's extra
 DOFs; needle: nodal forces).
@@ -19,7 +19,7 @@ import numpy as np
 from ..core.materials import Material
 from ..core.mesh import box_mesh, load_mesh
 from ..core.scene import Scene
-from ..core.scenes import box_faces, conventional_boundary
+from ..core.scene_config import box_faces, conventional_boundary
 from ..resources import resolve_mesh
 from ..core.solve import LinearSolver, node_dofs
 from ..core.submodel import cells_in_box

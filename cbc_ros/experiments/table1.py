@@ -19,7 +19,7 @@ import numpy as np
 from ..core.interactions import NEEDLE_TIP_DISPLACEMENT, needle_load
 from ..core.registry import ESTIMATORS
 from ..core.roi import RoiSolver
-from . import interactions as ia
+from . import probes as ia
 from .evaluation import fit, map_tasks, noise_rng, palpation_error, palpation_rows
 
 

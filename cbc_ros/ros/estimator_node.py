@@ -29,7 +29,7 @@ from std_srvs.srv import Trigger
 
 from ..core.assumptions import check_assumptions
 from ..core.estimators import ObservationError
-from ..core.scenes import roi_from_config
+from ..core.scene_config import roi_from_config
 from . import diagnostics, persist, state
 from .bounds import PARAMS as BOUNDS, Bounds
 from .fit_loop import FitLoop

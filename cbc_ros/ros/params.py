@@ -119,7 +119,7 @@ SNAP = Spec("snap_distance", 0.005, "displacement queries at points: farthest di
 
 
 def scene_config(values: dict) -> dict:
-    """The core scene configuration (see cbc_ros.core.scenes) from declared ``scene.*`` values."""
+    """The core scene configuration (see cbc_ros.core.scene_config) from declared ``scene.*`` values."""
     cfg = {k[len("scene."):]: v for k, v in values.items() if k.startswith("scene.")}
     cfg = {k: (list(v) if isinstance(v, (list, tuple)) or hasattr(v, "tolist") else v) for k, v in cfg.items()}
     if cfg.get("mesh_file"):

@@ -19,7 +19,7 @@ from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
 from ..core.interactions import add_noise, palpation_directions
-from ..core.scenes import scene_from_config
+from ..core.scene_config import scene_from_config
 from ..core.solve import LinearSolver, SolveError, node_dofs
 from .locate import Locator
 from .messages import observation_to_cloud

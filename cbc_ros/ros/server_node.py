@@ -32,7 +32,7 @@ from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
 from ..core.roi import PRECOMPUTE_BYTES, RoiSolver
-from ..core.scenes import CONVENTIONAL, conventional_boundary, roi_from_config
+from ..core.scene_config import CONVENTIONAL, conventional_boundary, roi_from_config
 from ..core.solve import SolveError
 from . import diagnostics
 from .locate import Locator

@@ -1,4 +1,4 @@
-"""Experiment interactions: probe layouts and probe nodes of the paper's rows, pelvis probes.
+"""Probe layouts of the experiments: probe nodes of the paper's rows and the pelvis probes.
 
 The physics of the interactions has one definition, in :mod:`cbc_ros.core.interactions`: palpation
 directions (NOTES item 6), the SNR noise (NOTES item 8) and the needle load (paper III-D; the module
