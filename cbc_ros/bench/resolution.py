@@ -4,7 +4,8 @@ The 3D phantom (same body, same 60 x 60 x 80 mm ROI) meshed at ``--sizes`` h (mm
 whole cells: 10, 6.67, 5, 4, 3.33, 2.5 mm), and the synthetic pelvis at its shipped and, where
 ``meshes/pelvis_fine.vtu`` exists, its refined resolution.  Per scene and model:
 
-- *estimate*: wall time and peak memory added (RSS high-water mark of a forked worker above its RSS at the
+- *estimate*: wall time (the updates and the first fit, timed directly; *refit*: the fit after one more
+  observation) and peak memory added (RSS high-water mark of a forked worker above its RSS at the
   start) of the estimator's fit from the observations: phantom, one top-surface probe with the 2 x 2
   palpation directions of Table I; pelvis, the three skin palpations of ``bench tradeoff``;
 - *build*: construction of the ROI model (``RoiSolver``) with the estimate or the baseline's conditions;
@@ -175,13 +176,13 @@ def run_scene(exp, label, estimators, args, history):
             continue
 
         def work():
-            C, refit = _estimate(exp, name, truth["obs"]) if bc is None else (None, None)
+            C, estimate, refit = _estimate(exp, name, truth["obs"]) if bc is None else (None, None, None)
             t1 = time.perf_counter()
             solver = RoiSolver(roi, C, **(bc or {}))
             build = time.perf_counter() - t1
             new, rep = _query_times(solver, roi.classes["interior"], roi.dim, args.queries, np.random.default_rng(0))
             return {"build_s": build, "query_new_s": new, "query_repeated_s": rep, **_errors(exp, solver, truth),
-                    "refit_s": refit,
+                    "estimate_s": estimate, "refit_s": refit,
                     "converged": None if C is None else C.meta.get("converged"),
                     "iterations": None if C is None else C.meta.get("iterations")}
 
@@ -189,35 +190,33 @@ def run_scene(exp, label, estimators, args, history):
         if err:
             rows.append(dict(row, error=err))
             continue
-        row.update(out, total_s=sec, peak_mib=mib,
-                   estimate_s=sec - out["build_s"] - _query_share(out, args) - (out["refit_s"] or 0.0))
+        row.update(out, total_s=sec, peak_mib=mib)
         if kind == "estimator":
             history.setdefault(name, []).append((roi.mesh.n_dofs, row["estimate_s"]))
         rows.append(row)
-        print(f"  {label} {name}: estimate {row['estimate_s']:.2f} s, build {row['build_s']:.2f} s, query "
+        fit = "" if row["estimate_s"] is None else f"estimate {row['estimate_s']:.2f} s, "
+        print(f"  {label} {name}: {fit}build {row['build_s']:.2f} s, query "
               f"{1e3 * row['query_new_s']:.2f} ms, +{mib:.0f} MiB, "
               f"{ {k: round(v, 2) for k, v in row.items() if k.startswith('err_')} }", flush=True)
     return rows
 
 
 def _estimate(exp, name, observations):
-    """The estimate from ``observations``, and the seconds of a refit after one more observation (what a
-    running estimator node spends per new scan: the basis and the per-probe reductions are kept)."""
+    """The estimate from ``observations``, the seconds it took (updates and the first fit, the padding
+    basis included), and those of a refit after one more observation (what a running estimator node
+    spends per new scan: the basis and the per-probe reductions are kept)."""
+    t0 = time.perf_counter()
     est = make_estimator(name, exp.roi)
     for node, _, U in observations:
         for u in U:
             est.update(u, [node])
     C = est.estimate()
+    first = time.perf_counter() - t0
     node, _, U = observations[-1]
     est.update(U[-1], [node])
     t0 = time.perf_counter()
     est.estimate()
-    return C, time.perf_counter() - t0
-
-
-def _query_share(out, args) -> float:
-    """Seconds the worker spent on the timed queries (subtracted from its total to leave the estimate)."""
-    return (out["query_new_s"] + out["query_repeated_s"]) * args.queries
+    return C, first, time.perf_counter() - t0
 
 
 def _too_slow(points, dofs, limit) -> bool:
@@ -232,12 +231,15 @@ def exponents(rows) -> dict:
     """Slopes of log(estimate s), log(peak MiB), log(build s), log(new query s) against log(ROI DOFs)."""
     out = {}
     for model in sorted({r["model"] for r in rows}):
-        sel = [r for r in rows if r["model"] == model and r["scene"].startswith("phantom") and "estimate_s" in r]
-        if len(sel) < 3:
-            continue
-        x = np.log([r["roi_dofs"] for r in sel])
-        out[model] = {key: float(np.polyfit(x, np.log([max(r[key], 1e-6) for r in sel]), 1)[0])
-                      for key in ("estimate_s", "peak_mib", "build_s", "query_new_s")}
+        sel = [r for r in rows if r["model"] == model and r["scene"].startswith("phantom") and "build_s" in r]
+        slopes = {}
+        for key in ("estimate_s", "peak_mib", "build_s", "query_new_s"):
+            pts = [(r["roi_dofs"], r[key]) for r in sel if r.get(key) is not None]
+            if len(pts) >= 3:
+                dofs, cost = np.array(pts, float).T
+                slopes[key] = float(np.polyfit(np.log(dofs), np.log(np.maximum(cost, 1e-6)), 1)[0])
+        if slopes:
+            out[model] = slopes
     return out
 
 
@@ -257,7 +259,8 @@ def write(rows, expo, out: Path, argv) -> None:
         lines.append("| " + " | ".join(cells) + f" | {r.get('skipped') or r.get('error') or ''} |")
     lines += ["", "Exponents p of cost ~ (ROI DOFs)^p over the phantom sizes:", "",
               "| model | estimate | peak memory | build | new query |", "|---|---|---|---|---|"]
-    lines += [f"| {m} | {e['estimate_s']:.2f} | {e['peak_mib']:.2f} | {e['build_s']:.2f} | {e['query_new_s']:.2f} |"
+    cell = lambda e, k: f"{e[k]:.2f}" if k in e else ""                              # noqa: E731
+    lines += [f"| {m} | " + " | ".join(cell(e, k) for k in ("estimate_s", "peak_mib", "build_s", "query_new_s")) + " |"
               for m, e in expo.items()]
     (out / "resolution.md").write_text("\n".join(lines) + "\n")
     _plot(rows, out / "resolution.png")
@@ -272,12 +275,11 @@ def _plot(rows, path):
         return
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
     for model in sorted({r["model"] for r in rows}):
-        sel = [r for r in rows if r["model"] == model and r["scene"].startswith("phantom") and "estimate_s" in r]
-        if not sel:
-            continue
-        x = [r["roi_dofs"] for r in sel]
+        sel = [r for r in rows if r["model"] == model and r["scene"].startswith("phantom") and "build_s" in r]
         for ax, key in zip(axes, ("estimate_s", "peak_mib", "query_new_s")):
-            ax.loglog(x, [max(r[key], 1e-6) for r in sel], "o-", label=model)
+            pts = [(r["roi_dofs"], max(r[key], 1e-6)) for r in sel if r.get(key) is not None]
+            if pts:
+                ax.loglog(*zip(*pts), "o-", label=model)
     for ax, title in zip(axes, ("estimate (s)", "peak memory added (MiB)", "force query, new load set (s)")):
         ax.set_xlabel("ROI DOFs")
         ax.set_title(title)

@@ -52,11 +52,6 @@ class LowRankSolver(LinearSolver):
         """Number of DOFs."""
         return self._U.shape[0]
 
-    @property
-    def nbytes(self) -> int:
-        """Memory of the dense part (Z and the capacitance)."""
-        return self._Z.nbytes + self._cap[0].nbytes
-
     def _solve(self, b: np.ndarray) -> np.ndarray:
         y = self._base(b)
         w = sla.lu_solve(self._cap, self._E @ (self._U.T @ y))

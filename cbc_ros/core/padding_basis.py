@@ -21,7 +21,6 @@ class PaddingBasis:
         self.nodes, self.packed, self.labels, self.size = nodes, packed, labels, size
         self.restriction = restriction
         self._iu = np.triu_indices(size)
-        self._on_diagonal = self._iu[0] == self._iu[1]
 
     def _unpack(self, c: np.ndarray) -> np.ndarray:
         """The symmetric matrix whose upper triangle is ``c`` (exactly symmetric)."""
@@ -38,19 +37,7 @@ class PaddingBasis:
         """The compliance of moduli ``weights`` (Pa) as a :class:`CoupledCompliance` on the ROI."""
         return CoupledCompliance(self.nodes, self.matrix(weights), dim, meta, self.restriction)
 
-    def inner(self, G: np.ndarray) -> np.ndarray:
-        """``[<mats[k], G>]`` (Frobenius products with every basis matrix), from the packed triangles."""
-        g = (G + G.T)[self._iu]
-        g[self._on_diagonal] *= 0.5
-        return self.packed @ g
-
     @property
     def mats(self) -> np.ndarray:
         """Every basis matrix in full, (k, size, size): twice the memory of the basis."""
         return np.stack([self._unpack(c) for c in self.packed])
-
-    @property
-    def nbytes(self) -> int:
-        """Memory of the packed basis and its restriction."""
-        P = self.restriction
-        return self.packed.nbytes + (0 if P is None else P.data.nbytes + P.indices.nbytes + P.indptr.nbytes)

@@ -28,16 +28,15 @@ import logging
 
 import numpy as np
 import scipy.linalg as sla
-
 import scipy.sparse as sp
 
 from .compliance import CoupledCompliance
 from .gauss_newton import bounded_gauss_newton
 from .output_error import OutputErrorEstimator
 from .padding import THICKNESSES, cached_basis, label_key
-from .surface import MAX_NODES
 from .scene import RoiModel
 from .solve import SolveError, factorize, node_dofs
+from .surface import MAX_NODES
 
 log = logging.getLogger(__name__)
 
@@ -83,8 +82,7 @@ class PaddingEstimator:
         if self._basis is None:
             self._basis = cached_basis(self.roi, self.thicknesses, self.max_nodes)
             self._mats = self._basis.mats
-            diag = self._basis.packed[:, self._basis._on_diagonal].mean(axis=0)
-            self._alpha = self._E * float(np.median(diag))
+            self._alpha = self._E * float(np.median(np.diagonal(self._mats, axis1=1, axis2=2).mean(axis=0)))
             self._P = self._basis.restriction if self._basis.restriction is not None else \
                 _selection(node_dofs(self._basis.nodes, self.roi.dim), self.roi.mesh.n_dofs)
         return self._basis
@@ -189,8 +187,8 @@ class PaddingEstimator:
 
     # -- fitting -------------------------------------------------------------------------------------
     def estimate(self) -> CoupledCompliance:
-        """Fit the padding moduli to the accumulated statistics (bounded Gauss-Newton: trust-region
-        reflective least squares on the moduli); raises ValueError with no probe observation (nothing
+        """Fit the padding moduli to the accumulated statistics (bounded Gauss-Newton on the moduli,
+        :mod:`~cbc_ros.core.gauss_newton`); raises ValueError with no probe observation (nothing
         determines the moduli then)."""
         sets = self._stats.sets
         if not sets:

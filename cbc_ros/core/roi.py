@@ -28,7 +28,6 @@ import logging
 import numpy as np
 import scipy.linalg.lapack as lapack
 import scipy.sparse as sp
-
 import scipy.sparse.linalg as spla
 
 from .compliance import Compliance, CoupledCompliance
@@ -93,7 +92,8 @@ class RoiSolver:
             self._check_held(A)
         if low_rank:
             Ar = None
-            node_of_col = self.T.tocsc().indices[self.T.tocsc().indptr[:-1]] // d     # each reduced DOF's node
+            Tc = self.T.tocsc()
+            node_of_col = Tc.indices[Tc.indptr[:-1]] // d                     # each reduced DOF's node
             self._solver = LowRankSolver((self.T.T @ roi.K @ self.T).tocsr(), (self.T.T @ P.T).tocsc(), C,
                                          roi.mesh.points[node_of_col])
         else:

@@ -90,9 +90,17 @@ def _skin_neighbours(faces, normals, candidate, skin) -> np.ndarray:
     return out
 
 
-def interface_surface(roi: RoiModel, up=None):
+def interface_surface(roi: RoiModel):
     """The ROI's interface as a :class:`Surface` over ROI-local points, with the ROI node of every point:
-    ``(surface, nodes)``.  Raises ValueError when the ROI has no interface faces."""
+    ``(surface, nodes)``, built once per ROI object (the padding basis, its thickness scale, the compliance
+    clouds' parser and the baselines all read it).  Raises ValueError when the ROI has no interface faces."""
+    cached = roi.__dict__.get("_interface_surface")
+    if cached is None:
+        cached = roi.__dict__["_interface_surface"] = _interface_surface(roi)
+    return cached
+
+
+def _interface_surface(roi: RoiModel):
     faces, normals, sizes = interface_faces(roi)
     if faces.size == 0:
         raise ValueError("the ROI has no interface faces (boundary facets whose nodes are interface or fixed "
@@ -100,7 +108,7 @@ def interface_surface(roi: RoiModel, up=None):
     nodes = np.unique(faces)
     local = np.full(roi.mesh.n_nodes, -1)
     local[nodes] = np.arange(nodes.size)
-    frame = roi_frame(normals, sizes, roi.up if up is None else up)
+    frame = roi_frame(normals, sizes, roi.up)
     surf = Surface(roi.mesh.points[nodes], local[faces], normals, sizes, np.isin(nodes, roi.fixed), frame)
     return surf, nodes
 
