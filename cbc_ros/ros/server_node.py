@@ -147,11 +147,13 @@ class DeformationServer(Node):
             t0 = time.monotonic()
             solver = RoiSolver(self.roi, comp, precompute_bytes=self._precompute)
             first, version = self.model is None, self.model.version + 1 if self.model else 1
+            self.estimate_reset = items[-1] is None   # before the swap: no one sees the new model with a stale flag
             self.model = Model(solver, version, "cbc", tuple(comp.meta["stamp"]))
             text = f"model version {version} in use (estimate stamp {list(comp.meta['stamp'])}, built in " \
                    f"{time.monotonic() - t0:.2f} s)"
             self.get_logger().info(text + ": ready") if first else self.get_logger().info(text, throttle_duration_sec=1)
-        self.estimate_reset = items[-1] is None
+        else:
+            self.estimate_reset = True                # only resets in this batch
         if self.estimate_reset:
             model = self.model
             kept = f"still serving model version {model.version} (stamp {list(model.stamp)})" if model else \
