@@ -19,7 +19,7 @@ from cbc_ros.core.compliance import Compliance
 from cbc_ros.ros import persist, state
 from cbc_ros.ros.client import DeformationClient, QueryRejected
 from cbc_ros.ros.estimator_node import ComplianceEstimator
-from cbc_ros.ros.locate import Locator, OutsideMeshError
+from cbc_ros.core.locate import Locator, OutsideMeshError
 from cbc_ros.ros.messages import compliance_to_cloud, observation_to_cloud
 from cbc_ros.ros.point_cloud import CloudError, read_structured
 from cbc_ros.ros.queries import query_to_cloud

@@ -10,7 +10,7 @@ from std_msgs.msg import Header
 from cbc_ros.core.compliance import Compliance
 from cbc_ros.core.mesh import Mesh, box_mesh
 from cbc_ros.core.scene_config import scene_from_config
-from cbc_ros.ros.locate import Locator, OutsideMeshError
+from cbc_ros.core.locate import Locator, OutsideMeshError
 from cbc_ros.ros.messages import (MessageError, compliance_from_cloud, compliance_to_cloud,
     observation_from_cloud, observation_to_cloud)
 from cbc_ros.ros.point_cloud import CloudError, create_cloud

@@ -266,7 +266,7 @@ def server_compute(scene, p, comp, probe, count=300) -> dict:
     from std_msgs.msg import Header
 
     from ..core.roi import RoiSolver
-    from ..ros.locate import Locator
+    from ..core.locate import Locator
     from ..ros.queries import DeformationPacker, forces_from_cloud, query_to_cloud
     solver, locator = RoiSolver(scene.roi, comp), Locator(scene.roi.mesh)
     packer = DeformationPacker(scene.roi.mesh.points)

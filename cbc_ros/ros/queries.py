@@ -10,7 +10,7 @@ import numpy as np
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 
-from .locate import OutsideMeshError
+from ..core.locate import OutsideMeshError
 from .messages import FLOAT, INT, XYZ, MessageError, check_frame, match_nodes, pad3, unique_nodes, vectors
 from .params import Spec, choice
 from .point_cloud import CloudError, cloud_to_arrays, create_cloud

@@ -21,7 +21,7 @@ from std_srvs.srv import Trigger
 from ..core.interactions import add_noise, palpation_directions
 from ..core.scene_config import scene_from_config
 from ..core.solve import LinearSolver, SolveError, node_dofs
-from .locate import Locator
+from ..core.locate import Locator
 from .messages import observation_to_cloud
 from . import diagnostics
 from .params import SCENE, SNAP, Spec, declare, follow, scene_config

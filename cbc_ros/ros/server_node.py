@@ -35,7 +35,7 @@ from ..core.roi import PRECOMPUTE_BYTES, RoiSolver
 from ..core.scene_config import CONVENTIONAL, conventional_boundary, roi_from_config
 from ..core.solve import SolveError
 from . import diagnostics
-from .locate import Locator
+from ..core.locate import Locator
 from .marker import MARKER, MARKER_PERIOD, MarkerPublisher
 from .messages import compliance_from_cloud
 from .padding_messages import MessageError, PaddingEntries, padding_from_cloud, warm_up
