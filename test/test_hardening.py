@@ -20,7 +20,8 @@ from cbc_ros.ros import persist, state
 from cbc_ros.ros.client import DeformationClient, QueryRejected
 from cbc_ros.ros.estimator_node import ComplianceEstimator
 from cbc_ros.core.locate import Locator, OutsideMeshError
-from cbc_ros.ros.messages import compliance_to_cloud, observation_to_cloud
+from cbc_ros.ros.messages import compliance_to_cloud
+from cbc_ros.ros.observation_cloud import observation_to_cloud
 from cbc_ros.ros.point_cloud import CloudError, read_structured
 from cbc_ros.ros.queries import query_to_cloud
 from cbc_ros.ros.runtime import LATCHED, RELIABLE
@@ -414,7 +415,8 @@ def test_journal_reads_back_what_was_appended_and_stops_at_a_cut_record(tmp_path
     assert j.append(batch[:2]) == 2 and j.append(batch[2:]) == 3
     records, problem = Journal(str(tmp_path / "s.json")).read(5, 3)
     assert problem is None and [r[0] for r in records] == [1, 2, 3]
-    for (seq, u, m, stamp), (u0, m0, s0) in zip(records, batch):
+    for (seq, u, m, stamp, where), (u0, m0, s0) in zip(records, batch):
+        assert where is None                                       # full fields
         np.testing.assert_array_equal(u, u0)
         assert m.tolist() == m0 and stamp == s0
     with open(j.path, "ab") as fh:

@@ -18,8 +18,11 @@ from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
 from cbc_ros.core.compliance import Compliance
+from cbc_ros.core.estimators import ObservationError
+from cbc_ros.core.observations import make_layout, random_markers
 from cbc_ros.ros.estimator_node import ComplianceEstimator
-from cbc_ros.ros.messages import compliance_from_cloud, compliance_to_cloud, observation_from_cloud, observation_to_cloud
+from cbc_ros.ros.messages import compliance_from_cloud, compliance_to_cloud
+from cbc_ros.ros.observation_cloud import observation_from_cloud, observation_to_cloud
 from cbc_ros.ros.point_cloud import CloudError
 from cbc_ros.ros.queries import query_to_cloud
 from cbc_ros.ros.runtime import LATCHED, RELIABLE
@@ -46,7 +49,10 @@ def bases(points, roi):
     h = Header(frame_id="roi")
     u = np.random.default_rng(0).normal(scale=1e-4, size=points.shape)
     comp = Compliance(roi.interface, np.eye(3) * 150.0 * np.ones((roi.interface.size, 1, 1)), "diag")
-    return {"observations": [observation_to_cloud(h, points, u, [5])],
+    rng = np.random.default_rng(1)
+    markers = make_layout(roi.mesh, np.r_[5, np.full(6, -1)], np.r_[points[[5]], random_markers(roi.mesh, 6, rng)])
+    partial = observation_to_cloud(h, points, markers.W @ u, [5], markers, np.full(markers.k, 1e-5))
+    return {"observations": [observation_to_cloud(h, points, u, [5]), partial],
             "compliance": [compliance_to_cloud(h, comp, points)],
             "force_query": [query_to_cloud(h, "force", [[0, 0, -0.01]], nodes=[60]),
                             query_to_cloud(h, "force", [[0, 0, -0.01], [0.001, 0, 0]], points=points[[60, 61]])],
@@ -63,7 +69,8 @@ def _int(rng, current):
     return int(rng.integers(0, 2**32, dtype=np.uint64)) if pick == 2 else int(current * rng.integers(0, 5)) % 2**32
 
 
-_NAMES = ["junk", "node", "x", "y", "z", "ux", "fx", "dx", "kxx", "manipulated", "thickness", "group", "weight"]
+_NAMES = ["junk", "node", "x", "y", "z", "ux", "fx", "dx", "kxx", "manipulated", "sigma", "thickness", "group",
+          "weight"]
 
 
 def _name(rng, names):
@@ -191,10 +198,11 @@ def _accepted(rig, topic, msg) -> bool:
         if topic == "observations":
             obs = observation_from_cloud(msg, rig.est.roi, rig.srv.locator.nodes, "roi", 1e-6)
             rig.est.bounds.check_displacements(obs.u)
+            rig.est.estimator.admit(obs)               # the paper's fit (SMALL): full fields only
         else:
             compliance_from_cloud(msg, rig.srv.roi, rig.srv.locator.nodes, "roi", 1e-6, "diag", allow_empty=True)
         return True
-    except CloudError:
+    except (CloudError, ObservationError):
         return False
 
 

@@ -16,7 +16,8 @@ from cbc_ros.core.compliance import Compliance
 from cbc_ros.core.estimators import ObservationError
 from cbc_ros.ros.client import DeformationClient, QueryRejected
 from cbc_ros.ros.estimator_node import ComplianceEstimator
-from cbc_ros.ros.messages import K_NAMES, compliance_from_cloud, compliance_to_cloud, observation_from_cloud
+from cbc_ros.ros.messages import K_NAMES, compliance_from_cloud, compliance_to_cloud
+from cbc_ros.ros.observation_cloud import observation_from_cloud
 from cbc_ros.ros.point_cloud import CloudError, create_cloud
 from cbc_ros.ros.queries import query_to_cloud
 from cbc_ros.ros.runtime import LATCHED, RELIABLE
@@ -24,7 +25,7 @@ from cbc_ros.ros.scanner_node import PhantomScanner
 from cbc_ros.ros.server_node import DeformationServer
 from ros_harness import SMALL, Harness
 
-TOPIC_FIELDS = {"observations": ["x", "y", "z", "ux", "uy", "uz", "node", "manipulated"],
+TOPIC_FIELDS = {"observations": ["x", "y", "z", "ux", "uy", "uz", "node", "manipulated", "sigma"],
                 "compliance": ["x", "y", "z", "node", *K_NAMES],
                 "force_query": ["x", "y", "z", "node", "fx", "fy", "fz"],
                 "displacement_query": ["x", "y", "z", "node", "dx", "dy", "dz"]}
@@ -81,7 +82,8 @@ def check_unchanged_or_taken(rig, topic, msg, state_before):
         try:                                    # the node's checks: the layout, the bound, the assumption
             obs = observation_from_cloud(msg, rig.roi, rig.srv.locator.nodes, "roi", 1e-6)
             rig.est.bounds.check_displacements(obs.u)
-            check_assumptions(rig.roi, obs.u, obs.manipulated)
+            check_assumptions(rig.roi, obs.u, obs.manipulated, layout=obs.layout)
+            rig.est.estimator.admit(obs)             # what the estimator takes (the paper's fit: full fields)
             valid = True
         except (CloudError, ObservationError):
             valid = False

@@ -17,7 +17,7 @@ from cbc_ros.ros.diagnostics import QOS as DIAGNOSTICS_QOS
 from cbc_ros.ros.estimator_node import ComplianceEstimator
 from cbc_ros.ros.marker import QOS as MARKER_QOS
 from cbc_ros.ros.marker import marker_arrays, surface_triangles
-from cbc_ros.ros.messages import observation_to_cloud
+from cbc_ros.ros.observation_cloud import observation_to_cloud
 from cbc_ros.ros.roi_cloud import RoiListener, roi_from_cloud
 from cbc_ros.ros.runtime import LATCHED, RELIABLE
 from cbc_ros.ros.scanner_node import PhantomScanner

@@ -11,8 +11,8 @@ from cbc_ros.core.compliance import Compliance
 from cbc_ros.core.mesh import Mesh, box_mesh
 from cbc_ros.core.scene_config import scene_from_config
 from cbc_ros.core.locate import Locator, OutsideMeshError
-from cbc_ros.ros.messages import (MessageError, compliance_from_cloud, compliance_to_cloud,
-    observation_from_cloud, observation_to_cloud)
+from cbc_ros.ros.messages import MessageError, compliance_from_cloud, compliance_to_cloud
+from cbc_ros.ros.observation_cloud import observation_from_cloud, observation_to_cloud
 from cbc_ros.ros.point_cloud import CloudError, create_cloud
 from cbc_ros.ros.queries import (DeformationPacker, deformation_from_cloud, deformation_to_cloud,
     displacements_from_cloud, forces_from_cloud, query_to_cloud)
@@ -64,7 +64,7 @@ def test_observation_round_trip_with_and_without_node_field():
     ({"uz": np.where(np.arange(N) == 4, np.nan, U[:, 2])}, "field 'uz' has 1 non-finite values; first at point 4"),
     ({"ux": np.where(np.arange(N) == 2, np.inf, U[:, 0])}, "non-finite values; first at point 2"),
     ({"node": np.where(np.arange(N) == 5, N + 7, np.arange(N)).astype(np.uint32)}, f"unknown node {N + 7}"),
-    ({"node": None, "x": PTS[:, 0] + np.where(np.arange(N) == 6, 1e-3, 0.0)}, "point 6 at"),
+    ({"node": None, "x": PTS[:, 0] + np.where(np.arange(N) == 6, 1.0, 0.0)}, "point 6 at"),          # outside the ROI
     ({"node": np.where(np.arange(N) == 1, 0, np.arange(N)).astype(np.uint32)}, "names node 0"),
     ({"node": None, "x": np.where(np.arange(N) == 1, PTS[0, 0], PTS[:, 0]),
       "y": np.where(np.arange(N) == 1, PTS[0, 1], PTS[:, 1]),
@@ -79,12 +79,11 @@ def test_malformed_observation_names_the_problem(change, words):
     assert words in str(err.value)
 
 
-def test_malformed_observation_frame_count_and_empty():
+def test_malformed_observation_frame_and_empty():
     with pytest.raises(MessageError, match="frame_id 'map' is not the ROI frame 'roi'"):
         convert_obs(obs_fields(), frame="map")
-    short = {k: v[:-1] for k, v in obs_fields().items()}
-    with pytest.raises(MessageError, match=f"observation has {N - 1} points; the ROI has {N} nodes"):
-        convert_obs(short)
+    short = convert_obs({k: v[:-1] for k, v in obs_fields().items()})       # a partial observation: valid here
+    assert short.layout.k == N - 1 and not short.layout.full and short.field is None
     with pytest.raises(CloudError, match="cloud is empty"):
         convert_obs({k: v[:0] for k, v in obs_fields().items()})
 

@@ -22,7 +22,8 @@ from cbc_ros.core.scene_config import conventional_boundary
 from cbc_ros.core.solve import LinearSolver, node_dofs
 from cbc_ros.ros.client import GROUND_TRUTH, DeformationClient, QueryRejected, QueryTimeout, topics, wait
 from cbc_ros.ros.estimator_node import ComplianceEstimator
-from cbc_ros.ros.messages import compliance_from_cloud, compliance_to_cloud, observation_from_cloud
+from cbc_ros.ros.messages import compliance_from_cloud, compliance_to_cloud
+from cbc_ros.ros.observation_cloud import observation_from_cloud
 from cbc_ros.ros.params import ParameterError, config_file
 from cbc_ros.ros.runtime import LATCHED, RELIABLE
 from cbc_ros.ros.scanner_node import PhantomScanner

@@ -17,7 +17,8 @@ from cbc_ros.core.roi import RoiSolver
 from cbc_ros.core.scene_config import scene_from_config
 from cbc_ros.core.solve import LinearSolver, node_dofs
 from cbc_ros.ros.estimator_node import ComplianceEstimator
-from cbc_ros.ros.messages import MessageError, compliance_to_cloud, observation_from_cloud
+from cbc_ros.ros.messages import MessageError, compliance_to_cloud
+from cbc_ros.ros.observation_cloud import observation_from_cloud
 from cbc_ros.ros.padding_messages import GROUP_CODES, padding_from_cloud, padding_to_cloud
 from cbc_ros.ros.params import ParameterError
 from cbc_ros.ros.point_cloud import CloudError, cloud_to_arrays, create_cloud

@@ -219,7 +219,7 @@ def test_kill_9_loops_around_the_saves_never_lose_the_saved_estimate(h, tmp_path
     and journal appends), restarted: every restart restores the state file (never "ignoring state file"), and
     the observation count it restores never goes down."""
     from std_msgs.msg import Header
-    from cbc_ros.ros.messages import observation_to_cloud
+    from cbc_ros.ros.observation_cloud import observation_to_cloud
     params = write_params(tmp_path / "params.yaml", tmp_path / "state.json")
     scene = scene_from_config({k[6:]: v for k, v in SMALL.items() if k.startswith("scene.")})
     pts = scene.roi.mesh.points

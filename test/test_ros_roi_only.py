@@ -14,7 +14,7 @@ from cbc_ros.core.roi import RoiSolver
 from cbc_ros.core.scene_config import conventional_boundary, scene_from_config
 from cbc_ros.ros.client import DeformationClient
 from cbc_ros.ros.estimator_node import ComplianceEstimator
-from cbc_ros.ros.messages import observation_from_cloud
+from cbc_ros.ros.observation_cloud import observation_from_cloud
 from cbc_ros.ros.params import config_file, read_params_file, scene_config
 from cbc_ros.ros.runtime import RELIABLE
 from cbc_ros.ros.scanner_node import PhantomScanner

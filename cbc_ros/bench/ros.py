@@ -293,7 +293,7 @@ def estimator_through_ros(executor, node, scene, p, fields, seconds, rate=100.0,
     from std_srvs.srv import Trigger
 
     from ..ros.runtime import LATCHED, RELIABLE
-    from ..ros.messages import observation_to_cloud
+    from ..ros.observation_cloud import observation_to_cloud
     sent, lags, arrivals = {}, [], []
     pub = node.create_publisher(PointCloud2, "observations", RELIABLE)
 

@@ -36,7 +36,7 @@ def combined(executor, node, prober, scene, p, fields, spin_until, duration, obs
     from sensor_msgs.msg import PointCloud2
     from std_msgs.msg import Header
 
-    from ..ros.messages import observation_to_cloud
+    from ..ros.observation_cloud import observation_to_cloud
     from ..ros.runtime import RELIABLE
     pub = node.create_publisher(PointCloud2, "observations", RELIABLE)
     if not spin_until(executor, lambda: pub.get_subscription_count() > 0, 30.0):

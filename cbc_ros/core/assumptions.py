@@ -44,14 +44,17 @@ def unloaded_residual(roi, u, manipulated):
     return (r[i] / scale if scale > 0 else (np.inf if r[i] > 0 else 0.0)), i
 
 
-def check_assumptions(roi, u, manipulated, load_tolerance: float = 0.0) -> None:
+def check_assumptions(roi, u, manipulated, load_tolerance: float = 0.0, layout=None) -> None:
     """Raise :class:`ObservationError` for an observation that breaks the no-other-load assumption
-    (``load_tolerance`` > 0: also :func:`unloaded_residual` above it)."""
+    (``load_tolerance`` > 0: also :func:`unloaded_residual` above it, which needs every node's displacement).
+    ``layout`` (:class:`~cbc_ros.core.observations.Layout`, None: every node in order) places the rows of ``u``."""
     m = np.asarray(manipulated, np.int64).ravel()
+    partial = layout is not None and not layout.full
     if m.size == 0:
         mag = np.linalg.norm(np.asarray(u, float), axis=1)
         i = int(mag.argmax()) if mag.size else 0
-        moved = f"largest displacement {mag[i]:.3g} m at node {i}" if mag.size and mag[i] > 0 else "at rest"
+        where = f"point {i}" if partial and layout.node[i] < 0 else f"node {layout.node[i] if partial else i}"
+        moved = f"largest displacement {mag[i]:.3g} m at {where}" if mag.size and mag[i] > 0 else "at rest"
         raise ObservationError("observation has no manipulated node (field 'manipulated' all 0): an estimate "
                                "needs the probed node(s) flagged, since every other node is assumed free of "
                                f"external load ({moved})")
@@ -60,6 +63,9 @@ def check_assumptions(roi, u, manipulated, load_tolerance: float = 0.0) -> None:
         raise ObservationError(f"manipulated node(s) {held[:10].tolist()} are fixed (held) nodes of the ROI: "
                                "a probe cannot move them")
     if load_tolerance > 0:
+        if partial:
+            raise ObservationError(f"the load check (load_tolerance {load_tolerance}) needs every ROI node's "
+                                   f"displacement; the observation has {layout.k} points")
         ratio, i = unloaded_residual(roi, u, m)
         if ratio > load_tolerance:
             raise ObservationError(f"node {i} (free surface or interior, not manipulated) is out of equilibrium: "

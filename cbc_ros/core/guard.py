@@ -1,6 +1,6 @@
 """A fit that cannot be poisoned: observations whose fit fails are rolled back out of the estimator.
 
-Any core estimator works (``update(u, manipulated)``, ``estimate()``, ``state()``, ``load_state()``):
+Any core estimator works (``update(u, manipulated, ...)``, ``estimate()``, ``state()``, ``load_state()``):
 :func:`apply` snapshots ``state()``, updates with a batch and fits.  If the update or the fit raises, or the
 estimate is not finite, the snapshot is loaded back and the batch is bisected, so that the observations
 that fail alone (or only together with later ones of the batch) are dropped and every other one is kept.
@@ -35,8 +35,8 @@ def _try(est, batch, offset: int, out: Outcome) -> bool:
     """Update ``est`` with ``batch`` and fit; on failure restore it and bisect.  True if anything was kept."""
     snapshot = est.state()
     try:
-        for u, manipulated in batch:
-            est.update(u, manipulated)
+        for item in batch:
+            est.update(*item)
         comp = est.estimate()
         _check_finite(comp)
     except Exception as exc:  # noqa: BLE001  (whatever the estimator raises: the batch is suspect)
@@ -54,7 +54,8 @@ def _try(est, batch, offset: int, out: Outcome) -> bool:
 
 
 def apply(est, batch) -> Outcome:
-    """Take ``batch`` (a list of ``(u, manipulated)``) into ``est`` and fit, dropping what makes it fail.
+    """Take ``batch`` (a list of ``est.update`` arguments: ``(u, manipulated)``, optionally followed by
+    ``layout`` and ``sigma``) into ``est`` and fit, dropping what makes it fail.
 
     The returned estimate is that of every accepted observation (None when none was); ``est`` then holds
     exactly the statistics of the observations it had plus the accepted ones.

@@ -6,7 +6,10 @@ Topics: ``observations`` (sub, PointCloud2), ``compliance`` (pub, transient loca
 (:mod:`.padding_messages`)).  Services (std_srvs/Trigger), node-private: ``~/reset`` (forget every
 observation and delete the state file; ``/compliance_estimator/reset`` by default), ``~/status`` (JSON:
 observation count, rejected messages, estimator).  An observation without a manipulated node, or with a
-fixed one, is rejected (:mod:`cbc_ros.core.assumptions`).  Health on ``/diagnostics`` (:mod:`.diagnostics`).
+fixed one, is rejected (:mod:`cbc_ros.core.assumptions`), as is one the estimator cannot take (a partial
+one for the equation-error fit, one whose points cannot constrain the estimate: the estimator's ``admit``).
+Observation clouds may hold any subset of the ROI, at nodes or between them (:mod:`.observation_cloud`);
+``observe`` declares what the node will be fed and is checked against the estimator at start-up.  Health on ``/diagnostics`` (:mod:`.diagnostics`).
 Validation runs in the callback; updates and fits run on a worker thread, in arrival order (a burst
 of observations is fitted once).  A reset publishes an empty compliance cloud (the same fields, no
 points; stamp: the time of the reset), so that late joiners get "no estimate" rather than the
@@ -27,6 +30,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
+from ..core import registry
 from ..core.assumptions import check_assumptions
 from ..core.estimators import ObservationError
 from ..core.scene_config import roi_from_config
@@ -34,10 +38,12 @@ from . import diagnostics, persist, state
 from .bounds import PARAMS as BOUNDS, Bounds
 from .fit_loop import FitLoop
 from .journal import Journal, replay_items
-from .messages import compliance_to_cloud, observation_from_cloud
+from .messages import compliance_to_cloud
+from .observation_cloud import LayoutCache, observation_from_cloud
 from .padding_messages import padding_to_cloud, warm_up
 from .overload import LossMeter
-from .params import MODELS, SCENE, Spec, check_estimator_model, choice, declare, expand, scene_config
+from .params import (MODELS, OBSERVE, SCENE, ParameterError, Spec, check_estimator_model, check_estimator_observe,
+                     choice, declare, expand, scene_config)
 from .point_cloud import CloudError
 from .runtime import LATCHED, RELIABLE, BatchWorker
 
@@ -51,11 +57,23 @@ PARAMS = [
          "false: nothing is read or written (persist:=false; an empty state_file cannot be given with -p)"),
     Spec("state_file", "$ROS_HOME/cbc_ros/compliance.json",
          "where persist keeps the estimate + statistics ($ROS_HOME defaults to ~/.ros)"),
+    Spec("observe", "nodes", "the observation layout it is fed: 'nodes' (every ROI node), 'surface' or 'markers' "
+         "(partial: any subset of the ROI, at nodes or between them); checked at start-up: the equation-error "
+         "estimator needs 'nodes'"),
     Spec("load_tolerance", 0.0, "reject an observation whose free-surface or interior nodes carry a load: largest "
          "|K u| there relative to the manipulated nodes' (noise-free data: ~1e-13; SNR 20: 2-8); 0: off",
          0.0, 1e9),
     diagnostics.DIAGNOSTICS,
 ]
+
+
+def check_observe(kind: str, model: str, observe: str, load_tolerance: float) -> None:
+    """ParameterError when the estimator cannot take the declared ``observe`` layout (module docstring)."""
+    partial = [f"{k} (model {m})" for (k, m), name in state.REGISTRY_NAMES.items() if registry.accepts_partial(name)]
+    check_estimator_observe(kind, model, observe, state.registry_name(kind, model), registry.accepts_partial, partial)
+    if observe != "nodes" and load_tolerance > 0:
+        raise ParameterError(f"parameter 'load_tolerance' {load_tolerance}: the load check needs every ROI node's "
+                             f"displacement, and 'observe' is {observe!r}; set load_tolerance 0")
 
 
 class ComplianceEstimator(Node):
@@ -69,12 +87,15 @@ class ComplianceEstimator(Node):
         p = declare(self, SCENE + PARAMS + BOUNDS)
         self._kind, model = choice(p, "estimator", state.ESTIMATORS), choice(p, "model", MODELS)
         check_estimator_model(self._kind, model)
+        self._observe = choice(p, "observe", OBSERVE)
+        check_observe(self._kind, model, self._observe, p["load_tolerance"])
         self._padding = model == "padding"
         self.roi = roi_from_config(scene_config(p), need_interface=True)
         self._frame, self._tol, self._load_tol = p["frame_id"], p["position_tolerance"], p["load_tolerance"]
         self._path = expand(p["state_file"]) if p["persist"] and p["state_file"] else ""
         self.estimator = state.make_estimator(self._kind, self.roi, model, p["alpha"])
         self._tree = cKDTree(self.roi.mesh.points)
+        self.layouts = LayoutCache(self.roi, self._tol, tree=self._tree)
         self.bounds = Bounds.from_params(self.roi, p)
         self.n_received = self.n_rejected = 0
         self.latest = None                      # (Compliance, stamp) last published
@@ -126,7 +147,7 @@ class ComplianceEstimator(Node):
             records, problem = self._journal.read(self.roi.mesh.n_nodes, self.roi.dim, after)
         except OSError as exc:
             records, problem = [], f"unreadable ({exc})"
-        items, bad = replay_items(records, self.bounds, self.roi.mesh.n_nodes)
+        items, bad = replay_items(records, self.bounds, self.roi.mesh.n_nodes, self.layouts)
         if problem or bad:
             self.get_logger().warning(f"journal {self._journal.path}: {bad} record(s) left out"
                                       f"{'; ' + problem if problem else ''}")
@@ -137,9 +158,10 @@ class ComplianceEstimator(Node):
     def _on_observation(self, msg):
         self.n_received += 1
         try:
-            obs = observation_from_cloud(msg, self.roi, self._tree, self._frame, self._tol)
+            obs = observation_from_cloud(msg, self.roi, self._tree, self._frame, self._tol, self.layouts)
             self.bounds.check_displacements(obs.u)
-            check_assumptions(self.roi, obs.u, obs.manipulated, self._load_tol)
+            check_assumptions(self.roi, obs.u, obs.manipulated, self._load_tol, obs.layout)
+            self.estimator.admit(obs)            # what this estimator can take (partial, enough information)
         except (CloudError, ObservationError) as exc:
             self.n_rejected += 1
             self.get_logger().warning(f"observation dropped: {exc}")
@@ -161,6 +183,8 @@ class ComplianceEstimator(Node):
         response.message = json.dumps({"n_observations": self.estimator.n_observations,
                                        "received": self.n_received, "rejected": self.n_rejected,
                                        "estimator": self._kind, "model": self.estimator.model,
+                                       "observe": self._observe, "layouts": {"hits": self.layouts.hits,
+                                                                             "misses": self.layouts.misses},
                                        "stamp": latest, "interface_nodes": int(self.roi.interface.size),
                                        **self._loop.status(), "bounds": self.bounds.as_dict(),
                                        **self.meter.status()})

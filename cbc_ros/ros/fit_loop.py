@@ -17,6 +17,19 @@ from ..core import guard
 from . import persist, state
 
 
+def partial_layout(obs):
+    """The observation's layout when it is not the full field, else None."""
+    return None if obs.layout is None or obs.layout.full else obs.layout
+
+
+def update_args(obs) -> tuple:
+    """``estimator.update`` arguments of an observation (the full field without sigma: ``(u, manipulated)``)."""
+    layout = partial_layout(obs)
+    if layout is None and obs.sigma is None:
+        return obs.u, obs.manipulated
+    return obs.u, obs.manipulated, layout, obs.sigma
+
+
 class FitLoop:
     """Handles the worker's batches: ``("warm",)``, ``("reset",)`` and ``("obs", Observation, stamp)``."""
 
@@ -63,7 +76,7 @@ class FitLoop:
         if self.journal is not None and not journaled:
             self._journal(pending)
         t0 = time.monotonic()
-        out = guard.apply(self.estimator, [(it[1].u, it[1].manipulated) for it in pending])
+        out = guard.apply(self.estimator, [update_args(it[1]) for it in pending])
         fit_s = time.monotonic() - t0
         for i, reason in out.dropped:
             stamp = pending[i][2]
@@ -80,7 +93,8 @@ class FitLoop:
 
     def _journal(self, pending) -> None:
         try:
-            self.journal.append([(it[1].u, it[1].manipulated, it[2]) for it in pending])
+            self.journal.append([(it[1].u, it[1].manipulated, it[2], partial_layout(it[1]), it[1].sigma)
+                                 for it in pending])
         except Exception as exc:  # noqa: BLE001  (the fit goes on; the state file still follows it)
             self.persist_error = f"journal: {type(exc).__name__}: {exc}"
             self._count_failure()

@@ -7,7 +7,8 @@ Every problem raises :class:`MessageError` (a :class:`CloudError`) naming it; no
 
 Layouts (what the nodes send):
 
-- observation: x y z (rest) ux uy uz float64, node uint32, manipulated uint8 (1 = probe applied here)
+- observation: x y z (rest) ux uy uz float64, node uint32, manipulated uint8 (1 = probe applied here),
+  optional sigma; any subset of the ROI, at nodes or between them: :mod:`.observation_cloud`
 - compliance: x y z float32, node uint32, kxx kyy kzz kxy kxz kyz float64 (N/m), one point per
   interface node; the same fields with zero points: "no estimate" (the estimator was reset).  The
   coupled padding model has its own layout (thickness, group, weight): :mod:`.padding_messages`
@@ -18,15 +19,15 @@ Layouts (what the nodes send):
   constraint ``sum_k w_k u_k = d`` is not supported.
 - deformation: x y z (deformed) float32, ux uy uz float64, node uint32, one point per ROI node
 
-The query and deformation clouds are converted in :mod:`.queries`; this module holds the observation
-and node-wise compliance clouds and the rules every cloud shares (frame, node matching).
+The query and deformation clouds are converted in :mod:`.queries`, the observation cloud in
+:mod:`.observation_cloud`; this module holds the node-wise compliance cloud and the rules every cloud shares
+(frame, node matching).
 """
 from __future__ import annotations
 
 import numpy as np
 
 from ..core.compliance import Compliance, CoupledCompliance
-from ..core.estimators import ObservationError, check_observation
 from .point_cloud import CloudError, cloud_to_arrays, create_cloud
 
 XYZ = ("x", "y", "z")
@@ -99,40 +100,6 @@ def unique_nodes(node, what):
     vals, counts = np.unique(node, return_counts=True)
     if np.any(counts > 1):
         raise MessageError(f"duplicate node {vals[counts > 1][0]} in {what} ({int((counts > 1).sum())} repeated)")
-
-
-def observation_from_cloud(msg, roi, tree, frame_id: str, tol: float):
-    """Validated :class:`Observation` (u (n, d), manipulated ROI nodes) from an observation cloud."""
-    check_frame(msg, frame_id)
-    required = dict.fromkeys(XYZ + ("ux", "uy", "uz"), FLOAT)
-    cols = cloud_to_arrays(msg, required, {"node": INT, "manipulated": INT})
-    pts = roi.mesh.points
-    n, d = pts.shape
-    q = len(cols["x"])
-    if q != n:
-        raise MessageError(f"observation has {q} points; the ROI has {n} nodes and every node must be observed")
-    node = match_nodes(cols, pts, tree, tol)
-    unique_nodes(node, "observation")
-    u = np.empty((n, d))
-    u[node] = vectors(cols, ("ux", "uy", "uz"), d, "displacement")
-    flags = cols.get("manipulated", np.zeros(q, np.int64))
-    if np.any((flags != 0) & (flags != 1)):
-        raise MessageError(f"field 'manipulated' must be 0 or 1, got {sorted(set(flags.tolist()) - {0, 1})[:5]}")
-    try:
-        return check_observation(roi, u, node[flags == 1])
-    except ObservationError as exc:
-        raise MessageError(str(exc)) from exc
-
-
-def observation_to_cloud(header, points, u, manipulated) -> object:
-    """Observation cloud: every ROI node at rest with its displacement; ``manipulated`` nodes flagged."""
-    n = len(points)
-    X, U = pad3(points), pad3(u)
-    flags = np.zeros(n, np.uint8)
-    flags[np.asarray(manipulated, np.int64)] = 1
-    fields = {"x": X[:, 0], "y": X[:, 1], "z": X[:, 2], "ux": U[:, 0], "uy": U[:, 1], "uz": U[:, 2],
-              "node": np.arange(n), "manipulated": flags}
-    return create_cloud(header, fields, dtypes={"node": np.uint32})
 
 
 def compliance_to_cloud(header, comp: Compliance | None, points) -> object:

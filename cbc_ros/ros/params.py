@@ -14,6 +14,9 @@ from ..resources import config_file, resolve_mesh, share_dir  # noqa: F401  (par
 #: Compliance models: a spring block per interface node ('diag', 'block'), or the coupled padding model
 #: (moduli of condensed virtual paddings, cbc_ros.core.padding; output_error only).  The default: 'padding'.
 MODELS = ("diag", "block", "padding")
+#: Observation layouts (docs/interfaces.md): every ROI node ('nodes'), the ROI's visible surface ('surface':
+#: its boundary nodes off the interface), marker points inside the ROI, off the nodes ('markers').
+OBSERVE = ("nodes", "surface", "markers")
 
 
 @dataclass(frozen=True)
@@ -73,6 +76,16 @@ def check_estimator_model(estimator: str, model: str) -> None:
         raise ParameterError(f"parameter 'model' 'padding' (the coupled padding model) needs estimator "
                              f"'output_error', got estimator {estimator!r}; the equation-error fit is node-wise: "
                              f"use model 'diag' or 'block' with it")
+
+
+def check_estimator_observe(estimator: str, model: str, observe: str, name: str, accepts, partial_names) -> None:
+    """ParameterError when the estimator (registry ``name``) cannot take the ``observe`` layout: the
+    equation-error fit applies K to the observed field and needs every ROI node.  ``accepts(name)`` says
+    whether an estimator takes partial observations; ``partial_names`` lists the node combinations that do."""
+    if observe != "nodes" and not accepts(name):
+        raise ParameterError(f"parameter 'observe' {observe!r}: estimator {estimator!r} with model {model!r} "
+                             f"({name}) needs every ROI node's displacement in each observation and cannot take "
+                             f"partial observations; estimators that accept them: {', '.join(partial_names)}")
 
 
 def follow(node, attributes: dict) -> None:

@@ -2,7 +2,11 @@
 
 Service ``~/scan`` (Trigger; ``/phantom_scanner/scan`` by default): apply the next palpation of the
 configured list to the full model and publish the ROI's displacements on ``observations`` (noise per
-NOTES item 8 when ``snr`` > 0; the probe node, flagged ``manipulated``, and the fixed nodes stay exact).
+NOTES item 8 when ``snr`` > 0, its amplitude from the observed values; the probe node, flagged
+``manipulated``, and the fixed nodes stay exact).  ``observe`` emulates the tracker: ``nodes`` every ROI
+node (the full field), ``surface`` the ROI's boundary nodes that are not interface (what a camera sees),
+``markers`` that many points inside the ROI, off the nodes (drawn once with ``marker_seed``; their
+displacement interpolated in their element).  The probe nodes are always observed, at their nodes.
 Ground truth: the server's query interface under ``ground_truth/``: subscribes
 ``ground_truth/force_query`` and ``ground_truth/displacement_query`` (ROI nodes or points, read by the
 server's code with the same ``snap_distance`` rule, so a query the server rejects gets no ground truth
@@ -19,12 +23,13 @@ from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
 from ..core.interactions import add_noise, palpation_directions
+from ..core.observations import full_layout, make_layout, random_markers, surface_nodes
 from ..core.scene_config import scene_from_config
 from ..core.solve import LinearSolver, SolveError, node_dofs
 from ..core.locate import Locator
-from .messages import observation_to_cloud
+from .observation_cloud import observation_to_cloud
 from . import diagnostics
-from .params import SCENE, SNAP, Spec, declare, follow, scene_config
+from .params import OBSERVE, SCENE, SNAP, ParameterError, Spec, choice, declare, follow, scene_config
 from .bounds import PARAMS as BOUNDS, Bounds
 from .overload import LossMeter
 from .point_cloud import CloudError
@@ -38,6 +43,10 @@ PARAMS = [
     Spec("palpation_magnitude", 4.8e-4, "probe displacement d0 (m)", 0.0, 1.0, read_only=False),
     Spec("snr", 0.0, "signal-to-noise ratio of uniform observation noise; 0: no noise", 0.0, 1e9, read_only=False),
     Spec("seed", 0, "noise seed", 0, 2**31 - 1),
+    Spec("observe", "nodes", "what is observed: 'nodes' (every ROI node), 'surface' (the ROI's boundary nodes "
+         "that are not interface), 'markers' (random points inside the ROI, off the nodes); probe nodes always"),
+    Spec("markers", 30, "observe 'markers': number of marker points", 1, 1_000_000),
+    Spec("marker_seed", 0, "observe 'markers': seed of the marker positions", 0, 2**31 - 1),
     SNAP, FLOAT_TYPE, diagnostics.DIAGNOSTICS,
 ]
 
@@ -48,6 +57,23 @@ def probe_nodes(scene, points) -> np.ndarray:
     pts = np.asarray(points, float).reshape(-1, scene.dim)
     dist = np.linalg.norm(scene.full.points[roi_nodes][None] - pts[:, None], axis=2)
     return roi_nodes[dist.argmin(axis=1)]
+
+
+def scanner_layout(roi, observe: str, probes, markers: int = 30, seed: int = 0):
+    """The observation layout of ``observe`` (``OBSERVE``) on ``roi``; the ROI ``probes`` are node points of
+    every layout (the probe's displacement is known at its node)."""
+    probes = np.unique(np.asarray(probes, np.int64))
+    if observe == "nodes":
+        return full_layout(roi.mesh)
+    if observe == "surface":
+        visible = surface_nodes(roi)
+        if visible.size == 0:
+            raise ParameterError("parameter 'observe' 'surface': the ROI has no boundary node off the interface")
+        return make_layout(roi.mesh, np.union1d(visible, probes))
+    points = random_markers(roi.mesh, markers, np.random.default_rng(seed))
+    node = np.r_[probes, np.full(len(points), -1, np.int64)]
+    xyz = np.r_[roi.mesh.points[probes], points]
+    return make_layout(roi.mesh, node, xyz)
 
 
 class PhantomScanner(Node):
@@ -65,6 +91,13 @@ class PhantomScanner(Node):
         self.locator = Locator(scene.roi.mesh)
         self.bounds = Bounds.from_params(scene.roi, p)
         self.probes = probe_nodes(scene, p["palpation_points"])
+        self.layout = scanner_layout(scene.roi, choice(p, "observe", OBSERVE),
+                                     scene.sub.full_to_sub[self.probes], p["markers"], p["marker_seed"])
+        self._row = np.full(scene.roi.mesh.n_nodes, -1, np.int64)       # layout row of each observed node
+        on = np.flatnonzero(self.layout.node >= 0)
+        self._row[self.layout.node[on]] = on
+        fixed_rows = self._row[scene.roi.fixed]
+        self._fixed_rows = fixed_rows[fixed_rows >= 0]                    # fixed nodes: known exactly
         self.directions = palpation_directions(d, p["palpation_grid"])
         self.d0, self.snr, self.snap = p["palpation_magnitude"], p["snr"], p["snap_distance"]
         follow(self, {"palpation_magnitude": "d0", "snr": "snr", "snap_distance": "snap"})
@@ -78,7 +111,8 @@ class PhantomScanner(Node):
             self.create_subscription(PointCloud2, f"ground_truth/{kind}", self.meter.wrap(kind, callback), RELIABLE)
         diagnostics.attach(self, p["diagnostics_period"], diagnostics.scanner_status)
         self.get_logger().info(f"full model of {scene.full.n_nodes} nodes; {len(self.probes)} probe node(s), "
-                               f"{len(self.directions)} directions")
+                               f"{len(self.directions)} directions; observing {p['observe']} "
+                               f"({self.layout.k} points, {int(np.sum(self.layout.node < 0))} off-node)")
 
     def palpation(self, k: int):
         """Full-mesh probe node and displacement (m) of palpation ``k`` (cycling through the list)."""
@@ -93,10 +127,13 @@ class PhantomScanner(Node):
         u = self.solver.solve(extra_dofs=node_dofs([node], self.scene.dim), extra_values=value)[0]
         u_roi = u.reshape(-1, self.scene.dim)[self.scene.sub.node_map]
         probe = int(self.scene.sub.full_to_sub[node])
+        lay = self.layout
+        u_obs = u_roi if lay.full else lay.W @ u_roi
         if self.snr > 0:
-            u_roi = add_noise(u_roi, np.r_[probe, self.scene.roi.fixed], self.snr, self._rng, "max")
+            known = np.r_[self._row[probe], self._fixed_rows]
+            u_obs = add_noise(u_obs, known, self.snr, self._rng, "max")
         header = Header(stamp=self.get_clock().now().to_msg(), frame_id=self._frame)
-        self._obs.publish(observation_to_cloud(header, self.scene.roi.mesh.points, u_roi, [probe]))
+        self._obs.publish(observation_to_cloud(header, self.scene.roi.mesh.points, u_obs, [probe], lay))
         self.n_scans += 1
         response.success = True
         response.message = (f"scan {self.n_scans}: ROI node {probe} (full node {node}) moved by "

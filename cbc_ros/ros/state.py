@@ -29,6 +29,19 @@ MAX_FILE_BYTES = 1 << 30                        # a larger state file is refused
 INT32 = (-2**31, 2**31 - 1)
 
 ESTIMATORS = ("output_error", "equation_error")
+#: The core estimator (``cbc_ros.core.registry``) of each node ``(estimator, model)`` combination.
+REGISTRY_NAMES = {("output_error", "padding"): "oe_padding", ("output_error", "diag"): "oe_diag",
+                  ("output_error", "block"): "oe_block", ("equation_error", "diag"): "paper_diag",
+                  ("equation_error", "block"): "paper_block"}
+
+
+def registry_name(kind: str, model: str) -> str:
+    """The core estimator's registry name for the node's ``estimator`` and ``model`` parameters."""
+    try:
+        return REGISTRY_NAMES[(kind, model)]
+    except KeyError:
+        raise ValueError(f"no estimator {kind!r} with model {model!r}; the combinations: "
+                         f"{sorted(REGISTRY_NAMES)}") from None
 
 
 def make_estimator(kind: str, roi, model: str, alpha: float):
@@ -43,8 +56,8 @@ def make_estimator(kind: str, roi, model: str, alpha: float):
             raise ValueError(f"model 'padding' needs estimator 'output_error', got {kind!r}")
         return registry.make_estimator("oe_padding", roi)
     if kind == "output_error":
-        return registry.make_estimator(f"oe_{model}", roi, alpha=alpha)
-    return registry.make_estimator(f"paper_{model}", roi)
+        return registry.make_estimator(registry_name(kind, model), roi, alpha=alpha)
+    return registry.make_estimator(registry_name(kind, model), roi)
 
 
 def _kind(est) -> str:
