@@ -25,9 +25,10 @@ from cbc_ros.core.solve import LinearSolver, node_dofs
 from cbc_ros.ros.client import GROUND_TRUTH, DeformationClient, scan_until_observed, topics
 from cbc_ros.ros.messages import compliance_from_cloud
 from cbc_ros.ros.runtime import LATCHED, RELIABLE
-from ros_harness import SMALL, Harness
+from ros_harness import SMALL, TINY, Harness
 
 ROOT = Path(__file__).resolve().parents[1]
+TINY_NODES = 27                          # the TINY scene's ROI
 LIB = ROOT / "install" / "cbc_ros" / "lib" / "cbc_ros"
 SITE = next((ROOT / "install" / "cbc_ros" / "lib").glob("python*/site-packages/cbc_ros"), None)
 
@@ -44,8 +45,8 @@ def _stale() -> str:
 pytestmark = pytest.mark.skipif(bool(_stale()), reason=_stale() or "ok")
 
 
-def write_params(path: Path, state_file: Path) -> Path:
-    values = dict(SMALL, state_file=str(state_file))
+def write_params(path: Path, state_file: Path, base: dict = SMALL) -> Path:
+    values = dict(base, state_file=str(state_file))
     lines = ["/**:", "  ros__parameters:"] + [f"    {k}: {json.dumps(v)}" for k, v in values.items()]
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -156,6 +157,11 @@ def _dump(procs) -> str:
     ("deformation_server", "snap_distance:=20.0", ["'snap_distance'", "20.0", "out of range"]),
     ("phantom_scanner", "seed:=0.5", ["'seed'", "'0.5'", "INTEGER"]),
     ("compliance_estimator", "persist:=maybe", ["'persist'", "'maybe'", "BOOL"]),
+    ("compliance_estimator", "observe:=surface", ["'observe' 'surface'", "'equation_error' with model 'diag' "
+                                                  "(paper_diag)", "every ROI node", "output_error (model padding)"]),
+    ("compliance_estimator", "observe:=camera", ["'observe'", "'camera'", "'markers'"]),
+    ("phantom_scanner", "observe:=camera", ["'observe'", "'camera'", "'surface'"]),
+    ("phantom_scanner", "markers:=0", ["'markers'", "out of range"]),
 ])
 def test_bad_parameters_exit_2_with_the_reason(tmp_path, name, override, words):
     params = write_params(tmp_path / "params.yaml", tmp_path / "state.json")
@@ -163,6 +169,46 @@ def test_bad_parameters_exit_2_with_the_reason(tmp_path, name, override, words):
     lines = [line for line in err.splitlines() if "cannot start" in line]
     assert code == 2 and len(lines) == 1 and "Traceback" not in err, err
     assert "[FATAL]" in lines[0] and all(w in lines[0] for w in words), lines[0]
+
+
+@pytest.mark.parametrize("observe", ["markers", "surface"])
+def test_partial_scans_feed_the_default_estimator_to_a_published_estimate(h, tmp_path, observe):
+    """The scanner as a tracker (``observe``) and the estimator with its default estimator, as processes."""
+    params = write_params(tmp_path / "params.yaml", tmp_path / "state.json", TINY)
+    procs = {n: Proc(n, params, tmp_path, "-p", f"observe:={observe}")
+             for n in ("phantom_scanner", "compliance_estimator")}
+    try:
+        node = h.plain_node("tester")
+        observed, latched = [], []
+        node.create_subscription(PointCloud2, "observations", observed.append, RELIABLE)
+        node.create_subscription(PointCloud2, "compliance", latched.append, LATCHED)
+        scan = node.create_client(Trigger, "phantom_scanner/scan")
+        est = node.create_client(Trigger, "compliance_estimator/status")
+        assert h.spin_until(lambda: scan.service_is_ready() and est.service_is_ready()
+                            and node.count_subscribers("observations") >= 2, 30), _dump(procs)
+        status = lambda: json.loads(h.call(est, Trigger.Request(), attempts=3).message)  # noqa: E731
+
+        def one_scan():
+            assert h.call(scan, Trigger.Request()).success
+        try:
+            scan_until_observed(one_scan, lambda: [status()["received"], len(observed)], h.spin_until, wanted=2,
+                                max_scans=8)
+        except RuntimeError as exc:
+            pytest.fail(f"{exc}\n{_dump(procs)}")
+        stamp = lambda m: [m.header.stamp.sec, m.header.stamp.nanosec]  # noqa: E731
+        last = stamp(observed[-1])
+        assert h.spin_until(lambda: latched and stamp(latched[-1]) == last, 60), f"{status()}\n{_dump(procs)}"
+        assert latched[-1].width > 0                                  # an estimate, not "no estimate"
+        s = status()
+        assert s["rejected"] == 0 and s["n_observations"] >= 2 and s["observe"] == observe, s
+        assert s["layouts"]["misses"] == 1                            # the same points every scan: located once
+        assert observed[-1].width < TINY_NODES or observe == "markers"
+        for name in list(procs):
+            code, err = procs.pop(name).stop(signal.SIGINT)
+            assert code == 0 and "Traceback" not in err, f"{name}: exit {code}\n{err}"
+    finally:
+        for p in procs.values():
+            p.stop(signal.SIGKILL)
 
 
 def _catches_sigterm(pid: int) -> bool:
