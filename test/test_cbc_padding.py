@@ -172,7 +172,7 @@ def test_streaming_state_round_trip_and_rejected_input_change_nothing():
     wrong = PaddingEstimator(roi, thicknesses=(0.25,))
     with pytest.raises(ValueError, match="thicknesses"):
         wrong.load_state(state)
-    with pytest.raises(ValueError, match="stats"):
+    with pytest.raises(ValueError, match="lacks the field"):
         other.load_state({"estimator": "padding", "thicknesses": [0.5, 1.0]})
     assert rel_err(other.estimate().coupled, first.coupled) <= 1e-9
     est.reset()

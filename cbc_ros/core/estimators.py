@@ -19,43 +19,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from .compliance import Compliance, project_psd
+from .observations import (Observation, ObservationError, as_observation, check_observation,  # noqa: F401
+                           missing_nodes, require_information)
 from .scene import RoiModel
 
 log = logging.getLogger(__name__)
-
-
-class ObservationError(ValueError):
-    """An observation that cannot be used; the estimate is left unchanged."""
-
-
-@dataclass
-class Observation:
-    """Displacement ``u`` (n, d) in m of every ROI node and the manipulated ROI nodes."""
-
-    u: np.ndarray
-    manipulated: np.ndarray
-
-
-def check_observation(roi: RoiModel, u, manipulated) -> Observation:
-    """Validate and normalise an observation; raises :class:`ObservationError` naming the problem."""
-    n, d = roi.mesh.n_nodes, roi.dim
-    u = np.asarray(u, dtype=float)
-    if u.shape != (n, d):
-        raise ObservationError(f"displacement must have shape ({n}, {d}) for this ROI, got {u.shape}")
-    bad = np.flatnonzero(~np.isfinite(u).all(axis=1))
-    if bad.size:
-        raise ObservationError(f"displacement of node {bad[0]} is not finite: {u[bad[0]].tolist()} "
-                               f"({bad.size} such nodes)")
-    m = np.asarray(manipulated).ravel()
-    if m.size and (m.dtype.kind not in "iu" or m.min() < 0 or m.max() >= n):
-        raise ObservationError(f"manipulated nodes must be integers in [0, {n}), got {m[:10].tolist()}")
-    m = m.astype(np.int64)
-    uniq, counts = np.unique(m, return_counts=True)
-    if uniq.size != m.size:
-        raise ObservationError(f"manipulated node(s) {uniq[counts > 1][:10].tolist()} repeat")
-    if m.size >= n:
-        raise ObservationError("every node is manipulated: nothing constrains the compliance")
-    return Observation(u, np.sort(m))
 
 
 def basis(model: str, d: int) -> np.ndarray:
@@ -79,8 +47,12 @@ def basis(model: str, d: int) -> np.ndarray:
 class EquationErrorEstimator:
     """Streaming least-squares estimate of node-wise compliance on ``roi.interface`` (paper II-B).
 
-    model: 'diag' or 'block'; psd: keep every block PSD (recommended: the true C is PSD).
+    model: 'diag' or 'block'; psd: keep every block PSD (recommended: the true C is PSD).  K is applied to
+    the observed field, so every observation must give every ROI node's displacement (``partial`` false);
+    per-point ``sigma`` weights each node's equations by 1 / sigma^2.
     """
+
+    partial = False
 
     def __init__(self, roi: RoiModel, model: str = "diag", psd: bool = True, rcond: float = 1e-10):
         self.roi, self.model, self.psd, self.rcond = roi, model, psd, rcond
@@ -95,11 +67,32 @@ class EquationErrorEstimator:
         self.Q = np.zeros((n, d, d))
         self.n_observations = 0
 
-    def update(self, u, manipulated=()) -> None:
-        """Add one observation (validated first: a rejected one changes nothing)."""
-        obs = check_observation(self.roi, u, manipulated)
+    @property
+    def n_unknowns(self) -> int:
+        """Values the estimator fits: the basis coefficients of every interface node."""
+        return self.nodes.size * self.E.shape[0]
+
+    def admit(self, obs: Observation) -> None:
+        """Raise ObservationError when ``obs`` is not a full field (K cannot be applied to it)."""
+        n = self.roi.mesh.n_nodes
+        if not obs.layout.full:
+            lack = missing_nodes(obs, n)
+            detail = f"{lack.size} missing (first: {lack[:10].tolist()})" if lack.size else \
+                "every node is given but not in node order with node points only"
+            raise ObservationError(f"the equation-error estimator needs every ROI node's displacement in node "
+                                   f"order: the ROI has {n} nodes, {detail}; use an output-error estimator "
+                                   "(oe_padding, oe_diag, oe_block) for partial observations")
+        require_information(self.roi, obs, 1, "the equation-error estimator")   # per node: pinv
+
+    def update(self, u, manipulated=(), layout=None, sigma=None) -> None:
+        """Add one observation (an :class:`Observation`, or its arrays; validated first: a rejected one
+        changes nothing)."""
+        obs = as_observation(self.roi, u, manipulated, layout, sigma)
+        self.admit(obs)
         b = -(self.roi.K @ obs.u.ravel()).reshape(obs.u.shape)
-        keep = ~np.isin(self.nodes, obs.manipulated)
+        keep = (~np.isin(self.nodes, obs.manipulated)).astype(float)
+        if obs.sigma is not None:
+            keep = keep / obs.sigma[self.nodes] ** 2
         ui, bi = obs.u[self.nodes], b[self.nodes]
         self.M += keep[:, None, None] * np.einsum("na,nb->nab", ui, ui)
         self.Q += keep[:, None, None] * np.einsum("na,nb->nab", ui, bi)

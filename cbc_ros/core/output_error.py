@@ -4,15 +4,18 @@ The equation-error fit applies K, a discrete second derivative, to measured disp
 amplifies their noise.  This estimator instead chooses PSD blocks C so that the ROI model, driven by the
 known probe displacements g at the manipulated nodes, reproduces the observed fields:
 
-    min_C  sum_k || u_k(C) - u~_k ||^2  over unmanipulated, unfixed DOFs,   u_k(C) = X(C) g_k,
+    min_C  sum_k || w^1/2 (O u_k(C) - u~_k) ||^2  over the observed points,   u_k(C) = X(C) g_k,
 
-where ``A_ff X = -A_fm`` with ``A = K + C``.  Observations sharing a manipulated node set s enter only through
-``G_s = sum g g^T`` and ``H_s = sum u~_f g^T``: the estimator streams these statistics, so an update costs one
+where ``A_ff X = -A_fm`` with ``A = K + C``, ``O`` interpolates the nodal field at the observed points and
+``w`` weighs them (:mod:`.observations`: any subset of the ROI, at nodes or between them; without
+manipulated or fixed nodes alone).  Observations sharing a probe set, a layout and weights enter only through
+``G = sum g g^T`` and ``H = sum u~ g^T``: the estimator streams these statistics, so an update costs one
 outer product and the fit never revisits the history.  The gradient comes from one adjoint solve per
-set: with ``Lam = A_ff^-1 (X G - H)``, ``dL/dC_i = -2 sym(Lam_i X_i^T)`` at node i (X, Lam expanded to all DOFs,
-X with the identity at the manipulated DOFs).  ``diag`` uses bounds theta >= 0 (L-BFGS-B); ``block``
+probe set: with ``Lam = A_ff^-1 O_f^T w (O X G - H)``, ``dL/dC_i = -2 sym(Lam_i X_i^T)`` at node i (X, Lam
+expanded to all DOFs, X with the identity at the manipulated DOFs).  ``diag`` uses bounds theta >= 0 (L-BFGS-B); ``block``
 parametrises ``C_i = L_i L_i^T`` so every iterate is PSD.  A small ridge ``alpha`` pulls theta towards
-``prior`` (default: the equation-error estimate) in directions the data do not determine.
+``prior`` (the equation-error estimate of the full-field observations; without any, the best of a few
+uniform spring scales) in directions the data do not determine.
 """
 from __future__ import annotations
 
@@ -22,7 +25,8 @@ import numpy as np
 import scipy.optimize as so
 
 from .compliance import Compliance
-from .estimators import EquationErrorEstimator, basis, check_observation
+from .estimators import EquationErrorEstimator, basis
+from .observations import Observation, ObservationStats, as_observation, require_information
 from .scene import RoiModel
 from .solve import factorize, node_dofs
 
@@ -39,40 +43,45 @@ class OutputErrorEstimator:
     model: 'diag' or 'block'; alpha: relative ridge weight towards the prior; max_iter: optimiser cap.
     """
 
+    partial = True
+
     def __init__(self, roi: RoiModel, model: str = "diag", alpha: float = 0.0, max_iter: int = 60):
         self.roi, self.model, self.alpha, self.max_iter = roi, model, alpha, max_iter
         self.E = basis(model, roi.dim)
         self.nodes = roi.interface
         self._prior = EquationErrorEstimator(roi, model)
+        self.stats = ObservationStats(roi)
         d = roi.dim
         self._scale = float(np.median(roi.K.diagonal()[node_dofs(self.nodes, d)])) if self.nodes.size else 1.0
         self.reset()
 
+    @property
+    def n_observations(self) -> int:
+        """Observations taken so far."""
+        return self.stats.n_observations
+
+    @property
+    def n_unknowns(self) -> int:
+        """Values the estimator fits: the spring parameters of every interface node."""
+        return self.nodes.size * self.E.shape[0]
+
     def reset(self) -> None:
         """Forget every observation."""
-        self.sets = {}
+        self.stats.reset()
         self._prior.reset()
-        self.n_observations = 0
 
-    def update(self, u, manipulated=()) -> None:
-        """Add one observation (validated first: a rejected one changes nothing)."""
-        obs = check_observation(self.roi, u, manipulated)
-        self._prior.update(obs.u, obs.manipulated)
-        self.n_observations += 1
-        if obs.manipulated.size == 0:
-            return                               # no probe: the model predicts zero; nothing to fit
-        key = tuple(obs.manipulated.tolist())
-        g = obs.u[obs.manipulated].ravel()
-        free = self.free_dofs(obs.manipulated)
-        uu = float(obs.u.ravel()[free] @ obs.u.ravel()[free])
-        G, H, total, count = self.sets.get(key, (0.0, 0.0, 0.0, 0))
-        self.sets[key] = (G + np.outer(g, g), H + np.outer(obs.u.ravel(), g), total + uu, count + 1)
+    def admit(self, obs: Observation) -> None:
+        """Raise ObservationError when ``obs`` has fewer informative values than the estimator's unknowns."""
+        require_information(self.roi, obs, self.n_unknowns, f"oe_{self.model}")
 
-    def free_dofs(self, manipulated) -> np.ndarray:
-        """DOFs neither manipulated nor fixed: where an observation is fitted."""
-        d = self.roi.dim
-        held = np.concatenate([node_dofs(manipulated, d), node_dofs(self.roi.fixed, d)])
-        return np.setdiff1d(np.arange(self.roi.mesh.n_dofs), held)
+    def update(self, u, manipulated=(), layout=None, sigma=None) -> None:
+        """Add one observation (an :class:`Observation`, or its arrays; validated first: a rejected one
+        changes nothing)."""
+        obs = as_observation(self.roi, u, manipulated, layout, sigma)
+        self.admit(obs)
+        if obs.layout.full:
+            self._prior.update(obs)
+        self.stats.add(obs)
 
     # -- the objective -------------------------------------------------------------------------------
     def _blocks(self, x):
@@ -90,14 +99,17 @@ class OutputErrorEstimator:
         gradC = np.zeros_like(C)
         loss = 0.0
         idofs = node_dofs(self.nodes, d)
-        for key, (G, H, uu, _) in self.sets.items():
+        for key, groups in self._sets.items():
             m, free = self._set_dofs[key]
             A_f = A[free]
             solve = factorize(A_f[:, free])
             Xf = solve(-A_f[:, m].toarray())
-            Hf = H[free]
-            R = Xf @ G - Hf
-            loss += np.sum(Xf * R) - np.sum(Xf * Hf) + uu
+            R = np.zeros_like(Xf)
+            for group, Of, Om in groups:
+                P = Of @ Xf + Om                                 # observed components of the unit fields
+                WE = group.w[:, None] * (P @ group.G - group.H)
+                loss += np.sum(P * WE) - np.sum(P * (group.w[:, None] * group.H)) + group.yy
+                R += Of.T @ WE
             Lam = np.zeros((n * d, m.size))
             Lam[free] = solve(R)
             X = np.zeros((n * d, m.size))
@@ -124,22 +136,39 @@ class OutputErrorEstimator:
     def estimate(self) -> Compliance:
         """Fit C to the accumulated statistics, started from the prior (so the fit is order-independent)."""
         prior = self._prior.estimate()
-        if not self.sets:
+        if not self.stats.groups:
             prior.meta["estimator"] = "output_error (no manipulated observations: equation-error prior)"
             return prior
         d = self.roi.dim
         self._tril = np.tril_indices(d)
-        self._x0 = self._params(prior.blocks)
-        self._norm = sum(s[2] for s in self.sets.values()) or 1.0
-        self._set_dofs = {key: (node_dofs(np.asarray(key), d), self.free_dofs(np.asarray(key))) for key in self.sets}
+        self._norm = self.stats.norm()
+        self._sets, self._set_dofs = {}, {}
+        for key, groups in self.stats.by_probe().items():
+            m, free = node_dofs(np.asarray(key), d), self.stats.free_dofs(np.asarray(key))
+            self._set_dofs[key] = (m, free)
+            ops = [(g, g.operator(d)) for g in groups]
+            self._sets[key] = [(g, O[:, free], O[:, m].toarray()) for g, O in ops]
+        self._x0 = self._params(prior.blocks) if self._prior.n_observations else self._uniform_start()
         x_init = self._x0
         bounds = [(_FLOOR, None)] * x_init.size if self.model == "diag" else None
         res = so.minimize(self._loss, x_init, jac=True, method="L-BFGS-B", bounds=bounds,
                           options={"maxiter": self.max_iter, "ftol": 1e-12, "gtol": 1e-10})
         meta = {"estimator": "output_error", "n_observations": self.n_observations, "iterations": int(res.nit),
                 "converged": bool(res.success), "loss": float(res.fun),
-                "rank_deficient_nodes": prior.meta["rank_deficient_nodes"]}
+                "rank_deficient_nodes": prior.meta["rank_deficient_nodes"] if self._prior.n_observations else []}
         return Compliance(self.nodes, self._blocks(res.x), self.model, meta)
+
+    def _uniform_start(self) -> np.ndarray:
+        """Without a full-field prior: equal springs at the best of a few scales (of the ROI's stiffness)."""
+        n, d = self.nodes.size, self.roi.dim
+        best = None
+        for s in 10.0 ** np.arange(-3.0, 1.5, 1.0):
+            x = self._params(np.broadcast_to(s * self._scale * np.eye(d), (n, d, d)).copy())
+            self._x0 = x
+            loss = self._loss(x)[0]
+            if best is None or loss < best[0]:
+                best = (loss, x)
+        return best[1]
 
     def _params(self, blocks):
         if self.model == "diag":
@@ -153,10 +182,8 @@ class OutputErrorEstimator:
     # -- persistence ---------------------------------------------------------------------------------
     def state(self) -> dict:
         """JSON-ready sufficient statistics; :meth:`load_state` restores them exactly."""
-        sets = [{"manipulated": list(k), "G": np.asarray(G).tolist(), "H": np.asarray(H).tolist(),
-                 "uu": float(uu), "count": int(c)} for k, (G, H, uu, c) in self.sets.items()]
         return {"estimator": "output_error", "model": self.model, "nodes": self.nodes.tolist(),
-                "n_observations": self.n_observations, "sets": sets, "prior": self._prior.state()}
+                "n_observations": self.n_observations, "sets": self.stats.state(), "prior": self._prior.state()}
 
     def load_state(self, state: dict) -> None:
         """Restore :meth:`state` output; raises ValueError naming the bad field and changes nothing then."""
@@ -166,16 +193,8 @@ class OutputErrorEstimator:
         if state["estimator"] != "output_error" or state["model"] != self.model or \
                 not np.array_equal(np.asarray(state["nodes"], np.int64), self.nodes):
             raise ValueError("saved estimator state is for another model or interface node set")
-        n, d = self.roi.mesh.n_dofs, self.roi.dim
-        sets = {}
-        for i, entry in enumerate(state["sets"]):
-            key = tuple(int(j) for j in entry["manipulated"])
-            k = len(key) * d
-            G, H = np.asarray(entry["G"], float), np.asarray(entry["H"], float)
-            if G.shape != (k, k) or H.shape != (n, k) or not (np.isfinite(G).all() and np.isfinite(H).all()):
-                raise ValueError(f"output-error state: 'sets'[{i}] has bad or non-finite G/H "
-                                 f"(shapes {G.shape}, {H.shape}; expected {(k, k)}, {(n, k)})")
-            sets[key] = (G, H, float(entry["uu"]), int(entry["count"]))
+        stats = ObservationStats(self.roi)
+        stats.load_state(state["sets"], state["n_observations"])
         prior = EquationErrorEstimator(self.roi, self.model)
         prior.load_state(state["prior"])
-        self.sets, self._prior, self.n_observations = sets, prior, int(state["n_observations"])
+        self.stats, self._prior = stats, prior

@@ -8,15 +8,18 @@ estimate is symmetric PSD and couples interface nodes as tissue does.  The weigh
 observed fields (displacement space: no derivative of noisy data is taken), from the same streamed
 per-probe-set statistics ``G_s = sum g g^T``, ``H_s = sum u~ g^T``.
 
-The ROI is reduced once per probe set onto the compliance's c DOFs, never assembled with a dense block
-(Woodbury): with free DOFs f, probe DOFs m, ``A = K_ff + a P_f^T P_f`` (``a`` > 0 keeps A positive definite
+Observations may cover any subset of the ROI, at nodes or between them (:mod:`.observations`): ``O``
+interpolates the observed components from the nodal field and ``w`` weighs them, ``O_f`` / ``O_m`` its
+columns at the free / probe DOFs.  The ROI is reduced once per probe set onto the compliance's c DOFs,
+never assembled with a dense block (Woodbury): with free DOFs f, probe DOFs m, ``A = K_ff + a P_f^T P_f`` (``a`` > 0 keeps A positive definite
 where K_ff alone has rigid modes), ``Z = A^-1 P_f^T`` (one sparse factorisation and c solves),
 ``X0 = -A^-1 (K_fm + a P_f^T P_m)``, ``S = P_f Z`` and ``V0 = P_f X0 + P_m``.  The coarse displacements of the
 unit probe fields are ``V = V0 - S W`` with ``W = (C - a I) V``, the fields ``X = X0 - Z W``.  With the
 coarse DOFs a that the free DOFs reach (j: read only at the probe) this is the SPD system
 ``(S_aa^-1 - a I + C_aa) V_a = S_aa^-1 V0_a - C_aj V0_j``, and the output error is, up to a constant,
-``|La - B (V0_a - V_a) Gh|^2`` with ``G = Gh Gh^T``, ``B = Lt S_aa^-1``, ``Lt^T Lt = Z_a^T Z_a`` and ``La`` the
-projection of the observations onto Z's range: every loss evaluation is one c x c Cholesky factorisation,
+``|La - B (V0_a - V_a) Gh|^2`` with ``G = Gh Gh^T``, ``B = Lt S_aa^-1``, ``Lt^T Lt = Zo^T Zo`` for
+``Zo = w^1/2 O_f Z_a`` (per probe set and layout) and ``La`` the projection onto Zo's range of the residual
+of the reference fields, ``w^1/2 ((O_f X0 + O_m) Gh - H Gi)``: every loss evaluation is one c x c Cholesky factorisation,
 whatever the ROI's size.  The fit is a bounded Gauss-Newton (:func:`~cbc_ros.core.gauss_newton.bounded_gauss_newton`),
 its Jacobian ``-B (S_aa^-1 - a I + C_aa)^-1 (C_k V Gh)_a`` per modulus.  A few dozen weights against
 thousands of observed displacements: the fit is well determined by the d independent fields of a single
@@ -32,7 +35,7 @@ import scipy.sparse as sp
 
 from .compliance import CoupledCompliance
 from .gauss_newton import bounded_gauss_newton
-from .output_error import OutputErrorEstimator
+from .observations import Observation, ObservationStats, as_observation, require_information
 from .padding import THICKNESSES, cached_basis, label_key
 from .scene import RoiModel
 from .solve import SolveError, factorize, node_dofs
@@ -57,12 +60,13 @@ class PaddingEstimator:
     """
 
     model = "coupled"
+    partial = True
 
     def __init__(self, roi: RoiModel, thicknesses=THICKNESSES, max_iter: int = 200, max_nodes: int = MAX_NODES):
         self.roi, self.thicknesses, self.max_iter, self.max_nodes = roi, tuple(thicknesses), max_iter, max_nodes
-        self._stats = OutputErrorEstimator(roi, "diag")
+        self._stats = ObservationStats(roi)
         self._basis = self._mats = self._last = None
-        self._geometry_cache = {}
+        self._geometry_cache, self._layout_cache = {}, {}
         self._E = _mean_modulus(roi)
 
     @property
@@ -91,16 +95,29 @@ class PaddingEstimator:
         """Forget every observation (the basis is kept)."""
         self._stats.reset()
 
-    def update(self, u, manipulated=()) -> None:
-        """Add one observation (validated first: a rejected one changes nothing)."""
-        self._stats.update(u, manipulated)
+    @property
+    def n_unknowns(self) -> int:
+        """Values the estimator fits: its moduli (builds the basis on first use)."""
+        return len(self.basis.labels)
+
+    def admit(self, obs: Observation) -> None:
+        """Raise ObservationError when ``obs`` has fewer informative values than the estimator's moduli (a
+        partial observation builds the basis, if not yet built, to count them)."""
+        require_information(self.roi, obs, 0 if obs.layout.full else self.n_unknowns, "oe_padding")
+
+    def update(self, u, manipulated=(), layout=None, sigma=None) -> None:
+        """Add one observation (an :class:`Observation`, or its arrays; validated first: a rejected one
+        changes nothing)."""
+        obs = as_observation(self.roi, u, manipulated, layout, sigma)
+        self.admit(obs)
+        self._stats.add(obs)
 
     # -- per probe set: the ROI reduced onto the compliance's DOFs ------------------------------------
     def _geometry(self, key):
         """What one probe set's reduction needs beyond the statistics (kept for ``_GEOMETRY_SETS`` sets):
-        ``(free, Z_a, X0, a, j, D, B, proj, q, V0)`` (module docstring) with ``A = K_ff + alpha P_f^T P_f``,
+        ``(free, m, Z_a, X0, a, j, D, Sinv, q, V0)`` (module docstring) with ``A = K_ff + alpha P_f^T P_f``,
         ``Z = A^-1 P_f^T``, ``X0 = -A^-1 (K_fm + alpha P_f^T P_m)``, ``S = P_f Z``, ``V0 = P_f X0 + P_m``,
-        ``D = S_aa^-1 - alpha I``, ``B = Lt S_aa^-1``, ``q = S_aa^-1 V0_a``."""
+        ``D = S_aa^-1 - alpha I``, ``q = S_aa^-1 V0_a``."""
         if key in self._geometry_cache:
             self._geometry_cache[key] = self._geometry_cache.pop(key)        # most recently used last
             return self._geometry_cache[key]
@@ -118,29 +135,44 @@ class PaddingEstimator:
         j = np.setdiff1d(np.arange(len(S)), a)
         Sinv = sla.cho_solve(sla.cho_factor(S[np.ix_(a, a)]), np.eye(a.size))
         Sinv = 0.5 * (Sinv + Sinv.T)
-        Za = Z[:, a]
-        w, Q = np.linalg.eigh(Za.T @ Za)
-        ok = w > 1e-12 * w.max()
-        Lt = np.sqrt(w[ok])[:, None] * Q[:, ok].T
-        proj = Q[:, ok].T / np.sqrt(w[ok])[:, None]                  # La = proj Za^T R0
         V0 = Pf @ X0 + Pm.toarray()
-        entry = (free, Za, X0, a, j, Sinv - alpha * np.eye(a.size), Lt @ Sinv, proj, Sinv @ V0[a], V0)
-        while len(self._geometry_cache) >= _GEOMETRY_SETS:
-            self._geometry_cache.pop(next(iter(self._geometry_cache)))
-        self._geometry_cache[key] = entry
+        entry = (free, m, np.ascontiguousarray(Z[:, a]), X0, a, j, Sinv - alpha * np.eye(a.size), Sinv,
+                 Sinv @ V0[a], V0)
+        _keep(self._geometry_cache, key, entry)
         return entry
 
-    def _reduce(self, key, stats):
-        """The small matrices of one probe set (module docstring): ``(a, j, D, B, La, q, V0, Gh, const)``."""
-        G, H, uu, _ = stats
-        free, Za, X0, a, j, D, B, proj, q, V0 = self._geometry(key)
-        lam, U = np.linalg.eigh(G)
+    def _observed(self, key, group):
+        """One layout's view of a probe set's reduction (kept for ``_GEOMETRY_SETS`` groups):
+        ``(Of, Om, wh, B, proj, Zo)`` with ``Zo = w^1/2 O_f Z_a``, ``Lt^T Lt = Zo^T Zo``, ``B = Lt S_aa^-1``
+        and ``proj`` such that ``proj Zo^T`` projects onto Zo's range."""
+        free, m, Za, *_, Sinv, _, _ = self._geometry(key)
+        gkey = (key, group.layout.key, None if group.sigma is None else group.sigma.tobytes())
+        if gkey in self._layout_cache:
+            self._layout_cache[gkey] = self._layout_cache.pop(gkey)
+            return self._layout_cache[gkey]
+        O = group.operator(self.roi.dim)
+        Of, Om = O[:, free], O[:, m].toarray()
+        wh = np.sqrt(group.w)
+        Zo = wh[:, None] * (Of @ Za)
+        w, Q = np.linalg.eigh(Zo.T @ Zo)
+        ok = w > 1e-12 * max(w.max(initial=0.0), 1e-300)
+        Lt = np.sqrt(w[ok])[:, None] * Q[:, ok].T
+        proj = Q[:, ok].T / np.sqrt(w[ok])[:, None]                  # La = proj Zo^T R0
+        entry = (Of, Om, wh, Lt @ Sinv, proj, Zo)
+        _keep(self._layout_cache, gkey, entry)
+        return entry
+
+    def _reduce(self, key, group):
+        """The small matrices of one group (module docstring): ``(a, j, D, B, La, q, V0, Gh, const)``."""
+        free, m, Za, X0, a, j, D, Sinv, q, V0 = self._geometry(key)
+        Of, Om, wh, B, proj, Zo = self._observed(key, group)
+        lam, U = np.linalg.eigh(group.G)
         keep = lam > 1e-12 * max(lam.max(), 1e-300)
         Gh, Gi = U[:, keep] * np.sqrt(lam[keep]), U[:, keep] / np.sqrt(lam[keep])
-        HGi = H[free] @ Gi
-        R0 = X0 @ Gh - HGi
-        La = proj @ (Za.T @ R0)
-        const = float(np.sum(R0 * R0) - np.sum(La * La) - np.sum(HGi * HGi) + uu)
+        HGi = wh[:, None] * (group.H @ Gi)
+        R0 = wh[:, None] * ((Of @ X0 + Om) @ Gh) - HGi
+        La = proj @ (Zo.T @ R0)
+        const = float(np.sum(R0 * R0) - np.sum(La * La) - np.sum(HGi * HGi) + group.yy)
         return (a, j, D, B, La, q, V0, Gh, const)
 
     def _evaluate(self, theta, jacobian: bool):
@@ -190,12 +222,12 @@ class PaddingEstimator:
         """Fit the padding moduli to the accumulated statistics (bounded Gauss-Newton on the moduli,
         :mod:`~cbc_ros.core.gauss_newton`); raises ValueError with no probe observation (nothing
         determines the moduli then)."""
-        sets = self._stats.sets
-        if not sets:
+        if not self._stats.groups:
             raise ValueError("the padding estimator needs at least one observation with manipulated nodes")
         basis = self.basis
-        self._norm = sum(s[2] for s in sets.values()) or 1.0
-        self._fit_sets = [self._reduce(key, stats) for key, stats in sets.items()]
+        self._norm = self._stats.norm()
+        self._fit_sets = [self._reduce(key, group) for key, groups in self._stats.by_probe().items()
+                          for group in groups]
         self._last = None
         self._offset = sum(entry[-1] for entry in self._fit_sets) / self._norm
         theta, iterations, converged = bounded_gauss_newton(self._evaluate, self._start(len(basis.labels)),
@@ -216,18 +248,28 @@ class PaddingEstimator:
     # -- persistence ---------------------------------------------------------------------------------
     def state(self) -> dict:
         """JSON-ready sufficient statistics; :meth:`load_state` restores them exactly."""
-        return {"estimator": "padding", "thicknesses": list(self.thicknesses), "stats": self._stats.state()}
+        return {"estimator": "padding", "thicknesses": list(self.thicknesses),
+                "n_observations": self.n_observations, "sets": self._stats.state()}
 
     def load_state(self, state: dict) -> None:
         """Restore :meth:`state` output; raises ValueError naming the bad field and changes nothing then."""
-        for key in ("estimator", "thicknesses", "stats"):
-            if key not in state:
+        if "stats" in state and "sets" not in state:                # the form before observation layouts
+            state = {**state, "sets": state["stats"].get("sets"), "n_observations": state["stats"].get("n_observations")}
+        for key in ("estimator", "thicknesses", "n_observations", "sets"):
+            if state.get(key) is None:
                 raise ValueError(f"padding estimator state lacks the field '{key}'")
         if state["estimator"] != "padding" or tuple(state["thicknesses"]) != self.thicknesses:
             raise ValueError("saved estimator state is for another estimator or padding thicknesses")
-        stats = OutputErrorEstimator(self.roi, "diag")
-        stats.load_state(state["stats"])
+        stats = ObservationStats(self.roi)
+        stats.load_state(state["sets"], state["n_observations"])
         self._stats = stats
+
+
+def _keep(cache: dict, key, entry) -> None:
+    """Add ``entry`` to an LRU ``cache`` of at most ``_GEOMETRY_SETS`` entries."""
+    while len(cache) >= _GEOMETRY_SETS:
+        cache.pop(next(iter(cache)))
+    cache[key] = entry
 
 
 def _mean_modulus(roi: RoiModel) -> float:

@@ -21,6 +21,21 @@ ESTIMATORS = {
 DEFAULT = "oe_padding"
 
 
+def accepts_partial(name: str) -> bool:
+    """Whether estimator ``name`` fits observations of part of the ROI (:mod:`.observations`); raises
+    ValueError for an unknown name."""
+    return make_class(name).partial
+
+
+def make_class(name: str):
+    """The class of estimator ``name``."""
+    classes = {"paper_diag": EquationErrorEstimator, "paper_block": EquationErrorEstimator,
+               "oe_diag": OutputErrorEstimator, "oe_block": OutputErrorEstimator, "oe_padding": PaddingEstimator}
+    if name not in classes:
+        raise ValueError(f"unknown estimator {name!r}; choose one of {sorted(ESTIMATORS)}")
+    return classes[name]
+
+
 def make_estimator(name: str, roi, **kwargs):
     """A new streaming estimator by name (see ``ESTIMATORS``); raises ValueError for an unknown name."""
     try:
