@@ -327,3 +327,24 @@ def test_paper_estimator_rejects_a_partial_observation_naming_the_missing_nodes(
     assert est.n_rejected == 1 and est.estimator.n_observations == 0 and est.latest is None
     line = [x for x in capfd.readouterr().err.splitlines() if "observation dropped" in x][0]
     assert f"{n} nodes, 5 missing (first: [0, 1, 2, 3, 4])" in line
+
+
+def test_worker_admits_what_the_callback_could_not_check_yet(tmp_path):
+    """The padding model counts its unknowns once its basis is built (on the worker): a partial observation
+    that came before is admitted there, and one without enough information is rejected, changing nothing."""
+    from cbc_ros.core import registry
+    from cbc_ros.core.estimators import check_observation
+    from cbc_ros.ros.fit_loop import FitLoop
+    scene = scene_from_config({k[6:]: v for k, v in TINY.items() if k.startswith("scene.")})
+    roi = scene.roi
+    est = registry.make_estimator("oe_padding", roi)
+    rejected, published = [], []
+    log = type("Log", (), {"info": lambda *a, **k: None, "error": lambda *a, **k: None})()
+    loop = FitLoop(est, "", lambda comp, stamp: published.append(stamp), log, None, Journal(str(tmp_path / "s")),
+                   rejected.append)
+    probe = int(np.setdiff1d(roi.classes["surface"], roi.fixed)[0])
+    few = make_layout(roi.mesh, np.r_[probe, -1], np.r_[roi.mesh.points[[probe]], [roi.mesh.points.mean(axis=0)]])
+    obs = check_observation(roi, np.full((2, 3), 1e-5), [probe], few)
+    loop.handle([("obs", obs, (1, 0), False)])
+    assert len(rejected) == 1 and "unknowns of oe_padding" in rejected[0]
+    assert est.n_observations == 0 and not published and not (tmp_path / "s.journal").exists()

@@ -25,10 +25,10 @@ from cbc_ros.core.solve import LinearSolver, node_dofs
 from cbc_ros.ros.client import GROUND_TRUTH, DeformationClient, scan_until_observed, topics
 from cbc_ros.ros.messages import compliance_from_cloud
 from cbc_ros.ros.runtime import LATCHED, RELIABLE
-from ros_harness import SMALL, TINY, Harness
+from ros_harness import SMALL, Harness
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY_NODES = 27                          # the TINY scene's ROI
+SMALL_NODES = 100                        # the SMALL scene's ROI
 LIB = ROOT / "install" / "cbc_ros" / "lib" / "cbc_ros"
 SITE = next((ROOT / "install" / "cbc_ros" / "lib").glob("python*/site-packages/cbc_ros"), None)
 
@@ -174,7 +174,8 @@ def test_bad_parameters_exit_2_with_the_reason(tmp_path, name, override, words):
 @pytest.mark.parametrize("observe", ["markers", "surface"])
 def test_partial_scans_feed_the_default_estimator_to_a_published_estimate(h, tmp_path, observe):
     """The scanner as a tracker (``observe``) and the estimator with its default estimator, as processes."""
-    params = write_params(tmp_path / "params.yaml", tmp_path / "state.json", TINY)
+    default = {k: v for k, v in SMALL.items() if k not in ("estimator", "model")}     # the default estimator
+    params = write_params(tmp_path / "params.yaml", tmp_path / "state.json", default)
     procs = {n: Proc(n, params, tmp_path, "-p", f"observe:={observe}")
              for n in ("phantom_scanner", "compliance_estimator")}
     try:
@@ -202,7 +203,7 @@ def test_partial_scans_feed_the_default_estimator_to_a_published_estimate(h, tmp
         s = status()
         assert s["rejected"] == 0 and s["n_observations"] >= 2 and s["observe"] == observe, s
         assert s["layouts"]["misses"] == 1                            # the same points every scan: located once
-        assert observed[-1].width < TINY_NODES or observe == "markers"
+        assert observed[-1].width < SMALL_NODES                      # partial: fewer points than ROI nodes
         for name in list(procs):
             code, err = procs.pop(name).stop(signal.SIGINT)
             assert code == 0 and "Traceback" not in err, f"{name}: exit {code}\n{err}"

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 
 from rclpy.node import Node
 from scipy.spatial import cKDTree
@@ -103,8 +104,12 @@ class ComplianceEstimator(Node):
         self.meter = LossMeter(self.get_logger())
         self._journal = Journal(self._path) if self._path else None
         replay = self._restore()
-        warm = (lambda: warm_up(self.roi, self.estimator.thicknesses)) if self._padding else None
-        self._loop = FitLoop(self.estimator, self._path, self._publish, self.get_logger(), warm, self._journal)
+        self._counted = threading.Lock()
+        self._ready = threading.Event()         # the estimator's admit is cheap (the padding basis is built)
+        if not self._padding:
+            self._ready.set()
+        self._loop = FitLoop(self.estimator, self._path, self._publish, self.get_logger(), self._warm, self._journal,
+                             self._reject)
         self._worker = BatchWorker(self._loop.handle, self._on_error, "compliance-fit")
         if self._padding:
             self._worker.put(("warm",))           # the padding basis (seconds in 3D) before the first fit
@@ -161,16 +166,28 @@ class ComplianceEstimator(Node):
             obs = observation_from_cloud(msg, self.roi, self._tree, self._frame, self._tol, self.layouts)
             self.bounds.check_displacements(obs.u)
             check_assumptions(self.roi, obs.u, obs.manipulated, self._load_tol, obs.layout)
-            self.estimator.admit(obs)            # what this estimator can take (partial, enough information)
+            admitted = obs.layout.full or self._ready.is_set()
+            if admitted:                         # what this estimator can take (partial, enough information)
+                self.estimator.admit(obs)
         except (CloudError, ObservationError) as exc:
-            self.n_rejected += 1
-            self.get_logger().warning(f"observation dropped: {exc}")
+            self._reject(str(exc))
             return
         except Exception as exc:  # noqa: BLE001  (whatever a parser raises, the node stays up)
-            self.n_rejected += 1
-            self.get_logger().warning(f"observation dropped: {type(exc).__name__}: {exc}")
+            self._reject(f"{type(exc).__name__}: {exc}")
             return
-        self._worker.put(("obs", obs, (msg.header.stamp.sec, msg.header.stamp.nanosec)))
+        self._worker.put(("obs", obs, (msg.header.stamp.sec, msg.header.stamp.nanosec), admitted))
+
+    def _reject(self, reason: str) -> None:
+        """Count and log an observation that is not taken in (the callback's checks, or the worker's admit)."""
+        with self._counted:
+            self.n_rejected += 1
+        self.get_logger().warning(f"observation dropped: {reason}")
+
+    def _warm(self) -> None:
+        """On the worker, before the first fit: the padding basis (seconds in 3D)."""
+        warm_up(self.roi, self.estimator.thicknesses)
+        self.estimator.basis                     # noqa: B018  (the estimator's own reference to it)
+        self._ready.set()
 
     def _on_reset(self, request, response):
         self._worker.put(("reset",))

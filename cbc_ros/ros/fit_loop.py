@@ -7,7 +7,10 @@ to the state file (:mod:`.state`, atomic and fsynced) and only then published, s
 uses is always on disk.  A failed save is reported as what it is ("estimate published but not saved"), kept in
 ``persist_error`` (None after the next good save) and does not stop the publication.
 Before the fit, the batch is appended to the observation journal (:mod:`.journal`), so that what was accepted
-survives a crash during the fit; a good save empties it.
+survives a crash during the fit; a good save empties it.  Before that, each observation the node could not yet
+check against the estimator (the padding model counts its unknowns only once its basis is built, on this
+thread) goes through the estimator's ``admit``: one it cannot take is rejected (``reject(reason)``, the node
+counts and logs it) and changes nothing.
 """
 from __future__ import annotations
 
@@ -31,11 +34,12 @@ def update_args(obs) -> tuple:
 
 
 class FitLoop:
-    """Handles the worker's batches: ``("warm",)``, ``("reset",)`` and ``("obs", Observation, stamp)``."""
+    """Handles the worker's batches: ``("warm",)``, ``("reset",)``, ``("replay", items)`` and
+    ``("obs", Observation, stamp, admitted)`` (``admitted``: the node already ran the estimator's ``admit``)."""
 
-    def __init__(self, estimator, path: str, publish, logger, warm=None, journal=None):
+    def __init__(self, estimator, path: str, publish, logger, warm=None, journal=None, reject=None):
         self.estimator, self._path, self._publish, self._log, self._warm = estimator, path, publish, logger, warm
-        self.journal = journal
+        self.journal, self._reject = journal, reject
         self.n_dropped = 0                       # observations rolled back because their fit failed
         self.persist_error = None                # the last save's failure (None: the file is current)
         self.n_saves = self.n_persist_errors = 0     # n_persist_errors: batches whose journal or save failed
@@ -71,8 +75,27 @@ class FitLoop:
         self._publish(None, None)
         self._log.info("reset: every observation forgotten, empty compliance published")
 
+    def _admitted(self, pending) -> list:
+        """The items the estimator can take, in order: ``("obs", obs, stamp[, admitted])`` items not yet
+        ``admitted`` go through its ``admit``; the others go to ``reject``."""
+        kept = []
+        for item in pending:
+            if len(item) < 4 or not item[3]:
+                try:
+                    self.estimator.admit(item[1])
+                except ValueError as exc:                       # ObservationError
+                    if self._reject is not None:
+                        self._reject(str(exc))
+                    continue
+            kept.append(item)
+        return kept
+
     def _take(self, pending, journaled: bool = False) -> None:
         self._failed = False
+        if not journaled:
+            pending = self._admitted(pending)
+            if not pending:
+                return
         if self.journal is not None and not journaled:
             self._journal(pending)
         t0 = time.monotonic()
