@@ -14,7 +14,12 @@ deformed ROI.  The needle (issue 4): :func:`cbc_ros.core.interactions.needle_loa
 the true displacement of the tip point (interpolated in its cell) is 4.5 mm; the shallower insertions
 use the same total force.
 
-    python -m cbc_ros.demo [--scene pelvis|phantom3d] [--snr 20] [--out build/demo]
+With ``--observe surface`` or ``--observe markers`` the scanner observes as a tracker would (the ROI's visible
+surface nodes; ``--markers`` points inside the ROI, off the nodes) and the output-error estimator fits what it
+sees; the paper's equation-error estimator needs every ROI node, so it and its server are left out then.
+
+    python -m cbc_ros.demo [--scene pelvis|phantom3d] [--snr 20] [--observe nodes|surface|markers]
+                           [--markers 100] [--out build/demo]
 """
 from __future__ import annotations
 
@@ -99,16 +104,20 @@ def _settle(condition, timeout: float) -> None:
         time.sleep(0.1)
 
 
-def start(scene: dict, full: Path, params: Path, tmp: Path, logs: Path, snr: float) -> list:
+def start(scene: dict, full: Path, params: Path, tmp: Path, logs: Path, args) -> list:
     """The node processes: the scanner on the full model ``full``, the others on the ROI model ``params``;
-    returns them (scanner first)."""
-    procs = [Proc("phantom_scanner", "phantom_scanner", full, logs, "-p", f"snr:={snr}"),
-             Proc("estimator_oe", "compliance_estimator", params, logs, "-p", f"state_file:={tmp / 'oe.json'}"),
-             Proc("estimator_paper", "compliance_estimator", params, logs, "-r", "__ns:=/paper", "-r",
-                  "observations:=/observations", "-p", "estimator:=equation_error", "-p", "model:=diag",
-                  "-p", f"state_file:={tmp / 'paper.json'}"),
-             Proc("server_cbc", "deformation_server", params, logs),
-             Proc("server_paper", "deformation_server", params, logs, "-r", "__ns:=/paper", "-p", "model:=diag")]
+    returns them (scanner first).  The paper's estimator and its server only when every node is observed."""
+    observe = ["-p", f"observe:={args.observe}"]
+    procs = [Proc("phantom_scanner", "phantom_scanner", full, logs, "-p", f"snr:={args.snr}", *observe,
+                  "-p", f"markers:={args.markers}"),
+             Proc("estimator_oe", "compliance_estimator", params, logs, "-p", f"state_file:={tmp / 'oe.json'}",
+                  *observe),
+             Proc("server_cbc", "deformation_server", params, logs)]
+    if args.observe == "nodes":
+        procs += [Proc("estimator_paper", "compliance_estimator", params, logs, "-r", "__ns:=/paper", "-r",
+                       "observations:=/observations", "-p", "estimator:=equation_error", "-p", "model:=diag",
+                       "-p", f"state_file:={tmp / 'paper.json'}"),
+                  Proc("server_paper", "deformation_server", params, logs, "-r", "__ns:=/paper", "-p", "model:=diag")]
     for b in scene["baselines"]:
         procs.append(Proc(f"server_{b}", "deformation_server", params, logs, "-r", f"__ns:=/{b}",
                           "-p", f"boundary:={b}"))
@@ -130,7 +139,7 @@ def load_roi(full: Path, params: Path):
 class Demo:
     """The demo's own node, spun in a background thread; methods block the main thread only."""
 
-    def __init__(self, frame_id: str, setups: dict):
+    def __init__(self, frame_id: str, setups: dict, estimators=("", "/paper")):
         rclpy.init()
         self.node = Node("cbc_demo")
         self.truth = DeformationClient(self.node, frame_id, **topics(GROUND_TRUTH))
@@ -140,8 +149,9 @@ class Demo:
         self.status = {label: self.node.create_client(Trigger, f"{ns}/deformation_server/status")
                        for label, ns in setups.items()}
         self.scan_client = self.node.create_client(Trigger, "phantom_scanner/scan")
-        self.estimators = [self.node.create_client(Trigger, name)
-                           for name in ("compliance_estimator/status", "paper/compliance_estimator/status")]
+        self.estimator_ns = list(estimators)
+        self.estimators = [self.node.create_client(Trigger, f"{ns}/compliance_estimator/status".lstrip("/"))
+                           for ns in estimators]
         self.stamps = []
         self.node.create_subscription(PointCloud2, "observations",
                                       lambda m: self.stamps.append([m.header.stamp.sec, m.header.stamp.nanosec]),
@@ -159,8 +169,8 @@ class Demo:
         poll(lambda: all(c.server_ready() for c in self.clients.values()) and self.truth.server_ready()
              and all(s.service_is_ready() for s in [*self.status.values(), *self.estimators])
              and self.scan_client.service_is_ready()
-             and self.node.count_subscribers("/observations") >= 3                 # the demo and two estimators
-             and min(self.node.count_subscribers(t) for t in ("/compliance", "/paper/compliance")) >= 1,
+             and self.node.count_subscribers("/observations") >= 1 + len(self.estimators)   # the demo and each
+             and min(self.node.count_subscribers(f"{ns}/compliance") for ns in self.estimator_ns) >= 1,
              timeout, "the nodes to start")
 
     def received(self) -> list:
@@ -226,11 +236,15 @@ def run(args) -> int:
     roi, frame_id = load_roi(full, params)
     out = Path(args.out)
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    setups = {"CBC output-error padding": "", "CBC paper diag": "/paper"}
+    paper = args.observe == "nodes"
+    setups = {"CBC output-error padding": "", **({"CBC paper diag": "/paper"} if paper else {})}
     setups.update({f"conventional {b}": f"/{b}" for b in scene_def["baselines"]})
+    if not paper:
+        print(f"observing {args.observe}: the paper's equation-error estimator needs every ROI node's displacement, "
+              "so it and its server are left out")
     with tempfile.TemporaryDirectory(prefix="cbc_demo_") as tmp:
-        procs = start(scene_def, full, params, Path(tmp), out / "logs", args.snr)
-        demo = Demo(frame_id, setups)
+        procs = start(scene_def, full, params, Path(tmp), out / "logs", args)
+        demo = Demo(frame_id, setups, ("", "/paper") if paper else ("",))
         try:
             return report(demo, scene_def, roi, procs, out, args, t_start)
         finally:
@@ -244,10 +258,10 @@ def report(demo, scene_def, roi, procs, out, args, t_start) -> int:
     demo.wait_ready()
     name = "synthetic pelvis (not patient data: meshes/README.md)" if args.scene == "pelvis" else args.scene
     print(f"{len(procs)} nodes up after {time.monotonic() - t_start:.1f} s ({name}: ROI {roi.mesh.n_nodes} "
-          f"nodes, {roi.interface.size} on the interface; SNR {args.snr or 'none'})")
+          f"nodes, {roi.interface.size} on the interface; SNR {args.snr or 'none'}; observing {args.observe})")
     scans = demo.scan()
     poll(lambda: len(demo.stamps) == scans, 10, "the observations")
-    for label in ("CBC output-error padding", "CBC paper diag"):
+    for label in [k for k in demo.clients if k.startswith("CBC")]:
         poll(lambda: demo.served_stamp(label) == demo.stamps[-1], 180, f"{label} to take in all three", 0.2)
     print(f"estimates in use after {time.monotonic() - t_start:.1f} s")
     entry, tip = np.array(scene_def["entry"]), np.array(scene_def["tip"])
@@ -273,7 +287,8 @@ def report(demo, scene_def, roi, procs, out, args, t_start) -> int:
         cells = [f"{100 * r[-1, 0]:.2f} ({100 * r[:, 0].mean():.2f})"] + \
                 [f"{1e3 * r[-1, k]:.3f} ({1e3 * r[:, k].mean():.3f})" for k in (1, 2)]
         print(f"| {label:24} | {cells[0]:>20} | {cells[1]:>16} | {cells[2]:>16} |")
-    times = demo.latency("CBC paper diag", scale * unit)            # a server the scanner does not shadow
+    times = demo.latency("CBC paper diag" if "CBC paper diag" in demo.clients else "CBC output-error padding",
+                         scale * unit)
     print(f"\nquery round trip to a CBC server (needle force query -> {roi.mesh.n_nodes}-point deformation), "
           f"{times.size} sequential queries: "
           f"median {1e3 * np.median(times):.2f} ms, p99 {1e3 * np.percentile(times, 99):.2f} ms")
@@ -293,6 +308,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", choices=sorted(SCENES), default="pelvis" if pelvis_here else "phantom3d")
     ap.add_argument("--snr", type=float, default=0.0, help="observation noise SNR (0: none)")
+    ap.add_argument("--observe", choices=("nodes", "surface", "markers"), default="nodes",
+                    help="what the scanner observes: every ROI node, the visible surface nodes, or marker points")
+    ap.add_argument("--markers", type=int, default=100, help="--observe markers: number of marker points")
     ap.add_argument("--out", default="build/demo", help="directory for the PNG and the node logs")
     try:
         return run(ap.parse_args(argv))
