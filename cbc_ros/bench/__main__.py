@@ -22,6 +22,7 @@ SUBCOMMANDS = {
     "scaling": ("cbc_ros.bench.scaling", "set-up/query cost and memory against mesh size; splu orderings against cg"),
     "resolution": ("cbc_ros.bench.resolution", "every model at real resolution: estimate, memory, build, query, error"),
     "ros": ("cbc_ros.bench.ros", "through ROS: server round trip vs a bare echo, 1 kHz sustained load, estimator rate"),
+    "observations": ("cbc_ros.bench.observations", "observation clouds of markers: first parse (located) vs repeated (cached)"),
 }
 
 
