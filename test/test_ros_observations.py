@@ -348,3 +348,49 @@ def test_worker_admits_what_the_callback_could_not_check_yet(tmp_path):
     loop.handle([("obs", obs, (1, 0), False)])
     assert len(rejected) == 1 and "unknowns of oe_padding" in rejected[0]
     assert est.n_observations == 0 and not published and not (tmp_path / "s.journal").exists()
+
+
+def test_partial_observations_survive_the_state_file_and_the_journal(h, tmp_path):
+    """Two partial observations fitted and saved, a third only journaled (a crash during its fit): the restart
+    restores the two from the state file, replays the third, and fits what a core estimator fed all three fits."""
+    from cbc_ros.core import registry
+    path = tmp_path / "s.json"
+    params = dict(TINY, estimator="output_error", model="diag", observe="markers", state_file=str(path))
+    est = h.add(ComplianceEstimator, params)
+    roi = est.roi
+    node = h.plain_node("tracker")
+    pub = node.create_publisher(PointCloud2, "observations", RELIABLE)
+    h.wait_matched(pub)
+    rng = np.random.default_rng(8)
+    probe = int(np.setdiff1d(roi.classes["surface"], roi.fixed)[0])
+    layout = make_layout(roi.mesh, np.r_[probe, np.full(40, -1)], np.r_[roi.mesh.points[[probe]],
+                                                                        random_markers(roi.mesh, 40, rng)])
+    clean = layout.W @ (rng.normal(scale=1e-5, size=(roi.mesh.n_nodes, 3)))
+    sent = [(clean * (k + 1), np.full(layout.k, 1e-6 * (k + 1))) for k in range(3)]
+    for k, (u, sigma) in enumerate(sent[:2]):
+        msg = observation_to_cloud(HEADER, None, u, [probe], layout, sigma)
+        msg.header.stamp.sec = 10 + k
+        send(h, pub, est, msg)
+    assert est.estimator.n_observations == 2 and est.latest[1] == [11, 0]
+    h.remove(est)
+    saved = json.loads(path.read_text())["meta"]["journal_seq"]
+    j = Journal(str(path))
+    j.seq = saved
+    j.append([(sent[2][0], [probe], (12, 0), layout, sent[2][1])])
+    again = h.add(ComplianceEstimator, params)
+    assert h.spin_until(lambda: again.latest is not None and again.latest[1] == [12, 0] and again.wait_idle(0), 30)
+    assert again.estimator.n_observations == 3 and again.n_rejected == 0
+    core = registry.make_estimator("oe_diag", roi, alpha=0.0)
+    for u, sigma in sent:
+        core.update(u, [probe], layout, sigma)
+    expected = core.estimate().blocks
+    np.testing.assert_allclose(again.latest[0].blocks, expected, rtol=1e-6, atol=1e-9 * np.abs(expected).max())
+
+
+def test_observation_beyond_the_point_cap_is_refused_before_its_columns_are_read():
+    from cbc_ros.ros.observation_cloud import MAX_POINTS
+    roi = SCENE3.roi
+    q = MAX_POINTS + 1
+    msg = create_cloud(HEADER, {k: np.zeros(q) for k in ("x", "y", "z", "ux", "uy", "uz")})
+    with pytest.raises(CloudError, match=f"observation has {q} points; at most {MAX_POINTS} are accepted"):
+        observation_from_cloud(msg, roi, cKDTree(roi.mesh.points), "roi", TOL)

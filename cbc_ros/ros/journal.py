@@ -25,7 +25,7 @@ import numpy as np
 MAGIC, MAGIC2 = b"CBJ1", b"CBJ2"
 HEAD = struct.Struct("<4sQiIIII")
 HEAD2 = struct.Struct("<4sQiIIIIII")
-MAX_POINTS = 1 << 20                      # points of one partial record (the observation cloud's own cap)
+MAX_POINTS = 1 << 17                      # points of one partial record (the observation cloud's own cap)
 
 
 def journal_path(state_file: str) -> str:

@@ -33,9 +33,10 @@ from .point_cloud import cloud_to_arrays, create_cloud
 
 U_NAMES = ("ux", "uy", "uz")
 OFF_NODE = (-1, 2**32 - 1)               # the ``node`` value of an off-node point: signed / uint32 field
-U32_OFF_NODE = np.uint32(OFF_NODE[1])
-#: Points accepted in one observation (checked before the cloud's columns are converted).
-MAX_POINTS = 1 << 20
+#: Points accepted in one observation (checked before the cloud's columns are converted).  Locating a point
+#: costs about 7 us (the 3D phantom's ROI, ``python -m cbc_ros.bench observations``): a cloud of new points
+#: at the cap takes about a second, once (then its layout is cached).
+MAX_POINTS = 1 << 17
 
 
 class LayoutCache:
@@ -175,9 +176,9 @@ def observation_from_cloud(msg, roi, tree, frame_id: str, tol: float, cache: Lay
     if order is not None:
         u, flags, sigma = u[order], flags[order], (None if sigma is None else sigma[order])
     probe = np.flatnonzero(flags == 1)
-    off = probe[layout.node[probe] < 0]
+    off = probe[layout.node[probe] < 0]                  # never in a full field (all node points)
     if off.size:
-        i = int(off[0] if order is None else order[off[0]])
+        i = int(off[0])
         raise MessageError(f"point {i} is flagged manipulated but is not a ROI node (none within {tol} m): the "
                            "probe's displacement must be given at its node(s)")
     try:
