@@ -9,7 +9,8 @@ observation count, rejected messages, estimator).  An observation without a mani
 fixed one, is rejected (:mod:`cbc_ros.core.assumptions`), as is one the estimator cannot take (a partial
 one for the equation-error fit, one whose points cannot constrain the estimate: the estimator's ``admit``).
 Observation clouds may hold any subset of the ROI, at nodes or between them (:mod:`.observation_cloud`);
-``observe`` declares what the node will be fed and is checked against the estimator at start-up.  Health on ``/diagnostics`` (:mod:`.diagnostics`).
+``observe`` declares what the node will be fed and is checked against the estimator at start-up.  Health on
+``/diagnostics`` (:mod:`.diagnostics`).
 Validation runs in the callback; updates and fits run on a worker thread, in arrival order (a burst
 of observations is fitted once).  A reset publishes an empty compliance cloud (the same fields, no
 points; stamp: the time of the reset), so that late joiners get "no estimate" rather than the
