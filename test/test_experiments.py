@@ -15,9 +15,9 @@ from cbc_ros.core.condensation import exact_compliance_matrix
 from cbc_ros.core.interactions import needle_load, segment_distance
 from cbc_ros.core.registry import DEFAULT
 from cbc_ros.core.roi import RoiSolver
-from cbc_ros.experiments import scenes
+from cbc_ros.experiments import coverage, scenes
 from cbc_ros.experiments.__main__ import main
-from cbc_ros.experiments.evaluation import palpation_error, palpation_rows
+from cbc_ros.experiments.evaluation import fit, palpation_error, palpation_rows
 from cbc_ros.experiments.fig3 import fig3
 from cbc_ros.experiments.table1 import pelvis_table, phantom_table
 
@@ -146,3 +146,26 @@ def test_cli_writes_tables_json_and_plots(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| 2D | diff1 |" in out and "(19.5)" in out          # paper's figure beside ours
     assert main(["table1", "--estimators", "nope", "--out", str(tmp_path)]) == 2
+
+
+def test_coverage_full_layout_is_table1s_fit_and_partial_layouts_beat_the_baselines(phantom2d, tmp_path):
+    """The coverage experiment's full layout is exactly Table I's fit; the default estimator fitted from the
+    surface or 30 markers alone still beats every conventional baseline; the equation-error estimator
+    refuses partial layouts (with the reason in the document); the CLI writes its three files."""
+    cm = coverage.cases(phantom2d, None, None)
+    c = cm["2D diff1"]
+    rd = palpation_rows(phantom2d, (3,), (7,), ("diff1",))["diff1"]
+    table1 = 100 * palpation_error(RoiSolver(phantom2d.roi, fit(phantom2d, DEFAULT, rd["obs"])), rd["eval"],
+                                   phantom2d.d0)
+    doc = coverage.coverage(cm, SMALL, ("full", "surface", "markers30"), trials=1)
+    case = doc["cases"]["2D diff1"]
+    assert abs(case["layouts"]["full"][DEFAULT]["clean"] - table1) <= 1e-9 * table1
+    best = min(case["baselines"].values())
+    for kind in ("surface", "markers30"):
+        e = case["layouts"][kind][DEFAULT]
+        assert max(e["clean"], e["noisy_mean"]) < best
+        assert "every ROI node" in case["layouts"][kind]["paper_diag"]["refused"]
+    assert 0 < case["fraction"]["surface"] < case["fraction"]["markers30"] < 1 == case["fraction"]["full"]
+    assert main(["coverage", "--scenes", "2D", "--trials", "1", "--estimators", DEFAULT, "--layouts",
+                 "full,markers10", "--jobs", "1", "--out", str(tmp_path)]) == 0
+    assert {p.name for p in tmp_path.iterdir()} >= {"coverage.json", "coverage.md", "coverage.png"}

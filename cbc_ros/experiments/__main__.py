@@ -1,7 +1,8 @@
-"""``python -m cbc_ros.experiments {table1,fig3,all} --out DIR [options]``: the paper's experiments.
+"""``python -m cbc_ros.experiments {table1,fig3,all,coverage} --out DIR [options]``: the paper's experiments.
 
 Prints markdown tables (the paper's figures in brackets), writes ``table1.json/.md/.png`` and
-``fig3.json/.md/.png`` into DIR, and shows progress on stderr.
+``fig3.json/.md/.png`` into DIR (``all``: both), and shows progress on stderr.  ``coverage`` (not part of
+``all``) writes ``coverage.json/.md/.png``: the estimators with partial observations (:mod:`.coverage`).
 """
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ from pathlib import Path  # noqa: E402
 
 from ..core.interactions import NOISE_MODES  # noqa: E402
 from ..core.registry import DEFAULT, ESTIMATORS  # noqa: E402
-from . import report, scenes  # noqa: E402
+from . import coverage, report, scenes  # noqa: E402
 from .fig3 import DEFAULT_MS, fig3  # noqa: E402
 from .plots import plot_fig3, plot_table1  # noqa: E402
 from .table1 import pelvis_table, phantom_table  # noqa: E402
@@ -43,7 +44,7 @@ def _box(text: str):
 def parser() -> argparse.ArgumentParser:
     """The command-line options (lengths in m)."""
     p = argparse.ArgumentParser(prog="python -m cbc_ros.experiments", description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=("table1", "fig3", "all"))
+    p.add_argument("what", choices=("table1", "fig3", "all", "coverage"))
     p.add_argument("--out", type=Path, default=Path("results"), help="output directory")
     p.add_argument("--estimators", type=lambda s: s.split(","), default=None,
                    help=f"comma-separated subset of {','.join(ESTIMATORS)} (default: all registered)")
@@ -67,6 +68,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--eval2d", type=int, default=7, help="2D evaluation directions")
     p.add_argument("--mn3d", type=_ints, default=(3, 3), help="3D observation/evaluation grid m,n")
     p.add_argument("--fig3-M", type=_ints, default=DEFAULT_MS, help="Fig. 3 values of M")
+    p.add_argument("--layouts", type=lambda s: s.split(","), default=list(coverage.LAYOUTS),
+                   help=f"coverage layouts (default {','.join(coverage.LAYOUTS)})")
     return p
 
 
@@ -112,6 +115,22 @@ def run_fig3(a, est) -> dict:
     return res
 
 
+def run_coverage(a, est) -> dict:
+    """The coverage experiment on the chosen scenes; returns the JSON document."""
+    p2 = scenes.phantom2d(a.mesh2d, divisions=a.div2d, roi_box=a.roi2d, nu=a.nu, plane=a.plane) \
+        if "2D" in a.scenes else None
+    p3 = scenes.phantom3d(divisions=a.div3d, roi_box=a.roi3d, nu=a.nu) if "3D" in a.scenes else None
+    pv = scenes.pelvis(a.pelvis_mesh, nu=a.nu) if "pelvis" in a.scenes else None
+    doc = coverage.coverage(coverage.cases(p2, p3, pv), est, a.layouts, a.snr, a.trials, a.seed, a.jobs)
+    text = ("### Coverage: error (% of d0, noise-free / SNR mean) against the observed layout\n\n"
+            + coverage.markdown(doc))
+    print(text, flush=True)
+    (a.out / "coverage.md").write_text(text, encoding="utf-8")
+    report.write_json(a.out / "coverage.json", doc)
+    coverage.plot(doc, a.out / "coverage.png")
+    return doc
+
+
 def main(argv=None) -> int:
     """Run the chosen experiments; returns the process exit code."""
     a = parser().parse_args(argv)
@@ -123,8 +142,8 @@ def main(argv=None) -> int:
             return 2
     a.out.mkdir(parents=True, exist_ok=True)
     timings = {}
-    for name, fn in (("table1", run_table1), ("fig3", run_fig3)):
-        if a.what in (name, "all"):
+    for name, fn in (("table1", run_table1), ("fig3", run_fig3), ("coverage", run_coverage)):
+        if a.what == name or (a.what == "all" and name != "coverage"):
             start = time.perf_counter()
             print(f"{name}: running ...", file=sys.stderr, flush=True)
             fn(a, est)
