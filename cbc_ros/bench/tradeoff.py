@@ -57,8 +57,7 @@ from ..core.roi import RoiSolver
 from ..core.scene import Scene
 from ..core.solve import LinearSolver, node_dofs
 from ..core.submodel import cells_in_box
-from ..experiments import probes as ia
-from ..experiments.evaluation import fit, palpation_rows
+from ..experiments.evaluation import fit, observations, phantom_needle  # noqa: F401  (re-exported)
 from .tradeoff_report import write
 
 TARGETS = (0.05, 0.10, 0.20)          # accuracy targets on the all-node error (fractions of d0)
@@ -66,26 +65,6 @@ GROWTH = (0.25, 0.5, 0.75, 1.0)       # fractions of the way from the ROI's boun
 SPEEDUP_TARGET, ERROR_RATIO_TARGET = 20.0, 0.6
 EQUAL_LATENCY = 1.5                   # "equal latency": conventional models no slower than this x the CBC's
 LATENCY_TIE = 1.25                    # "cheapest": latencies within this factor are equal, set-up time decides
-
-
-def phantom_needle(exp):
-    """A vertical needle near the ROI's top centre (off the grid lines) down to 60 % of the ROI's depth."""
-    pts = exp.roi.mesh.points
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
-    entry = np.array([*(0.5 * (lo[:2] + hi[:2]) + np.array([0.07, 0.03]) * (hi[:2] - lo[:2])), hi[2]])
-    return entry, entry - np.array([0.0, 0.0, 0.6 * (hi[2] - lo[2])])
-
-
-def observations(exp):
-    """The experiments' observation palpations ``[(node, D, U)]`` (module docstring)."""
-    if exp.name != "pelvis":
-        return palpation_rows(exp, ia.OBS_DIRECTIONS[exp.dim], ia.EVAL_DIRECTIONS[exp.dim], ("diff2",))["diff2"]["obs"]
-    pts, roi = exp.roi.mesh.points, exp.roi
-    entry, tip = (np.asarray(p) for p in exp.meta["needle_m"])
-    load = needle_load(roi.mesh, np.setdiff1d(np.arange(roi.mesh.n_nodes), roi.fixed), entry, tip)
-    probes = ia.ring_probes(pts, exp.probe_surface, entry, np.ptp(pts[:, :2], axis=0).min() / 3, 3, exclude=load.nodes)
-    D = exp.d0 * np.array([[0.0, 0.0, 1.0]])
-    return [(int(n), D, exp.palpate([n], D[:, None, :])) for n in probes]
 
 
 def needle_queries(exp, entry, tip, count: int, pool: int = 8, seed: int = 0):

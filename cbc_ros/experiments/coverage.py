@@ -29,7 +29,7 @@ from ..core.observations import ObservationError, make_layout, random_markers, s
 from ..core.registry import DEFAULT, ESTIMATORS, make_estimator
 from ..core.roi import RoiSolver
 from . import probes as ia
-from .evaluation import map_tasks, noise_rng, palpation_error, palpation_rows
+from .evaluation import map_tasks, noise_rng, observations, palpation_error, palpation_rows, phantom_needle
 
 LAYOUTS = ("full", "surface", "markers100", "markers30", "markers10")
 SURFACE_RATIO, MARKERS30_RATIO, BASELINE_RATIO = 1.5, 2.0, 0.5     # the default's targets (module docstring)
@@ -87,12 +87,10 @@ def cases(phantom2d, phantom3d, pelvis) -> dict:
                       "eval": (lambda ev, e: lambda s: 100 * palpation_error(s, ev, e.d0))(rd["eval"], exp)}
     needles = []
     if phantom3d is not None:
-        from ..bench.tradeoff import phantom_needle
         obs = out["3D diff1"]["obs"]
         needles.append(("3D needle", phantom3d, obs, phantom_needle(phantom3d)))
     if pelvis is not None:
-        from ..bench.tradeoff import observations as pelvis_observations
-        needles.append(("pelvis needle", pelvis, pelvis_observations(pelvis), pelvis.meta["needle_m"]))
+        needles.append(("pelvis needle", pelvis, observations(pelvis), pelvis.meta["needle_m"]))
     for label, exp, obs, (entry, tip) in needles:
         F, truth, _, d0 = needle_case(exp, entry, tip)
         out[label] = {"exp": exp, "obs": obs, "eval": (lambda F, t, d0: lambda s: float(

@@ -14,7 +14,7 @@ import zlib
 
 import numpy as np
 
-from ..core.interactions import add_noise, palpation_directions
+from ..core.interactions import add_noise, needle_load, palpation_directions
 from ..core.registry import make_estimator
 from ..core.roi import RoiSolver, delta
 from . import probes as ia
@@ -43,6 +43,27 @@ def palpation_rows(exp, obs_counts, eval_counts, rows=("same", "diff1", "diff2")
         ev = ia.probe_node(pts, exp.probe_surface, eval_f)
         out[row] = {"obs": [(n, D_obs, truth(n, D_obs)) for n in obs], "eval": (ev, D_eval, truth(ev, D_eval))}
     return out
+
+
+def phantom_needle(exp):
+    """A vertical needle near the ROI's top centre (off the grid lines) down to 60 % of the ROI's depth."""
+    pts = exp.roi.mesh.points
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    entry = np.array([*(0.5 * (lo[:2] + hi[:2]) + np.array([0.07, 0.03]) * (hi[:2] - lo[:2])), hi[2]])
+    return entry, entry - np.array([0.0, 0.0, 0.6 * (hi[2] - lo[2])])
+
+
+def observations(exp):
+    """The observation palpations of the needle benchmarks ``[(node, D, U)]``: on the phantoms Table I's
+    diff2 row; on the pelvis Table I(B)'s three ring palpations around the needle's entry."""
+    if exp.name != "pelvis":
+        return palpation_rows(exp, ia.OBS_DIRECTIONS[exp.dim], ia.EVAL_DIRECTIONS[exp.dim], ("diff2",))["diff2"]["obs"]
+    pts, roi = exp.roi.mesh.points, exp.roi
+    entry, tip = (np.asarray(p) for p in exp.meta["needle_m"])
+    load = needle_load(roi.mesh, np.setdiff1d(np.arange(roi.mesh.n_nodes), roi.fixed), entry, tip)
+    probes = ia.ring_probes(pts, exp.probe_surface, entry, np.ptp(pts[:, :2], axis=0).min() / 3, 3, exclude=load.nodes)
+    D = exp.d0 * np.array([[0.0, 0.0, 1.0]])
+    return [(int(n), D, exp.palpate([n], D[:, None, :])) for n in probes]
 
 
 def fit(exp, name: str, observations, snr=None, rng=None, noise: str = "max"):
