@@ -143,8 +143,9 @@ class PaddingEstimator:
 
     def _observed(self, key, group):
         """One layout's view of a probe set's reduction (kept for ``_GEOMETRY_SETS`` groups):
-        ``(Of, Om, wh, B, proj, Zo)`` with ``Zo = w^1/2 O_f Z_a``, ``Lt^T Lt = Zo^T Zo``, ``B = Lt S_aa^-1``
-        and ``proj`` such that ``proj Zo^T`` projects onto Zo's range."""
+        ``(Of, Om, wh, B, proj)`` with ``Zo = w^1/2 O_f Z_a``, ``Lt^T Lt = Zo^T Zo``, ``B = Lt S_aa^-1``
+        and ``proj`` such that ``proj Zo^T`` projects onto Zo's range (Zo itself is not kept: ``Zo^T x =
+        Z_a^T O_f^T w^1/2 x``)."""
         free, m, Za, *_, Sinv, _, _ = self._geometry(key)
         gkey = (key, group.layout.key, None if group.sigma is None else group.sigma.tobytes())
         if gkey in self._layout_cache:
@@ -158,20 +159,20 @@ class PaddingEstimator:
         ok = w > 1e-12 * max(w.max(initial=0.0), 1e-300)
         Lt = np.sqrt(w[ok])[:, None] * Q[:, ok].T
         proj = Q[:, ok].T / np.sqrt(w[ok])[:, None]                  # La = proj Zo^T R0
-        entry = (Of, Om, wh, Lt @ Sinv, proj, Zo)
+        entry = (Of, Om, wh, Lt @ Sinv, proj)
         _keep(self._layout_cache, gkey, entry)
         return entry
 
     def _reduce(self, key, group):
         """The small matrices of one group (module docstring): ``(a, j, D, B, La, q, V0, Gh, const)``."""
         free, m, Za, X0, a, j, D, Sinv, q, V0 = self._geometry(key)
-        Of, Om, wh, B, proj, Zo = self._observed(key, group)
+        Of, Om, wh, B, proj = self._observed(key, group)
         lam, U = np.linalg.eigh(group.G)
         keep = lam > 1e-12 * max(lam.max(), 1e-300)
         Gh, Gi = U[:, keep] * np.sqrt(lam[keep]), U[:, keep] / np.sqrt(lam[keep])
         HGi = wh[:, None] * (group.H @ Gi)
         R0 = wh[:, None] * ((Of @ X0 + Om) @ Gh) - HGi
-        La = proj @ (Zo.T @ R0)
+        La = proj @ (Za.T @ (Of.T @ (wh[:, None] * R0)))
         const = float(np.sum(R0 * R0) - np.sum(La * La) - np.sum(HGi * HGi) + group.yy)
         return (a, j, D, B, La, q, V0, Gh, const)
 
