@@ -181,3 +181,23 @@ def test_equation_error_weighs_node_equations_by_sigma():
         b.update(u, m, None, np.full(roi.mesh.n_nodes, 3e-4))
     assert rel_err(a.estimate().blocks, b.estimate().blocks) <= 1e-9
     assert isinstance(a.estimate(), Compliance)
+
+
+def test_the_reduction_caches_stay_within_their_byte_budget(monkeypatch):
+    """Probe sets beyond the byte budget are evicted (least recently used first) and rebuilt when needed:
+    the estimate does not change."""
+    from cbc_ros.core import padding_fit
+    roi, est, truth, solver, rng = padded_roi(2, "top")
+    top = top_nodes(roi)
+    top = top[~np.isin(top, roi.interface)]
+    obs = palpations(rng, solver, top[:3], 2)
+    for u, m in obs:
+        est.update(u, m)
+    ref = est.estimate().coupled
+    one = padding_fit._nbytes(next(iter(est._geometry_cache.values())))
+    monkeypatch.setattr(padding_fit, "_GEOMETRY_BYTES", int(1.5 * one))
+    small = make_estimator("oe_padding", roi, thicknesses=(0.5, 1.0))
+    for u, m in obs:
+        small.update(u, m)
+    assert rel_err(small.estimate().coupled, ref) <= 1e-9
+    assert len(small._geometry_cache) == 1 and len(est._geometry_cache) == 3

@@ -43,7 +43,9 @@ from .surface import MAX_NODES
 
 log = logging.getLogger(__name__)
 
-_GEOMETRY_SETS = 8   # probe sets whose reduction (one sparse factorisation and c solves each) is kept
+_GEOMETRY_SETS = 8   # probe sets whose reduction (one sparse factorisation and c solves each) is kept ...
+_GEOMETRY_BYTES = 1 << 30   # ... within this many bytes per cache (the newest entry is always kept: at a
+                            # 2.5 mm ROI one probe set's Z alone takes 0.4 GB)
 _RTOL = 1e-5         # a Gauss-Newton step that lowers the loss by less than this fraction of it ends the fit
 _FLOOR = 1e-6        # smallest weight, in units of the ROI's mean modulus: K + C stays positive definite
 _CEIL = 1e6          # largest weight (bone against soft tissue): data that no finite exterior explains (a
@@ -114,7 +116,8 @@ class PaddingEstimator:
 
     # -- per probe set: the ROI reduced onto the compliance's DOFs ------------------------------------
     def _geometry(self, key):
-        """What one probe set's reduction needs beyond the statistics (kept for ``_GEOMETRY_SETS`` sets):
+        """What one probe set's reduction needs beyond the statistics (kept for ``_GEOMETRY_SETS`` sets
+        within ``_GEOMETRY_BYTES``):
         ``(free, m, Z_a, X0, a, j, D, Sinv, q, V0)`` (module docstring) with ``A = K_ff + alpha P_f^T P_f``,
         ``Z = A^-1 P_f^T``, ``X0 = -A^-1 (K_fm + alpha P_f^T P_m)``, ``S = P_f Z``, ``V0 = P_f X0 + P_m``,
         ``D = S_aa^-1 - alpha I``, ``q = S_aa^-1 V0_a``."""
@@ -142,7 +145,7 @@ class PaddingEstimator:
         return entry
 
     def _observed(self, key, group):
-        """One layout's view of a probe set's reduction (kept for ``_GEOMETRY_SETS`` groups):
+        """One layout's view of a probe set's reduction (kept as the probe sets' reductions are):
         ``(Of, Om, wh, B, proj)`` with ``Zo = w^1/2 O_f Z_a``, ``Lt^T Lt = Zo^T Zo``, ``B = Lt S_aa^-1``
         and ``proj`` such that ``proj Zo^T`` projects onto Zo's range (Zo itself is not kept: ``Zo^T x =
         Z_a^T O_f^T w^1/2 x``)."""
@@ -267,10 +270,22 @@ class PaddingEstimator:
 
 
 def _keep(cache: dict, key, entry) -> None:
-    """Add ``entry`` to an LRU ``cache`` of at most ``_GEOMETRY_SETS`` entries."""
-    while len(cache) >= _GEOMETRY_SETS:
-        cache.pop(next(iter(cache)))
+    """Add ``entry`` to an LRU ``cache`` of at most ``_GEOMETRY_SETS`` entries and ``_GEOMETRY_BYTES``
+    bytes, evicting the least recently used first (the new entry stays, whatever its size)."""
     cache[key] = entry
+    while len(cache) > 1 and (len(cache) > _GEOMETRY_SETS or sum(map(_nbytes, cache.values())) > _GEOMETRY_BYTES):
+        cache.pop(next(iter(cache)))
+
+
+def _nbytes(entry) -> int:
+    """Bytes held by the arrays of a cache entry (dense and sparse)."""
+    total = 0
+    for a in entry:
+        if sp.issparse(a):
+            total += a.data.nbytes + getattr(a, "indices", a.data).nbytes + getattr(a, "indptr", a.data).nbytes
+        elif isinstance(a, np.ndarray):
+            total += a.nbytes
+    return total
 
 
 def _mean_modulus(roi: RoiModel) -> float:
