@@ -43,7 +43,9 @@ from .surface import MAX_NODES
 
 log = logging.getLogger(__name__)
 
-_GEOMETRY_SETS = 8   # probe sets whose reduction (one sparse factorisation and c solves each) is kept
+_GEOMETRY_SETS = 8   # probe sets whose reduction (one sparse factorisation and c solves each) is kept ...
+_GEOMETRY_BYTES = 1 << 30   # ... within this many bytes per cache (the newest entry is always kept: at a
+                            # 2.5 mm ROI one probe set's Z alone takes 0.4 GB)
 _RTOL = 1e-5         # a Gauss-Newton step that lowers the loss by less than this fraction of it ends the fit
 _FLOOR = 1e-6        # smallest weight, in units of the ROI's mean modulus: K + C stays positive definite
 _CEIL = 1e6          # largest weight (bone against soft tissue): data that no finite exterior explains (a
@@ -114,7 +116,8 @@ class PaddingEstimator:
 
     # -- per probe set: the ROI reduced onto the compliance's DOFs ------------------------------------
     def _geometry(self, key):
-        """What one probe set's reduction needs beyond the statistics (kept for ``_GEOMETRY_SETS`` sets):
+        """What one probe set's reduction needs beyond the statistics (kept for ``_GEOMETRY_SETS`` sets
+        within ``_GEOMETRY_BYTES``):
         ``(free, m, Z_a, X0, a, j, D, Sinv, q, V0)`` (module docstring) with ``A = K_ff + alpha P_f^T P_f``,
         ``Z = A^-1 P_f^T``, ``X0 = -A^-1 (K_fm + alpha P_f^T P_m)``, ``S = P_f Z``, ``V0 = P_f X0 + P_m``,
         ``D = S_aa^-1 - alpha I``, ``q = S_aa^-1 V0_a``."""
@@ -142,9 +145,10 @@ class PaddingEstimator:
         return entry
 
     def _observed(self, key, group):
-        """One layout's view of a probe set's reduction (kept for ``_GEOMETRY_SETS`` groups):
-        ``(Of, Om, wh, B, proj, Zo)`` with ``Zo = w^1/2 O_f Z_a``, ``Lt^T Lt = Zo^T Zo``, ``B = Lt S_aa^-1``
-        and ``proj`` such that ``proj Zo^T`` projects onto Zo's range."""
+        """One layout's view of a probe set's reduction (kept as the probe sets' reductions are):
+        ``(Of, Om, wh, B, proj)`` with ``Zo = w^1/2 O_f Z_a``, ``Lt^T Lt = Zo^T Zo``, ``B = Lt S_aa^-1``
+        and ``proj`` such that ``proj Zo^T`` projects onto Zo's range (Zo itself is not kept: ``Zo^T x =
+        Z_a^T O_f^T w^1/2 x``)."""
         free, m, Za, *_, Sinv, _, _ = self._geometry(key)
         gkey = (key, group.layout.key, None if group.sigma is None else group.sigma.tobytes())
         if gkey in self._layout_cache:
@@ -158,20 +162,20 @@ class PaddingEstimator:
         ok = w > 1e-12 * max(w.max(initial=0.0), 1e-300)
         Lt = np.sqrt(w[ok])[:, None] * Q[:, ok].T
         proj = Q[:, ok].T / np.sqrt(w[ok])[:, None]                  # La = proj Zo^T R0
-        entry = (Of, Om, wh, Lt @ Sinv, proj, Zo)
+        entry = (Of, Om, wh, Lt @ Sinv, proj)
         _keep(self._layout_cache, gkey, entry)
         return entry
 
     def _reduce(self, key, group):
         """The small matrices of one group (module docstring): ``(a, j, D, B, La, q, V0, Gh, const)``."""
         free, m, Za, X0, a, j, D, Sinv, q, V0 = self._geometry(key)
-        Of, Om, wh, B, proj, Zo = self._observed(key, group)
+        Of, Om, wh, B, proj = self._observed(key, group)
         lam, U = np.linalg.eigh(group.G)
         keep = lam > 1e-12 * max(lam.max(), 1e-300)
         Gh, Gi = U[:, keep] * np.sqrt(lam[keep]), U[:, keep] / np.sqrt(lam[keep])
         HGi = wh[:, None] * (group.H @ Gi)
         R0 = wh[:, None] * ((Of @ X0 + Om) @ Gh) - HGi
-        La = proj @ (Zo.T @ R0)
+        La = proj @ (Za.T @ (Of.T @ (wh[:, None] * R0)))
         const = float(np.sum(R0 * R0) - np.sum(La * La) - np.sum(HGi * HGi) + group.yy)
         return (a, j, D, B, La, q, V0, Gh, const)
 
@@ -266,10 +270,22 @@ class PaddingEstimator:
 
 
 def _keep(cache: dict, key, entry) -> None:
-    """Add ``entry`` to an LRU ``cache`` of at most ``_GEOMETRY_SETS`` entries."""
-    while len(cache) >= _GEOMETRY_SETS:
-        cache.pop(next(iter(cache)))
+    """Add ``entry`` to an LRU ``cache`` of at most ``_GEOMETRY_SETS`` entries and ``_GEOMETRY_BYTES``
+    bytes, evicting the least recently used first (the new entry stays, whatever its size)."""
     cache[key] = entry
+    while len(cache) > 1 and (len(cache) > _GEOMETRY_SETS or sum(map(_nbytes, cache.values())) > _GEOMETRY_BYTES):
+        cache.pop(next(iter(cache)))
+
+
+def _nbytes(entry) -> int:
+    """Bytes held by the arrays of a cache entry (dense and sparse)."""
+    total = 0
+    for a in entry:
+        if sp.issparse(a):
+            total += a.data.nbytes + getattr(a, "indices", a.data).nbytes + getattr(a, "indptr", a.data).nbytes
+        elif isinstance(a, np.ndarray):
+            total += a.nbytes
+    return total
 
 
 def _mean_modulus(roi: RoiModel) -> float:
