@@ -36,7 +36,7 @@ def test_factorisation_in_nested_dissection_order_solves_the_same_system(monkeyp
     A, coords = held_box()
     b = np.random.default_rng(0).standard_normal((A.shape[0], 2))
     ref = factorize(A)(b)
-    monkeypatch.setattr(solve_mod, "ND_MIN_DOFS", 0)
+    monkeypatch.setattr(solve_mod, "SUPERNODAL_MIN_DOFS", 0)         # the supernodal Cholesky in that order
     got = factorize(A, coords=coords)(b)
     assert np.abs(got - ref).max() <= 1e-10 * np.abs(ref).max()
     assert np.abs(A @ got - b).max() <= 1e-9 * np.abs(b).max()

@@ -21,7 +21,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .iterative import RTOL, PcgError, PcgSolver, near_null_space
-from .ordering import ND_MIN_DOFS, nested_dissection
+from .cholesky import NotPositiveDefinite, SupernodalCholesky
 
 log = logging.getLogger(__name__)
 
@@ -31,24 +31,39 @@ class SolveError(RuntimeError):
 
 
 def factorize(A: sp.spmatrix, ordering: str = "MMD_AT_PLUS_A", coords=None):
-    """Sparse LU of a symmetric positive definite matrix; returns a callable ``solve(b)``.
+    """Sparse Cholesky-like factorisation of a symmetric positive definite matrix; returns ``solve(b)``.
 
-    Symmetric mode with no pivoting keeps the fill of a Cholesky-like factorisation; a zero or
-    non-finite pivot raises :class:`SolveError`.  With ``coords`` (n, dim: each unknown's position) and
-    at least :data:`~cbc_ros.core.ordering.ND_MIN_DOFS` unknowns, the unknowns are put in geometric
-    nested-dissection order first (:mod:`.ordering`: less fill than minimum degree on large 3D meshes).
+    ``solve`` takes b (n,) or (n, k).  From :data:`SUPERNODAL_MIN_DOFS` unknowns up, a supernodal Cholesky
+    with dense blocks over a nested-dissection tree (:mod:`.cholesky`; ``coords`` (n, dim), the unknowns'
+    positions, give a geometric dissection, else it bisects the matrix graph); below, SciPy's SuperLU in
+    symmetric mode with no pivoting and the column ``ordering`` given (a Cholesky-like fill).  A pivot
+    block that is not positive definite, a zero or non-finite pivot, or a free rigid mode (energy of
+    round-off size) raises :class:`SolveError`.
     """
     if A.shape[0] == 0:
         return lambda b: np.zeros_like(b, dtype=float)
-    if coords is not None and A.shape[0] >= ND_MIN_DOFS:
-        p = nested_dissection(A, np.asarray(coords, float))
-        inner = factorize(sp.csr_matrix(A)[p][:, p], "NATURAL")
+    if A.shape[0] >= SUPERNODAL_MIN_DOFS:
+        try:
+            solve = SupernodalCholesky(A, None if coords is None else np.asarray(coords, float)).solve
+        except NotPositiveDefinite as exc:
+            raise SolveError(f"stiffness matrix is not positive definite ({exc}); "
+                             "is the model held against rigid motion?") from exc
+    else:
+        solve = _superlu(A, ordering)
+    energy = _lowest_energy(A, solve)
+    if not energy > _SINGULAR_RTOL:
+        raise SolveError(f"stiffness matrix is singular to working precision (a deformation mode with energy "
+                         f"{energy:.3g} x its largest diagonal entry); is the model held against rigid motion?")
+    return solve
 
-        def solve(b):
-            x = np.empty_like(np.asarray(b, dtype=float))
-            x[p] = inner(np.asarray(b, dtype=float)[p])
-            return x
-        return solve
+
+#: Unknowns from which :func:`factorize` uses the supernodal Cholesky: on 3D meshes it factorises faster
+#: from about 1.5k unknowns and solves one right-hand side faster from about 3k (many: from a few hundred);
+#: on 2D meshes SuperLU factorises faster at every size (docs/speed_accuracy.md).
+SUPERNODAL_MIN_DOFS = 3000
+
+
+def _superlu(A, ordering):
     try:
         lu = spla.splu(sp.csc_matrix(A), permc_spec=ordering, diag_pivot_thresh=0.0,
                        options={"SymmetricMode": True})
@@ -58,10 +73,6 @@ def factorize(A: sp.spmatrix, ordering: str = "MMD_AT_PLUS_A", coords=None):
     if not np.all(np.isfinite(d)) or np.any(d <= 0):
         raise SolveError("stiffness matrix is not positive definite (a non-positive pivot); "
                          "is the model held against rigid motion?")
-    energy = _lowest_energy(A, lu.solve)
-    if not energy > _SINGULAR_RTOL:
-        raise SolveError(f"stiffness matrix is singular to working precision (a deformation mode with energy "
-                         f"{energy:.3g} x its largest diagonal entry); is the model held against rigid motion?")
     return lu.solve
 
 
