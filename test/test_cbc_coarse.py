@@ -86,6 +86,9 @@ def test_low_rank_compliance_blocks_file_and_solves_match_the_formed_matrix():
     F = rng.standard_normal((2, roi.mesh.n_nodes, roi.dim))
     assert rel_err(woodbury.solve(forces=F), direct.solve(forces=F)) <= 1e-9
     node = top_nodes(roi)[2]
+    point = np.zeros((roi.mesh.n_nodes, roi.dim))
+    point[node] = rng.standard_normal(roi.dim)                   # a load on one node: the one-solve path
+    assert rel_err(woodbury.solve(forces=point), direct.solve(forces=point)) <= 1e-9
     vals = 1e-3 * rng.standard_normal((2, 1, roi.dim))
     assert rel_err(woodbury.solve(nodes=[node], values=vals), direct.solve(nodes=[node], values=vals)) <= 1e-9
     u = woodbury.solve(forces=F[0])

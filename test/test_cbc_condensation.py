@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+from cbc_ros.core import condensation
 from cbc_ros.core.condensation import (condensed_stiffness, exact_compliance, exact_compliance_matrix,
                                        schur_complement)
 from cbc_ros.core.roi import RoiSolver
@@ -131,8 +132,11 @@ def test_roi_with_exact_c_reproduces_full_model_under_palpation(case):
         assert np.abs(r[free]).max() <= 1e-9 * np.abs(r[nodes]).max()
 
 
-def test_schur_complement_matches_dense_formula():
-    """E_kk - E_ke E_ee^-1 E_ek for a random sparse SPD matrix and scattered kept indices."""
+@pytest.mark.parametrize("supernodal", [False, True])
+def test_schur_complement_matches_dense_formula(supernodal, monkeypatch):
+    """E_kk - E_ke E_ee^-1 E_ek for a random sparse SPD matrix and scattered kept indices (by the sparse LU
+    and by the supernodal Cholesky's root front)."""
+    monkeypatch.setattr(condensation, "SUPERNODAL_MIN_DOFS", 0 if supernodal else 10**9)
     rng = np.random.default_rng(3)
     n = 60
     B = sp.random(n, n, density=0.08, random_state=4) + sp.eye(n)

@@ -151,3 +151,20 @@ def test_free_rigid_modes_are_refused(supernodal_everywhere, dim, cells):
     for coords in (X, None):
         with pytest.raises(SolveError, match="is the model held against rigid motion"):
             factorize(A, coords=coords)
+
+
+@pytest.mark.parametrize("dim, cells", SHAPES)
+@pytest.mark.parametrize("leaf", [8, 64])
+def test_partial_factorisation_leaves_the_schur_complement(dim, cells, leaf):
+    A, X = fem(dim, cells, seed=6)
+    n = A.shape[0]
+    keep = np.random.default_rng(7).permutation(n)[: n // 5]      # scattered, in no particular order
+    elim = np.setdiff1d(np.arange(n), keep)
+    D = A.toarray()
+    ref = D[np.ix_(keep, keep)] - D[np.ix_(keep, elim)] @ np.linalg.solve(D[np.ix_(elim, elim)], D[np.ix_(elim, keep)])
+    for coords in (X, None):
+        ch = SupernodalCholesky(A, coords, leaf=leaf, keep=keep)
+        assert relative(ch.schur, ref) < 1e-11 and np.array_equal(ch.schur, ch.schur.T)
+        with pytest.raises(TypeError):
+            ch.solve(np.ones(n))
+    assert relative(SupernodalCholesky(A, keep=np.arange(n)).schur, D) < 1e-15   # nothing to eliminate

@@ -27,17 +27,31 @@ class NotPositiveDefinite(ArithmeticError):
 class SupernodalCholesky:
     """Factor of a sparse SPD ``A`` (n, n); ``coords`` (n, dim) are its unknowns' positions, or None.
 
-    Raises :class:`NotPositiveDefinite` naming the supernode whose pivot block failed.
+    With ``keep`` (indices), the other unknowns are eliminated only: :attr:`schur` is then the dense
+    Schur complement ``A_kk - A_ke A_ee^-1 A_ek`` in ``keep``'s order (the root front, never factorised),
+    and there is no :meth:`solve`.  Raises :class:`NotPositiveDefinite` naming the supernode whose pivot
+    block failed.
     """
 
-    def __init__(self, A: sp.spmatrix, coords=None, leaf: int = LEAF):
+    schur = None
+
+    def __init__(self, A: sp.spmatrix, coords=None, leaf: int = LEAF, keep=None):
         A = sp.csr_matrix(A)
         self.n = A.shape[0]
-        self.perm, self.starts, self.parent = dissection_tree(A, coords, leaf)
+        if keep is None:
+            self.perm, self.starts, self.parent = dissection_tree(A, coords, leaf)
+        else:
+            keep = np.asarray(keep, np.int64)
+            elim = np.setdiff1d(np.arange(self.n), keep)
+            p, starts, parent = dissection_tree(A[elim][:, elim], None if coords is None else
+                                                np.asarray(coords)[elim], leaf)
+            self.perm = np.concatenate([elim[p], keep])
+            self.starts = np.append(starts, self.n)
+            self.parent = np.append(np.where(parent < 0, parent.size, parent), -1)
         Ap = sp.csc_matrix(A[self.perm][:, self.perm])
         Ap.sort_indices()
         self.bound = self._symbolic(Ap)
-        self.L11, self.L21 = self._numeric(Ap)
+        self.L11, self.L21 = self._numeric(Ap, keep is not None)
 
     @property
     def nnz(self) -> int:
@@ -57,7 +71,7 @@ class SupernodalCholesky:
         self._kids = kids
         return bound
 
-    def _numeric(self, Ap):
+    def _numeric(self, Ap, schur: bool):
         L11, L21, updates = [], [], {}
         for t in range(len(self.parent)):
             s, e, B = self.starts[t], self.starts[t + 1], self.bound[t]
@@ -77,6 +91,9 @@ class SupernodalCholesky:
                 F11[np.ix_(i, i)] += U[:k, :k]
                 F21[np.ix_(o, i)] += U[k:, :k]
                 F22[np.ix_(o, o)] += U[k:, k:]
+            if schur and t == len(self.parent) - 1:
+                self.schur = np.tril(F11) + np.tril(F11, -1).T         # lower triangles only were summed
+                break
             if ni:
                 L, info = lapack.dpotrf(F11, lower=1, clean=1, overwrite_a=1)
                 if info != 0 or not np.all(np.isfinite(np.diagonal(L))):
@@ -95,6 +112,8 @@ class SupernodalCholesky:
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """``A^-1 b`` for b (n,) or (n, k)."""
+        if self.schur is not None:
+            raise TypeError("a partial factorisation (keep=...) has no solve")
         b = np.asarray(b, dtype=float)
         X = np.array(b.reshape(self.n, -1)[self.perm], order="C")
         if X.shape[1] == 1:

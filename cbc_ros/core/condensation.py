@@ -4,7 +4,7 @@ With ROI nodes o and the rest u, ``K~_oo = K_oo - K_ou K_uu^-1 K_uo`` reproduces
 response exactly when nothing loads u.  Since only exterior cells couple to u, ``C = K~_oo - K`` (K: the
 ROI's own elements) is the Schur complement of the exterior's own stiffness onto the interface nodes I:
 ``C_II = E_II - E_Iu E_uu^-1 E_uI`` (E: exterior stiffness, fixed DOFs removed) and zero elsewhere.  It
-is computed with one sparse factorisation of ``E_uu`` and |I| d solves, never a dense inverse.
+is computed with one partial sparse factorisation (``E_uu`` eliminated), never a dense inverse.
 """
 from __future__ import annotations
 
@@ -16,7 +16,8 @@ import scipy.sparse.linalg as spla
 
 from .assembly import scatter_blocks, stiffness
 from .scene import Scene
-from .solve import factorize, node_dofs
+from .cholesky import SupernodalCholesky
+from .solve import SUPERNODAL_MIN_DOFS, factorize, node_dofs
 
 log = logging.getLogger(__name__)
 
@@ -45,16 +46,21 @@ def exact_compliance(scene: Scene, check: bool = True) -> np.ndarray:
 
 
 def schur_complement(E: sp.csr_matrix, keep, elim) -> np.ndarray:
-    """Dense ``E_kk - E_ke E_ee^-1 E_ek`` for SPD ``E_ee``, from one sparse LU.
+    """Dense ``E_kk - E_ke E_ee^-1 E_ek`` for SPD ``E_ee``, from one partial factorisation.
 
-    The eliminated DOFs are put in a fill-reducing order (minimum degree on ``E_ee``) and the kept DOFs
-    last; factorising that matrix without pivoting leaves ``L_kk U_kk`` = the Schur complement in the
-    trailing block, so no solve with many right-hand sides is needed.
+    The eliminated DOFs are put in a fill-reducing order and the kept DOFs last; eliminating the former
+    leaves the Schur complement in the trailing block, so no solve with many right-hand sides is needed.
+    From :data:`~cbc_ros.core.solve.SUPERNODAL_MIN_DOFS` DOFs that is the supernodal Cholesky's root front
+    (:mod:`.cholesky`, nested dissection of ``E_ee``'s graph), below a sparse LU (minimum degree on ``E_ee``,
+    ``L_kk U_kk``).  ``E_ee`` not positive definite: :class:`~cbc_ros.core.cholesky.NotPositiveDefinite`.
     """
-    keep, elim = np.asarray(keep), np.asarray(elim)
+    keep, elim = np.asarray(keep, np.int64), np.asarray(elim, np.int64)
     E_kk = E[keep][:, keep].toarray()
     if elim.size == 0:
         return E_kk
+    if keep.size + elim.size >= SUPERNODAL_MIN_DOFS:
+        idx = np.concatenate([keep, elim])
+        return SupernodalCholesky(E[idx][:, idx], keep=np.arange(keep.size)).schur
     E_e = E[elim]
     E_ee = sp.csc_matrix(E_e[:, elim])
     order = spla.splu(E_ee, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,

@@ -5,7 +5,8 @@ interface DOFs, so forming it would put an ``(m d)^2`` block into the sparse fac
 (Woodbury): factor the sparse ``A_a = A + a U U^T`` once (``a`` > 0, the median diagonal of C, keeps it
 positive definite even where A alone has rigid modes), precompute ``Z = A_a^-1 U`` (one solve per
 coarse DOF) and the small capacitance ``I + E S`` with ``S = U^T Z``, ``E = C - a I``.  Each solve is then
-one sparse solve and two products: ``y = A_a^-1 b``, ``(I + E S) w = E U^T y``, ``x = y - Z w``.
+one sparse solve and two products: ``y = A_a^-1 b``, ``(I + E S) w = E U^T y``, ``x = y - Z w``; for a load
+on few DOFs, ``U^T y = Z^T b`` reads only Z's loaded rows and ``x = A_a^-1 (b - U w)`` skips the product ``Z w``.
 Memory: the factor plus Z (n x c doubles).
 """
 from __future__ import annotations
@@ -16,6 +17,9 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .solve import LinearSolver, SolveError, factorize
+
+
+_SPARSE_LOAD = 0.05   # loads on at most this fraction of the DOFs take the one-solve path of _solve
 
 
 class LowRankSolver(LinearSolver):
@@ -53,6 +57,12 @@ class LowRankSolver(LinearSolver):
         return self._U.shape[0]
 
     def _solve(self, b: np.ndarray) -> np.ndarray:
-        y = self._base(b)
-        w = sla.lu_solve(self._cap, self._E @ (self._U.T @ y))
-        return y - self._Z @ w
+        rows = np.flatnonzero(np.any(b != 0, axis=1) if b.ndim == 2 else b != 0)
+        if rows.size > _SPARSE_LOAD * b.shape[0]:
+            y = self._base(b)
+            w = sla.lu_solve(self._cap, self._E @ (self._U.T @ y))
+            return y - self._Z @ w
+        # A load on a few DOFs: U^T y = Z^T b needs only Z's loaded rows, and then x = A_a^-1 (b - U w) is one
+        # sparse solve without the n x c product Z w (the larger cost at thousands of coarse DOFs).
+        w = sla.lu_solve(self._cap, self._E @ (self._Z[rows].T @ b[rows]))
+        return self._base(b - self._U @ w)
