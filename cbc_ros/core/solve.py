@@ -91,8 +91,9 @@ def _lowest_energy(A, solve) -> float:
     return float(x @ (A @ x)) / float(A.diagonal().max())
 
 
-#: Free DOFs above which :class:`LinearSolver` uses conjugate gradients rather than SuperLU (whose fill and
-#: time grow as about DOFs^1.6 and DOFs^2 on 3D meshes: 9 s at 32k DOFs, minutes at 80k; docs/bench/scaling.md).
+#: Free DOFs above which :class:`LinearSolver` uses conjugate gradients rather than a factorisation; set when
+#: that was SuperLU (fill and time about DOFs^1.6 and DOFs^2 on 3D meshes: 9 s at 32k DOFs, minutes at 80k;
+#: docs/bench/scaling.md).  The supernodal Cholesky factorises a 60k-DOF box in about 5 s.
 DIRECT_MAX_DOFS = 40_000
 
 
