@@ -20,6 +20,7 @@ SUBCOMMANDS = {
     "assembly": ("cbc_ros.bench.assembly_speed", "stiffness assembly of a ~100k-tetrahedron box"),
     "tradeoff": ("cbc_ros.bench.tradeoff", "speed against accuracy: full, condensed, CBC, conventional, grown ROIs"),
     "scaling": ("cbc_ros.bench.scaling", "set-up/query cost and memory against mesh size; splu orderings against cg"),
+    "cholesky": ("cbc_ros.bench.cholesky", "sparse direct solvers: SuperLU against the supernodal Cholesky, 2D and 3D"),
     "resolution": ("cbc_ros.bench.resolution", "every model at real resolution: estimate, memory, build, query, error"),
     "ros": ("cbc_ros.bench.ros", "through ROS: server round trip vs a bare echo, 1 kHz sustained load, estimator rate"),
 }

@@ -48,6 +48,8 @@ class SupernodalCholesky:
             self.perm = np.concatenate([elim[p], keep])
             self.starts = np.append(starts, self.n)
             self.parent = np.append(np.where(parent < 0, parent.size, parent), -1)
+        self._inverse = np.empty_like(self.perm)
+        self._inverse[self.perm] = np.arange(self.n)
         Ap = sp.csc_matrix(A[self.perm][:, self.perm])
         Ap.sort_indices()
         self.bound = self._symbolic(Ap)
@@ -105,7 +107,7 @@ class SupernodalCholesky:
             else:
                 L = F11
             L11.append(L)
-            L21.append(np.ascontiguousarray(F21))
+            L21.append(F21)
             if self.parent[t] >= 0:
                 updates[t] = F22
         return L11, L21
@@ -115,14 +117,12 @@ class SupernodalCholesky:
         if self.schur is not None:
             raise TypeError("a partial factorisation (keep=...) has no solve")
         b = np.asarray(b, dtype=float)
-        X = np.array(b.reshape(self.n, -1)[self.perm], order="C")
+        X = np.ascontiguousarray(b.reshape(self.n, -1)[self.perm])      # a copy, in the factor's order
         if X.shape[1] == 1:
             X[:, 0] = self._solve_vector(X[:, 0])
         else:
             self._solve_matrix(X)
-        x = np.empty_like(X)
-        x[self.perm] = X
-        return x.reshape(b.shape)
+        return X[self._inverse].reshape(b.shape)
 
     def _active(self, X):
         """Supernodes that the forward sweep must visit: the nonempty ones with a nonzero right-hand side

@@ -90,15 +90,15 @@ class RoiSolver:
         self.T, self.node_cols = self._transform(n, d, held, normal)
         if held.size == 0 and not normal:
             self._check_held(A)
+        Tc = self.T.tocsc()
+        node_of_col = Tc.indices[Tc.indptr[:-1]] // d                         # each reduced DOF's node
         if low_rank:
             Ar = None
-            Tc = self.T.tocsc()
-            node_of_col = Tc.indices[Tc.indptr[:-1]] // d                     # each reduced DOF's node
             self._solver = LowRankSolver((self.T.T @ roi.K @ self.T).tocsr(), (self.T.T @ P.T).tocsc(), C,
                                          roi.mesh.points[node_of_col])
         else:
             Ar = (self.T.T @ A @ self.T).tocsr()
-            self._solver = LinearSolver(Ar, ())
+            self._solver = LinearSolver(Ar, (), coords=roi.mesh.points[node_of_col])
         self.A = A
         self._Tt = self.T.T.tocsr()
         self._responses = ResponseCache()

@@ -108,7 +108,9 @@ class LinearSolver:
     default threshold a matrix with neither (one that resists nodal translations, e.g. with springs, or
     whose DOFs are not node-major) is factorised at any size; an explicit ``direct_max_dofs`` forces CG.
     Without pyamg, ``points`` also give a two-level preconditioner (else block Jacobi, many more iterations).
-    ``method``: 'direct', 'amg-pcg', 'two-level-pcg', 'block-jacobi-pcg' or 'jacobi-pcg'.
+    ``method``: 'direct', 'amg-pcg', 'two-level-pcg', 'block-jacobi-pcg' or 'jacobi-pcg'.  ``coords``
+    (n, dim), each DOF's position, order the factorisation (:func:`factorize`; default: from ``points``
+    when K's DOFs are node-major) and play no part in the choice of method.
     """
 
     # Class defaults, so that subclasses that set up their own direct solve (LowRankSolver) need not call __init__.
@@ -116,7 +118,7 @@ class LinearSolver:
     method = "direct"
 
     def __init__(self, K: sp.spmatrix, fixed_dofs=(), *, points=None, direct_max_dofs: int | None = None,
-                 rtol: float = RTOL):
+                 rtol: float = RTOL, coords=None):
         K = sp.csr_matrix(K)
         n = K.shape[0]
         self.K = K
@@ -143,7 +145,9 @@ class LinearSolver:
         K_f = K[self.free]
         self._Kff = K_f[:, self.free]
         self._Kfc = K_f[:, self.fixed]
-        self._solve = factorize(self._Kff)
+        if coords is None and points is not None and len(points) and n % len(points) == 0:
+            coords = np.repeat(np.asarray(points, float), n // len(points), axis=0)
+        self._solve = factorize(self._Kff, coords=None if coords is None else np.asarray(coords, float)[self.free])
 
     @property
     def n(self) -> int:
