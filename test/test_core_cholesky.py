@@ -168,3 +168,16 @@ def test_partial_factorisation_leaves_the_schur_complement(dim, cells, leaf):
         with pytest.raises(TypeError):
             ch.solve(np.ones(n))
     assert relative(SupernodalCholesky(A, keep=np.arange(n)).schur, D) < 1e-15   # nothing to eliminate
+
+
+def test_bench_compares_the_solvers_on_one_small_size(tmp_path):
+    """``python -m cbc_ros.bench cholesky`` smoke test: every solver at each size, same answers (no timings)."""
+    import json
+
+    from cbc_ros.bench import __main__ as bench
+    assert bench.main(["cholesky", "--out", str(tmp_path), "--sizes", "20", "--rhs", "3", "--repeat", "1"]) == 0
+    rows = json.loads((tmp_path / "cholesky.json").read_text())["rows"]
+    assert {(r["dim"], r["solver"]) for r in rows} == {(d, s) for d in (2, 3)
+                                                       for s in ("superlu", "supernodal", "supernodal (graph)")}
+    assert all(r["rel_diff"] < 1e-10 and r["nnz"] > 0 for r in rows)
+    assert (tmp_path / "cholesky.md").read_text().count("\n| ") == len(rows) + 1

@@ -73,7 +73,8 @@ def measure(A, coords, k, repeat):
     for name, r in out.items():
         rel = max(np.abs(r["x"] - ref["x"]).max() / np.abs(ref["x"]).max(),
                   np.abs(r["X"] - ref["X"]).max() / np.abs(ref["X"]).max())
-        rows[name] = {"nnz": r["nnz"], "rel_diff": float(rel), **{key: float(np.median(v)) for key, v in times[name].items()}}
+        medians = {key: float(np.median(v)) for key, v in times[name].items()}
+        rows[name] = {"nnz": r["nnz"], "rel_diff": float(rel), **medians}
     return rows
 
 
@@ -95,8 +96,9 @@ def main(argv=None) -> int:
             res = measure(A, X, args.rhs, args.repeat)
             for name, r in res.items():
                 rows.append({"dim": dim, "cells": list(div), "dofs": A.shape[0], "solver": name, **r})
-                print(f"{dim}D {A.shape[0]:6d} DOFs {name:19s} factor {r['factor_s']:7.3f} s, nnz {r['nnz'] / 1e6:6.2f} M, "
-                      f"1 rhs {1e3 * r['solve1_s']:7.2f} ms, {args.rhs} rhs {r[f'solve{args.rhs}_s']:7.2f} s, "
+                print(f"{dim}D {A.shape[0]:6d} DOFs {name:19s} factor {r['factor_s']:7.3f} s, "
+                      f"nnz {r['nnz'] / 1e6:6.2f} M, 1 rhs {1e3 * r['solve1_s']:7.2f} ms, "
+                      f"{args.rhs} rhs {r[f'solve{args.rhs}_s']:7.2f} s, "
                       f"rel diff {r['rel_diff']:.1e}", flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -104,7 +106,8 @@ def main(argv=None) -> int:
     (out / "cholesky.json").write_text(json.dumps({"command": command, "rows": rows}, indent=1))
     k = f"solve{args.rhs}_s"
     lines = [f"# Sparse direct solvers: `{command.strip()}`", "",
-             f"| dim | DOFs | solver | factor (s) | nnz of the factor (M) | 1 rhs (ms) | {args.rhs} rhs (s) | rel. diff. to SuperLU |",
+             f"| dim | DOFs | solver | factor (s) | nnz of the factor (M) | 1 rhs (ms) | {args.rhs} rhs (s) "
+             "| rel. diff. to SuperLU |",
              "|---|---|---|---|---|---|---|---|"]
     lines += [f"| {r['dim']} | {r['dofs']} | {r['solver']} | {r['factor_s']:.3f} | {r['nnz'] / 1e6:.2f} | "
               f"{1e3 * r['solve1_s']:.2f} | {r[k]:.3f} | {r['rel_diff']:.1e} |" for r in rows]
