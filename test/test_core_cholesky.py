@@ -84,6 +84,14 @@ def test_solution_does_not_depend_on_the_order_of_the_unknowns():
         assert relative(got, ref[q]) < 1e-11
 
 
+def test_bad_shapes_are_refused():
+    A, X = fem(2, (4, 3))
+    with pytest.raises(ValueError, match=rf"coords must have shape \({A.shape[0]}, dim\), got \({A.shape[0] - 1}, 2\)"):
+        SupernodalCholesky(A, X[1:])
+    with pytest.raises(ValueError, match="matrix must be square"):
+        SupernodalCholesky(A[:, 1:])
+
+
 def test_disconnected_parts_give_empty_separators():
     A, X = fem(2, (5, 4))
     n = A.shape[0]

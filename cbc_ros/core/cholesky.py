@@ -38,6 +38,10 @@ class SupernodalCholesky:
     def __init__(self, A: sp.spmatrix, coords=None, leaf: int = LEAF, keep=None):
         A = sp.csr_matrix(A)
         self.n = A.shape[0]
+        if A.shape[1] != self.n:
+            raise ValueError(f"matrix must be square, got shape {A.shape}")
+        if coords is not None and (np.ndim(coords) != 2 or len(coords) != self.n):
+            raise ValueError(f"coords must have shape ({self.n}, dim), got {np.shape(coords)}")
         if keep is None:
             self.perm, self.starts, self.parent = dissection_tree(A, coords, leaf)
         else:
