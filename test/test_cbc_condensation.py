@@ -136,7 +136,7 @@ def test_roi_with_exact_c_reproduces_full_model_under_palpation(case):
 def test_schur_complement_matches_dense_formula(supernodal, monkeypatch):
     """E_kk - E_ke E_ee^-1 E_ek for a random sparse SPD matrix and scattered kept indices (by the sparse LU
     and by the supernodal Cholesky's root front)."""
-    monkeypatch.setattr(condensation, "SUPERNODAL_MIN_DOFS", 0 if supernodal else 10**9)
+    monkeypatch.setattr(condensation, "use_supernodal", lambda A, coords=None: supernodal)
     rng = np.random.default_rng(3)
     n = 60
     B = sp.random(n, n, density=0.08, random_state=4) + sp.eye(n)

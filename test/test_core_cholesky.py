@@ -123,9 +123,20 @@ def test_tree_is_post_ordered_and_separators_cut_their_parts():
         assert a in ancestors(b) or b in ancestors(a)
 
 
+def test_factorize_takes_it_for_large_3d_meshes_only():
+    from cbc_ros.core.solve import SUPERNODAL_MIN_DOFS, use_supernodal
+    A3, X3 = fem(3, (10, 10, 10))
+    A2, X2 = fem(2, (42, 42))
+    assert min(A3.shape[0], A2.shape[0]) >= SUPERNODAL_MIN_DOFS
+    assert use_supernodal(A3, X3) and use_supernodal(A3)                # by coordinates, by entries per row
+    assert not use_supernodal(A2, X2) and not use_supernodal(A2)
+    small, Xs = fem(3, (4, 4, 4))
+    assert not use_supernodal(small, Xs) and not use_supernodal(small)
+
+
 @pytest.fixture
 def supernodal_everywhere(monkeypatch):
-    monkeypatch.setattr(solve_mod, "SUPERNODAL_MIN_DOFS", 0)
+    monkeypatch.setattr(solve_mod, "use_supernodal", lambda A, coords=None: True)
 
 
 @pytest.mark.parametrize("dim, cells", SHAPES[1:])

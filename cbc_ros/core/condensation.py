@@ -17,7 +17,7 @@ import scipy.sparse.linalg as spla
 from .assembly import scatter_blocks, stiffness
 from .scene import Scene
 from .cholesky import SupernodalCholesky
-from .solve import SUPERNODAL_MIN_DOFS, factorize, node_dofs
+from .solve import factorize, node_dofs, use_supernodal
 
 log = logging.getLogger(__name__)
 
@@ -50,17 +50,18 @@ def schur_complement(E: sp.csr_matrix, keep, elim) -> np.ndarray:
 
     The eliminated DOFs are put in a fill-reducing order and the kept DOFs last; eliminating the former
     leaves the Schur complement in the trailing block, so no solve with many right-hand sides is needed.
-    From :data:`~cbc_ros.core.solve.SUPERNODAL_MIN_DOFS` DOFs that is the supernodal Cholesky's root front
-    (:mod:`.cholesky`, nested dissection of ``E_ee``'s graph), below a sparse LU (minimum degree on ``E_ee``,
-    ``L_kk U_kk``).  ``E_ee`` not positive definite: :class:`~cbc_ros.core.cholesky.NotPositiveDefinite`.
+    Where :func:`~cbc_ros.core.solve.factorize` would use it (:func:`~cbc_ros.core.solve.use_supernodal`)
+    that is the supernodal Cholesky's root front (:mod:`.cholesky`, nested dissection of ``E_ee``'s graph),
+    elsewhere a sparse LU (minimum degree on ``E_ee``, ``L_kk U_kk``).  ``E_ee`` not positive definite: :class:`~cbc_ros.core.cholesky.NotPositiveDefinite`.
     """
     keep, elim = np.asarray(keep, np.int64), np.asarray(elim, np.int64)
     E_kk = E[keep][:, keep].toarray()
     if elim.size == 0:
         return E_kk
-    if keep.size + elim.size >= SUPERNODAL_MIN_DOFS:
-        idx = np.concatenate([keep, elim])
-        return SupernodalCholesky(E[idx][:, idx], keep=np.arange(keep.size)).schur
+    idx = np.concatenate([keep, elim])
+    sub = E[idx][:, idx]
+    if use_supernodal(sub):
+        return SupernodalCholesky(sub, keep=np.arange(keep.size)).schur
     E_e = E[elim]
     E_ee = sp.csc_matrix(E_e[:, elim])
     order = spla.splu(E_ee, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,

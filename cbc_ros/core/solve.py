@@ -33,16 +33,17 @@ class SolveError(RuntimeError):
 def factorize(A: sp.spmatrix, ordering: str = "MMD_AT_PLUS_A", coords=None):
     """Sparse Cholesky-like factorisation of a symmetric positive definite matrix; returns ``solve(b)``.
 
-    ``solve`` takes b (n,) or (n, k).  From :data:`SUPERNODAL_MIN_DOFS` unknowns up, a supernodal Cholesky
-    with dense blocks over a nested-dissection tree (:mod:`.cholesky`; ``coords`` (n, dim), the unknowns'
-    positions, give a geometric dissection, else it bisects the matrix graph); below, SciPy's SuperLU in
-    symmetric mode with no pivoting and the column ``ordering`` given (a Cholesky-like fill).  A pivot
+    ``solve`` takes b (n,) or (n, k).  From :data:`SUPERNODAL_MIN_DOFS` unknowns up, on a 3D mesh (3D
+    ``coords``, or without them at least :data:`SUPERNODAL_MIN_ROW_NNZ` entries per row), a supernodal
+    Cholesky with dense blocks over a nested-dissection tree (:mod:`.cholesky`; ``coords`` (n, dim), the
+    unknowns' positions, give a geometric dissection, else it bisects the matrix graph); otherwise SciPy's
+    SuperLU in symmetric mode with no pivoting and the column ``ordering`` given (a Cholesky-like fill).  A pivot
     block that is not positive definite, a zero or non-finite pivot, or a free rigid mode (energy of
     round-off size) raises :class:`SolveError`.
     """
     if A.shape[0] == 0:
         return lambda b: np.zeros_like(b, dtype=float)
-    if A.shape[0] >= SUPERNODAL_MIN_DOFS:
+    if use_supernodal(A, coords):
         try:
             solve = SupernodalCholesky(A, None if coords is None else np.asarray(coords, float)).solve
         except NotPositiveDefinite as exc:
@@ -57,10 +58,23 @@ def factorize(A: sp.spmatrix, ordering: str = "MMD_AT_PLUS_A", coords=None):
     return solve
 
 
-#: Unknowns from which :func:`factorize` uses the supernodal Cholesky: on 3D meshes it factorises faster
-#: from about 1.5k unknowns and solves one right-hand side faster from about 3k (many: from a few hundred);
-#: on 2D meshes SuperLU factorises faster at every size (docs/speed_accuracy.md).
+#: Unknowns from which :func:`factorize` uses the supernodal Cholesky on 3D meshes: there it factorises
+#: faster from about 1.2k unknowns and solves one right-hand side as fast at 3.6k, faster above (795 at
+#: once: 3-6 times faster from 1.2k).  On 2D meshes SuperLU factorises and solves one right-hand side
+#: faster at every size measured (to 8k unknowns), so they keep it (docs/bench/cholesky.md).
 SUPERNODAL_MIN_DOFS = 3000
+#: Without coordinates, a matrix with at least this many entries per row on average counts as a 3D mesh
+#: (linear tetrahedra, 3 DOFs per node: 30 to 45; triangles, 2 DOFs per node: 14 to 18).
+SUPERNODAL_MIN_ROW_NNZ = 24
+
+
+def use_supernodal(A: sp.spmatrix, coords=None) -> bool:
+    """Whether :func:`factorize` takes the supernodal Cholesky for ``A`` (see :data:`SUPERNODAL_MIN_DOFS`)."""
+    if A.shape[0] < SUPERNODAL_MIN_DOFS:
+        return False
+    if coords is not None:
+        return np.ndim(coords) == 2 and np.shape(coords)[1] == 3
+    return A.nnz >= SUPERNODAL_MIN_ROW_NNZ * A.shape[0]
 
 
 def _superlu(A, ordering):
