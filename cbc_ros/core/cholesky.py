@@ -6,8 +6,10 @@ factor couples to its subtree are its boundary ``B``.  In post-order, each super
 ``F = [[A_II, .], [A_BI, 0]]`` plus its children's update matrices (extend-add) is factorised as
 ``L_II = chol(F_II)``, ``L_BI = F_BI L_II^-T``, and leaves ``F_BB - L_BI L_BI^T`` to its parent (LAPACK
 potrf, BLAS trsm and syrk; lower triangles only).  A solve is two sweeps of dense triangular solves and
-products per supernode, so many right-hand sides run at BLAS3 speed.  Memory: the dense blocks of L
-(about 5 M doubles at 8.6k 3D DOFs) plus the update matrices on the current root path.
+products per supernode, so many right-hand sides run at BLAS3 speed; one right-hand side is bound by
+reading L twice.  Memory: the dense blocks of L (3.4 M entries, 32 MiB with the diagonal blocks stored
+square, at 8.6k 3D DOFs; 46 M at 60k: about n^1.35) plus the update matrices on the current root path.
+The work is about n^2 on 3D meshes (the top separators' dense fronts).
 """
 from __future__ import annotations
 
