@@ -33,7 +33,8 @@ targets, the Pareto front and "cheapest"); and *repeated* loads, the eight needl
 of the pool again and again, which ``RoiSolver`` answers from cached response columns from the second
 use of a DOF set on (``LinearSolver`` of the full model has no such cache; ``grown 1 fixed`` is the
 whole mesh through ``RoiSolver``, the like-for-like reference there); memory = nonzeros and bytes of
-the sparse LU factor (L + U, SuperLU, MMD_AT_PLUS_A, symmetric mode, as the core uses) and bytes of the
+the sparse LU factor (L + U, SuperLU, MMD_AT_PLUS_A, symmetric mode; the core's factorisation of 3D
+matrices from 3000 DOFs, the supernodal Cholesky, stores fewer: ``bench cholesky``) and bytes of the
 precomputed response matrix; its construction counts as factorisation time.
 
 Written to DIR: ``tradeoff.md`` (tables, cheapest model per accuracy target, the two target ratios),
@@ -111,7 +112,7 @@ def needle_queries(exp, entry, tip, count: int, pool: int = 8, seed: int = 0):
 
 
 def factor_memory(A) -> tuple[int, int]:
-    """Nonzeros and bytes of the SuperLU factor L + U of the SPD matrix A (the core's options)."""
+    """Nonzeros and bytes of the SuperLU factor L + U of the SPD matrix A (the core's SuperLU options)."""
     lu = spla.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                    options={"SymmetricMode": True})
     mats = (lu.L, lu.U)
