@@ -21,7 +21,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .iterative import RTOL, PcgError, PcgSolver, near_null_space
-from .ordering import ND_MIN_DOFS, nested_dissection
+from .cholesky import NotPositiveDefinite, SupernodalCholesky
 
 log = logging.getLogger(__name__)
 
@@ -31,24 +31,53 @@ class SolveError(RuntimeError):
 
 
 def factorize(A: sp.spmatrix, ordering: str = "MMD_AT_PLUS_A", coords=None):
-    """Sparse LU of a symmetric positive definite matrix; returns a callable ``solve(b)``.
+    """Sparse Cholesky-like factorisation of a symmetric positive definite matrix; returns ``solve(b)``.
 
-    Symmetric mode with no pivoting keeps the fill of a Cholesky-like factorisation; a zero or
-    non-finite pivot raises :class:`SolveError`.  With ``coords`` (n, dim: each unknown's position) and
-    at least :data:`~cbc_ros.core.ordering.ND_MIN_DOFS` unknowns, the unknowns are put in geometric
-    nested-dissection order first (:mod:`.ordering`: less fill than minimum degree on large 3D meshes).
+    ``solve`` takes b (n,) or (n, k).  From :data:`SUPERNODAL_MIN_DOFS` unknowns up, on a 3D mesh (3D
+    ``coords``, or without them at least :data:`SUPERNODAL_MIN_ROW_NNZ` entries per row), a supernodal
+    Cholesky with dense blocks over a nested-dissection tree (:mod:`.cholesky`; ``coords`` (n, dim), the
+    unknowns' positions, give a geometric dissection, else it bisects the matrix graph); otherwise SciPy's
+    SuperLU in symmetric mode with no pivoting and the column ``ordering`` given (a Cholesky-like fill).  A pivot
+    block that is not positive definite, a zero or non-finite pivot, or a free rigid mode (energy of
+    round-off size) raises :class:`SolveError`.
     """
     if A.shape[0] == 0:
         return lambda b: np.zeros_like(b, dtype=float)
-    if coords is not None and A.shape[0] >= ND_MIN_DOFS:
-        p = nested_dissection(A, np.asarray(coords, float))
-        inner = factorize(sp.csr_matrix(A)[p][:, p], "NATURAL")
+    if use_supernodal(A, coords):
+        try:
+            solve = SupernodalCholesky(A, None if coords is None else np.asarray(coords, float)).solve
+        except NotPositiveDefinite as exc:
+            raise SolveError(f"stiffness matrix is not positive definite ({exc}); "
+                             "is the model held against rigid motion?") from exc
+    else:
+        solve = _superlu(A, ordering)
+    energy = _lowest_energy(A, solve)
+    if not energy > _SINGULAR_RTOL:
+        raise SolveError(f"stiffness matrix is singular to working precision (a deformation mode with energy "
+                         f"{energy:.3g} x its largest diagonal entry); is the model held against rigid motion?")
+    return solve
 
-        def solve(b):
-            x = np.empty_like(np.asarray(b, dtype=float))
-            x[p] = inner(np.asarray(b, dtype=float)[p])
-            return x
-        return solve
+
+#: Unknowns from which :func:`factorize` uses the supernodal Cholesky on 3D meshes: there it factorises
+#: faster from about 1.2k unknowns and solves one right-hand side as fast at 3.6k, faster above (795 at
+#: once: 3-6 times faster from 1.2k).  On 2D meshes SuperLU factorises and solves one right-hand side
+#: faster at every size measured (to 8k unknowns), so they keep it (docs/bench/cholesky.md).
+SUPERNODAL_MIN_DOFS = 3000
+#: Without coordinates, a matrix with at least this many entries per row on average counts as a 3D mesh
+#: (linear tetrahedra, 3 DOFs per node: 30 to 45; triangles, 2 DOFs per node: 14 to 18).
+SUPERNODAL_MIN_ROW_NNZ = 24
+
+
+def use_supernodal(A: sp.spmatrix, coords=None) -> bool:
+    """Whether :func:`factorize` takes the supernodal Cholesky for ``A`` (see :data:`SUPERNODAL_MIN_DOFS`)."""
+    if A.shape[0] < SUPERNODAL_MIN_DOFS:
+        return False
+    if coords is not None:
+        return np.ndim(coords) == 2 and np.shape(coords)[1] == 3
+    return A.nnz >= SUPERNODAL_MIN_ROW_NNZ * A.shape[0]
+
+
+def _superlu(A, ordering):
     try:
         lu = spla.splu(sp.csc_matrix(A), permc_spec=ordering, diag_pivot_thresh=0.0,
                        options={"SymmetricMode": True})
@@ -58,10 +87,6 @@ def factorize(A: sp.spmatrix, ordering: str = "MMD_AT_PLUS_A", coords=None):
     if not np.all(np.isfinite(d)) or np.any(d <= 0):
         raise SolveError("stiffness matrix is not positive definite (a non-positive pivot); "
                          "is the model held against rigid motion?")
-    energy = _lowest_energy(A, lu.solve)
-    if not energy > _SINGULAR_RTOL:
-        raise SolveError(f"stiffness matrix is singular to working precision (a deformation mode with energy "
-                         f"{energy:.3g} x its largest diagonal entry); is the model held against rigid motion?")
     return lu.solve
 
 
@@ -80,8 +105,9 @@ def _lowest_energy(A, solve) -> float:
     return float(x @ (A @ x)) / float(A.diagonal().max())
 
 
-#: Free DOFs above which :class:`LinearSolver` uses conjugate gradients rather than SuperLU (whose fill and
-#: time grow as about DOFs^1.6 and DOFs^2 on 3D meshes: 9 s at 32k DOFs, minutes at 80k; docs/bench/scaling.md).
+#: Free DOFs above which :class:`LinearSolver` uses conjugate gradients rather than a factorisation; set when
+#: that was SuperLU (fill and time about DOFs^1.6 and DOFs^2 on 3D meshes: 9 s at 32k DOFs, minutes at 80k;
+#: docs/bench/scaling.md).  The supernodal Cholesky factorises a 60k-DOF box in about 5 s.
 DIRECT_MAX_DOFS = 40_000
 
 
@@ -96,7 +122,9 @@ class LinearSolver:
     default threshold a matrix with neither (one that resists nodal translations, e.g. with springs, or
     whose DOFs are not node-major) is factorised at any size; an explicit ``direct_max_dofs`` forces CG.
     Without pyamg, ``points`` also give a two-level preconditioner (else block Jacobi, many more iterations).
-    ``method``: 'direct', 'amg-pcg', 'two-level-pcg', 'block-jacobi-pcg' or 'jacobi-pcg'.
+    ``method``: 'direct', 'amg-pcg', 'two-level-pcg', 'block-jacobi-pcg' or 'jacobi-pcg'.  ``coords``
+    (n, dim), each DOF's position, order the factorisation (:func:`factorize`; default: from ``points``
+    when K's DOFs are node-major) and play no part in the choice of method.
     """
 
     # Class defaults, so that subclasses that set up their own direct solve (LowRankSolver) need not call __init__.
@@ -104,7 +132,7 @@ class LinearSolver:
     method = "direct"
 
     def __init__(self, K: sp.spmatrix, fixed_dofs=(), *, points=None, direct_max_dofs: int | None = None,
-                 rtol: float = RTOL):
+                 rtol: float = RTOL, coords=None):
         K = sp.csr_matrix(K)
         n = K.shape[0]
         self.K = K
@@ -131,7 +159,9 @@ class LinearSolver:
         K_f = K[self.free]
         self._Kff = K_f[:, self.free]
         self._Kfc = K_f[:, self.fixed]
-        self._solve = factorize(self._Kff)
+        if coords is None and points is not None and len(points) and n % len(points) == 0:
+            coords = np.repeat(np.asarray(points, float), n // len(points), axis=0)
+        self._solve = factorize(self._Kff, coords=None if coords is None else np.asarray(coords, float)[self.free])
 
     @property
     def n(self) -> int:
