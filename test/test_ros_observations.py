@@ -282,16 +282,23 @@ def send(h, pub, est, msg):
     assert est.wait_idle(30)
 
 
-def test_rejected_partial_observation_changes_nothing(h, capfd):
-    est = h.add(ComplianceEstimator, TINY, estimator="output_error", model="diag", observe="markers", persist=False)
-    roi = est.roi
+def tracker(h, roi, seed):
+    """A publisher on ``observations`` (matched), a generator, a probe node on the free surface and a layout
+    of it and 40 markers: what a marker tracker sends."""
     node = h.plain_node("tracker")
     pub = node.create_publisher(PointCloud2, "observations", RELIABLE)
     h.wait_matched(pub)
-    rng = np.random.default_rng(5)
+    rng = np.random.default_rng(seed)
     probe = int(np.setdiff1d(roi.classes["surface"], roi.fixed)[0])
     layout = make_layout(roi.mesh, np.r_[probe, np.full(40, -1)], np.r_[roi.mesh.points[[probe]],
                                                                         random_markers(roi.mesh, 40, rng)])
+    return pub, rng, probe, layout
+
+
+def test_rejected_partial_observation_changes_nothing(h, capfd):
+    est = h.add(ComplianceEstimator, TINY, estimator="output_error", model="diag", observe="markers", persist=False)
+    roi = est.roi
+    pub, rng, probe, layout = tracker(h, roi, 5)
     u = rng.normal(scale=1e-5, size=(layout.k, 3))
     send(h, pub, est, observation_to_cloud(HEADER, None, u, [probe], layout))
     assert est.n_rejected == 0 and est.estimator.n_observations == 1 and est.latest is not None
@@ -358,13 +365,7 @@ def test_partial_observations_survive_the_state_file_and_the_journal(h, tmp_path
     params = dict(TINY, estimator="output_error", model="diag", observe="markers", state_file=str(path))
     est = h.add(ComplianceEstimator, params)
     roi = est.roi
-    node = h.plain_node("tracker")
-    pub = node.create_publisher(PointCloud2, "observations", RELIABLE)
-    h.wait_matched(pub)
-    rng = np.random.default_rng(8)
-    probe = int(np.setdiff1d(roi.classes["surface"], roi.fixed)[0])
-    layout = make_layout(roi.mesh, np.r_[probe, np.full(40, -1)], np.r_[roi.mesh.points[[probe]],
-                                                                        random_markers(roi.mesh, 40, rng)])
+    pub, rng, probe, layout = tracker(h, roi, 8)
     clean = layout.W @ (rng.normal(scale=1e-5, size=(roi.mesh.n_nodes, 3)))
     sent = [(clean * (k + 1), np.full(layout.k, 1e-6 * (k + 1))) for k in range(3)]
     for k, (u, sigma) in enumerate(sent[:2]):
