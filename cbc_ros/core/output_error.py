@@ -26,7 +26,8 @@ import scipy.optimize as so
 
 from .compliance import Compliance
 from .estimators import EquationErrorEstimator, basis
-from .observations import Observation, ObservationStats, as_observation, require_information
+from .observation_stats import ObservationStats
+from .observations import Observation, as_observation, require_information
 from .scene import RoiModel
 from .solve import factorize, node_dofs
 

@@ -35,7 +35,8 @@ import scipy.sparse as sp
 
 from .compliance import CoupledCompliance
 from .gauss_newton import bounded_gauss_newton
-from .observations import Observation, ObservationStats, as_observation, require_information
+from .observation_stats import ObservationStats
+from .observations import Observation, as_observation, require_information
 from .padding import THICKNESSES, cached_basis, label_key
 from .scene import RoiModel
 from .solve import SolveError, factorize, node_dofs
