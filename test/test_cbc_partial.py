@@ -201,3 +201,27 @@ def test_the_reduction_caches_stay_within_their_byte_budget(monkeypatch):
         small.update(u, m)
     assert rel_err(small.estimate().coupled, ref) <= 1e-9
     assert len(small._geometry_cache) == 1 and len(est._geometry_cache) == 3
+
+
+def test_a_state_file_of_the_full_field_form_still_loads():
+    """The statistics' earlier form (one entry per probe set, H over every ROI DOF, 'uu'; the padding
+    estimator's under 'stats') loads into the same estimate."""
+    from cbc_ros.core.observations import informative_rows
+    from cbc_ros.core.solve import node_dofs
+    roi, est, truth, solver, rng = padded_roi(2, "top")
+    for u, m in probe_fields(roi, solver, rng):
+        est.update(u, m)
+    state = json.loads(json.dumps(est.state()))
+    old = []
+    for e in state["sets"]:
+        m = np.asarray(e["manipulated"])
+        rows = informative_rows(roi, check_observation(roi, np.zeros((roi.mesh.n_nodes, 2)), m))
+        H = np.zeros((roi.mesh.n_dofs, 2 * m.size))
+        H[node_dofs(rows, 2)] = e["H"]
+        old.append({"manipulated": e["manipulated"], "G": e["G"], "H": H.tolist(), "uu": e["yy"], "count": e["count"]})
+    legacy = {"estimator": "padding", "thicknesses": state["thicknesses"],
+              "stats": {"estimator": "output_error", "n_observations": state["n_observations"], "sets": old}}
+    other = make_estimator("oe_padding", roi, thicknesses=(0.5, 1.0))
+    other.load_state(legacy)
+    assert other.n_observations == est.n_observations
+    assert rel_err(other.estimate().coupled, est.estimate().coupled) <= 1e-9
