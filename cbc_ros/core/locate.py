@@ -11,7 +11,23 @@ from scipy.spatial import cKDTree
 
 
 class OutsideMeshError(ValueError):
-    """A point that lies in no element of the mesh."""
+    """A point that lies in no element of the mesh: ``index`` is its position among the points asked."""
+
+    def __init__(self, message: str, index: int = 0):
+        super().__init__(message)
+        self.index = index
+
+
+def check_in_box(points, lo, hi, pad: float, index=None) -> None:
+    """OutsideMeshError for the first of ``points`` (q, d) outside the box ``[lo - pad, hi + pad]`` or not
+    finite, naming it by its position or by ``index[position]``."""
+    with np.errstate(invalid="ignore"):
+        inside = np.all((points >= lo - pad) & (points <= hi + pad), axis=1)
+    if not inside.all():
+        out = np.flatnonzero(~inside)
+        i = int(out[0]) if index is None else int(index[out[0]])
+        raise OutsideMeshError(f"point {i} at {points[out[0]].tolist()} m lies outside the ROI mesh "
+                               f"({out.size} such points)", i)
 
 
 class Locator:
@@ -53,20 +69,13 @@ class Locator:
         if outside.size:
             i = int(outside[0])
             raise OutsideMeshError(f"point {i} at {points[i].tolist()} m lies outside the ROI mesh "
-                                   f"({outside.size} such points)")
+                                   f"({outside.size} such points)", i)
         return cell, np.clip(self.weights(cell, points), 0.0, None)
 
     def _check_box(self, points, rel_tol):
         """OutsideMeshError for the first point outside the mesh's bounding box (or not finite), before the
         k-d tree sees it: the tree answers an infinite distance (|x| >= 1e154) with an index past the end."""
-        pad = rel_tol * max(self.size, 1.0)
-        with np.errstate(invalid="ignore"):
-            inside = np.all((points >= self._lo - pad) & (points <= self._hi + pad), axis=1)
-        if not inside.all():
-            out = np.flatnonzero(~inside)
-            i = int(out[0])
-            raise OutsideMeshError(f"point {i} at {points[i].tolist()} m lies outside the ROI mesh "
-                                   f"({out.size} such points)")
+        check_in_box(points, self._lo, self._hi, rel_tol * max(self.size, 1.0))
 
     def _best(self, cand, points):
         w = self.weights(cand, points[:, None, :])            # (q, k, d+1)

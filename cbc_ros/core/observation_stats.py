@@ -13,12 +13,19 @@ from .scene import RoiModel
 from .solve import node_dofs
 
 
-class Group:
-    """The statistics of the observations that share a probe set, a layout and weights: ``G = sum g g^T``
-    (p d x p d), ``H = sum y g^T`` over the informative rows (r d x p d), ``yy = sum y^T w y``."""
+def group_key(obs: Observation) -> tuple:
+    """``(probe set, layout key, sigma digest)``: observations with equal keys share their statistics."""
+    skey = b"" if obs.sigma is None else obs.sigma.tobytes()
+    return tuple(obs.manipulated.tolist()), obs.layout.key, hashlib.sha1(skey).digest()
 
-    def __init__(self, manipulated, layout: Layout, sigma, rows: np.ndarray, d: int):
-        self.manipulated, self.layout, self.sigma, self.rows = manipulated, layout, sigma, rows
+
+class Group:
+    """The statistics of the observations that share a probe set, a layout and weights (``key``, see
+    :func:`group_key`): ``G = sum g g^T`` (p d x p d), ``H = sum y g^T`` over the informative rows
+    (r d x p d), ``yy = sum y^T w y``."""
+
+    def __init__(self, key, manipulated, layout: Layout, sigma, rows: np.ndarray, d: int):
+        self.key, self.manipulated, self.layout, self.sigma, self.rows = key, manipulated, layout, sigma, rows
         w = np.ones(rows.size) if sigma is None else 1.0 / sigma[rows] ** 2
         self.w = np.repeat(w, d)
         q = manipulated.size * d
@@ -37,7 +44,7 @@ class Group:
 
 class ObservationStats:
     """Streamed, grouped statistics of observations on ``roi`` (module docstring): :attr:`groups` maps
-    ``(probe set, layout key, sigma key)`` to a :class:`Group`; observations without a probe count only."""
+    :func:`group_key` to a :class:`Group`; observations without a probe count only."""
 
     def __init__(self, roi: RoiModel):
         self.roi = roi
@@ -56,11 +63,10 @@ class ObservationStats:
 
     def _group(self, obs: Observation, rows=None) -> Group:
         """The group ``obs`` belongs to (made empty if new)."""
-        skey = b"" if obs.sigma is None else obs.sigma.tobytes()
-        key = (tuple(obs.manipulated.tolist()), obs.layout.key, hashlib.sha1(skey).digest())
+        key = group_key(obs)
         if key not in self.groups:
             rows = informative_rows(self.roi, obs) if rows is None else rows
-            self.groups[key] = Group(obs.manipulated, obs.layout, obs.sigma, rows, self.roi.dim)
+            self.groups[key] = Group(key, obs.manipulated, obs.layout, obs.sigma, rows, self.roi.dim)
         return self.groups[key]
 
     def by_probe(self) -> dict:

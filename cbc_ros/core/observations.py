@@ -26,7 +26,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .locate import Locator, OutsideMeshError
-from .mesh import Mesh
+from .mesh import Mesh, signed_volumes
 from .scene import RoiModel
 from .surface import interface_faces
 
@@ -98,7 +98,7 @@ def make_layout(mesh: Mesh, node=None, points=None, locator: Locator | None = No
         try:
             cell, w = (locator or Locator(mesh)).locate(p)
         except OutsideMeshError as exc:
-            raise ObservationError(f"observed point {off[_point_index(exc)]} lies outside the ROI mesh: {exc}") from None
+            raise ObservationError(f"observed point {off[exc.index]} lies outside the ROI mesh: {exc}") from None
         rows.append(np.repeat(off, d + 1))
         cols.append(mesh.cells[cell].ravel())
         data.append((w / w.sum(axis=1, keepdims=True)).ravel())
@@ -106,14 +106,6 @@ def make_layout(mesh: Mesh, node=None, points=None, locator: Locator | None = No
     W = sp.csr_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))), shape=(k, n))
     W.eliminate_zeros()
     return Layout(nd, xyz, W)
-
-
-def _point_index(exc: OutsideMeshError) -> int:
-    """The point index an :class:`OutsideMeshError` names ('point i at ...')."""
-    try:
-        return int(str(exc).split()[1])
-    except (IndexError, ValueError):
-        return 0
 
 
 def surface_nodes(roi: RoiModel) -> np.ndarray:
@@ -136,12 +128,32 @@ def random_markers(mesh: Mesh, count: int, rng: np.random.Generator) -> np.ndarr
     if count < 1:
         raise ValueError(f"markers must be a positive count, got {count}")
     P = mesh.points[mesh.cells]
-    vol = np.abs(np.linalg.det(P[:, 1:] - P[:, :1]))
+    vol = np.abs(signed_volumes(mesh.points, mesh.cells))
     cell = rng.choice(len(mesh.cells), size=count, p=vol / vol.sum())
     d1 = mesh.dim + 1
     lam = rng.dirichlet(np.ones(d1), size=count)
     lam = 0.01 + (1 - 0.01 * d1) * lam
     return np.einsum("ck,ckd->cd", lam, P[cell])
+
+
+def tracker_layout(roi: RoiModel, observe: str, probes, markers: int = 30, rng=None) -> Layout:
+    """What a tracker sees, with the ROI ``probes`` as node points (the probe's displacement is known at its
+    node): ``observe`` 'nodes' (the full field), 'surface' (:func:`surface_nodes`) or 'markers' (``markers``
+    points from :func:`random_markers` with generator ``rng``, after the probes).  ValueError for a ROI
+    without a visible surface or an unknown ``observe``."""
+    probes = np.unique(np.asarray(probes, np.int64))
+    if observe == "nodes":
+        return full_layout(roi.mesh)
+    if observe == "surface":
+        visible = surface_nodes(roi)
+        if visible.size == 0:
+            raise ValueError("the ROI has no boundary node off the interface")
+        return make_layout(roi.mesh, np.union1d(visible, probes))
+    if observe != "markers":
+        raise ValueError(f"observe must be 'nodes', 'surface' or 'markers', got {observe!r}")
+    points = random_markers(roi.mesh, markers, rng if rng is not None else np.random.default_rng())
+    node = np.r_[probes, np.full(len(points), -1, np.int64)]
+    return make_layout(roi.mesh, node, np.r_[roi.mesh.points[probes], points])
 
 
 @dataclass

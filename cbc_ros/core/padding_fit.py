@@ -122,9 +122,9 @@ class PaddingEstimator:
         ``(free, m, Z_a, X0, a, j, D, Sinv, q, V0)`` (module docstring) with ``A = K_ff + alpha P_f^T P_f``,
         ``Z = A^-1 P_f^T``, ``X0 = -A^-1 (K_fm + alpha P_f^T P_m)``, ``S = P_f Z``, ``V0 = P_f X0 + P_m``,
         ``D = S_aa^-1 - alpha I``, ``q = S_aa^-1 V0_a``."""
-        if key in self._geometry_cache:
-            self._geometry_cache[key] = self._geometry_cache.pop(key)        # most recently used last
-            return self._geometry_cache[key]
+        hit = _hit(self._geometry_cache, key)
+        if hit is not None:
+            return hit
         d, K, P, alpha = self.roi.dim, self.roi.K, self._P, self._alpha
         m = node_dofs(np.asarray(key), d)
         free = self._stats.free_dofs(np.asarray(key))
@@ -145,16 +145,15 @@ class PaddingEstimator:
         _keep(self._geometry_cache, key, entry)
         return entry
 
-    def _observed(self, key, group):
+    def _observed(self, group):
         """One layout's view of a probe set's reduction (kept as the probe sets' reductions are):
         ``(Of, Om, wh, B, proj)`` with ``Zo = w^1/2 O_f Z_a``, ``Lt^T Lt = Zo^T Zo``, ``B = Lt S_aa^-1``
         and ``proj`` such that ``proj Zo^T`` projects onto Zo's range (Zo itself is not kept: ``Zo^T x =
         Z_a^T O_f^T w^1/2 x``)."""
-        free, m, Za, *_, Sinv, _, _ = self._geometry(key)
-        gkey = (key, group.layout.key, None if group.sigma is None else group.sigma.tobytes())
-        if gkey in self._layout_cache:
-            self._layout_cache[gkey] = self._layout_cache.pop(gkey)
-            return self._layout_cache[gkey]
+        free, m, Za, *_, Sinv, _, _ = self._geometry(group.key[0])
+        hit = _hit(self._layout_cache, group.key)
+        if hit is not None:
+            return hit
         O = group.operator(self.roi.dim)
         Of, Om = O[:, free], O[:, m].toarray()
         wh = np.sqrt(group.w)
@@ -164,13 +163,13 @@ class PaddingEstimator:
         Lt = np.sqrt(w[ok])[:, None] * Q[:, ok].T
         proj = Q[:, ok].T / np.sqrt(w[ok])[:, None]                  # La = proj Zo^T R0
         entry = (Of, Om, wh, Lt @ Sinv, proj)
-        _keep(self._layout_cache, gkey, entry)
+        _keep(self._layout_cache, group.key, entry)
         return entry
 
-    def _reduce(self, key, group):
+    def _reduce(self, group):
         """The small matrices of one group (module docstring): ``(a, j, D, B, La, q, V0, Gh, const)``."""
-        free, m, Za, X0, a, j, D, Sinv, q, V0 = self._geometry(key)
-        Of, Om, wh, B, proj = self._observed(key, group)
+        free, m, Za, X0, a, j, D, Sinv, q, V0 = self._geometry(group.key[0])
+        Of, Om, wh, B, proj = self._observed(group)
         lam, U = np.linalg.eigh(group.G)
         keep = lam > 1e-12 * max(lam.max(), 1e-300)
         Gh, Gi = U[:, keep] * np.sqrt(lam[keep]), U[:, keep] / np.sqrt(lam[keep])
@@ -231,8 +230,7 @@ class PaddingEstimator:
             raise ValueError("the padding estimator needs at least one observation with manipulated nodes")
         basis = self.basis
         self._norm = self._stats.norm()
-        self._fit_sets = [self._reduce(key, group) for key, groups in self._stats.by_probe().items()
-                          for group in groups]
+        self._fit_sets = [self._reduce(group) for groups in self._stats.by_probe().values() for group in groups]
         self._last = None
         self._offset = sum(entry[-1] for entry in self._fit_sets) / self._norm
         theta, iterations, converged = bounded_gauss_newton(self._evaluate, self._start(len(basis.labels)),
@@ -268,6 +266,14 @@ class PaddingEstimator:
         stats = ObservationStats(self.roi)
         stats.load_state(state["sets"], state["n_observations"])
         self._stats = stats
+
+
+def _hit(cache: dict, key):
+    """The entry of ``key`` in an LRU ``cache``, made the most recently used; None if absent."""
+    if key not in cache:
+        return None
+    cache[key] = cache.pop(key)
+    return cache[key]
 
 
 def _keep(cache: dict, key, entry) -> None:

@@ -11,35 +11,31 @@ from .estimators import EquationErrorEstimator
 from .output_error import OutputErrorEstimator
 from .padding_fit import PaddingEstimator
 
+#: name -> (class, the arguments that make it that estimator)
 ESTIMATORS = {
-    "paper_diag": lambda roi, **kw: EquationErrorEstimator(roi, "diag", **kw),
-    "paper_block": lambda roi, **kw: EquationErrorEstimator(roi, "block", **kw),
-    "oe_diag": lambda roi, **kw: OutputErrorEstimator(roi, "diag", **kw),
-    "oe_block": lambda roi, **kw: OutputErrorEstimator(roi, "block", **kw),
-    "oe_padding": lambda roi, **kw: PaddingEstimator(roi, **kw),
+    "paper_diag": (EquationErrorEstimator, {"model": "diag"}),
+    "paper_block": (EquationErrorEstimator, {"model": "block"}),
+    "oe_diag": (OutputErrorEstimator, {"model": "diag"}),
+    "oe_block": (OutputErrorEstimator, {"model": "block"}),
+    "oe_padding": (PaddingEstimator, {}),
 }
 DEFAULT = "oe_padding"
+
+
+def _entry(name: str):
+    try:
+        return ESTIMATORS[name]
+    except KeyError:
+        raise ValueError(f"unknown estimator {name!r}; choose one of {sorted(ESTIMATORS)}") from None
 
 
 def accepts_partial(name: str) -> bool:
     """Whether estimator ``name`` fits observations of part of the ROI (:mod:`.observations`); raises
     ValueError for an unknown name."""
-    return make_class(name).partial
-
-
-def make_class(name: str):
-    """The class of estimator ``name``."""
-    classes = {"paper_diag": EquationErrorEstimator, "paper_block": EquationErrorEstimator,
-               "oe_diag": OutputErrorEstimator, "oe_block": OutputErrorEstimator, "oe_padding": PaddingEstimator}
-    if name not in classes:
-        raise ValueError(f"unknown estimator {name!r}; choose one of {sorted(ESTIMATORS)}")
-    return classes[name]
+    return _entry(name)[0].partial
 
 
 def make_estimator(name: str, roi, **kwargs):
     """A new streaming estimator by name (see ``ESTIMATORS``); raises ValueError for an unknown name."""
-    try:
-        factory = ESTIMATORS[name]
-    except KeyError:
-        raise ValueError(f"unknown estimator {name!r}; choose one of {sorted(ESTIMATORS)}") from None
-    return factory(roi, **kwargs)
+    cls, fixed = _entry(name)
+    return cls(roi, **fixed, **kwargs)

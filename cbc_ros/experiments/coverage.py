@@ -24,12 +24,13 @@ import time
 
 import numpy as np
 
-from ..core.interactions import NEEDLE_TIP_DISPLACEMENT, add_noise, needle_load
-from ..core.observations import ObservationError, make_layout, random_markers, surface_nodes
+from ..core.interactions import add_noise
+from ..core.observations import ObservationError, tracker_layout
 from ..core.registry import DEFAULT, ESTIMATORS, make_estimator
 from ..core.roi import RoiSolver
 from . import probes as ia
-from .evaluation import map_tasks, noise_rng, observations, palpation_error, palpation_rows, phantom_needle
+from .evaluation import (map_tasks, noise_rng, observations, palpation_error, palpation_rows, phantom_needle,
+                         scaled_needle)
 
 LAYOUTS = ("full", "surface", "markers100", "markers30", "markers10")
 SURFACE_RATIO, MARKERS30_RATIO, BASELINE_RATIO = 1.5, 2.0, 0.5     # the default's targets (module docstring)
@@ -38,15 +39,12 @@ TIME_SLACK = (1.1, 0.02)   # "no slower": within 10 % or 20 ms of the full fit (
 
 def layout_for(exp, kind: str, probe: int, seed: int = 0):
     """The :class:`~cbc_ros.core.observations.Layout` of ``kind`` with the probe node ``probe`` added."""
-    roi = exp.roi
     if kind == "full":
         return None
     if kind == "surface":
-        return make_layout(roi.mesh, np.union1d(surface_nodes(roi), [probe]))
+        return tracker_layout(exp.roi, "surface", [probe])
     count = int(kind[len("markers"):])
-    pts = random_markers(roi.mesh, count, np.random.default_rng([seed, count]))
-    node = np.r_[probe, np.full(count, -1)]
-    return make_layout(roi.mesh, node, np.vstack([roi.mesh.points[probe], pts]))
+    return tracker_layout(exp.roi, "markers", [probe], count, np.random.default_rng([seed, count]))
 
 
 def fit_layout(exp, name, observations, kind, snr=None, rng=None, seed: int = 0):
@@ -62,19 +60,6 @@ def fit_layout(exp, name, observations, kind, snr=None, rng=None, seed: int = 0)
                 y = add_noise(y, known, snr, rng)
             est.update(y, [node], lay)
     return est.estimate()
-
-
-def needle_case(exp, entry, tip):
-    """``(forces (n, d) on the ROI, truth (n, d), load, d0)`` of a needle scaled to move its tip 4.5 mm."""
-    roi = exp.roi
-    free = np.setdiff1d(np.arange(roi.mesh.n_nodes), roi.fixed)
-    load = needle_load(roi.mesh, free, np.asarray(entry, float), np.asarray(tip, float))
-    F_full = np.zeros((exp.scene.full.n_nodes, roi.dim))
-    F_full[exp.scene.sub.node_map[load.nodes]] = load.forces
-    unit = exp.roi_part(exp.load(F_full)[0])
-    scale = load.scale_for(unit, NEEDLE_TIP_DISPLACEMENT)
-    truth = scale * unit
-    return load.field(roi.mesh.n_nodes, scale), truth, load, float(np.linalg.norm(truth, axis=1).max())
 
 
 def cases(phantom2d, phantom3d, pelvis) -> dict:
@@ -93,7 +78,7 @@ def cases(phantom2d, phantom3d, pelvis) -> dict:
     if pelvis is not None:
         needles.append(("pelvis needle", pelvis, observations(pelvis), pelvis.meta["needle_m"]))
     for label, exp, obs, (entry, tip) in needles:
-        F, truth, _, d0 = needle_case(exp, entry, tip)
+        F, truth, _, d0, _ = scaled_needle(exp, entry, tip)
         out[label] = {"exp": exp, "obs": obs, "eval": (lambda F, t, d0: lambda s: float(
             100 * np.linalg.norm(s.solve(forces=F) - t, axis=1).mean() / d0))(F, truth, d0)}
     return out
@@ -147,7 +132,7 @@ def _task(state, task):
     rng = None if trial is None else noise_rng(state["seed"], "coverage", label, kind, trial)
     try:
         C = fit_layout(c["exp"], name, c["obs"], kind, None if trial is None else state["snr"], rng, state["seed"])
-    except (ObservationError, ValueError) as exc:
+    except ObservationError as exc:
         return {"refused": str(exc)}
     seconds = time.perf_counter() - start
     return {"error": c["eval"](RoiSolver(c["exp"].roi, C)), "seconds": seconds}

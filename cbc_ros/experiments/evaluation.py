@@ -14,7 +14,7 @@ import zlib
 
 import numpy as np
 
-from ..core.interactions import add_noise, needle_load, palpation_directions
+from ..core.interactions import NEEDLE_TIP_DISPLACEMENT, add_noise, needle_load, palpation_directions
 from ..core.registry import make_estimator
 from ..core.roi import RoiSolver, delta
 from . import probes as ia
@@ -64,6 +64,21 @@ def observations(exp):
     probes = ia.ring_probes(pts, exp.probe_surface, entry, np.ptp(pts[:, :2], axis=0).min() / 3, 3, exclude=load.nodes)
     D = exp.d0 * np.array([[0.0, 0.0, 1.0]])
     return [(int(n), D, exp.palpate([n], D[:, None, :])) for n in probes]
+
+
+def scaled_needle(exp, entry, tip, n_nodes: int = 8, tip_displacement: float = NEEDLE_TIP_DISPLACEMENT):
+    """A needle on the ROI's free nodes scaled so that the full model's tip point moves ``tip_displacement``
+    (:mod:`cbc_ros.core.interactions`): ``(forces (n, d) on the ROI, truth (n, d) m, load, d0, force N)`` with
+    d0 the largest nodal displacement of the truth in the ROI and the total force the load's scale."""
+    roi = exp.roi
+    free = np.setdiff1d(np.arange(roi.mesh.n_nodes), roi.fixed)
+    load = needle_load(roi.mesh, free, np.asarray(entry, float), np.asarray(tip, float), n_nodes)
+    F_full = np.zeros((exp.scene.full.n_nodes, roi.dim))
+    F_full[exp.scene.sub.node_map[load.nodes]] = load.forces
+    unit = exp.roi_part(exp.load(F_full)[0])
+    scale = load.scale_for(unit, tip_displacement)
+    truth = scale * unit
+    return load.field(roi.mesh.n_nodes, scale), truth, load, float(np.linalg.norm(truth, axis=1).max()), scale
 
 
 def fit(exp, name: str, observations, snr=None, rng=None, noise: str = "max"):

@@ -16,11 +16,11 @@ import time
 
 import numpy as np
 
-from ..core.interactions import NEEDLE_TIP_DISPLACEMENT, needle_load
+from ..core.interactions import NEEDLE_TIP_DISPLACEMENT
 from ..core.registry import ESTIMATORS
 from ..core.roi import RoiSolver
 from . import probes as ia
-from .evaluation import fit, map_tasks, noise_rng, palpation_error, palpation_rows
+from .evaluation import fit, map_tasks, noise_rng, palpation_error, palpation_rows, scaled_needle
 
 
 def phantom_table(exp, estimators=None, snr: float = 20.0, trials: int = 10, seed: int = 0, jobs: int = 1,
@@ -73,21 +73,13 @@ def pelvis_table(exp, estimators=None, n_probes: int = 3, jobs: int = 1, tip_dis
                  n_needle_nodes: int = 8) -> dict:
     """Table I(B): errors over all ROI nodes and at the needle tip, in % of d0 and in mm."""
     estimators = list(ESTIMATORS) if estimators is None else list(estimators)
-    roi, pts = exp.roi, exp.roi.mesh.points
+    pts = exp.roi.mesh.points
     entry, tip = (np.asarray(p) for p in exp.meta["needle_m"])
-    free = np.setdiff1d(np.arange(roi.mesh.n_nodes), roi.fixed)
-    load = needle_load(roi.mesh, free, entry, tip, n_needle_nodes)
-    F_full = np.zeros((exp.scene.full.n_nodes, 3))
-    F_full[exp.scene.sub.node_map[load.nodes]] = load.forces
-    d_unit = exp.roi_part(exp.load(F_full)[0])
-    scale = load.scale_for(d_unit, tip_displacement)
-    truth = scale * d_unit
-    d0 = float(np.linalg.norm(truth, axis=1).max())
+    F, truth, load, d0, scale = scaled_needle(exp, entry, tip, n_needle_nodes, tip_displacement)
     extent = np.ptp(pts[:, :2], axis=0).min()
     probes = ia.ring_probes(pts, exp.probe_surface, entry, extent / 3, n_probes, exclude=load.nodes)
     D = exp.d0 * np.array([[0.0, 0.0, 1.0]])
     obs = [(int(n), D, exp.palpate([n], D[:, None, :])) for n in probes]
-    F = load.field(roi.mesh.n_nodes, scale)
     state = {"exp": exp, "obs": obs, "F": F, "truth": truth, "load": load, "d0": d0}
     methods = [("baseline", name) for name in exp.baselines] + [("estimator", name) for name in estimators]
     results = map_tasks(_pelvis_task, methods, state, jobs, "table1 pelvis")

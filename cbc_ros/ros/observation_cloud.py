@@ -26,7 +26,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..core.estimators import ObservationError, check_observation
-from ..core.locate import Locator
+from ..core.locate import Locator, OutsideMeshError, check_in_box
 from ..core.observations import Layout, full_layout, make_layout
 from .messages import FLOAT, INT, XYZ, MessageError, check_frame, pad3, vectors
 from .point_cloud import cloud_to_arrays, create_cloud
@@ -141,14 +141,10 @@ def _bounded(points, tree, index, tol: float) -> np.ndarray:
     """``points``, or MessageError for the first one outside the ROI's bounding box or not finite (the k-d
     tree answers a coordinate of 1e154 or more with an index past the end)."""
     pad = max(tol, 1e-9 * max(float(np.max(tree.maxes - tree.mins)), 1.0))
-    lo, hi = tree.mins - pad, tree.maxes + pad
-    with np.errstate(invalid="ignore"):
-        inside = np.all((points >= lo) & (points <= hi), axis=1)
-    if not inside.all():
-        j = np.flatnonzero(~inside)
-        i = int(index[j[0]])
-        raise MessageError(f"observed point {i} at {points[j[0]].tolist()} m lies outside the ROI mesh "
-                           f"({j.size} such points)")
+    try:
+        check_in_box(points, tree.mins, tree.maxes, pad, index)
+    except OutsideMeshError as exc:
+        raise MessageError(f"observed {exc}") from None
     return points
 
 

@@ -23,7 +23,7 @@ from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
 from ..core.interactions import add_noise, palpation_directions
-from ..core.observations import full_layout, make_layout, random_markers, surface_nodes
+from ..core.observations import tracker_layout
 from ..core.scene_config import scene_from_config
 from ..core.solve import LinearSolver, SolveError, node_dofs
 from ..core.locate import Locator
@@ -60,20 +60,12 @@ def probe_nodes(scene, points) -> np.ndarray:
 
 
 def scanner_layout(roi, observe: str, probes, markers: int = 30, seed: int = 0):
-    """The observation layout of ``observe`` (``OBSERVE``) on ``roi``; the ROI ``probes`` are node points of
-    every layout (the probe's displacement is known at its node)."""
-    probes = np.unique(np.asarray(probes, np.int64))
-    if observe == "nodes":
-        return full_layout(roi.mesh)
-    if observe == "surface":
-        visible = surface_nodes(roi)
-        if visible.size == 0:
-            raise ParameterError("parameter 'observe' 'surface': the ROI has no boundary node off the interface")
-        return make_layout(roi.mesh, np.union1d(visible, probes))
-    points = random_markers(roi.mesh, markers, np.random.default_rng(seed))
-    node = np.r_[probes, np.full(len(points), -1, np.int64)]
-    xyz = np.r_[roi.mesh.points[probes], points]
-    return make_layout(roi.mesh, node, xyz)
+    """The observation layout of ``observe`` (``OBSERVE``) on ``roi``, markers drawn with ``marker_seed``
+    (:func:`~cbc_ros.core.observations.tracker_layout`); ParameterError for a ROI without a visible surface."""
+    try:
+        return tracker_layout(roi, observe, probes, markers, np.random.default_rng(seed))
+    except ValueError as exc:
+        raise ParameterError(f"parameter 'observe' {observe!r}: {exc}") from None
 
 
 class PhantomScanner(Node):
