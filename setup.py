@@ -26,9 +26,9 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'compliance_estimator = cbc_ros.ros.compliance_estimator:main',
-            'deformation_server = cbc_ros.ros.deformation_server:main',
-            'phantom_scanner = cbc_ros.ros.phantom_scanner:main',
+            'compliance_estimator = cbc_ros.ros.nodes.compliance_estimator:main',
+            'deformation_server = cbc_ros.ros.nodes.deformation_server:main',
+            'phantom_scanner = cbc_ros.ros.nodes.phantom_scanner:main',
         ],
     },
 )

@@ -9,7 +9,7 @@ equation-error fit of diagonal springs, ``model: diag``, in namespace
 baseline in a namespace of its own).  It triggers palpation scans (repeating one an estimator missed), waits until both CBC servers
 run on an estimate holding all three, sends needle-insertion force queries to every server and to the
 scanner (same stamp), prints the errors and the query round-trip latency and writes a PNG of the
-deformed ROI.  The needle (issue 4): :func:`cbc_ros.core.interactions.needle_load` on the ROI's free nodes
+deformed ROI.  The needle (issue 4): :func:`cbc_ros.core.scene.interactions.needle_load` on the ROI's free nodes
 (radius R holding 8 nodes along the shaft, weights 1/max(r, R/4), 1 N along the shaft), scaled so that
 the true displacement of the tip point (interpolated in its cell) is 4.5 mm; the shallower insertions
 use the same total force.
@@ -40,13 +40,13 @@ from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
-from .core.roi import delta
-from .core.interactions import NEEDLE_TIP_DISPLACEMENT as TARGET, needle_load
-from .core.scene_config import roi_from_config, scene_from_config
-from .demo_plot import plot
-from .ros.client import GROUND_TRUTH, DeformationClient, scan_until_observed, topics, wait
-from .ros.params import config_file, read_params_file, scene_config
-from .ros.runtime import RELIABLE
+from cbc_ros.core.cbc.roi import delta
+from cbc_ros.core.scene.config import roi_from_config, scene_from_config
+from cbc_ros.core.scene.interactions import NEEDLE_TIP_DISPLACEMENT as TARGET, needle_load
+from cbc_ros.demo_plot import plot
+from cbc_ros.ros.client import GROUND_TRUTH, DeformationClient, scan_until_observed, topics, wait
+from cbc_ros.ros.runtime.params import config_file, read_params_file, scene_config
+from cbc_ros.ros.runtime.plumbing import RELIABLE
 
 # config: the full model (the scanner's); roi_config: the ROI model alone (the estimators' and servers').
 SCENES = {
@@ -66,7 +66,7 @@ def executable(name: str) -> list:
             return [str(exe)]
     except (ImportError, LookupError, ValueError):
         pass
-    return [sys.executable, "-m", f"cbc_ros.ros.{name}"]
+    return [sys.executable, "-m", f"cbc_ros.ros.nodes.{name}"]
 
 
 class Proc:
@@ -179,7 +179,7 @@ class Demo:
 
     def scan(self, wanted: int = 3, max_scans: int = 6) -> int:
         """Scan until every estimator has taken ``wanted`` observations, the last one included (a scan an
-        estimator missed is repeated: :func:`.ros.client.scan_until_observed`).  Returns the number of scans.
+        estimator missed is repeated: :func:`cbc_ros.ros.client.scan_until_observed`).  Returns the number of scans.
         """
         def one_scan():
             result = self.call(self.scan_client)

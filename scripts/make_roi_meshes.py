@@ -18,8 +18,8 @@ import numpy as np
 
 from meshgen_common import ROOT
 
-from cbc_ros.core.scene_config import scene_from_config
-from cbc_ros.ros.params import read_params_file, scene_config
+from cbc_ros.core.scene.config import scene_from_config
+from cbc_ros.ros.runtime.params import read_params_file, scene_config
 
 #: ROI file -> (full configuration, full mesh file or None for a box built in code).
 ROI_FILES = {"pelvis_roi.vtu": ("pelvis.yaml", "pelvis.vtu"),

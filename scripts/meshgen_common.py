@@ -1,7 +1,7 @@
 """Shared helpers for the mesh generators: gmsh set-up, extraction of simplices, quality and topology.
 
 Development-only (gmsh).  The numerical helpers are numpy/scipy; orientation and validation reuse
-``cbc_ros.core.mesh`` so the shipped files are checked by the same code that later loads them.
+``cbc_ros.core.fem.mesh`` so the shipped files are checked by the same code that later loads them.
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from cbc_ros.core.mesh import Mesh, orient_cells, signed_volumes, validate_mesh  # noqa: E402
+from cbc_ros.core.fem.mesh import Mesh, orient_cells, signed_volumes, validate_mesh  # noqa: E402
 
 SEED = 12345
 

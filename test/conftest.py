@@ -13,6 +13,11 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
+# The shared helpers (ros_harness, test_fem_helpers, test_cbc_helpers) live here, beside the test folders
+# that mirror the package's layout (fem/, linalg/, scene/, cbc/, ros/, experiments/).
+TEST_DIR = str(Path(__file__).resolve().parent)
+if TEST_DIR not in sys.path:
+    sys.path.insert(0, TEST_DIR)
 
 # Dense fits on a few hundred DOFs gain nothing from BLAS threads, and on 2 shared cores (ROS nodes of
 # other tests, CI) spinning OpenBLAS threads made one 700 x 700 Cholesky take 1-2 s instead of 15 ms.

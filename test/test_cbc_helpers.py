@@ -13,10 +13,10 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from cbc_ros.core.compliance import Compliance
-from cbc_ros.core.mesh import Mesh, box_mesh
-from cbc_ros.core.roi import RoiSolver
-from cbc_ros.core.scene import RoiModel, Scene
+from cbc_ros.core.cbc.compliance import Compliance
+from cbc_ros.core.cbc.roi import RoiSolver
+from cbc_ros.core.fem.mesh import Mesh, box_mesh
+from cbc_ros.core.scene.model import RoiModel, Scene
 
 MATS = {1: (3.0e3, 0.3), 2: (2.5e4, 0.45)}
 DIVS = {2: (8, 8), 3: (5, 5, 5)}

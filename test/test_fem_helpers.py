@@ -13,8 +13,8 @@ import pytest
 from scipy.spatial import Delaunay
 from scipy.special import roots_jacobi
 
-from cbc_ros.core.mesh import Mesh, orient_cells
-from cbc_ros.core.roi import rigid_modes
+from cbc_ros.core.fem.mesh import Mesh, orient_cells
+from cbc_ros.core.fem.mesh import rigid_modes
 
 
 # --- quadrature -------------------------------------------------------------------------------------

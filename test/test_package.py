@@ -77,7 +77,7 @@ def test_console_scripts_are_the_nodes_main_functions(setup_kwargs):
     for spec in setup_kwargs['entry_points']['console_scripts']:
         name, target = (part.strip() for part in spec.split('='))
         scripts[name] = target
-    assert scripts == {node: f'{NAME}.ros.{node}:main' for node in NODES}
+    assert scripts == {node: f'{NAME}.ros.nodes.{node}:main' for node in NODES}
 
 
 def test_setup_cfg_puts_scripts_where_ros2_run_looks():

@@ -7,10 +7,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cbc_ros.core.scene_config import scene_from_config
+from cbc_ros.core.scene.config import scene_from_config
 from cbc_ros.experiments import scenes as experiments
-from cbc_ros.ros import estimator_node, scanner_node, server_node
-from cbc_ros.ros.params import SCENE, config_file, read_params_file, resolve_mesh, scene_config
+from cbc_ros.ros.nodes import estimator_node, scanner_node, server_node
+from cbc_ros.ros.runtime.params import SCENE, config_file, read_params_file, resolve_mesh, scene_config
 
 CONFIGS = sorted(p.name for p in config_file("phantom3d.yaml").parent.glob("*.yaml"))
 DECLARED = {s.name for s in SCENE + estimator_node.PARAMS + server_node.PARAMS + scanner_node.PARAMS}

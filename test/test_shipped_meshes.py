@@ -229,7 +229,7 @@ def test_phantom_node_sets(phantom):
 
 
 def test_core_loader_reads_both():
-    from cbc_ros.core.mesh import load_mesh
+    from cbc_ros.core.fem.mesh_io import load_mesh
 
     pelvis = load_mesh(MESHES / "pelvis.vtu", scale=1e-3)
     assert pelvis.dim == 3 and set(pelvis.labels.tolist()) == {1, 2, 3}

@@ -10,15 +10,16 @@ import os
 import numpy as np
 import pytest
 
-from cbc_ros.core.assembly import stiffness
-from cbc_ros.core.compliance import Compliance
-from cbc_ros.core.condensation import exact_compliance_matrix
-from cbc_ros.core.estimators import ObservationError
-from cbc_ros.core.mesh import Mesh, MeshError, box_mesh, load_mesh, signed_volumes, validate_mesh
-from cbc_ros.core.registry import DEFAULT, ESTIMATORS, make_estimator
-from cbc_ros.core.roi import RoiSolver, delta
-from cbc_ros.core.scene import RoiModel, Scene
-from cbc_ros.core.solve import LinearSolver, SolveError, node_dofs
+from cbc_ros.core.cbc.compliance import Compliance
+from cbc_ros.core.cbc.condensation import exact_compliance_matrix
+from cbc_ros.core.cbc.estimators import ObservationError
+from cbc_ros.core.cbc.registry import DEFAULT, ESTIMATORS, make_estimator
+from cbc_ros.core.cbc.roi import RoiSolver, delta
+from cbc_ros.core.fem.assembly import stiffness
+from cbc_ros.core.fem.mesh import Mesh, MeshError, box_mesh, signed_volumes, validate_mesh
+from cbc_ros.core.fem.mesh_io import load_mesh
+from cbc_ros.core.linalg.solve import LinearSolver, SolveError, node_dofs
+from cbc_ros.core.scene.model import RoiModel, Scene
 
 EPS = np.finfo(float).eps
 ROWS = {}
@@ -115,10 +116,10 @@ def test_poisson_ratio_locking_is_measured():
 
 def test_nearly_incompressible_material_is_flagged(caplog):
     mesh = box_mesh((1.0, 1.0, 1.0), (1, 1, 1))
-    with caplog.at_level("WARNING", logger="cbc_ros.core.assembly"):
+    with caplog.at_level("WARNING", logger="cbc_ros.core.fem.assembly"):
         stiffness(mesh, {1: (1e3, 0.49)})
     assert not caplog.records
-    with caplog.at_level("WARNING", logger="cbc_ros.core.assembly"):
+    with caplog.at_level("WARNING", logger="cbc_ros.core.fem.assembly"):
         stiffness(mesh, {1: (1e3, 0.499)})
     assert "lock" in caplog.text
     record("nu > 0.49", "warning logged", caplog.records[0].getMessage().split(":")[1].strip())

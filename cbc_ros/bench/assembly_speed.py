@@ -15,8 +15,8 @@ import time
 import numpy as np
 import scipy
 
-from ..core.assembly import assemble, element_stiffness, stiffness
-from ..core.mesh import box_mesh
+from cbc_ros.core.fem.assembly import assemble, element_stiffness, stiffness
+from cbc_ros.core.fem.mesh import box_mesh
 
 MATERIALS = {1: (1.0e4, 0.45), 2: (5.0e4, 0.3)}          # Pa; soft tissue and a stiffer inclusion
 

@@ -3,7 +3,7 @@
 On the 3D phantom's ROI box (60 x 60 x 80 mm, tetrahedra of size h, bottom face held, nu 0.45) and on a
 2D square of about as many DOFs (triangles, bottom held): SuperLU as ``factorize``
 used it before (minimum degree on A^T + A, symmetric mode, no pivoting) against the supernodal Cholesky
-(:mod:`~cbc_ros.core.cholesky`) with the geometric and the graph dissection.  Per matrix: factorisation
+(:mod:`~cbc_ros.core.linalg.cholesky`) with the geometric and the graph dissection.  Per matrix: factorisation
 time, entries of the factor (L + U for SuperLU, L for Cholesky), one right-hand side, ``--rhs`` right-hand
 sides at once, and the largest relative difference of the solutions.  Each timing is the median of
 ``--repeat`` runs, the solvers interleaved so that load from other processes falls on all of them.
@@ -20,10 +20,10 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..core.assembly import stiffness
-from ..core.cholesky import SupernodalCholesky
-from ..core.mesh import box_mesh
-from ..core.solve import node_dofs
+from cbc_ros.core.fem.assembly import stiffness
+from cbc_ros.core.fem.mesh import box_mesh
+from cbc_ros.core.linalg.cholesky import SupernodalCholesky
+from cbc_ros.core.linalg.solve import node_dofs
 
 ROI_MM = (60.0, 60.0, 80.0)
 

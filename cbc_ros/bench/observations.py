@@ -15,10 +15,10 @@ import time
 import numpy as np
 from std_msgs.msg import Header
 
-from ..core.observations import make_layout, random_markers
-from ..core.scene_config import roi_from_config
-from ..ros.observation_cloud import LayoutCache, observation_from_cloud, observation_to_cloud
-from ..ros.params import config_file, read_params_file, scene_config
+from cbc_ros.core.observations.layout import make_layout, random_markers
+from cbc_ros.core.scene.config import roi_from_config
+from cbc_ros.ros.msgs.observation_cloud import LayoutCache, observation_from_cloud, observation_to_cloud
+from cbc_ros.ros.runtime.params import config_file, read_params_file, scene_config
 
 
 def _median(fn, repeat: int) -> float:

@@ -31,11 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.registry import DEFAULT, ESTIMATORS, make_estimator
-from ..core.roi import RoiSolver, delta
-from ..experiments import scenes
-from ..experiments.evaluation import palpation_rows
-from ..resources import resolve_mesh
+from cbc_ros.core.cbc.registry import DEFAULT, ESTIMATORS, make_estimator
+from cbc_ros.core.cbc.roi import RoiSolver, delta
+from cbc_ros.experiments import scenes
+from cbc_ros.experiments.evaluation import palpation_rows
+from cbc_ros.resources import resolve_mesh
 from .tradeoff import needle_queries, observations, phantom_needle
 
 SIZES_MM = (10.0, 20.0 / 3.0, 5.0, 4.0)

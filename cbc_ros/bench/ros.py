@@ -40,8 +40,8 @@ from rclpy.executors import ExternalShutdownException
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 import numpy as np
-from cbc_ros.ros.queries import deformation_to_cloud
-from cbc_ros.ros.runtime import RELIABLE
+from cbc_ros.ros.msgs.queries import deformation_to_cloud
+from cbc_ros.ros.runtime.plumbing import RELIABLE
 rclpy.init()
 node = Node("bench_echo")
 n = int(sys.argv[1])
@@ -121,8 +121,8 @@ class Prober:
         from sensor_msgs.msg import PointCloud2
         from std_msgs.msg import Header
 
-        from ..ros.queries import query_to_cloud
-        from ..ros.runtime import RELIABLE
+        from cbc_ros.ros.msgs.queries import query_to_cloud
+        from cbc_ros.ros.runtime.plumbing import RELIABLE
         self.pub = node.create_publisher(PointCloud2, query_topic, RELIABLE)
         self.sub = node.create_subscription(PointCloud2, answer_topic, self._on_answer, RELIABLE)
         self.tag = tag
@@ -225,11 +225,11 @@ def sustained(executor, prober, pid, duration, rate=1000.0) -> dict:
 
 def load_scene(params_file: Path):
     """The scene, the parameters and the scanner's palpation fields (ROI displacements, probe node)."""
-    from ..core.interactions import palpation_directions
-    from ..core.scene_config import scene_from_config
-    from ..core.solve import LinearSolver, node_dofs
-    from ..ros.params import read_params_file, scene_config
-    from ..ros.scanner_node import probe_nodes
+    from cbc_ros.core.scene.interactions import palpation_directions
+    from cbc_ros.core.scene.config import scene_from_config
+    from cbc_ros.core.linalg.solve import LinearSolver, node_dofs
+    from cbc_ros.ros.runtime.params import read_params_file, scene_config
+    from cbc_ros.ros.nodes.scanner_node import probe_nodes
     p = read_params_file(params_file)
     scene = scene_from_config(scene_config(p))
     solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, scene.dim), points=scene.full.points)
@@ -244,7 +244,7 @@ def load_scene(params_file: Path):
 
 def estimator_in_process(scene, p, fields, count=200, fits=5) -> dict:
     """Core estimator (the node's kind and model): update time per observation, time of one fit."""
-    from ..ros import state
+    from cbc_ros.ros.runtime import state
     est = state.make_estimator(p.get("estimator", "output_error"), scene.roi, p.get("model", "diag"),
                                p.get("alpha", 0.0))
     upd, fit = [], []
@@ -265,9 +265,9 @@ def server_compute(scene, p, comp, probe, count=300) -> dict:
     """In process, the server's work per force query: parse, ROI solve, pack the answer (medians, ms)."""
     from std_msgs.msg import Header
 
-    from ..core.roi import RoiSolver
-    from ..core.locate import Locator
-    from ..ros.queries import DeformationPacker, forces_from_cloud, query_to_cloud
+    from cbc_ros.core.cbc.roi import RoiSolver
+    from cbc_ros.core.fem.locate import Locator
+    from cbc_ros.ros.msgs.queries import DeformationPacker, forces_from_cloud, query_to_cloud
     solver, locator = RoiSolver(scene.roi, comp), Locator(scene.roi.mesh)
     packer = DeformationPacker(scene.roi.mesh.points)
     header = Header(frame_id=p["frame_id"])
@@ -292,8 +292,8 @@ def estimator_through_ros(executor, node, scene, p, fields, seconds, rate=100.0,
     from std_msgs.msg import Header
     from std_srvs.srv import Trigger
 
-    from ..ros.runtime import LATCHED, RELIABLE
-    from ..ros.observation_cloud import observation_to_cloud
+    from cbc_ros.ros.runtime.plumbing import LATCHED, RELIABLE
+    from cbc_ros.ros.msgs.observation_cloud import observation_to_cloud
     sent, lags, arrivals = {}, [], []
     pub = node.create_publisher(PointCloud2, "observations", RELIABLE)
 

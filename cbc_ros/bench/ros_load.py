@@ -36,8 +36,8 @@ def combined(executor, node, prober, scene, p, fields, spin_until, duration, obs
     from sensor_msgs.msg import PointCloud2
     from std_msgs.msg import Header
 
-    from ..ros.observation_cloud import observation_to_cloud
-    from ..ros.runtime import RELIABLE
+    from cbc_ros.ros.msgs.observation_cloud import observation_to_cloud
+    from cbc_ros.ros.runtime.plumbing import RELIABLE
     pub = node.create_publisher(PointCloud2, "observations", RELIABLE)
     if not spin_until(executor, lambda: pub.get_subscription_count() > 0, 30.0):
         raise RuntimeError("compliance_estimator does not subscribe observations")

@@ -7,17 +7,17 @@ force vector: a unit downward load on the top face; median of a few), memory, an
 residual ``|K u - f| / |f|``:
 
 - ``splu MMD_AT_PLUS_A``: SuperLU, minimum degree on A^T + A, symmetric mode, no pivoting (the core's
-  :func:`~cbc_ros.core.solve.factorize`); memory = L + U;
+  :func:`~cbc_ros.core.linalg.solve.factorize`); memory = L + U;
 - ``splu COLAMD``: SuperLU with scipy's default column ordering and partial pivoting; memory = L + U;
 - ``cg jacobi``: conjugate gradients with the diagonal preconditioner to a relative residual of
   ``--rtol``; set-up = extracting the diagonal; memory = the matrix and the preconditioner;
-- ``pcg amg`` / ``pcg two-level``: the core's iterative path, :class:`~cbc_ros.core.solve.LinearSolver`
-  with its size threshold forced to 0 and the node coordinates given (:mod:`cbc_ros.core.iterative`: CG
+- ``pcg amg`` / ``pcg two-level``: the core's iterative path, :class:`~cbc_ros.core.linalg.solve.LinearSolver`
+  with its size threshold forced to 0 and the node coordinates given (:mod:`cbc_ros.core.linalg.iterative`: CG
   preconditioned by one V-cycle of smoothed-aggregation AMG with the rigid-body modes, pyamg; or, the
-  fallback without pyamg, by the two-level cycle of :mod:`cbc_ros.core.twolevel`; without coordinates
+  fallback without pyamg, by the two-level cycle of :mod:`cbc_ros.core.linalg.twolevel`; without coordinates
   either the fallback is block Jacobi, about as fast as ``cg jacobi``); set-up = building ``LinearSolver`` on the full stiffness (held DOFs
   decoupled, hierarchy); query = ``LinearSolver.solve``, to the core's relative residual
-  (:data:`~cbc_ros.core.iterative.RTOL`, not ``--rtol``); memory = operator and hierarchy (or blocks);
+  (:data:`~cbc_ros.core.linalg.iterative.RTOL`, not ``--rtol``); memory = operator and hierarchy (or blocks);
   ``vs direct`` = |u - u_splu| / |u_splu| where SuperLU ran at that size.
 
 The target (issue 11): assembly + set-up + one query of the full model within 120 s at >= 300k DOFs;
@@ -39,10 +39,10 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..core import iterative
-from ..core.assembly import stiffness
-from ..core.mesh import box_mesh
-from ..core.solve import LinearSolver, node_dofs
+from cbc_ros.core.fem.assembly import stiffness
+from cbc_ros.core.fem.mesh import box_mesh
+from cbc_ros.core.linalg import iterative
+from cbc_ros.core.linalg.solve import LinearSolver, node_dofs
 
 DIVISIONS = (6, 9, 14, 21, 31, 46)            # 3 (n + 1)^3 DOFs: 1029 ... 311469
 SOLVERS = ("splu MMD_AT_PLUS_A", "splu COLAMD", "cg jacobi", "pcg amg", "pcg two-level")

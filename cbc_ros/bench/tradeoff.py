@@ -2,7 +2,7 @@
 
 On the 3D phantom and the synthetic pelvis, in one run, every model answers the same needle load:
 
-- ``full``: the full model (ground truth, :class:`~cbc_ros.core.solve.LinearSolver` on ``K_full``);
+- ``full``: the full model (ground truth, :class:`~cbc_ros.core.linalg.solve.LinearSolver` on ``K_full``);
 - ``exact C``: the paper's ROI with the exactly condensed compliance (``exact_compliance_matrix``);
 - ``cbc <name>``: the ROI with each registered CBC estimator, fitted from the experiments' observation
   palpations (phantom: Table I row ``diff2``; pelvis: the three skin palpations of Table I(B)), and
@@ -27,7 +27,7 @@ estimation (fitting, or the exact condensation); query latency = wall time of on
 Two regimes: *new* loads, each query adding a negligible load (1e-9 of the needle's) at two ROI nodes
 drawn so that no query repeats another's loaded DOF set, so no cache of earlier queries can answer:
 every query is one sparse solve, or, for a ``RoiSolver`` whose response matrix fits its budget
-(:data:`~cbc_ros.core.roi.PRECOMPUTE_BYTES`, built at set-up: every ROI model here, not the full model
+(:data:`~cbc_ros.core.cbc.roi.PRECOMPUTE_BYTES`, built at set-up: every ROI model here, not the full model
 nor the larger grown ROIs), one product with the loaded rows of that matrix (the latency used for the
 targets, the Pareto front and "cheapest"); and *repeated* loads, the eight needles
 of the pool again and again, which ``RoiSolver`` answers from cached response columns from the second
@@ -50,15 +50,15 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..core.assembly import stiffness
-from ..core.condensation import exact_compliance_matrix
-from ..core.interactions import NEEDLE_TIP_DISPLACEMENT, needle_load
-from ..core.registry import DEFAULT, ESTIMATORS
-from ..core.roi import RoiSolver
-from ..core.scene import Scene
-from ..core.solve import LinearSolver, node_dofs
-from ..core.submodel import cells_in_box
-from ..experiments.evaluation import fit, observations, phantom_needle  # noqa: F401  (re-exported)
+from cbc_ros.core.cbc.condensation import exact_compliance_matrix
+from cbc_ros.core.cbc.registry import DEFAULT, ESTIMATORS
+from cbc_ros.core.cbc.roi import RoiSolver
+from cbc_ros.core.fem.assembly import stiffness
+from cbc_ros.core.fem.submodel import cells_in_box
+from cbc_ros.core.linalg.solve import LinearSolver, node_dofs
+from cbc_ros.core.scene.interactions import NEEDLE_TIP_DISPLACEMENT, needle_load
+from cbc_ros.core.scene.model import Scene
+from cbc_ros.experiments.evaluation import fit, observations, phantom_needle  # noqa: F401  (re-exported)
 from .tradeoff_report import write
 
 TARGETS = (0.05, 0.10, 0.20)          # accuracy targets on the all-node error (fractions of d0)
@@ -301,7 +301,7 @@ def run(scenes, queries: int = 1000, estimators=None, log=print) -> dict:
 
 def default_scenes():
     """The 3D phantom and the pelvis with their needles."""
-    from ..experiments.scenes import pelvis, phantom3d
+    from cbc_ros.experiments.scenes import pelvis, phantom3d
     ph, pv = phantom3d(), pelvis()
     return [(ph, *phantom_needle(ph)), (pv, *(np.asarray(p) for p in pv.meta["needle_m"]))]
 

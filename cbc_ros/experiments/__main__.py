@@ -18,8 +18,8 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from ..core.interactions import NOISE_MODES  # noqa: E402
-from ..core.registry import DEFAULT, ESTIMATORS  # noqa: E402
+from cbc_ros.core.cbc.registry import DEFAULT, ESTIMATORS  # noqa: E402
+from cbc_ros.core.scene.interactions import NOISE_MODES  # noqa: E402
 from . import coverage, report, scenes  # noqa: E402
 from .fig3 import DEFAULT_MS, fig3  # noqa: E402
 from .plots import plot_fig3, plot_table1  # noqa: E402

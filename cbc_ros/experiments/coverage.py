@@ -4,7 +4,7 @@ fraction of the ROI, for full coverage, the surface only and 100 / 30 / 10 marke
 Cases: the diff1 palpation row of the 2D and the 3D phantom (Table I's observations and evaluation), the
 3D phantom's deep needle (the diff1 observations; the vertical needle of ``bench tradeoff`` to 60 % of the
 ROI's depth, scaled so that the full model's tip moves 4.5 mm) and the pelvis needle (Table I(B)'s ring
-palpations and needle).  Layouts (:mod:`cbc_ros.core.observations`), each with the probe node added (the
+palpations and needle).  Layouts (:mod:`cbc_ros.core.observations.layout`), each with the probe node added (the
 probe's displacement is known exactly):
 
 - ``full``: every ROI node (the paper's setting);
@@ -24,10 +24,10 @@ import time
 
 import numpy as np
 
-from ..core.interactions import add_noise
-from ..core.observations import ObservationError, tracker_layout
-from ..core.registry import DEFAULT, ESTIMATORS, make_estimator
-from ..core.roi import RoiSolver
+from cbc_ros.core.cbc.registry import DEFAULT, ESTIMATORS, make_estimator
+from cbc_ros.core.cbc.roi import RoiSolver
+from cbc_ros.core.observations.layout import ObservationError, tracker_layout
+from cbc_ros.core.scene.interactions import add_noise
 from . import probes as ia
 from .evaluation import (map_tasks, noise_rng, observations, palpation_error, palpation_rows, phantom_needle,
                          scaled_needle)
@@ -38,7 +38,7 @@ TIME_SLACK = (1.1, 0.02)   # "no slower": within 10 % or 20 ms of the full fit (
 
 
 def layout_for(exp, kind: str, probe: int, seed: int = 0):
-    """The :class:`~cbc_ros.core.observations.Layout` of ``kind`` with the probe node ``probe`` added."""
+    """The :class:`~cbc_ros.core.observations.layout.Layout` of ``kind`` with the probe node ``probe`` added."""
     if kind == "full":
         return None
     if kind == "surface":

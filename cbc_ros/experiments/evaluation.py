@@ -14,9 +14,9 @@ import zlib
 
 import numpy as np
 
-from ..core.interactions import NEEDLE_TIP_DISPLACEMENT, add_noise, needle_load, palpation_directions
-from ..core.registry import make_estimator
-from ..core.roi import RoiSolver, delta
+from cbc_ros.core.cbc.registry import make_estimator
+from cbc_ros.core.cbc.roi import RoiSolver, delta
+from cbc_ros.core.scene.interactions import NEEDLE_TIP_DISPLACEMENT, add_noise, needle_load, palpation_directions
 from . import probes as ia
 
 log = logging.getLogger(__name__)
@@ -68,7 +68,7 @@ def observations(exp):
 
 def scaled_needle(exp, entry, tip, n_nodes: int = 8, tip_displacement: float = NEEDLE_TIP_DISPLACEMENT):
     """A needle on the ROI's free nodes scaled so that the full model's tip point moves ``tip_displacement``
-    (:mod:`cbc_ros.core.interactions`): ``(forces (n, d) on the ROI, truth (n, d) m, load, d0, force N)`` with
+    (:mod:`cbc_ros.core.scene.interactions`): ``(forces (n, d) on the ROI, truth (n, d) m, load, d0, force N)`` with
     d0 the largest nodal displacement of the truth in the ROI and the total force the load's scale."""
     roi = exp.roi
     free = np.setdiff1d(np.arange(roi.mesh.n_nodes), roi.fixed)
@@ -83,7 +83,7 @@ def scaled_needle(exp, entry, tip, n_nodes: int = 8, tip_displacement: float = N
 
 def fit(exp, name: str, observations, snr=None, rng=None, noise: str = "max"):
     """An estimator ``name`` fed every observation ``(node, D, U)``, with noise
-    (:func:`~cbc_ros.core.interactions.add_noise`, ``noise`` its mode) when snr is given.  Returns the
+    (:func:`~cbc_ros.core.scene.interactions.add_noise`, ``noise`` its mode) when snr is given.  Returns the
     estimated Compliance."""
     est = make_estimator(name, exp.roi)
     for node, _, U in observations:

@@ -11,8 +11,8 @@ import time
 
 import numpy as np
 
-from ..core.registry import ESTIMATORS
-from ..core.roi import RoiSolver
+from cbc_ros.core.cbc.registry import ESTIMATORS
+from cbc_ros.core.cbc.roi import RoiSolver
 from . import probes as ia
 from .evaluation import fit, map_tasks, noise_rng, palpation_error, palpation_rows
 

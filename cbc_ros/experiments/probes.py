@@ -1,6 +1,6 @@
 """Probe layouts of the experiments: probe nodes of the paper's rows and the pelvis probes.
 
-The physics of the interactions has one definition, in :mod:`cbc_ros.core.interactions`: palpation
+The physics of the interactions has one definition, in :mod:`cbc_ros.core.scene.interactions`: palpation
 directions (NOTES item 6), the SNR noise (NOTES item 8) and the needle load (paper III-D; the module
 docstring there says how it is built and scaled).  Here: the probe nodes, the free top-surface ROI
 nodes nearest to fixed fractions of the ROI's top face (``LAYOUTS``), the numbers of palpation

@@ -6,7 +6,7 @@ import json
 import math
 from pathlib import Path
 
-from ..core.registry import DEFAULT
+from cbc_ros.core.cbc.registry import DEFAULT
 
 # The paper's Table I.  (A): conventional baselines (one figure for all rows), CBC (noise-free, noisy).
 PAPER_A_BASELINES = {"2D": {"bottom": 19.5, "all fix": 38.9}, "3D": {"bottom": 13.9, "all fix": 29.5}}

@@ -1,8 +1,8 @@
 """The experiments' models: 2D phantom, 3D phantom and synthetic pelvis, with ROI faces and baselines.
 
-An :class:`ExperimentScene` wraps a core :class:`~cbc_ros.core.scene.Scene` with what the experiments
+An :class:`ExperimentScene` wraps a core :class:`~cbc_ros.core.scene.model.Scene` with what the experiments
 need besides: the conventional boundary conditions of the paper (NOTES item 9) as keyword arguments of
-:class:`~cbc_ros.core.roi.RoiSolver` (from :func:`~cbc_ros.core.scene_config.conventional_boundary`, under the
+:class:`~cbc_ros.core.cbc.roi.RoiSolver` (from :func:`~cbc_ros.core.scene.config.conventional_boundary`, under the
 paper's labels ``BASELINES``), the probe surface, and ground truth from the full model through one
 factorisation of ``K_full`` (palpation: prescribed displacement of a probe node via the solver's extra
 DOFs; needle: nodal forces).
@@ -16,13 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.materials import Material
-from ..core.mesh import box_mesh, load_mesh
-from ..core.scene import Scene
-from ..core.scene_config import box_faces, conventional_boundary
-from ..resources import resolve_mesh
-from ..core.solve import LinearSolver, node_dofs
-from ..core.submodel import cells_in_box
+from cbc_ros.core.fem.materials import Material
+from cbc_ros.core.fem.mesh import box_mesh
+from cbc_ros.core.fem.mesh_io import load_mesh
+from cbc_ros.core.fem.submodel import cells_in_box
+from cbc_ros.core.linalg.solve import LinearSolver, node_dofs
+from cbc_ros.core.scene.config import box_faces, conventional_boundary
+from cbc_ros.core.scene.model import Scene
+from cbc_ros.resources import resolve_mesh
 
 log = logging.getLogger(__name__)
 

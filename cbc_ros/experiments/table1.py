@@ -5,7 +5,7 @@ noise-free observations and from ``trials`` noisy draws (SNR ``snr``), are score
 averaged over the evaluation palpations.  (B) Three palpations of the perineal skin (along +z, the
 inward normal, magnitude 0.3 % of the model's height) inside the ROI, at the skin nodes nearest to a
 circle of radius 1/3 of the ROI's smaller horizontal extent around the needle entry (skipping the nodes
-the needle loads), train each estimator; the needle load (:mod:`cbc_ros.core.interactions`, 1 N scaled so
+the needle loads), train each estimator; the needle load (:mod:`cbc_ros.core.scene.interactions`, 1 N scaled so
 that the full model's tip point moves 4.5 mm) is then predicted by the ROI model and compared with the
 full model over all ROI nodes and at the tip.  Percentages are relative to d0 = the largest
 nodal displacement of the full model in the ROI (the paper's normalisation).
@@ -16,9 +16,9 @@ import time
 
 import numpy as np
 
-from ..core.interactions import NEEDLE_TIP_DISPLACEMENT
-from ..core.registry import ESTIMATORS
-from ..core.roi import RoiSolver
+from cbc_ros.core.cbc.registry import ESTIMATORS
+from cbc_ros.core.cbc.roi import RoiSolver
+from cbc_ros.core.scene.interactions import NEEDLE_TIP_DISPLACEMENT
 from . import probes as ia
 from .evaluation import fit, map_tasks, noise_rng, palpation_error, palpation_rows, scaled_needle
 

@@ -6,7 +6,7 @@
     ...
     answer = future.result()                            # Deformation(nodes, u, stamp)
     truth = DeformationClient(node, **topics(GROUND_TRUTH))   # the phantom_scanner's full model
-    roi = RoiListener(node)                             # cbc_ros.ros.roi_cloud: the server's ROI, .roi
+    roi = RoiListener(node)                             # cbc_ros.ros.msgs.roi_cloud: the server's ROI, .roi
 
 
 The future is an ``rclpy.task.Future`` completed from the answer subscription's callback (answers are
@@ -25,9 +25,9 @@ from rclpy.task import Future
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 
-from .point_cloud import CloudError
-from .queries import deformation_from_cloud, query_to_cloud
-from .runtime import RELIABLE
+from .msgs.point_cloud import CloudError
+from .msgs.queries import deformation_from_cloud, query_to_cloud
+from .runtime.plumbing import RELIABLE
 
 
 #: Prefix of the phantom_scanner's ground-truth topics (``ground_truth/force_query`` ...).

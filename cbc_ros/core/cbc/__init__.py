@@ -1,0 +1,16 @@
+"""The compliance-boundary-condition method: the ROI's border springs, estimated and used.
+
+- :mod:`.compliance`: :class:`~.compliance.Compliance` (node-wise springs) and
+  :class:`~.compliance.CoupledCompliance`, their files
+- :mod:`.condensation`: the exact compliance of a full model (ground truth)
+- :mod:`.estimators` and :mod:`.output_error`: the paper's equation-error estimators and the
+  output-error fits in displacement space
+- :mod:`.padding`, :mod:`.padding_basis`, :mod:`.padding_fit`: the default model class (condensed virtual
+  paddings) and its fit
+- :mod:`.roi`: :class:`~.roi.RoiSolver`, the ROI solve ``(K + C) u = f`` under CBC or conventional
+  boundaries
+- :mod:`.registry`: estimators by name; :mod:`.assumptions`: what each one requires; :mod:`.guard`:
+  plausibility of an estimate
+
+The top layer of the core: may import every other sub-package of :mod:`cbc_ros.core`.
+"""

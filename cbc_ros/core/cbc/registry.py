@@ -1,0 +1,41 @@
+"""Named estimators, so experiments, benchmarks and nodes pick one by a string.
+
+``paper_diag`` / ``paper_block``: the paper's equation-error fit (PSD-constrained);
+``oe_diag`` / ``oe_block``: the output-error (displacement-space) fit of node-wise springs;
+``oe_padding``: the output-error fit of a coupled compliance (moduli of condensed virtual paddings).  ``DEFAULT`` is the package's
+default estimator (see docs/results.md, "Choosing an estimator").
+"""
+from __future__ import annotations
+
+from .estimators import EquationErrorEstimator
+from .output_error import OutputErrorEstimator
+from .padding_fit import PaddingEstimator
+
+#: name -> (class, the arguments that make it that estimator)
+ESTIMATORS = {
+    "paper_diag": (EquationErrorEstimator, {"model": "diag"}),
+    "paper_block": (EquationErrorEstimator, {"model": "block"}),
+    "oe_diag": (OutputErrorEstimator, {"model": "diag"}),
+    "oe_block": (OutputErrorEstimator, {"model": "block"}),
+    "oe_padding": (PaddingEstimator, {}),
+}
+DEFAULT = "oe_padding"
+
+
+def _entry(name: str):
+    try:
+        return ESTIMATORS[name]
+    except KeyError:
+        raise ValueError(f"unknown estimator {name!r}; choose one of {sorted(ESTIMATORS)}") from None
+
+
+def accepts_partial(name: str) -> bool:
+    """Whether estimator ``name`` fits observations of part of the ROI (:mod:`cbc_ros.core.observations.layout`); raises
+    ValueError for an unknown name."""
+    return _entry(name)[0].partial
+
+
+def make_estimator(name: str, roi, **kwargs):
+    """A new streaming estimator by name (see ``ESTIMATORS``); raises ValueError for an unknown name."""
+    cls, fixed = _entry(name)
+    return cls(roi, **fixed, **kwargs)

@@ -1,0 +1,25 @@
+"""``ros2 run cbc_ros compliance_estimator``: the node of :mod:`cbc_ros.ros.nodes.estimator_node` as a process.
+
+Kept free of slow imports so that ``main`` can take over SIGTERM first (:mod:`cbc_ros.ros.runtime.startup`); the node's
+names (``ComplianceEstimator``, ``PARAMS``, ...) are importable from here too, loaded on first use.
+"""
+import sys
+
+from ..runtime import startup
+
+
+def main(args=None):
+    """Entry point of ``ros2 run cbc_ros compliance_estimator``; returns the exit code."""
+    startup.guard()
+    from .estimator_node import ComplianceEstimator
+    from ..runtime.plumbing import run
+    return run(ComplianceEstimator, args)
+
+
+def __getattr__(name):
+    from . import estimator_node
+    return getattr(estimator_node, name)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

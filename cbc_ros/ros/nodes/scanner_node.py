@@ -1,0 +1,168 @@
+"""The phantom_scanner node: the full model standing in for imaging and motion tracking.
+
+Service ``~/scan`` (Trigger; ``/phantom_scanner/scan`` by default): apply the next palpation of the
+configured list to the full model and publish the ROI's displacements on ``observations`` (noise per
+NOTES item 8 when ``snr`` > 0, its amplitude from the observed values; the probe node, flagged
+``manipulated``, and the fixed nodes stay exact).  ``observe`` emulates the tracker: ``nodes`` every ROI
+node (the full field), ``surface`` the ROI's boundary nodes that are not interface (what a camera sees),
+``markers`` that many points inside the ROI, off the nodes (drawn once with ``marker_seed``; their
+displacement interpolated in their element).  The probe nodes are always observed, at their nodes.
+Ground truth: the server's query interface under ``ground_truth/``: subscribes
+``ground_truth/force_query`` and ``ground_truth/displacement_query`` (ROI nodes or points, read by the
+server's code with the same ``snap_distance`` rule, so a query the server rejects gets no ground truth
+either) and publishes the full model's ROI displacements on ``ground_truth/deformation`` with the query's
+stamp (an empty cloud: no answer).  Its own topics, so that the planner's queries to the server do not
+cost a full-model solve each: send a query to both to compare.
+"""
+from __future__ import annotations
+
+import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Header
+from std_srvs.srv import Trigger
+
+from cbc_ros.core.fem.locate import Locator
+from cbc_ros.core.linalg.solve import LinearSolver, SolveError, node_dofs
+from cbc_ros.core.observations.layout import tracker_layout
+from cbc_ros.core.scene.config import scene_from_config
+from cbc_ros.core.scene.interactions import add_noise, palpation_directions
+from ..msgs.observation_cloud import observation_to_cloud
+from ..msgs.point_cloud import CloudError
+from ..msgs.queries import deformation_to_cloud, displacements_from_cloud, forces_from_cloud
+from ..runtime import diagnostics
+from ..runtime.bounds import PARAMS as BOUNDS, Bounds
+from ..runtime.overload import LossMeter
+from ..runtime.params import OBSERVE, SCENE, SNAP, ParameterError, Spec, choice, declare, follow, scene_config
+from ..runtime.params import FLOAT_TYPE, float_type
+from ..runtime.plumbing import RELIABLE
+
+PARAMS = [
+    Spec("palpation_points", [0.07, 0.07, 0.16], "probe positions x, y, z... (m); each is snapped to the "
+         "nearest ROI node that is not held"),
+    Spec("palpation_grid", [2, 2], "palpation directions: [M] in 2D, [m, n] in 3D (NOTES item 6)"),
+    Spec("palpation_magnitude", 4.8e-4, "probe displacement d0 (m)", 0.0, 1.0, read_only=False),
+    Spec("snr", 0.0, "signal-to-noise ratio of uniform observation noise; 0: no noise", 0.0, 1e9, read_only=False),
+    Spec("seed", 0, "noise seed", 0, 2**31 - 1),
+    Spec("observe", "nodes", "what is observed: 'nodes' (every ROI node), 'surface' (the ROI's boundary nodes "
+         "that are not interface), 'markers' (random points inside the ROI, off the nodes); probe nodes always"),
+    Spec("markers", 30, "observe 'markers': number of marker points", 1, 1_000_000),
+    Spec("marker_seed", 0, "observe 'markers': seed of the marker positions", 0, 2**31 - 1),
+    SNAP, FLOAT_TYPE, diagnostics.DIAGNOSTICS,
+]
+
+
+def probe_nodes(scene, points) -> np.ndarray:
+    """Full-mesh node nearest to each point among the ROI nodes that are not fixed."""
+    roi_nodes = np.setdiff1d(scene.sub.node_map, scene.fixed)
+    pts = np.asarray(points, float).reshape(-1, scene.dim)
+    dist = np.linalg.norm(scene.full.points[roi_nodes][None] - pts[:, None], axis=2)
+    return roi_nodes[dist.argmin(axis=1)]
+
+
+def scanner_layout(roi, observe: str, probes, markers: int = 30, seed: int = 0):
+    """The observation layout of ``observe`` (``OBSERVE``) on ``roi``, markers drawn with ``marker_seed``
+    (:func:`~cbc_ros.core.observations.layout.tracker_layout`); ParameterError for a ROI without a visible surface."""
+    try:
+        return tracker_layout(roi, observe, probes, markers, np.random.default_rng(seed))
+    except ValueError as exc:
+        raise ParameterError(f"parameter 'observe' {observe!r}: {exc}") from None
+
+
+class PhantomScanner(Node):
+    """Full model: palpations on request, ground truth for queries."""
+
+    NAME = "phantom_scanner"
+
+    def __init__(self, **kwargs):
+        super().__init__(self.NAME, **kwargs)
+        p = declare(self, SCENE + PARAMS + BOUNDS)
+        self.scene = scene = scene_from_config(scene_config(p))
+        self._frame, self._tol, self._dtype = p["frame_id"], p["position_tolerance"], float_type(p)
+        d = scene.dim
+        self.solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, d), points=scene.full.points)
+        self.locator = Locator(scene.roi.mesh)
+        self.bounds = Bounds.from_params(scene.roi, p)
+        self.probes = probe_nodes(scene, p["palpation_points"])
+        self.layout = scanner_layout(scene.roi, choice(p, "observe", OBSERVE),
+                                     scene.sub.full_to_sub[self.probes], p["markers"], p["marker_seed"])
+        self._row = np.full(scene.roi.mesh.n_nodes, -1, np.int64)       # layout row of each observed node
+        on = np.flatnonzero(self.layout.node >= 0)
+        self._row[self.layout.node[on]] = on
+        fixed_rows = self._row[scene.roi.fixed]
+        self._fixed_rows = fixed_rows[fixed_rows >= 0]                    # fixed nodes: known exactly
+        self.directions = palpation_directions(d, p["palpation_grid"])
+        self.d0, self.snr, self.snap = p["palpation_magnitude"], p["snr"], p["snap_distance"]
+        follow(self, {"palpation_magnitude": "d0", "snr": "snr", "snap_distance": "snap"})
+        self._rng = np.random.default_rng(p["seed"])
+        self.n_scans = self.n_received = 0
+        self._obs = self.create_publisher(PointCloud2, "observations", RELIABLE)
+        self.meter = LossMeter(self.get_logger())
+        self._truth = self.create_publisher(PointCloud2, "ground_truth/deformation", RELIABLE)
+        self.create_service(Trigger, "~/scan", self._on_scan)
+        for kind, callback in (("force_query", self._on_force), ("displacement_query", self._on_displacement)):
+            self.create_subscription(PointCloud2, f"ground_truth/{kind}", self.meter.wrap(kind, callback), RELIABLE)
+        diagnostics.attach(self, p["diagnostics_period"], diagnostics.scanner_status)
+        self.get_logger().info(f"full model of {scene.full.n_nodes} nodes; {len(self.probes)} probe node(s), "
+                               f"{len(self.directions)} directions; observing {p['observe']} "
+                               f"({self.layout.k} points, {int(np.sum(self.layout.node < 0))} off-node)")
+
+    def palpation(self, k: int):
+        """Full-mesh probe node and displacement (m) of palpation ``k`` (cycling through the list)."""
+        return self.probes[k % len(self.probes)], self.d0 * self.directions[k % len(self.directions)]
+
+    def _on_scan(self, request, response):
+        listeners = self._obs.get_subscription_count()
+        if listeners == 0:
+            response.success, response.message = False, "nobody subscribes to observations yet: scan not taken"
+            return response
+        node, value = self.palpation(self.n_scans)
+        u = self.solver.solve(extra_dofs=node_dofs([node], self.scene.dim), extra_values=value)[0]
+        u_roi = u.reshape(-1, self.scene.dim)[self.scene.sub.node_map]
+        probe = int(self.scene.sub.full_to_sub[node])
+        lay = self.layout
+        u_obs = u_roi if lay.full else lay.W @ u_roi
+        if self.snr > 0:
+            known = np.r_[self._row[probe], self._fixed_rows]
+            u_obs = add_noise(u_obs, known, self.snr, self._rng, "max")
+        header = Header(stamp=self.get_clock().now().to_msg(), frame_id=self._frame)
+        self._obs.publish(observation_to_cloud(header, self.scene.roi.mesh.points, u_obs, [probe], lay))
+        self.n_scans += 1
+        response.success = True
+        response.message = (f"scan {self.n_scans}: ROI node {probe} (full node {node}) moved by "
+                            f"{np.round(value, 9).tolist()} m; stamp {header.stamp.sec}.{header.stamp.nanosec:09d}; "
+                            f"{listeners} subscriber(s)")
+        self.get_logger().info(response.message, throttle_duration_sec=1.0)
+        return response
+
+    def _on_force(self, msg):
+        def solve():
+            f_roi = forces_from_cloud(msg, self.scene.roi, self.locator, self._frame, self._tol)
+            self.bounds.check_forces(f_roi, "nodal force")
+            f = np.zeros((self.scene.full.n_nodes, self.scene.dim))
+            f[self.scene.sub.node_map] = f_roi
+            return self.solver.solve(f.ravel())[0]
+        self._answer(msg, solve)
+
+    def _on_displacement(self, msg):
+        def solve():
+            nodes, values = displacements_from_cloud(msg, self.scene.roi, self.locator, self._frame, self._tol,
+                                                    self.snap)
+            self.bounds.check_displacements(values)
+            full = self.scene.sub.node_map[nodes]
+            return self.solver.solve(extra_dofs=node_dofs(full, self.scene.dim), extra_values=values.ravel())[0]
+        self._answer(msg, solve)
+
+    def _answer(self, msg, solve):
+        self.n_received += 1
+        header = Header(stamp=msg.header.stamp, frame_id=self._frame)
+        pts = self.scene.roi.mesh.points
+        try:
+            u = solve().reshape(-1, self.scene.dim)[self.scene.sub.node_map]
+            answer = deformation_to_cloud(header, pts, u, self._dtype)     # packing can fail too (float32)
+        except Exception as exc:  # noqa: BLE001  (whatever a query raises: one warning, an empty answer)
+            reason = exc if isinstance(exc, (CloudError, ValueError, SolveError)) else f"{type(exc).__name__}: {exc}"
+            self.get_logger().warning(f"no ground truth for query: {reason}")
+            answer = deformation_to_cloud(header, pts[:0], pts[:0], self._dtype)
+        self._truth.publish(answer)
+

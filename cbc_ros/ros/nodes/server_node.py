@@ -1,0 +1,221 @@
+"""The deformation_server node: the ROI model answering force and displacement queries.
+
+Topics: ``compliance`` (sub, transient local; only with boundary 'cbc'), ``force_query`` and
+``displacement_query`` (sub), ``deformation`` (pub; header stamp copied from the query; float fields of
+``float_type``), ``roi`` (pub once, transient local: :mod:`cbc_ros.ros.msgs.roi_cloud`), ``deformation_marker``
+(pub, the newest answer at most every ``marker_period`` s, while subscribed: :mod:`cbc_ros.ros.msgs.marker`),
+``/diagnostics`` (:mod:`cbc_ros.ros.runtime.diagnostics`).  A query that cannot be answered gets one warning
+naming the reason and an empty deformation cloud with its stamp.
+A compliance that cannot be used gets one warning and is dropped; the model in use stays.
+Parameter ``model`` picks the layout of the compliance topic, as the estimator's: 'padding' (default;
+:mod:`cbc_ros.ros.msgs.padding_cloud`: the padding basis is rebuilt from this ROI on the model-build worker,
+once, at start-up) or node-wise springs 'diag' / 'block'
+(:func:`cbc_ros.ros.msgs.compliance_cloud.compliance_from_cloud`).
+Service ``~/status`` (Trigger, JSON): boundary, model version, ``stamp`` of the compliance in use
+([sec, nanosec]; null when there is none: no estimate yet, or a conventional boundary), ``estimate_reset``.
+
+An empty compliance cloud (the estimator was reset, see :mod:`.estimator_node`) is not an estimate:
+the server keeps answering with the last good model (or keeps rejecting queries if it never had
+one), logs that the estimate was reset and reports ``estimate_reset: true`` until a new one arrives.
+
+New estimates are factorised on a worker thread (with the ROI's response matrix when it fits
+``precompute_mib``, see :mod:`cbc_ros.core.cbc.roi`); the finished solver replaces the old one by a single
+reference assignment, so every query is answered by one whole model, old or new.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+
+from rclpy.node import Node
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Header
+from std_srvs.srv import Trigger
+
+from cbc_ros.core.cbc.roi import PRECOMPUTE_BYTES, RoiSolver
+from cbc_ros.core.fem.locate import Locator
+from cbc_ros.core.linalg.solve import SolveError
+from cbc_ros.core.scene.config import CONVENTIONAL, conventional_boundary, roi_from_config
+from ..msgs.compliance_cloud import compliance_from_cloud
+from ..msgs.padding_cloud import MessageError, PaddingEntries, padding_from_cloud, warm_up
+from ..msgs.point_cloud import CloudError
+from ..msgs.queries import DeformationPacker, deformation_to_cloud, displacements_from_cloud, forces_from_cloud
+from ..runtime import diagnostics
+from ..runtime.bounds import PARAMS as BOUNDS, Bounds
+from ..runtime.overload import LossMeter
+from ..runtime.params import MODELS, SCENE, SNAP, Spec, choice, declare, follow, scene_config
+from ..runtime.params import FLOAT_TYPE, float_type
+from ..runtime.plumbing import LATCHED, RELIABLE, BatchWorker
+from ..runtime.publishers import MARKER, MARKER_PERIOD, MarkerPublisher
+from ..runtime.publishers import publish_roi
+
+PARAMS = [
+    Spec("boundary", "cbc", f"'cbc' (the estimated compliance) or a conventional one: {', '.join(CONVENTIONAL)}"),
+    Spec("model", "padding", "layout of the compliance received, as the estimator's model: 'padding' (padding "
+         "moduli; the basis is rebuilt from this ROI) or node-wise springs 'diag' / 'block'"),
+    Spec("free_set", "skin", "boundary 'all': the node set left free (every other ROI surface node is fixed)"),
+    Spec("precompute_mib", PRECOMPUTE_BYTES / 2**20, "MiB: largest ROI response matrix built with each model "
+         "(force queries then cost one small product; 0: never, every force query is a sparse solve)", 0.0, 1e6),
+    SNAP, FLOAT_TYPE, MARKER, MARKER_PERIOD, diagnostics.DIAGNOSTICS,
+]
+
+
+_WARM = object()                               # model-build item: build the padding basis now
+
+
+@dataclass(frozen=True)
+class Model:
+    """A factorised ROI model and where it came from."""
+
+    solver: RoiSolver
+    version: int
+    source: str
+    stamp: tuple | None = None                 # of the compliance; None: a conventional boundary
+
+
+class DeformationServer(Node):
+    """Answers ROI deformation queries with the current compliance estimate or a conventional BC."""
+
+    NAME = "deformation_server"
+
+    def __init__(self, **kwargs):
+        super().__init__(self.NAME, **kwargs)
+        p = declare(self, SCENE + PARAMS + BOUNDS)
+        self.boundary = choice(p, "boundary", ("cbc",) + CONVENTIONAL)
+        self._model_name = choice(p, "model", MODELS)
+        self.roi = roi_from_config(scene_config(p), need_interface=self.boundary == "cbc")
+        self._frame, self._tol, self.snap = p["frame_id"], p["position_tolerance"], p["snap_distance"]
+        self._precompute = int(p["precompute_mib"] * 2**20)
+        follow(self, {"snap_distance": "snap"})
+        self.locator = Locator(self.roi.mesh)
+        self.bounds = Bounds.from_params(self.roi, p)
+        self._dtype = float_type(p)
+        self._packer = DeformationPacker(self.roi.mesh.points, self._dtype)
+        self._marker = MarkerPublisher(self, self.roi.mesh, p["marker_period"]) if p["marker"] else None
+        self.model = None                        # replaced whole, never mutated
+        self.n_received = self.n_rejected = 0
+        self.estimate_reset = False
+        self._pub = self.create_publisher(PointCloud2, "deformation", RELIABLE)
+        self.meter = LossMeter(self.get_logger())
+        self._worker = BatchWorker(self._build, self._on_error, "model-build")
+        if self.boundary == "cbc":
+            if self._model_name == "padding":
+                self._worker.put(_WARM)           # the padding basis (seconds in 3D), before the first estimate
+            self.create_subscription(PointCloud2, "compliance", self._on_compliance, LATCHED)  # depth 1: newest wins
+        else:
+            kw = conventional_boundary(self.roi, self.boundary, p["free_set"])
+            self.model = Model(RoiSolver(self.roi, **kw, precompute_bytes=self._precompute), 1, self.boundary)
+        self.create_subscription(PointCloud2, "force_query", self.meter.wrap("force_query", self._on_force), RELIABLE)
+        self.create_subscription(PointCloud2, "displacement_query",
+                                 self.meter.wrap("displacement_query", self._on_displacement), RELIABLE)
+        self.create_service(Trigger, "~/status", self._on_status)
+        self._roi_pub = publish_roi(self, self.roi, self._frame, self._dtype)          # latched, once
+        diagnostics.attach(self, p["diagnostics_period"], diagnostics.server_status)
+        self.get_logger().info(f"ROI of {self.roi.mesh.n_nodes} nodes, boundary {self.boundary!r}"
+                               + (": ready" if self.model else ": waiting for a compliance estimate"))
+
+    def _on_compliance(self, msg):
+        self.n_received += 1
+        try:
+            if self._model_name == "padding":     # checked here; the basis is matched on the worker
+                comp = padding_from_cloud(msg, self.roi, self._frame, allow_empty=True)
+            else:
+                comp = compliance_from_cloud(msg, self.roi, self.locator.nodes, self._frame, self._tol,
+                                             self._model_name, allow_empty=True)
+        except Exception as exc:  # noqa: BLE001  (whatever is wrong with a message, the server stays up)
+            self.n_rejected += 1
+            self.get_logger().warning(f"compliance dropped, model unchanged: {type(exc).__name__}: {exc}")
+            return
+        self._worker.put(comp)                    # None (a reset) too: in order with the estimates
+
+    def _build(self, items):
+        if any(i is _WARM for i in items):
+            t0 = time.monotonic()
+            warm_up(self.roi)
+            self.get_logger().info(f"padding basis built in {time.monotonic() - t0:.2f} s")
+            items = [i for i in items if i is not _WARM]
+            if not items:
+                return
+        comps = [c for c in items if c is not None]
+        if comps:
+            comp = comps[-1]                      # older estimates in the batch are superseded
+            if isinstance(comp, PaddingEntries):
+                try:
+                    comp = comp.compliance(self.roi)  # basis built (cached) here, never in the query path
+                except MessageError:
+                    self.n_rejected += 1              # it does not fit this ROI's basis
+                    raise
+            t0 = time.monotonic()
+            solver = RoiSolver(self.roi, comp, precompute_bytes=self._precompute)
+            first, version = self.model is None, self.model.version + 1 if self.model else 1
+            self.estimate_reset = items[-1] is None   # before the swap: no one sees the new model with a stale flag
+            self.model = Model(solver, version, "cbc", tuple(comp.meta["stamp"]))
+            text = f"model version {version} in use (estimate stamp {list(comp.meta['stamp'])}, built in " \
+                   f"{time.monotonic() - t0:.2f} s)"
+            self.get_logger().info(text + ": ready") if first else self.get_logger().info(text, throttle_duration_sec=1)
+        else:
+            self.estimate_reset = True                # only resets in this batch
+        if self.estimate_reset:
+            model = self.model
+            kept = f"still serving model version {model.version} (stamp {list(model.stamp)})" if model else \
+                "no model yet"
+            self.get_logger().info(f"empty compliance: the estimate was reset upstream; {kept} until a new "
+                                   "estimate arrives")
+
+    def _on_error(self, exc):
+        self.get_logger().warning(f"compliance not used, model unchanged: {type(exc).__name__}: {exc}")
+
+    def _on_force(self, msg):
+        def solve(model):
+            forces = forces_from_cloud(msg, self.roi, self.locator, self._frame, self._tol)
+            self.bounds.check_forces(forces, "nodal force")
+            return model.solver.solve(forces=forces)
+        self._answer(msg, solve)
+
+    def _on_displacement(self, msg):
+        def solve(model):
+            nodes, values = displacements_from_cloud(msg, self.roi, self.locator, self._frame, self._tol, self.snap)
+            self.bounds.check_displacements(values)
+            return model.solver.solve(nodes=nodes, values=values)
+        self._answer(msg, solve)
+
+    def _answer(self, msg, solve):
+        self.n_received += 1
+        model = self.model                        # one reference for the whole answer
+        header = Header(stamp=msg.header.stamp, frame_id=self._frame)
+        try:
+            if model is None:
+                raise CloudError("no compliance estimate received yet")
+            u = solve(model)
+            answer = self._packer.pack(header, u)                          # packing can fail too (float32)
+        except Exception as exc:  # noqa: BLE001  (whatever a query raises: one warning, an empty answer)
+            self.n_rejected += 1
+            reason = exc if isinstance(exc, (CloudError, ValueError, SolveError)) else f"{type(exc).__name__}: {exc}"
+            self.get_logger().warning(f"query at t={msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d} "
+                                      f"not answered: {reason}")
+            empty = self.roi.mesh.points[:0]
+            answer, u = deformation_to_cloud(header, empty, empty, self._dtype), None
+        self._pub.publish(answer)
+        if self._marker is not None and u is not None:
+            self._marker.publish(header, u)
+
+    def _on_status(self, request, response):
+        model = self.model
+        response.success = model is not None
+        stamp = list(model.stamp) if model and model.stamp is not None else None
+        response.message = json.dumps({"boundary": self.boundary, "version": model.version if model else 0,
+                                       "stamp": stamp, "estimate_reset": self.estimate_reset,
+                                       "received": self.n_received, "rejected": self.n_rejected,
+                                       **self.meter.status()})
+        return response
+
+    def wait_idle(self, timeout=None) -> bool:
+        """Block until every accepted compliance (or reset) is handled (tests, scripts)."""
+        return self._worker.wait_idle(timeout)
+
+    def destroy_node(self):
+        """Stop the worker, then destroy the node."""
+        self._worker.stop()
+        return super().destroy_node()
+

@@ -1,0 +1,153 @@
+"""The estimator node's worker: observations into the estimator (no observation can poison it), the estimate
+saved, then published.  No Node here: the node passes its publish function and logger.
+
+Order per batch: the observations are taken in through :func:`cbc_ros.core.cbc.guard.apply` (an observation whose
+fit fails is rolled back out of the statistics, reported and counted in ``dropped``), the estimate is written
+to the state file (:mod:`.state`, atomic and fsynced) and only then published, so that an estimate a server
+uses is always on disk.  A failed save is reported as what it is ("estimate published but not saved"), kept in
+``persist_error`` (None after the next good save) and does not stop the publication.
+Before the fit, the batch is appended to the observation journal (:mod:`.journal`), so that what was accepted
+survives a crash during the fit; a good save empties it.  Before that, each observation the node could not yet
+check against the estimator (the padding model counts its unknowns only once its basis is built, on this
+thread) goes through the estimator's ``admit``: one it cannot take is rejected (``reject(reason)``, the node
+counts and logs it) and changes nothing.
+"""
+from __future__ import annotations
+
+import time
+
+from cbc_ros.core.cbc import guard
+from . import persist, state
+
+
+def partial_layout(obs):
+    """The observation's layout when it is not the full field, else None."""
+    return None if obs.layout is None or obs.layout.full else obs.layout
+
+
+def update_args(obs) -> tuple:
+    """``estimator.update`` arguments of an observation (the full field without sigma: ``(u, manipulated)``)."""
+    layout = partial_layout(obs)
+    if layout is None and obs.sigma is None:
+        return obs.u, obs.manipulated
+    return obs.u, obs.manipulated, layout, obs.sigma
+
+
+class FitLoop:
+    """Handles the worker's batches: ``("warm",)``, ``("reset",)``, ``("replay", items)`` and
+    ``("obs", Observation, stamp, admitted)`` (``admitted``: the node already ran the estimator's ``admit``)."""
+
+    def __init__(self, estimator, path: str, publish, logger, warm=None, journal=None, reject=None):
+        self.estimator, self._path, self._publish, self._log, self._warm = estimator, path, publish, logger, warm
+        self.journal, self._reject = journal, reject
+        self.n_dropped = 0                       # observations rolled back because their fit failed
+        self.persist_error = None                # the last save's failure (None: the file is current)
+        self.n_saves = self.n_persist_errors = 0     # n_persist_errors: batches whose journal or save failed
+        self._failed = False
+        self.last_save_s = None                  # duration of the last good save
+
+    def handle(self, items) -> None:
+        """One worker batch, in order; a reset forgets the observations queued before it."""
+        pending = []
+        for item in items:
+            if item[0] == "warm":
+                if self._warm is not None:
+                    self._warm()
+            elif item[0] == "reset":
+                pending.clear()
+                self.reset()
+            elif item[0] == "replay":                # journal records after a restart: already on disk
+                self._take(item[1], journaled=True)
+            else:
+                pending.append(item)
+        if pending:
+            self._take(pending)
+
+    def reset(self) -> None:
+        """Forget every observation, delete the state file, publish "no estimate"."""
+        self.estimator.reset()
+        if self._path:
+            state.remove(self._path)
+            persist.clean_stale(self._path)
+        if self.journal is not None:
+            self.journal.clear()
+        self.persist_error = None
+        self._publish(None, None)
+        self._log.info("reset: every observation forgotten, empty compliance published")
+
+    def _admitted(self, pending) -> list:
+        """The items the estimator can take, in order: ``("obs", obs, stamp[, admitted])`` items not yet
+        ``admitted`` go through its ``admit``; the others go to ``reject``."""
+        kept = []
+        for item in pending:
+            if len(item) < 4 or not item[3]:
+                try:
+                    self.estimator.admit(item[1])
+                except ValueError as exc:                       # ObservationError
+                    if self._reject is not None:
+                        self._reject(str(exc))
+                    continue
+            kept.append(item)
+        return kept
+
+    def _take(self, pending, journaled: bool = False) -> None:
+        self._failed = False
+        if not journaled:
+            pending = self._admitted(pending)
+            if not pending:
+                return
+        if self.journal is not None and not journaled:
+            self._journal(pending)
+        t0 = time.monotonic()
+        out = guard.apply(self.estimator, [update_args(it[1]) for it in pending])
+        fit_s = time.monotonic() - t0
+        for i, reason in out.dropped:
+            stamp = pending[i][2]
+            self._log.error(f"observation of t={stamp[0]}.{stamp[1]:09d} dropped and rolled back: the fit fails "
+                            f"with it ({reason}); the estimate goes on with the other observations")
+        self.n_dropped += len(out.dropped)
+        if out.estimate is None:
+            return
+        stamp = pending[out.accepted[-1]][2]
+        self._save(out.estimate, stamp)
+        self._publish(out.estimate, stamp)
+        self._log.info(f"estimate of {self.estimator.n_observations} observation(s) published (stamp {list(stamp)}, "
+                       f"fit {fit_s:.2f} s)", throttle_duration_sec=1.0)
+
+    def _journal(self, pending) -> None:
+        try:
+            self.journal.append([(it[1].u, it[1].manipulated, it[2], partial_layout(it[1]), it[1].sigma)
+                                 for it in pending])
+        except Exception as exc:  # noqa: BLE001  (the fit goes on; the state file still follows it)
+            self.persist_error = f"journal: {type(exc).__name__}: {exc}"
+            self._count_failure()
+            self._log.error(f"observations not journaled to {self.journal.path}: {self.persist_error}")
+
+    def _save(self, comp, stamp) -> None:
+        if not self._path:
+            return
+        t0 = time.monotonic()
+        seq = self.journal.seq if self.journal is not None else 0
+        try:
+            state.save(self._path, comp, self.estimator, stamp, seq)
+        except Exception as exc:  # noqa: BLE001  (a full disk must not stop the estimator)
+            self.persist_error = f"{type(exc).__name__}: {exc}"
+            self._count_failure()
+            self._log.error(f"estimate published but not saved to {self._path}: {self.persist_error}; a restart "
+                            "would go back to the last saved estimate")
+            return
+        self.persist_error = None
+        if self.journal is not None:
+            self.journal.clear()
+        self.n_saves += 1
+        self.last_save_s = time.monotonic() - t0
+
+    def _count_failure(self) -> None:
+        if not self._failed:
+            self.n_persist_errors += 1
+        self._failed = True
+
+    def status(self) -> dict:
+        """Fields for the node's ~/status."""
+        return {"dropped": self.n_dropped, "persist_error": self.persist_error, "saves": self.n_saves,
+                "last_save_s": self.last_save_s}

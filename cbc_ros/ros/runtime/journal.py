@@ -1,0 +1,171 @@
+"""The observation journal beside the state file: accepted observations on disk before they are fitted.
+
+A fit takes seconds in 3D (the first one, with the padding basis build, about 11 s after the first scan), and
+the state file is only written after it.  So that a crash meanwhile loses nothing that was accepted, every batch
+of observations is appended to ``<state_file>.journal`` (binary, fsynced) before the fit starts; a good save
+of the state file records the journal's last sequence number in ``meta.journal_seq`` and empties the journal.
+At start-up the records newer than the saved ``journal_seq`` are replayed into the estimator and fitted.
+
+Record (little-endian) of a full-field observation: magic ``CBJ1``, uint64 seq, int32 sec, uint32 nanosec,
+uint32 n nodes, uint32 d, uint32 k manipulated, then n*d float64 displacements and k int64 node indices.  A
+partial observation (or one with ``sigma``): magic ``CBJ2``, the same head plus uint32 q points and uint32
+flags (bit 0: sigma), then q int64 nodes (-1: off-node), q*d float64 rest positions, q*d float64
+displacements, q float64 sigma (bit 0), k int64 manipulated nodes.  Reading stops at the first record that
+is cut short (a kill during an append) or does not fit the ROI; what follows it is ignored and reported.
+"""
+from __future__ import annotations
+
+import os
+import struct
+
+from types import SimpleNamespace
+
+import numpy as np
+
+MAGIC, MAGIC2 = b"CBJ1", b"CBJ2"
+HEAD = struct.Struct("<4sQiIIII")
+HEAD2 = struct.Struct("<4sQiIIIIII")
+MAX_POINTS = 1 << 17                      # points of one partial record (the observation cloud's own cap)
+
+
+def journal_path(state_file: str) -> str:
+    """The journal beside ``state_file``."""
+    return f"{state_file}.journal"
+
+
+class Journal:
+    """Append-only record of accepted observations since the last good save."""
+
+    def __init__(self, state_file: str):
+        self.path = journal_path(state_file)
+        self.seq = 0                               # the last sequence number written (or saved)
+
+    def append(self, batch) -> int:
+        """Append ``batch`` durably; returns its last seq.  Items: ``(u (n, d), manipulated, stamp)``, or
+        ``(u (q, d), manipulated, stamp, layout, sigma)`` with ``layout`` None for the full field (u (n, d))
+        and ``sigma`` None or (q,) m."""
+        chunks = []
+        for item in batch:
+            u, manipulated, stamp = item[:3]
+            layout, sigma = (tuple(item[3:5]) + (None, None))[:2]
+            self.seq += 1
+            u = np.ascontiguousarray(u, "<f8")
+            m = np.ascontiguousarray(manipulated, "<i8").ravel()
+            sec, nsec = int(stamp[0]), int(stamp[1])
+            if layout is None and sigma is None:
+                chunks += [HEAD.pack(MAGIC, self.seq, sec, nsec, u.shape[0], u.shape[1], m.size), u.tobytes(),
+                           m.tobytes()]
+                continue
+            q, d = u.shape
+            if layout is None:
+                node, points, n = np.arange(q), np.zeros((q, d)), q
+            else:
+                node, points, n = layout.node, layout.points, layout.W.shape[1]
+            chunks += [HEAD2.pack(MAGIC2, self.seq, sec, nsec, n, d, m.size, q, int(sigma is not None)),
+                       np.ascontiguousarray(node, "<i8").tobytes(), np.ascontiguousarray(points, "<f8").tobytes(),
+                       u.tobytes()]
+            if sigma is not None:
+                chunks.append(np.ascontiguousarray(sigma, "<f8").tobytes())
+            chunks.append(m.tobytes())
+        with open(self.path, "ab") as fh:
+            fh.write(b"".join(chunks))
+            fh.flush()
+            os.fsync(fh.fileno())
+        return self.seq
+
+    def clear(self) -> None:
+        """Empty the journal (everything in it is in the state file now)."""
+        try:
+            os.remove(self.path)
+        except OSError:                           # absent, or a directory that cannot be written: kept
+            pass
+
+    def read(self, n: int, d: int, after: int = 0):
+        """Records newer than ``after`` for an ROI of ``n`` nodes in ``d`` D: ``(records, problem)``, records as
+        ``(seq, u, manipulated, stamp, where)`` (``where``: None for a full field, else ``(node, points, sigma)``
+        of a partial observation), problem None or why reading stopped early."""
+        try:
+            with open(self.path, "rb") as fh:
+                data = fh.read()
+        except FileNotFoundError:
+            return [], None
+        out, at, problem = [], 0, None
+        while at < len(data):
+            if len(data) - at < HEAD.size:
+                problem = f"a record cut short at byte {at}"
+                break
+            if data[at:at + 4] == MAGIC2:
+                record, size = _partial(data, at, n, d)
+            else:
+                record, size = _full(data, at, n, d)
+            if record is None:
+                problem = f"record at byte {at} does not fit (or is cut short)"
+                break
+            seq = record[0]
+            self.seq = max(self.seq, seq)
+            if seq > after:
+                out.append(record)
+            at += size
+        self.seq = max(self.seq, after)
+        return out, problem
+
+
+def _full(data, at, n, d):
+    """``(record, size)`` of the CBJ1 record at ``at`` (record None: it does not fit or is cut short)."""
+    if len(data) - at < HEAD.size:
+        return None, 0
+    magic, seq, sec, nsec, rn, rd, k = HEAD.unpack_from(data, at)
+    size = HEAD.size + 8 * (rn * rd + k)
+    if magic != MAGIC or rn != n or rd != d or k > n or nsec >= 10**9 or len(data) - at < size:
+        return None, 0
+    u = np.frombuffer(data, "<f8", rn * rd, at + HEAD.size).reshape(rn, rd).copy()
+    m = np.frombuffer(data, "<i8", k, at + HEAD.size + 8 * rn * rd).copy()
+    return (seq, u, m, (sec, nsec), None), size
+
+
+def _partial(data, at, n, d):
+    """``(record, size)`` of the CBJ2 record at ``at`` (record None: it does not fit or is cut short)."""
+    if len(data) - at < HEAD2.size:
+        return None, 0
+    _, seq, sec, nsec, rn, rd, k, q, flags = HEAD2.unpack_from(data, at)
+    has_sigma = flags & 1
+    size = HEAD2.size + 8 * (q * (1 + 2 * rd + has_sigma) + k)
+    if rn != n or rd != d or k > n or q > MAX_POINTS or flags > 1 or nsec >= 10**9 or len(data) - at < size:
+        return None, 0
+    off = at + HEAD2.size
+
+    def take(dtype, count):
+        nonlocal off
+        a = np.frombuffer(data, dtype, count, off).copy()
+        off += 8 * count
+        return a
+    node, points, u = take("<i8", q), take("<f8", q * rd).reshape(q, rd), take("<f8", q * rd).reshape(q, rd)
+    sigma = take("<f8", q) if has_sigma else None
+    m = take("<i8", k)
+    return (seq, u, m, (sec, nsec), (node, points, sigma)), size
+
+
+def replay_items(records, bounds=None, n_nodes=None, layouts=None) -> tuple:
+    """Worker items ``("obs", observation, stamp)`` of journal ``records`` that are finite, within ``bounds`` and
+    name existing nodes (partial ones: a valid layout, built by ``layouts``, a
+    :class:`~cbc_ros.ros.msgs.observation_cloud.LayoutCache`), and the number of records left out."""
+    items, bad = [], 0
+    for _, u, m, stamp, where in records:
+        ok = np.isfinite(u).all() and (n_nodes is None or ((m >= 0) & (m < n_nodes)).all())
+        if ok and bounds is not None:
+            try:
+                bounds.check_displacements(u)
+            except ValueError:
+                ok = False
+        obs = SimpleNamespace(u=u, manipulated=m, layout=None, sigma=None)
+        if ok and where is not None:
+            try:
+                obs = layouts.observation(u, m, *where) if layouts is not None else None
+            except ValueError:                                    # ObservationError, MessageError
+                obs = None
+            ok = obs is not None
+        if ok:
+            items.append(("obs", obs, stamp))
+        else:
+            bad += 1
+    return items, bad

@@ -1,0 +1,91 @@
+"""Observation validation: bad input raises ObservationError naming what is wrong, and a rejected update
+leaves the estimate exactly as it was (both estimators)."""
+import numpy as np
+import pytest
+
+from cbc_ros.core.cbc.estimators import EquationErrorEstimator, ObservationError, check_observation
+from cbc_ros.core.cbc.output_error import OutputErrorEstimator
+from test_cbc_helpers import palpations, spring_roi, top_nodes
+
+
+@pytest.fixture(scope="module")
+def setting():
+    roi, truth, solver, rng = spring_roi(2, "bottom", "diag")
+    obs = palpations(rng, solver, top_nodes(roi)[[1, 3]], 2)
+    return roi, obs
+
+
+def bad_inputs(roi, u):
+    n, d = roi.mesh.n_nodes, roi.dim
+    nan_u, inf_u = u.copy(), u.copy()
+    nan_u[7, 1] = np.nan
+    inf_u[12, 0] = -np.inf
+    return {
+        "rows": (u[:-1], [3], r"shape \(%d, %d\)" % (n, d)),
+        "columns": (np.hstack([u, u[:, :1]]), [3], "shape"),
+        "flat": (u.ravel(), [3], "shape"),
+        "nan": (nan_u, [3], "node 7"),
+        "inf": (inf_u, [3], "node 12"),
+        "index-high": (u, [n], r"\[0, %d\)" % n),
+        "index-negative": (u, [-1], r"\[0, %d\)" % n),
+        "index-float": (u, [2.5], "integers"),
+        "repeated": (u, [4, 2, 4], "4.*repeat"),
+        "all-manipulated": (u, np.arange(n), "every node"),
+    }
+
+
+@pytest.mark.parametrize("case", ["rows", "columns", "flat", "nan", "inf", "index-high", "index-negative",
+                                  "index-float", "repeated", "all-manipulated"])
+def test_check_observation_rejects_with_a_clear_message(setting, case):
+    roi, obs = setting
+    u, m, pattern = bad_inputs(roi, obs[0][0])[case]
+    with pytest.raises(ObservationError, match=pattern):
+        check_observation(roi, u, m)
+    assert issubclass(ObservationError, ValueError)
+
+
+def test_check_observation_normalises_a_good_one(setting):
+    roi, obs = setting
+    u = obs[0][0]
+    o = check_observation(roi, u.tolist(), [9, 2])
+    assert np.array_equal(o.u, u) and o.u.dtype == float
+    assert o.manipulated.tolist() == [2, 9] and o.manipulated.dtype == np.int64
+    assert check_observation(roi, u, ()).manipulated.size == 0
+
+
+def fed(cls, roi, model, obs):
+    est = cls(roi, model)
+    for u, m in obs:
+        est.update(u, m)
+    return est
+
+
+def test_rejected_update_leaves_the_equation_error_estimate_unchanged(setting):
+    roi, obs = setting
+    for model in ("diag", "block"):
+        est = fed(EquationErrorEstimator, roi, model, obs[:3])
+        before = est.estimate()
+        for name, (u, m, _) in bad_inputs(roi, obs[0][0]).items():
+            with pytest.raises(ObservationError):
+                est.update(u, m)
+            after = est.estimate()
+            assert np.array_equal(after.blocks, before.blocks) and after.meta == before.meta, name
+
+
+@pytest.mark.parametrize("cls", [EquationErrorEstimator, OutputErrorEstimator], ids=["ee", "oe"])
+@pytest.mark.parametrize("model", ["diag", "block"])
+def test_rejected_updates_are_as_if_never_offered(setting, cls, model):
+    """Bad updates between good ones: the same estimates, bit for bit, as a twin that never saw them.
+
+    (The output-error estimate warm-starts from the previous fit, so both twins call estimate() alike.)"""
+    roi, obs = setting
+    est, twin = fed(cls, roi, model, obs[:3]), fed(cls, roi, model, obs[:3])
+    for u, m, _ in bad_inputs(roi, obs[0][0]).values():
+        with pytest.raises(ObservationError):
+            est.update(u, m)
+    assert est.n_observations == twin.n_observations == 3
+    a, b = est.estimate(), twin.estimate()
+    assert np.array_equal(a.blocks, b.blocks) and a.meta == b.meta
+    est.update(*obs[3])
+    twin.update(*obs[3])
+    assert np.array_equal(est.estimate().blocks, twin.estimate().blocks)
