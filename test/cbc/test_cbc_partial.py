@@ -1,4 +1,4 @@
-"""Observations of part of the ROI, at nodes or between them (core/observations.py): layouts interpolate
+"""Observations of part of the ROI, at nodes or between them (core/observations/layout.py): layouts interpolate
 exactly, the output-error estimators fit partial data of a representable exterior exactly, the equation-
 error ones refuse it by name, sigma weighs points, and rejected observations change nothing."""
 import json

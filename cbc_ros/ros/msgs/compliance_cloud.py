@@ -20,7 +20,7 @@ def compliance_to_cloud(header, comp: Compliance | None, points) -> object:
     """Compliance cloud: one point per interface node with its spring block (N/m); None: no points.
 
     A :class:`CoupledCompliance` raises ValueError: its node blocks alone would drop the coupling (send
-    a padding estimate with :func:`cbc_ros.ros.padding_cloud.padding_to_cloud`).
+    a padding estimate with :func:`cbc_ros.ros.msgs.padding_cloud.padding_to_cloud`).
     """
     if isinstance(comp, CoupledCompliance):
         raise ValueError("a coupled compliance cannot be sent as node-wise springs (the coupling between "
