@@ -5,8 +5,8 @@ relative to that module (or to its package, ``cholesky.SupernodalCholesky``), in
 heading says "names relative to `cbc_ros.core`" relative to ``cbc_ros.core``.  ``Class.attribute`` must
 be an attribute, property or dataclass field of the class.  A function or class must be defined in the
 module the page names (not merely imported there), so that the page names each one's home; a name the
-page gives as "(also `...`)" is a documented second place to import it from, and need only be there.  Entries that start with a dot (attributes of
-the row's object) and calls on instances are not names and are skipped.
+page gives as "(also `...`)" is a documented second place to import it from, and need only be there.
+Entries that start with a dot (attributes of the row's object) are not names and are skipped.
 """
 from __future__ import annotations
 

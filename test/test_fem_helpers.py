@@ -13,8 +13,7 @@ import pytest
 from scipy.spatial import Delaunay
 from scipy.special import roots_jacobi
 
-from cbc_ros.core.fem.mesh import Mesh, orient_cells
-from cbc_ros.core.fem.mesh import rigid_modes
+from cbc_ros.core.fem.mesh import Mesh, orient_cells, rigid_modes
 
 
 # --- quadrature -------------------------------------------------------------------------------------

@@ -17,6 +17,8 @@ PKG_DIR = Path(__file__).resolve().parents[1] / "cbc_ros"
 CORE_LAYERS = ["cbc_ros.core.fem", "cbc_ros.core.linalg", "cbc_ros.core.scene", "cbc_ros.core.observations",
                "cbc_ros.core.cbc"]
 ROS_LAYERS = ["cbc_ros.ros.msgs", "cbc_ros.ros.runtime", "cbc_ros.ros.nodes", "cbc_ros.ros.client"]
+PACKAGE_LAYERS = ["cbc_ros.core", "cbc_ros.resources", "cbc_ros.ros", "cbc_ros.experiments", "cbc_ros.bench",
+                  "cbc_ros.demo_plot", "cbc_ros.demo"]
 ROS_PACKAGES = ("rclpy", "rcl_interfaces", "sensor_msgs", "std_msgs", "std_srvs", "geometry_msgs",
                 "visualization_msgs", "diagnostic_msgs", "builtin_interfaces")
 
@@ -146,6 +148,12 @@ def test_ros_layers_import_only_downwards(graph):
     assert upward_imports(graph, ROS_LAYERS) == []
     unplaced = [m for m in graph if m.startswith("cbc_ros.ros.") and layer_of(m, ROS_LAYERS) is None]
     assert unplaced == []
+
+
+def test_package_layers_import_only_downwards(graph):
+    assert upward_imports(graph, PACKAGE_LAYERS) == []
+    unplaced = [m for m in graph if m != "cbc_ros" and layer_of(m, PACKAGE_LAYERS) is None]
+    assert unplaced == [], "every module belongs to a layer"
 
 
 def test_core_knows_nothing_of_ros_or_the_rest_of_the_package(graph):

@@ -52,7 +52,8 @@ def parser() -> argparse.ArgumentParser:
                    help="Table I scenes: 2D,3D,pelvis")
     p.add_argument("--snr", type=float, default=20.0)
     p.add_argument("--noise", choices=NOISE_MODES, default="max",
-                   help="noise amplitude: max (a = max|u|/SNR, NOTES item 8), rms or node (see core.scene.interactions)")
+                   help="noise amplitude: max (a = max|u|/SNR, NOTES item 8), rms or node "
+                        "(see core.scene.interactions)")
     p.add_argument("--trials", type=int, default=10, help="noise draws per noisy figure")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")

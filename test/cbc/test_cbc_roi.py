@@ -6,8 +6,7 @@ import pytest
 from cbc_ros.core.cbc.compliance import Compliance
 from cbc_ros.core.cbc.condensation import exact_compliance_matrix
 from cbc_ros.core.cbc.roi import RoiSolver, delta
-from cbc_ros.core.fem.mesh import Mesh
-from cbc_ros.core.fem.mesh import rigid_modes
+from cbc_ros.core.fem.mesh import Mesh, rigid_modes
 from cbc_ros.core.linalg.solve import SolveError
 from cbc_ros.core.scene.model import RoiModel
 from test_cbc_helpers import MATS, rel_err, scene, spring_roi, spring_scale, top_nodes

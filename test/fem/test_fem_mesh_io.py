@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 
 from cbc_ros.core.fem.mesh import MeshError
-from cbc_ros.core.fem.mesh_io import load_mesh
-from cbc_ros.core.fem.mesh_io import facet_nodes, point_data_nodes, read_file
+from cbc_ros.core.fem.mesh_io import facet_nodes, load_mesh, point_data_nodes, read_file
 
 ROOT = Path(__file__).resolve().parents[2]
 LIB = ROOT / "install" / "cbc_ros" / "lib" / "cbc_ros"

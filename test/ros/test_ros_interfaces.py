@@ -21,8 +21,7 @@ from cbc_ros.ros.nodes.scanner_node import PhantomScanner
 from cbc_ros.ros.nodes.server_node import DeformationServer
 from cbc_ros.ros.runtime.diagnostics import QOS as DIAGNOSTICS_QOS
 from cbc_ros.ros.runtime.plumbing import LATCHED, RELIABLE
-from cbc_ros.ros.runtime.publishers import QOS as MARKER_QOS
-from cbc_ros.ros.runtime.publishers import RoiListener
+from cbc_ros.ros.runtime.publishers import QOS as MARKER_QOS, RoiListener
 from ros_harness import SMALL, Harness
 
 

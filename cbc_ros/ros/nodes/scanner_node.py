@@ -33,8 +33,8 @@ from ..msgs.queries import deformation_to_cloud, displacements_from_cloud, force
 from ..runtime import diagnostics
 from ..runtime.bounds import PARAMS as BOUNDS, Bounds
 from ..runtime.overload import LossMeter
-from ..runtime.params import OBSERVE, SCENE, SNAP, ParameterError, Spec, choice, declare, follow, scene_config
-from ..runtime.params import FLOAT_TYPE, float_type
+from ..runtime.params import (FLOAT_TYPE, OBSERVE, SCENE, SNAP, ParameterError, Spec, choice, declare, float_type,
+                              follow, scene_config)
 from ..runtime.plumbing import RELIABLE
 
 PARAMS = [

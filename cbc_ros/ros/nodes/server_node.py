@@ -44,11 +44,9 @@ from ..msgs.queries import DeformationPacker, deformation_to_cloud, displacement
 from ..runtime import diagnostics
 from ..runtime.bounds import PARAMS as BOUNDS, Bounds
 from ..runtime.overload import LossMeter
-from ..runtime.params import MODELS, SCENE, SNAP, Spec, choice, declare, follow, scene_config
-from ..runtime.params import FLOAT_TYPE, float_type
+from ..runtime.params import FLOAT_TYPE, MODELS, SCENE, SNAP, Spec, choice, declare, float_type, follow, scene_config
 from ..runtime.plumbing import LATCHED, RELIABLE, BatchWorker
-from ..runtime.publishers import MARKER, MARKER_PERIOD, MarkerPublisher
-from ..runtime.publishers import publish_roi
+from ..runtime.publishers import MARKER, MARKER_PERIOD, MarkerPublisher, publish_roi
 
 PARAMS = [
     Spec("boundary", "cbc", f"'cbc' (the estimated compliance) or a conventional one: {', '.join(CONVENTIONAL)}"),
