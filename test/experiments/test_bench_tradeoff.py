@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from cbc_ros.bench import __main__ as bench
-from cbc_ros.bench.tradeoff import (GROWTH, LATENCY_TIE, NEEDLE_TIP_DISPLACEMENT, TARGETS, cheapest, needle_queries,
-                                    pareto, phantom_needle, run)
+from cbc_ros.bench.tradeoff import (EQUAL_LATENCY, GROWTH, LATENCY_TIE, NEEDLE_TIP_DISPLACEMENT, TARGETS, cheapest,
+                                    needle_queries, pareto, phantom_needle, run)
 from cbc_ros.bench.tradeoff_report import write
 from cbc_ros.core.cbc.registry import ESTIMATORS
 from cbc_ros.experiments.scenes import phantom3d
@@ -78,7 +78,16 @@ def test_cheapest_and_pareto_are_consistent(result):
     by = {r["model"]: r for r in rows}
     t = result["targets"]
     assert t["speedup"] == pytest.approx(by["full"]["query_median_s"] / by[f"cbc {t['default']}"]["query_median_s"])
-    assert t["error_ratio"] == pytest.approx(by[f"cbc {t['default']}"]["err_all"] / by[t["best_conventional"]]["err_all"])
+    cbc = by[f"cbc {t['default']}"]
+    # the conventional models as fast as the default (within EQUAL_LATENCY): on a loaded machine there may be none
+    conv = [r for r in rows
+            if r["kind"] in ("conv", "grown") and r["query_median_s"] <= EQUAL_LATENCY * cbc["query_median_s"]]
+    if conv:
+        best = min(conv, key=lambda r: r["err_all"])
+        assert t["best_conventional"] == best["model"]
+        assert t["error_ratio"] == pytest.approx(cbc["err_all"] / best["err_all"])
+    else:
+        assert t["best_conventional"] is None and np.isnan(t["error_ratio"]) and not t["error_ratio_met"]
 
 
 def test_report_files(result, tiny, tmp_path):
