@@ -13,8 +13,8 @@ group of faces (faces grouped by the sign and axis of their outward normal in th
 :mod:`cbc_ros.core.scene.frame`: ``-z`` faces away from the scene's ``up``) and free elsewhere, or held
 everywhere (group ``all``), or held on one group in a single displacement component tangential to it
 (*shear-held*, ``-x:z``: the far face of the ``-x`` faces keeps its z displacement at zero and slides freely
-in x and y).  A padding held below and free at the sides carries a side's
-vertical load down to its base, as surrounding tissue does; a shear-held side carries vertical load
+in x and y).  A padding held below and free at the sides carries a side's vertical load down to its base,
+as surrounding tissue does; a shear-held side carries vertical load
 through shear without resisting the side's lateral bulging, which a fully held far face would (on the 3D
 phantom the shear-held variants took the deep needle's error from 13.2 % to 1.7 %, docs/results.md "Choosing an
 estimator").  The weights say how stiff each such path is.  The padding never enters the ROI solve: only

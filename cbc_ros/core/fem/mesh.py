@@ -1,4 +1,4 @@
-"""Linear simplex meshes: loading, validation and structured generation.
+"""Linear simplex meshes: validation, rigid-body modes and structured generation (files: :mod:`.mesh_io`).
 
 A :class:`Mesh` holds first-order triangles (2D) or tetrahedra (3D) with coordinates in metres, one
 integer material label per cell and named node sets.  DOFs everywhere in the core are numbered

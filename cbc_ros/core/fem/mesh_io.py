@@ -5,6 +5,7 @@ readers raise whatever their parser raises (XML, zlib, index, unicode errors).  
 the reader with both streams captured and turns every one of those outcomes, ``SystemExit`` included,
 into a MeshError carrying meshio's own words; warnings of a successful read go to the log.
 
+:func:`load_mesh` is the reader a caller uses (:func:`read_file`, then :func:`mesh_from_meshio`).
 :func:`facet_nodes` and :func:`point_data_nodes` give node sets from a file's facet labels (the cell
 data of lower-dimensional cells, e.g. gmsh physical surfaces) and point-data arrays, for the node-set
 selectors of :mod:`.node_sets`.

@@ -8,8 +8,8 @@ A scene configuration is a flat dictionary (the ROS nodes fill it from their ``s
 ``mesh_scale``      file units -> metres (1e-3 for mm)
 ``label_field``     cell data with the material labels (empty: ``gmsh:physical``, else ``material``, else all 1)
 ``material_labels``, ``youngs_modulus`` (Pa), ``poisson_ratio``: one material per cell label
-``node_sets``       node sets defined here ("NAME: KIND ARGS...", :mod:`cbc_ros.core.fem.node_sets`), added to the
-file's
+``node_sets``       node sets defined here ("NAME: KIND ARGS...", :mod:`cbc_ros.core.fem.node_sets`), added
+                    to the file's
 ``fixed_sets``      names of node sets held at zero displacement (in the full model; or in the ROI)
 ``roi_only``        false: the mesh is a full model and the ROI is selected in it by ``roi_field`` (an
                     integer cell-data field, nonzero = ROI cell) or else ``roi_box`` (``[lo.., hi..]``, m:
