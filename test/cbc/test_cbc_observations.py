@@ -89,3 +89,25 @@ def test_rejected_updates_are_as_if_never_offered(setting, cls, model):
     est.update(*obs[3])
     twin.update(*obs[3])
     assert np.array_equal(est.estimate().blocks, twin.estimate().blocks)
+
+
+@pytest.mark.parametrize("tiny", [1e-300, 1e-160, 1e-30])
+def test_implausibly_small_sigma_is_refused_naming_the_field_and_the_value(setting, tiny):
+    """Issue 24, item 1: a sigma of 1e-300 m made every weight overflow and poisoned the estimator (and its
+    saves); sigma below SIGMA_MIN_RELATIVE times the ROI's extent is refused, and the estimators unchanged."""
+    from cbc_ros.core.observations.plausible import SIGMA_MIN_RELATIVE, roi_extent
+    roi, obs = setting
+    u, m = obs[0]
+    sigma = np.full(roi.mesh.n_nodes, 1e-4)
+    sigma[5] = tiny
+    with pytest.raises(ObservationError, match=r"sigma of point 5 is %g m" % tiny):
+        check_observation(roi, u, m, sigma=sigma)
+    floor = SIGMA_MIN_RELATIVE * roi_extent(roi)
+    sigma[5] = floor
+    assert check_observation(roi, u, m, sigma=sigma).sigma[5] == floor
+    sigma[5] = tiny
+    for cls in (EquationErrorEstimator, OutputErrorEstimator):
+        est, twin = fed(cls, roi, "diag", obs[:3]), fed(cls, roi, "diag", obs[:3])
+        with pytest.raises(ObservationError, match="sigma"):
+            est.update(u, m, None, sigma)
+        assert est.state() == twin.state()

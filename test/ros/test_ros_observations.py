@@ -149,6 +149,8 @@ def test_layout_cache_locates_a_repeated_cloud_once(monkeypatch):
      "point 3 is flagged manipulated but is not a ROI node"),
     (lambda c: c | {"sigma": np.where(np.arange(c["x"].size) == 2, 0.0, 1e-5)}, "sigma of point 2 must be"),
     (lambda c: c | {"sigma": np.full(c["x"].size, -1e-5)}, "sigma of point 0 must be"),
+    (lambda c: c | {"sigma": np.where(np.arange(c["x"].size) == 2, 1e-300, 1e-5)},   # issue 24, item 1
+     "sigma of point 2 is 1e-300 m, below the plausible floor"),
     (lambda c: c | {"node": np.where(np.arange(c["x"].size) == 1, 7, c["node"]).astype(np.uint32),
                     "x": np.where(np.arange(c["x"].size) == 1, c["x"][0], c["x"]),
                     "y": np.where(np.arange(c["x"].size) == 1, c["y"][0], c["y"]),

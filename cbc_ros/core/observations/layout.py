@@ -29,6 +29,7 @@ from ..fem.locate import Locator, OutsideMeshError
 from ..fem.mesh import Mesh, signed_volumes
 from ..scene.model import RoiModel
 from ..scene.surface import interface_faces
+from .plausible import check_sigma
 
 
 class ObservationError(ValueError):
@@ -213,10 +214,7 @@ def check_observation(roi: RoiModel, u, manipulated=(), layout: Layout | None = 
         sigma = np.asarray(sigma, float).ravel()
         if sigma.shape != (k,):
             raise ObservationError(f"sigma must have one value per observed point ({k}), got {sigma.size}")
-        bad = np.flatnonzero(~(np.isfinite(sigma) & (sigma > 0)))
-        if bad.size:
-            raise ObservationError(f"sigma of point {bad[0]} must be a positive finite number of metres, "
-                                   f"got {sigma[bad[0]]}")
+        check_sigma(roi, sigma, ObservationError)
     return Observation(u, uniq, layout, u[row[uniq]], sigma)
 
 
