@@ -83,7 +83,10 @@ class Journal:
     def read(self, n: int, d: int, after: int = 0):
         """Records newer than ``after`` for an ROI of ``n`` nodes in ``d`` D: ``(records, problem)``, records as
         ``(seq, u, manipulated, stamp, where)`` (``where``: None for a full field, else ``(node, points, sigma)``
-        of a partial observation), problem None or why reading stopped early."""
+        of a partial observation), problem None or why reading stopped early.  ``seq`` becomes the largest of
+        ``after`` and the records' seqs, also when there is no journal file, so the next append continues
+        after the state file's ``journal_seq``."""
+        self.seq = max(self.seq, after)           # also without a file: new records come after ``after``
         try:
             with open(self.path, "rb") as fh:
                 data = fh.read()
@@ -106,7 +109,6 @@ class Journal:
             if seq > after:
                 out.append(record)
             at += size
-        self.seq = max(self.seq, after)
         return out, problem
 
 
