@@ -24,3 +24,20 @@ def test_records_written_after_a_restart_without_journal_file_are_replayed(tmp_p
     assert j.append([record(0)]) == 6
     records, problem = Journal(path).read(N, D, 5)
     assert problem is None and [r[0] for r in records] == [6]
+
+
+def test_a_record_repeated_in_the_journal_is_replayed_once(tmp_path):
+    """Item 4: the same record repeated 200 times was replayed each time; sequence numbers only grow, so a
+    record whose seq is not above the previous one's is a copy, skipped and reported."""
+    path = str(tmp_path / "state.json")
+    j = Journal(path)
+    j.append([record(0)])
+    with open(j.path, "rb") as fh:
+        one = fh.read()
+    j.append([record(1)])
+    with open(j.path, "ab") as fh:
+        fh.write(one * 200)
+    records, problem = Journal(path).read(N, D, 0)
+    assert [r[0] for r in records] == [1, 2]
+    assert "200 record(s) repeat" in problem
+    np.testing.assert_array_equal(records[0][1], record(0)[0])

@@ -12,6 +12,8 @@ partial observation (or one with ``sigma``): magic ``CBJ2``, the same head plus 
 flags (bit 0: sigma), then q int64 nodes (-1: off-node), q*d float64 rest positions, q*d float64
 displacements, q float64 sigma (bit 0), k int64 manipulated nodes.  Reading stops at the first record that
 is cut short (a kill during an append) or does not fit the ROI; what follows it is ignored and reported.
+Sequence numbers only grow, so a record whose seq is not above every earlier one's is a copy: it is skipped
+(replayed once, not once per copy) and reported.
 """
 from __future__ import annotations
 
@@ -92,7 +94,7 @@ class Journal:
                 data = fh.read()
         except FileNotFoundError:
             return [], None
-        out, at, problem = [], 0, None
+        out, at, problem, last, repeated = [], 0, None, 0, 0
         while at < len(data):
             if len(data) - at < HEAD.size:
                 problem = f"a record cut short at byte {at}"
@@ -106,9 +108,15 @@ class Journal:
                 break
             seq = record[0]
             self.seq = max(self.seq, seq)
-            if seq > after:
+            if seq <= last:                       # seqs only grow: a copy of an earlier record
+                repeated += 1
+            elif seq > after:
                 out.append(record)
+            last = max(last, seq)
             at += size
+        if repeated:
+            problem = "; ".join(filter(None, [f"{repeated} record(s) repeat an earlier sequence number and were "
+                                               "skipped", problem]))
         return out, problem
 
 
