@@ -104,3 +104,14 @@ def unique_nodes(node, what):
 def header_stamp(header) -> list:
     """``[sec, nanosec]`` of a message header (the form estimates carry in ``meta['stamp']``)."""
     return [int(header.stamp.sec), int(header.stamp.nanosec)]
+
+
+def observation_stamp(header) -> tuple:
+    """``(sec, nanosec)`` of an observation's header; MessageError for a stamp before the epoch (ROS time
+    0; an unset stamp, 0, is accepted).  An older stamp than the estimate's is fine: the estimate keeps the
+    newest stamp it has taken in (:mod:`cbc_ros.ros.runtime.fit_loop`)."""
+    sec, nsec = int(header.stamp.sec), int(header.stamp.nanosec)
+    if sec < 0:
+        raise MessageError(f"observation header stamp {sec} s {nsec} ns is negative: observations must be "
+                           "stamped at or after the epoch (ROS time 0)")
+    return sec, nsec

@@ -41,6 +41,7 @@ from ..msgs.compliance_cloud import compliance_to_cloud
 from ..msgs.observation_cloud import LayoutCache, observation_from_cloud
 from ..msgs.padding_cloud import padding_to_cloud, warm_up
 from ..msgs.point_cloud import CloudError
+from ..msgs.rules import observation_stamp
 from ..runtime import diagnostics, persist, state
 from ..runtime.bounds import PARAMS as BOUNDS, Bounds
 from ..runtime.fit_loop import FitLoop
@@ -111,7 +112,7 @@ class ComplianceEstimator(Node):
         if not self._padding:
             self._ready.set()
         self._loop = FitLoop(self.estimator, self._path, self._publish, self.get_logger(), self._warm, self._journal,
-                             self._reject)
+                             self._reject, self.latest[1] if self.latest else None)
         self._worker = BatchWorker(self._loop.handle, self._on_error, "compliance-fit")
         if self._padding:
             self._worker.put(("warm",))           # the padding basis (seconds in 3D) before the first fit
@@ -165,6 +166,7 @@ class ComplianceEstimator(Node):
     def _on_observation(self, msg):
         self.n_received += 1
         try:
+            stamp = observation_stamp(msg.header)
             obs = observation_from_cloud(msg, self.roi, self._tree, self._frame, self._tol, self.layouts)
             self.bounds.check_displacements(obs.u)
             check_assumptions(self.roi, obs.u, obs.manipulated, self._load_tol, obs.layout)
@@ -177,7 +179,7 @@ class ComplianceEstimator(Node):
         except Exception as exc:  # noqa: BLE001  (whatever a parser raises, the node stays up)
             self._reject(f"{type(exc).__name__}: {exc}")
             return
-        self._worker.put(("obs", obs, (msg.header.stamp.sec, msg.header.stamp.nanosec), admitted))
+        self._worker.put(("obs", obs, stamp, admitted))
 
     def _reject(self, reason: str) -> None:
         """Count and log an observation that is not taken in (the callback's checks, or the worker's admit)."""

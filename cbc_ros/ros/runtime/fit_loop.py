@@ -1,6 +1,10 @@
 """The estimator node's worker: observations into the estimator (no observation can poison it), the estimate
 saved, then published.  No Node here: the node passes its publish function and logger.
 
+The estimate's stamp is the newest observation stamp taken in since the last reset (the restored
+estimate's included: ``stamp``), so it never moves back: an observation stamped before the estimate is
+taken in and leaves the stamp as it was.
+
 Order per batch: the observations are taken in through :func:`cbc_ros.core.cbc.guard.apply` (an observation whose
 fit fails is rolled back out of the statistics, reported and counted in ``dropped``), the estimate is written
 to the state file (:mod:`.state`, atomic and fsynced) and only then published, so that an estimate a server
@@ -37,9 +41,10 @@ class FitLoop:
     """Handles the worker's batches: ``("warm",)``, ``("reset",)``, ``("replay", items)`` and
     ``("obs", Observation, stamp, admitted)`` (``admitted``: the node already ran the estimator's ``admit``)."""
 
-    def __init__(self, estimator, path: str, publish, logger, warm=None, journal=None, reject=None):
+    def __init__(self, estimator, path: str, publish, logger, warm=None, journal=None, reject=None, stamp=None):
         self.estimator, self._path, self._publish, self._log, self._warm = estimator, path, publish, logger, warm
         self.journal, self._reject = journal, reject
+        self.stamp = None if stamp is None else tuple(stamp)     # the newest stamp taken in (None: none yet)
         self.n_dropped = 0                       # observations rolled back because their fit failed
         self.persist_error = None                # the last save's failure (None: the file is current)
         self.n_saves = self.n_persist_errors = 0     # n_persist_errors: batches whose journal or save failed
@@ -66,6 +71,7 @@ class FitLoop:
     def reset(self) -> None:
         """Forget every observation, delete the state file, publish "no estimate"."""
         self.estimator.reset()
+        self.stamp = None
         if self._path:
             state.remove(self._path)
             persist.clean_stale(self._path)
@@ -108,7 +114,8 @@ class FitLoop:
         self.n_dropped += len(out.dropped)
         if out.estimate is None:
             return
-        stamp = pending[out.accepted[-1]][2]
+        stamp = max([tuple(pending[i][2]) for i in out.accepted] + ([self.stamp] if self.stamp else []))
+        self.stamp = stamp
         self._save(out.estimate, stamp)
         self._publish(out.estimate, stamp)
         self._log.info(f"estimate of {self.estimator.n_observations} observation(s) published (stamp {list(stamp)}, "

@@ -156,12 +156,12 @@ def _partial(data, at, n, d):
 
 
 def replay_items(records, bounds=None, n_nodes=None, layouts=None) -> tuple:
-    """Worker items ``("obs", observation, stamp)`` of journal ``records`` that are finite, within ``bounds`` and
-    name existing nodes (partial ones: a valid layout, built by ``layouts``, a
+    """Worker items ``("obs", observation, stamp)`` of journal ``records`` that are finite, within ``bounds``,
+    stamped at or after the epoch and name existing nodes (partial ones: a valid layout, built by ``layouts``, a
     :class:`~cbc_ros.ros.msgs.observation_cloud.LayoutCache`), and the number of records left out."""
     items, bad = [], 0
     for _, u, m, stamp, where in records:
-        ok = np.isfinite(u).all() and (n_nodes is None or ((m >= 0) & (m < n_nodes)).all())
+        ok = stamp[0] >= 0 and np.isfinite(u).all() and (n_nodes is None or ((m >= 0) & (m < n_nodes)).all())
         if ok and bounds is not None:
             try:
                 bounds.check_displacements(u)

@@ -8,7 +8,8 @@ file's ``model`` is 'coupled' and its ``matrix`` the dense stiffness on the padd
 
 Writes go through :mod:`.persist` (atomic, fsynced, no temporary file left after a failure).  :func:`load`
 validates every field before anything is used: the file's size, JSON without NaN or infinities, the
-compliance (its own ``from_dict``), ``meta.stamp`` (a ROS time: int32 seconds, nanoseconds below 1e9),
+compliance (its own ``from_dict``), ``meta.stamp`` (a ROS time not before the epoch: 0 <= int32 seconds,
+nanoseconds below 1e9), ``meta.journal_seq`` (an integer in [0, 2^63)),
 ``meta.estimator_state`` (a JSON object whose ``n_observations`` is a non-negative integer; the rest is
 checked by the estimator's own ``load_state``).  A file that does not fit raises ValueError with the reason
 and leaves the estimator reset.
@@ -26,7 +27,8 @@ from cbc_ros.core.cbc.estimators import EquationErrorEstimator
 from . import persist
 
 MAX_FILE_BYTES = 1 << 30                        # a larger state file is refused unread
-INT32 = (-2**31, 2**31 - 1)
+STAMP_SEC = (0, 2**31 - 1)                     # a ROS time's int32 seconds, not before the epoch
+MAX_JOURNAL_SEQ = 2**63 - 1                     # the journal's uint64 seq, kept clear of its top bit
 
 ESTIMATORS = ("output_error", "equation_error")
 #: The core estimator (``cbc_ros.core.cbc.registry``) of each node ``(estimator, model)`` combination.
@@ -116,12 +118,14 @@ def read(path: str) -> dict:
 
 
 def check_stamp(stamp) -> list:
-    """``[sec, nanosec]`` as a ROS time (int32 seconds, 0 <= nanoseconds < 1e9); ValueError otherwise."""
+    """``[sec, nanosec]`` as a ROS time not before the epoch (0 <= int32 seconds, 0 <= nanoseconds < 1e9);
+    ValueError otherwise."""
     if not isinstance(stamp, list) or len(stamp) != 2 or not all(type(x) is int for x in stamp):
         raise ValueError(f"meta.stamp must be [sec, nanosec] (two integers), got {_short(stamp)}")
     sec, nsec = stamp
-    if not INT32[0] <= sec <= INT32[1] or not 0 <= nsec < 10**9:
-        raise ValueError(f"meta.stamp {stamp} is not a ROS time (int32 seconds, 0 <= nanoseconds < 1e9)")
+    if not STAMP_SEC[0] <= sec <= STAMP_SEC[1] or not 0 <= nsec < 10**9:
+        raise ValueError(f"meta.stamp {stamp} is not a ROS time at or after the epoch (0 <= seconds < 2^31, "
+                         "0 <= nanoseconds < 1e9)")
     return [sec, nsec]
 
 
@@ -136,8 +140,8 @@ def _check_meta(meta) -> None:
         raise ValueError(f"meta.estimator_state.n_observations must be an integer >= 0, got {_short(n)}")
     check_stamp(meta.get("stamp"))
     seq = meta.get("journal_seq", 0)
-    if type(seq) is not int or seq < 0:
-        raise ValueError(f"meta.journal_seq must be an integer >= 0, got {_short(seq)}")
+    if type(seq) is not int or not 0 <= seq <= MAX_JOURNAL_SEQ:
+        raise ValueError(f"meta.journal_seq must be an integer in [0, 2^63), got {_short(seq)}")
 
 
 def _short(value) -> str:
