@@ -111,3 +111,49 @@ def test_implausibly_small_sigma_is_refused_naming_the_field_and_the_value(setti
         with pytest.raises(ObservationError, match="sigma"):
             est.update(u, m, None, sigma)
         assert est.state() == twin.state()
+
+
+@pytest.mark.parametrize("cls", [EquationErrorEstimator, OutputErrorEstimator], ids=["ee", "oe"])
+def test_absurd_displacements_are_refused_by_the_core_and_leave_the_estimator_as_it_was(setting, cls):
+    """Issue 24, item 6: u = 1e300 passed check_observation and poisoned a core estimator for every later
+    fit; the core refuses any displacement beyond the ROI's extent (as the node's bound does), whether given
+    as arrays or as an Observation built by hand, and the estimator is exactly as before."""
+    from cbc_ros.core.observations.layout import Observation, full_layout
+    from cbc_ros.core.observations.plausible import roi_extent
+    roi, obs = setting
+    u, m = obs[0]
+    big = u.copy()
+    big[11] = [1e300, 0.0]
+    with pytest.raises(ObservationError, match=r"displacement of node 11 is 1e\+300 m, beyond"):
+        check_observation(roi, big, m)
+    edge = u.copy()
+    edge[11] = [roi_extent(roi), 0.0]
+    check_observation(roi, edge, m)
+    est, twin = fed(cls, roi, "diag", obs[:3]), fed(cls, roi, "diag", obs[:3])
+    forged = Observation(np.full_like(u, 1e300), m, full_layout(roi.mesh), np.full_like(u, 1e300)[m])
+    for bad in ((big, m), (forged,)):
+        with pytest.raises(ObservationError, match="beyond"):
+            est.update(*bad)
+        assert est.state() == twin.state()
+    est.update(*obs[3])
+    twin.update(*obs[3])
+    np.testing.assert_array_equal(est.estimate().blocks, twin.estimate().blocks)
+
+
+def test_an_update_that_fails_half_way_leaves_the_estimator_as_it_was(setting, monkeypatch):
+    """Issue 24, item 6: an update is all or nothing.  The output-error estimator takes a full field into its
+    equation-error prior and then into its statistics; a failure of the second leaves the first undone."""
+    from cbc_ros.core.observations.stats import ObservationStats
+    roi, obs = setting
+    est, twin = fed(OutputErrorEstimator, roi, "diag", obs[:3]), fed(OutputErrorEstimator, roi, "diag", obs[:3])
+
+    def fail(*args, **kwargs):
+        raise MemoryError("injected")
+    monkeypatch.setattr(ObservationStats, "add", fail)
+    with pytest.raises(MemoryError):
+        est.update(*obs[3])
+    monkeypatch.undo()
+    assert est.state() == twin.state()
+    est.update(*obs[3])
+    twin.update(*obs[3])
+    assert est.state() == twin.state()

@@ -174,9 +174,10 @@ def test_case5_absurd_displacements_are_refused_by_the_plausibility_bound(rig, c
     assert "plausibility bound" in capfd.readouterr().err
 
 
-def test_case5_a_fit_that_fails_rolls_its_observation_back(tmp_path):
-    """Without the bound (set huge), u = 1e299 reaches the estimator: its fit fails, it is dropped and
-    reported, and the following valid observations are fitted as if it had never come."""
+def test_case5_the_core_refuses_absurd_observations_whatever_the_node_bound(tmp_path):
+    """Without the node's bound (set huge), u = 1e299 used to reach the estimator, whose fit then failed
+    and was rolled back; the core's own check now refuses it (issue 24, item 6), and the following valid
+    observations are fitted as if it had never come."""
     h = Harness()
     try:
         est = isolated(h, "/t5", ComplianceEstimator, state_file=str(tmp_path / "s.json"), max_displacement=1e300)
@@ -187,7 +188,8 @@ def test_case5_a_fit_that_fails_rolls_its_observation_back(tmp_path):
         for u in (np.full(pts.shape, 1e299), good):
             pub.publish(observation_to_cloud(Header(frame_id="roi"), pts, u, [5]))
         assert h.spin_until(lambda: est.n_received == 2 and est.wait_idle(0))
-        assert est._loop.n_dropped == 1 and est.estimator.n_observations == 1 and est.latest is not None
+        assert est.n_rejected == 1 and est._loop.n_dropped == 0
+        assert est.estimator.n_observations == 1 and est.latest is not None
         ref = state.make_estimator("equation_error", est.roi, "diag", 0.0)
         ref.update(good, [5])
         np.testing.assert_array_equal(est.latest[0].blocks, ref.estimate().blocks)

@@ -85,8 +85,8 @@ class EquationErrorEstimator:
         require_information(self.roi, obs, 1, "the equation-error estimator")   # per node: pinv
 
     def update(self, u, manipulated=(), layout=None, sigma=None) -> None:
-        """Add one observation (an :class:`Observation`, or its arrays; validated first: a rejected one
-        changes nothing)."""
+        """Add one observation (an :class:`Observation`, or its arrays; validated first, all or nothing: a
+        rejected or failed one changes nothing)."""
         obs = as_observation(self.roi, u, manipulated, layout, sigma)
         self.admit(obs)
         b = -(self.roi.K @ obs.u.ravel()).reshape(obs.u.shape)
@@ -94,8 +94,11 @@ class EquationErrorEstimator:
         if obs.sigma is not None:
             keep = keep / obs.sigma[self.nodes] ** 2
         ui, bi = obs.u[self.nodes], b[self.nodes]
-        self.M += keep[:, None, None] * np.einsum("na,nb->nab", ui, ui)
-        self.Q += keep[:, None, None] * np.einsum("na,nb->nab", ui, bi)
+        M = self.M + keep[:, None, None] * np.einsum("na,nb->nab", ui, ui)
+        Q = self.Q + keep[:, None, None] * np.einsum("na,nb->nab", ui, bi)
+        if not (np.isfinite(M).all() and np.isfinite(Q).all()):
+            raise ObservationError("the observation would make the statistics non-finite; it is not taken in")
+        self.M, self.Q = M, Q                    # new arrays: a caller's reference to the old ones stays valid
         self.n_observations += 1
 
     def normal_equations(self):

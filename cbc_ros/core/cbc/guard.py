@@ -6,6 +6,12 @@ estimate is not finite, the snapshot is loaded back and the batch is bisected, s
 that fail alone (or only together with later ones of the batch) are dropped and every other one is kept.
 A batch without a bad observation costs one snapshot and one fit; each bad one adds about
 ``2 log2(batch)`` fits.
+
+The checks below this module are the core's own, so that a Python user of an estimator has them without
+it: :func:`~cbc_ros.core.observations.layout.check_observation` refuses implausible values (displacements
+beyond the ROI's extent, sigma below 1e-9 of it: :mod:`cbc_ros.core.observations.plausible`), and every
+estimator's ``update`` is all or nothing.  What only this module adds is the rollback of a *fit* that fails
+(use :func:`apply` instead of ``update`` + ``estimate`` for that).
 """
 from __future__ import annotations
 

@@ -77,12 +77,18 @@ class OutputErrorEstimator:
 
     def update(self, u, manipulated=(), layout=None, sigma=None) -> None:
         """Add one observation (an :class:`Observation`, or its arrays; validated first: a rejected one
-        changes nothing)."""
+        changes nothing; all or nothing: a failed one too)."""
         obs = as_observation(self.roi, u, manipulated, layout, sigma)
         self.admit(obs)
+        prior = self._prior
+        before = prior.M, prior.Q, prior.n_observations        # its update makes new arrays
         if obs.layout.full:
-            self._prior.update(obs)
-        self.stats.add(obs)
+            prior.update(obs)
+        try:
+            self.stats.add(obs)
+        except BaseException:
+            prior.M, prior.Q, prior.n_observations = before
+            raise
 
     # -- the objective -------------------------------------------------------------------------------
     def _blocks(self, x):

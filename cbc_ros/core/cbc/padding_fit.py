@@ -109,8 +109,8 @@ class PaddingEstimator:
         require_information(self.roi, obs, 0 if obs.layout.full else self.n_unknowns, "oe_padding")
 
     def update(self, u, manipulated=(), layout=None, sigma=None) -> None:
-        """Add one observation (an :class:`Observation`, or its arrays; validated first: a rejected one
-        changes nothing)."""
+        """Add one observation (an :class:`Observation`, or its arrays; validated first, all or nothing: a
+        rejected or failed one changes nothing)."""
         obs = as_observation(self.roi, u, manipulated, layout, sigma)
         self.admit(obs)
         self._stats.add(obs)

@@ -29,7 +29,7 @@ from ..fem.locate import Locator, OutsideMeshError
 from ..fem.mesh import Mesh, signed_volumes
 from ..scene.model import RoiModel
 from ..scene.surface import interface_faces
-from .plausible import check_sigma
+from .plausible import check_displacement, check_sigma
 
 
 class ObservationError(ValueError):
@@ -190,10 +190,7 @@ def check_observation(roi: RoiModel, u, manipulated=(), layout: Layout | None = 
     if u.shape != (k, d):
         what = "this ROI" if layout.full else "its layout"
         raise ObservationError(f"displacement must have shape ({k}, {d}) for {what}, got {u.shape}")
-    bad = np.flatnonzero(~np.isfinite(u).all(axis=1))
-    if bad.size:
-        where = f"node {layout.node[bad[0]]}" if layout.node[bad[0]] >= 0 else f"point {bad[0]}"
-        raise ObservationError(f"displacement of {where} is not finite: {u[bad[0]].tolist()} ({bad.size} such points)")
+    check_displacement(roi, u, layout.node, ObservationError)
     m = np.asarray(manipulated).ravel()
     if m.size and (m.dtype.kind not in "iu" or m.min() < 0 or m.max() >= n):
         raise ObservationError(f"manipulated nodes must be integers in [0, {n}), got {m[:10].tolist()}")
@@ -226,11 +223,16 @@ def missing_nodes(obs: Observation, n: int) -> np.ndarray:
 
 
 def as_observation(roi: RoiModel, u, manipulated=(), layout: Layout | None = None, sigma=None) -> Observation:
-    """``u`` itself when it is an :class:`Observation` (of this ROI), else :func:`check_observation`."""
+    """``u`` itself when it is an :class:`Observation` (of this ROI, its values plausible: an Observation
+    built by hand passes the same bounds), else :func:`check_observation`."""
     if isinstance(u, Observation):
         if u.layout.W.shape[1] != roi.mesh.n_nodes:
             raise ObservationError(f"the observation is for a mesh of {u.layout.W.shape[1]} nodes, "
                                    f"the ROI has {roi.mesh.n_nodes}")
+        check_displacement(roi, np.asarray(u.u, float), u.layout.node, ObservationError)
+        check_displacement(roi, np.asarray(u.g, float), u.manipulated, ObservationError)
+        if u.sigma is not None:
+            check_sigma(roi, np.asarray(u.sigma, float), ObservationError)
         return u
     return check_observation(roi, u, manipulated, layout, sigma)
 

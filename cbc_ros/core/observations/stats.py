@@ -32,9 +32,12 @@ class Group:
         self.G, self.H, self.yy, self.count = np.zeros((q, q)), np.zeros((rows.size * d, q)), 0.0, 0
 
     def add(self, y: np.ndarray, g: np.ndarray) -> None:
-        self.G += np.outer(g, g)
-        self.H += np.outer(y, g)
-        self.yy += float(y @ (self.w * y))
+        """Take in one observation's informative values ``y`` and probe displacements ``g``; all or nothing:
+        ValueError, the group unchanged, if the sums would not be finite."""
+        G, H, yy = self.G + np.outer(g, g), self.H + np.outer(y, g), self.yy + float(y @ (self.w * y))
+        if not (np.isfinite(G).all() and np.isfinite(H).all() and np.isfinite(yy)):
+            raise ValueError("the observation would make the statistics non-finite; it is not taken in")
+        self.G, self.H, self.yy = G, H, yy
         self.count += 1
 
     def operator(self, d: int) -> sp.csr_matrix:
@@ -55,18 +58,22 @@ class ObservationStats:
         self.n_observations = 0
 
     def add(self, obs: Observation, rows: np.ndarray | None = None) -> None:
+        """Take in ``obs``; all or nothing (a ValueError leaves the statistics as they were)."""
+        if obs.manipulated.size:                 # no probe: the model predicts zero; nothing to fit
+            group = self._group(obs, rows, keep=False)
+            group.add(obs.u[group.rows].ravel(), obs.g.ravel())
+            self.groups[group.key] = group
         self.n_observations += 1
-        if obs.manipulated.size == 0:
-            return                               # no probe: the model predicts zero; nothing to fit
-        group = self._group(obs, rows)
-        group.add(obs.u[group.rows].ravel(), obs.g.ravel())
 
-    def _group(self, obs: Observation, rows=None) -> Group:
-        """The group ``obs`` belongs to (made empty if new)."""
+    def _group(self, obs: Observation, rows=None, keep: bool = True) -> Group:
+        """The group ``obs`` belongs to (made empty if new, and kept unless ``keep`` is false)."""
         key = group_key(obs)
         if key not in self.groups:
             rows = informative_rows(self.roi, obs) if rows is None else rows
-            self.groups[key] = Group(key, obs.manipulated, obs.layout, obs.sigma, rows, self.roi.dim)
+            group = Group(key, obs.manipulated, obs.layout, obs.sigma, rows, self.roi.dim)
+            if not keep:
+                return group
+            self.groups[key] = group
         return self.groups[key]
 
     def by_probe(self) -> dict:
