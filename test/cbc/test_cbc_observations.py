@@ -116,10 +116,11 @@ def test_implausibly_small_sigma_is_refused_naming_the_field_and_the_value(setti
 @pytest.mark.parametrize("cls", [EquationErrorEstimator, OutputErrorEstimator], ids=["ee", "oe"])
 def test_absurd_displacements_are_refused_by_the_core_and_leave_the_estimator_as_it_was(setting, cls):
     """Issue 24, item 6: u = 1e300 passed check_observation and poisoned a core estimator for every later
-    fit; the core refuses any displacement beyond the ROI's extent (as the node's bound does), whether given
+    fit; the core refuses any displacement beyond 1000 times the ROI's extent (the node's bound, 1 times by
+    default, guards the physics; the core's the numbers), whether given
     as arrays or as an Observation built by hand, and the estimator is exactly as before."""
     from cbc_ros.core.observations.layout import Observation, full_layout
-    from cbc_ros.core.observations.plausible import roi_extent
+    from cbc_ros.core.observations.plausible import displacement_ceiling
     roi, obs = setting
     u, m = obs[0]
     big = u.copy()
@@ -127,7 +128,7 @@ def test_absurd_displacements_are_refused_by_the_core_and_leave_the_estimator_as
     with pytest.raises(ObservationError, match=r"displacement of node 11 is 1e\+300 m, beyond"):
         check_observation(roi, big, m)
     edge = u.copy()
-    edge[11] = [roi_extent(roi), 0.0]
+    edge[11] = [displacement_ceiling(roi), 0.0]
     check_observation(roi, edge, m)
     est, twin = fed(cls, roi, "diag", obs[:3]), fed(cls, roi, "diag", obs[:3])
     forged = Observation(np.full_like(u, 1e300), m, full_layout(roi.mesh), np.full_like(u, 1e300)[m])

@@ -3,13 +3,15 @@
 An observation can be well-formed and finite and still absurd, and some absurd values poison the streamed
 statistics for every later fit (the guard of the ROS node sees only a finite estimate):
 
-- displacement (m, per point, Euclidean): at most the ROI's largest extent, the default of the ROS nodes'
-  own bound (:mod:`cbc_ros.ros.runtime.bounds`).  A point moving by the size of the whole ROI is far
-  outside linear elasticity, so no real observation comes near it; ``u = 1e300`` used to pass, and its
-  squares made every later fit of the estimator fail ("Eigenvalues did not converge").
+- displacement (m, per point, Euclidean): at most ``MAX_DISPLACEMENT_RELATIVE`` (1000) times the ROI's
+  largest extent.  ``u = 1e300`` used to pass, and its squares made every later fit of the estimator fail
+  ("Eigenvalues did not converge").  The core's model is linear, so it guards the numbers, not the
+  physics: its users (and its tests of scale invariance) may scale fields freely, so the bound is far
+  above any elastic deformation.  The ROS nodes' own bound guards the physics: by default the ROI's
+  extent itself (:mod:`cbc_ros.ros.runtime.bounds`, parameter ``max_displacement``), checked first.
 - ``sigma`` (m, per point): at least ``SIGMA_MIN_RELATIVE`` (1e-9) times the ROI's largest extent, i.e.
   80 pm for an 80 mm ROI, below the resolution of any tracker.  A point's weight is ``1 / sigma^2``, so
-  the floor keeps every weighted square ``w u^2`` below about 1e18 (with the displacement bound below),
+  the floor keeps every weighted square ``w u^2`` below 1e24 (with the displacement bound above),
   far from float64's range; ``sigma = 1e-160`` used to make every weight infinite and every later save
   fail ("Out of range float values are not JSON compliant").
 
@@ -21,11 +23,18 @@ from __future__ import annotations
 import numpy as np
 
 SIGMA_MIN_RELATIVE = 1e-9              # smallest sigma, relative to the ROI's largest extent
+MAX_DISPLACEMENT_RELATIVE = 1e3        # largest displacement, relative to the ROI's largest extent
 
 
 def roi_extent(roi) -> float:
     """The ROI's largest bounding-box edge (m)."""
     return float(np.ptp(roi.mesh.points, axis=0).max())
+
+
+def displacement_ceiling(roi) -> float:
+    """The largest displacement (m, per point) accepted for ``roi``: ``MAX_DISPLACEMENT_RELATIVE`` times its
+    extent."""
+    return MAX_DISPLACEMENT_RELATIVE * roi_extent(roi)
 
 
 def sigma_floor(roi) -> float:
@@ -34,20 +43,21 @@ def sigma_floor(roi) -> float:
 
 
 def check_displacement(roi, u: np.ndarray, node: np.ndarray, error=ValueError) -> None:
-    """Raise ``error`` naming the first point of ``u`` (k, d) m that is not finite or moves farther than the
-    ROI's extent; ``node`` (k,) its ROI node (-1: a point between nodes)."""
+    """Raise ``error`` naming the first point of ``u`` (k, d) m that is not finite or moves farther than
+    :func:`displacement_ceiling`; ``node`` (k,) its ROI node (-1: a point between nodes)."""
     if u.size == 0:
         return
     size = np.hypot.reduce(u.reshape(len(u), -1), axis=1)          # no overflow of the squares
-    extent = roi_extent(roi)
-    bad = np.flatnonzero(~(size <= extent))                         # NaN and inf included
+    ceiling = displacement_ceiling(roi)
+    bad = np.flatnonzero(~(size <= ceiling))                        # NaN and inf included
     if bad.size:
         i = int(bad[0])
         where = f"node {node[i]}" if node[i] >= 0 else f"point {i}"
         if not np.isfinite(u[i]).all():
             raise error(f"displacement of {where} is not finite: {u[i].tolist()} ({bad.size} such points)")
-        raise error(f"displacement of {where} is {size[i]:.6g} m, beyond the plausibility bound {extent:.6g} m "
-                    f"(the ROI's largest extent; {bad.size} such points)")
+        raise error(f"displacement of {where} is {size[i]:.6g} m, beyond the plausibility bound {ceiling:.6g} m "
+                    f"({MAX_DISPLACEMENT_RELATIVE:g} times the ROI's extent {roi_extent(roi):.3g} m; {bad.size} "
+                    "such points)")
 
 
 def check_sigma(roi, sigma: np.ndarray, error=ValueError) -> None:

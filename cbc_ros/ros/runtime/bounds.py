@@ -11,9 +11,9 @@ the user sets them (parameters ``max_displacement`` and ``max_force``, 0 = from 
   that would move the stiffest node by the ROI's extent against its own stiffness.  Answers to such forces
   stay many orders of magnitude below float32's range (the deformation cloud's positions are float32).
 
-The core refuses observed displacements beyond the ROI's extent whatever ``max_displacement`` says
-(:mod:`cbc_ros.core.observations.plausible`, so that a Python user of the core is protected too): for
-observations the parameter can only tighten that bound; for displacement queries it is the bound.
+The core refuses observed displacements beyond 1000 times the ROI's extent whatever ``max_displacement``
+says (:mod:`cbc_ros.core.observations.plausible`, so that a Python user of the core is protected too): for
+observations a larger parameter does not loosen that; for displacement queries the parameter is the bound.
 
 A value beyond its bound raises :class:`~cbc_ros.ros.msgs.rules.MessageError` naming the point and the value.
 """
@@ -29,8 +29,8 @@ from .params import Spec
 
 PARAMS = [
     Spec("max_displacement", 0.0, "m: largest displacement (per point, Euclidean) accepted in an observation or "
-         "a displacement query; 0: the ROI's largest extent (observations: never more than it, the core's own "
-         "bound)", 0.0, 1e300),
+         "a displacement query; 0: the ROI's largest extent (observations: never more than 1000 times it, the "
+         "core's own bound)", 0.0, 1e300),
     Spec("max_force", 0.0, "N: largest force (per point) accepted in a force query; 0: the ROI's largest "
          "stiffness diagonal times its largest extent", 0.0, 1e300),
 ]
