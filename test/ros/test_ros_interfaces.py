@@ -190,8 +190,9 @@ def test_info_lines_tell_when_each_node_is_ready_and_what_it_did(h, tmp_path, ca
 
 def test_a_failed_state_file_write_is_counted_and_reported(h, tmp_path):
     blocker = tmp_path / "a_file"
-    blocker.write_text("")                                    # the state file's parent is a file: saves fail
     est = h.add(ComplianceEstimator, SMALL, state_file=str(blocker / "s.json"), diagnostics_period=0.1)
+    blocker.rmdir()                                           # made at start-up; now a file: saves fail
+    blocker.write_text("")
     node = h.plain_node("tracker")
     arrays = []
     node.create_subscription(DiagnosticArray, "/diagnostics", arrays.append, DIAGNOSTICS_QOS)

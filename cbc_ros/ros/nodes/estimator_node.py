@@ -97,6 +97,8 @@ class ComplianceEstimator(Node):
         self.roi = roi_from_config(scene_config(p), need_interface=True)
         self._frame, self._tol, self._load_tol = p["frame_id"], p["position_tolerance"], p["load_tolerance"]
         self._path = expand(p["state_file"]) if p["persist"] and p["state_file"] else ""
+        if self._path:
+            state.make_directory(self._path)
         self.estimator = state.make_estimator(self._kind, self.roi, model, p["alpha"])
         self._tree = cKDTree(self.roi.mesh.points)
         self.layouts = LayoutCache(self.roi, self._tol, tree=self._tree)
@@ -224,6 +226,11 @@ class ComplianceEstimator(Node):
         stamp = self._now() if stamp is None else stamp
         self._pub.publish(self._cloud(comp, stamp))
         self.latest = (comp, list(stamp)) if comp is not None else None
+
+    @property
+    def persist_error(self):
+        """Why the last journal append or save failed; None while the state file is current."""
+        return self._loop.persist_error
 
     @property
     def n_persist_errors(self) -> int:

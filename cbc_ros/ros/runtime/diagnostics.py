@@ -86,14 +86,16 @@ def server_status(node):
 
 
 def estimator_status(node):
-    """compliance_estimator: observations in the estimate, its age, persistence errors."""
+    """compliance_estimator: observations in the estimate, its age, persistence errors (WARN while the last
+    journal append or save failed; the count stays in ``persistence_errors``)."""
     stamp = node.latest[1] if node.latest else None
     errors = getattr(node, "n_persist_errors", 0)
     values = {"n_observations": node.estimator.n_observations,
               "estimate_stamp": stamp and f"{stamp[0]}.{stamp[1]:09d}", "estimate_age_s": age(node, stamp),
               **_counts(node), "persistence_errors": errors, "state_file": node._path or "none"}
-    if errors:
-        return "estimate", WARN, f"{errors} state file write(s) failed", values
+    problem = getattr(node, "persist_error", None)
+    if problem:                                  # WARN while the state file is behind, OK after a good save
+        return "estimate", WARN, f"state file write failed ({errors} failure(s) so far): {problem}", values
     if stamp is None:
         return "estimate", OK, "no estimate yet: waiting for observations", values
     return "estimate", OK, f"estimate of {node.estimator.n_observations} observation(s)", values

@@ -69,6 +69,7 @@ class Journal:
             if sigma is not None:
                 chunks.append(np.ascontiguousarray(sigma, "<f8").tobytes())
             chunks.append(m.tobytes())
+        os.makedirs(os.path.dirname(self.path) or ".", exist_ok=True)     # the first append into a new directory
         with open(self.path, "ab") as fh:
             fh.write(b"".join(chunks))
             fh.flush()

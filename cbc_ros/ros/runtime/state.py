@@ -25,6 +25,7 @@ from cbc_ros.core.cbc import registry
 from cbc_ros.core.cbc.compliance import Compliance, CoupledCompliance
 from cbc_ros.core.cbc.estimators import EquationErrorEstimator
 from . import persist
+from .params import ParameterError
 
 MAX_FILE_BYTES = 1 << 30                        # a larger state file is refused unread
 STAMP_SEC = (0, 2**31 - 1)                     # a ROS time's int32 seconds, not before the epoch
@@ -168,6 +169,20 @@ def load(path: str, est) -> Compliance | None:
         raise ValueError("its estimator state does not restore its own observation count")
     comp.meta["stamp"] = check_stamp(comp.meta["stamp"])
     return comp
+
+
+def make_directory(path: str) -> None:
+    """Make the state file's directory (at start-up, so that the first journal append finds it);
+    ParameterError naming ``state_file`` and the reason when it cannot be made."""
+    directory = os.path.dirname(path) or "."
+    try:
+        os.makedirs(directory, exist_ok=True)
+    except OSError as exc:
+        raise ParameterError(f"parameter 'state_file' {path!r}: its directory {directory!r} cannot be made "
+                             f"({exc.strerror or exc}); give a writable path, or persist:=false") from None
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise ParameterError(f"parameter 'state_file' {path!r}: its directory {directory!r} cannot be written; "
+                             "give a writable path, or persist:=false")
 
 
 def remove(path: str) -> None:
