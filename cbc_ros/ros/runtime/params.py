@@ -22,7 +22,8 @@ OBSERVE = ("nodes", "surface", "markers")
 
 @dataclass(frozen=True)
 class Spec:
-    """One parameter: name, default (or a Parameter.Type for 'no default'), description, limits."""
+    """One parameter: name, default, description, limits.  A default that is an array Parameter.Type
+    (``Parameter.Type.STRING_ARRAY``) is an empty array of that type (rclpy cannot infer a type from ``[]``)."""
 
     name: str
     default: object
@@ -32,8 +33,18 @@ class Spec:
     read_only: bool = True
 
 
-def _descriptor(spec: Spec) -> ParameterDescriptor:
-    desc = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
+def _array_type(spec: Spec):
+    """The Parameter.Type of an array spec (a list default, or an array type), else None."""
+    if isinstance(spec.default, Parameter.Type):
+        return spec.default
+    if isinstance(spec.default, (list, tuple)) and spec.default:
+        return Parameter.Type.from_parameter_value(list(spec.default))
+    return None
+
+
+def _descriptor(spec: Spec, read_only=None) -> ParameterDescriptor:
+    desc = ParameterDescriptor(description=spec.description,
+                               read_only=spec.read_only if read_only is None else read_only)
     if spec.low is not None:
         if isinstance(spec.default, int) and not isinstance(spec.default, bool):
             desc.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=0)]
@@ -48,18 +59,32 @@ class ParameterError(ValueError):
 
 
 def declare(node, specs) -> dict:
-    """Declare every spec on ``node``; returns name -> value (None where unset and without default).
+    """Declare every spec on ``node``; returns name -> value.  Every parameter gets a value, so that
+    get_parameters (``ros2 param dump``) answers for all: an array spec without a default, or one given
+    as ``[]`` in a parameter file (rcl reads that as "not set"), is the empty array of its type.
 
     An override of the wrong type or out of range raises :class:`ParameterError` naming the parameter
     and the value (rclpy's own exceptions are not ValueErrors).
     """
     values = {}
     for spec in specs:
+        array = _array_type(spec)
         try:
-            p = node.declare_parameter(spec.name, spec.default, _descriptor(spec))
+            # an array may need setting after the declaration: writable until then (rclpy refuses to set a
+            # read-only parameter), read-only as declared afterwards
+            p = node.declare_parameter(spec.name, spec.default, _descriptor(spec, False if array else None))
+            if array is not None:
+                if p.type_ == Parameter.Type.NOT_SET:
+                    node.set_parameters([Parameter(spec.name, array, [])])
+                desc = _descriptor(spec)
+                desc.type = array.value
+                node.set_descriptor(spec.name, desc)
+                p = node.get_parameter(spec.name)
         except ParameterException as exc:
             text = str(exc).removesuffix(f": {spec.name}")       # rclpy appends the parameter name
             raise ParameterError(f"parameter {spec.name!r} rejected: {text}") from None
+        if p.type_ == Parameter.Type.NOT_SET:
+            raise ParameterError(f"parameter {spec.name!r} has no value; give one (its default: {spec.default!r})")
         values[spec.name] = p.value
     return values
 
