@@ -12,14 +12,15 @@ SOURCE_ROOT = Path(__file__).resolve().parents[1]
 
 
 def share_dir() -> Path | None:
-    """share/cbc_ros of the installed package, or None when it is not on AMENT_PREFIX_PATH."""
+    """share/cbc_ros of the installed package, or None when it is not on AMENT_PREFIX_PATH (or that is not
+    set: outside a sourced ROS environment the source tree's files are used)."""
     try:
         from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
     except ImportError:
         return None
     try:
         return Path(get_package_share_directory(PACKAGE))
-    except PackageNotFoundError:
+    except (PackageNotFoundError, OSError):      # OSError: AMENT_PREFIX_PATH not set or empty
         return None
 
 
@@ -30,7 +31,9 @@ def _find(kind: str, name: str, as_given: bool) -> Path:
     for path in candidates:
         if path.is_file():
             return path
-    raise FileNotFoundError(f"{kind} file {name!r} not found (looked in {[str(p) for p in candidates]})")
+    hint = "" if share else ("; cbc_ros is not on AMENT_PREFIX_PATH: source the install space (source "
+                             "install/setup.bash) or the project's scripts/with_env.sh, or give a path")
+    raise FileNotFoundError(f"{kind} file {name!r} not found (looked in {[str(p) for p in candidates]}){hint}")
 
 
 def resolve_mesh(name: str) -> Path:
