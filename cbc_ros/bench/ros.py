@@ -225,7 +225,7 @@ def sustained(executor, prober, pid, duration, rate=1000.0) -> dict:
 
 def load_scene(params_file: Path):
     """The scene, the parameters and the scanner's palpation fields (ROI displacements, probe node)."""
-    from cbc_ros.core.scene.interactions import palpation_directions
+    from cbc_ros.core.scene.interactions import distinct_directions
     from cbc_ros.core.scene.config import scene_from_config
     from cbc_ros.core.linalg.solve import LinearSolver, node_dofs
     from cbc_ros.ros.runtime.params import read_params_file, scene_config
@@ -235,7 +235,7 @@ def load_scene(params_file: Path):
     solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, scene.dim), points=scene.full.points)
     fields = []
     for probe in probe_nodes(scene, p["palpation_points"]):
-        for direction in palpation_directions(scene.dim, p["palpation_grid"]):
+        for direction in distinct_directions(scene.dim, p["palpation_grid"]):     # as the scanner scans
             value = p["palpation_magnitude"] * direction
             u = solver.solve(extra_dofs=node_dofs([probe], scene.dim), extra_values=value)[0]
             fields.append((u.reshape(-1, scene.dim)[scene.sub.node_map], int(scene.sub.full_to_sub[probe])))

@@ -353,3 +353,18 @@ def test_model_swap_is_atomic(h):
         u = fut.result().u
         assert min(np.abs(u - c).max() for c in candidates) <= 1e-12 * np.abs(candidates[0]).max()
     assert server.model.version == 2
+
+
+def test_the_scanner_scans_each_distinct_direction_once_and_says_how_many(capfd):
+    """Issue 24, item 17: grid [3, 4] holds -z four times of 12; the scanner scans the 9 distinct directions
+    in turn and its start-up log says so."""
+    h = Harness()
+    try:
+        scanner = h.add(PhantomScanner, SMALL, palpation_grid=[3, 4])
+        assert len(scanner.directions) == 9
+        values = np.array([scanner.palpation(k)[1] for k in range(9)])
+        gaps = np.linalg.norm(values[:, None] - values[None], axis=2) + np.eye(9)
+        assert gaps.min() > 1e-9 and np.allclose(values[9 % 9], scanner.palpation(9)[1])
+    finally:
+        h.close()
+    assert "9 distinct directions (grid [3, 4]: 12, 3 repeated)" in capfd.readouterr().err

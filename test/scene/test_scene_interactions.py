@@ -11,6 +11,7 @@ from cbc_ros.core.fem.mesh import box_mesh
 from cbc_ros.core.linalg.solve import LinearSolver, node_dofs
 from cbc_ros.core.scene.interactions import (NEEDLE_TIP_DISPLACEMENT, NOISE_MODES, add_noise, needle_load,
                                              palpation_directions, point_weights, segment_distance)
+from cbc_ros.core.scene import interactions
 
 
 def test_palpation_directions_follow_the_notes():
@@ -26,6 +27,22 @@ def test_palpation_directions_follow_the_notes():
         palpation_directions(3, [3])
     with pytest.raises(ValueError, match="positive counts"):
         palpation_directions(2, [0])
+
+
+@pytest.mark.parametrize("grid, count", [([2, 2], 3), ([3, 4], 9), ([1, 1], 1), ([2, 3], 4)])
+def test_distinct_palpation_directions_drop_the_repeated_pole(grid, count):
+    """Issue 24, item 17: the paper's 3D grid repeats -z n times (t = pi) and the scanner scanned it n times
+    while its log counted them all; the scanner's list keeps each direction once, in the grid's order."""
+    full = palpation_directions(3, grid)
+    kept = interactions.distinct_directions(3, grid)
+    assert len(kept) == count and len(full) == grid[0] * grid[1]
+    gaps = np.linalg.norm(kept[:, None] - kept[None], axis=2) + np.eye(len(kept))
+    assert gaps.min() > 1e-6
+    first = [int(np.flatnonzero(np.linalg.norm(full - k, axis=1) < 1e-9)[0]) for k in kept]
+    assert first == sorted(first)
+    np.testing.assert_array_equal(kept, full[first])
+    np.testing.assert_array_equal(interactions.distinct_directions(2, [7]), palpation_directions(2, [7]))
+
 
 
 def test_noise_is_bounded_by_max_displacement_over_snr_and_spares_known_nodes():

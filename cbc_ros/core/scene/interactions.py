@@ -4,7 +4,8 @@ One definition each, used by the ROS nodes, the demo and the experiments.
 
 Palpation (paper III-B, NOTES item 6): unit directions ``(cos(pi i/M), sin(pi i/M))``, i = 1..M, in 2D;
 ``(sin t cos p, sin t sin p, cos t)`` with ``t = pi i/m``, ``p = pi j/n``, i = 1..m, j = 1..n (i-major), in
-3D.  A palpation of magnitude d0 prescribes ``d0 * direction`` at the probe node.
+3D.  A palpation of magnitude d0 prescribes ``d0 * direction`` at the probe node.  The 3D grid repeats the
+pole -z (``t = pi``) n times; :func:`distinct_directions` keeps each direction once (what the scanner scans).
 
 Noise (NOTES item 8): every observed displacement component gets independent ``U(-a, a)`` noise with
 ``a = max_i |u_i| / SNR`` (largest nodal displacement magnitude of that observation); the probe's own
@@ -55,6 +56,19 @@ def palpation_directions(dim: int, grid) -> np.ndarray:
     t = np.repeat(np.pi * np.arange(1, grid[0] + 1) / grid[0], grid[1])
     p = np.tile(np.pi * np.arange(1, grid[1] + 1) / grid[1], grid[0])
     return np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], axis=1)
+
+
+def distinct_directions(dim: int, grid, tol: float = 1e-9) -> np.ndarray:
+    """The directions of :func:`palpation_directions` with each one kept once (its first occurrence, in the
+    grid's order): in 3D every ``t = pi`` row is the pole -z, so an [m, n] grid holds it n times ([2, 2]: 3
+    distinct directions of 4).  Directions closer than ``tol`` are the same.  The scanner scans these; the
+    experiments keep the paper's grid."""
+    full = palpation_directions(dim, grid)
+    keep = []
+    for k, direction in enumerate(full):
+        if not keep or np.linalg.norm(full[keep] - direction, axis=1).min() > tol:
+            keep.append(k)
+    return full[keep]
 
 
 def add_noise(u: np.ndarray, known, snr: float, rng: np.random.Generator, mode: str = "max") -> np.ndarray:

@@ -26,7 +26,7 @@ from cbc_ros.core.fem.locate import Locator
 from cbc_ros.core.linalg.solve import LinearSolver, SolveError, node_dofs
 from cbc_ros.core.observations.layout import tracker_layout
 from cbc_ros.core.scene.config import scene_from_config
-from cbc_ros.core.scene.interactions import add_noise, palpation_directions
+from cbc_ros.core.scene.interactions import add_noise, distinct_directions
 from ..msgs.observation_cloud import observation_to_cloud
 from ..msgs.point_cloud import CloudError
 from ..msgs.queries import deformation_to_cloud, displacements_from_cloud, forces_from_cloud
@@ -40,7 +40,8 @@ from ..runtime.plumbing import RELIABLE
 PARAMS = [
     Spec("palpation_points", [0.07, 0.07, 0.16], "probe positions x, y, z... (m); each is snapped to the "
          "nearest ROI node that is not held"),
-    Spec("palpation_grid", [2, 2], "palpation directions: [M] in 2D, [m, n] in 3D (NOTES item 6)"),
+    Spec("palpation_grid", [2, 2], "palpation directions: [M] in 2D, [m, n] in 3D (NOTES item 6); each distinct "
+         "direction is scanned once (the 3D grid repeats the pole -z n times)"),
     Spec("palpation_magnitude", 4.8e-4, "probe displacement d0 (m)", 0.0, 1.0, read_only=False),
     Spec("snr", 0.0, "signal-to-noise ratio of uniform observation noise; 0: no noise", 0.0, 1e9, read_only=False),
     Spec("seed", 0, "noise seed", 0, 2**31 - 1),
@@ -91,7 +92,8 @@ class PhantomScanner(Node):
         self._row[self.layout.node[on]] = on
         fixed_rows = self._row[scene.roi.fixed]
         self._fixed_rows = fixed_rows[fixed_rows >= 0]                    # fixed nodes: known exactly
-        self.directions = palpation_directions(d, p["palpation_grid"])
+        self.directions = distinct_directions(d, p["palpation_grid"])        # the grid's repeated pole once
+        n_grid = int(np.prod(p["palpation_grid"]))
         self.d0, self.snr, self.snap = p["palpation_magnitude"], p["snr"], p["snap_distance"]
         follow(self, {"palpation_magnitude": "d0", "snr": "snr", "snap_distance": "snap"})
         self._rng = np.random.default_rng(p["seed"])
@@ -104,7 +106,8 @@ class PhantomScanner(Node):
             self.create_subscription(PointCloud2, f"ground_truth/{kind}", self.meter.wrap(kind, callback), RELIABLE)
         diagnostics.attach(self, p["diagnostics_period"], diagnostics.scanner_status)
         self.get_logger().info(f"full model of {scene.full.n_nodes} nodes; {len(self.probes)} probe node(s), "
-                               f"{len(self.directions)} directions; observing {p['observe']} "
+                               f"{len(self.directions)} distinct directions (grid {list(p['palpation_grid'])}: "
+                               f"{n_grid}, {n_grid - len(self.directions)} repeated); observing {p['observe']} "
                                f"({self.layout.k} points, {int(np.sum(self.layout.node < 0))} off-node)")
 
     def palpation(self, k: int):
