@@ -229,3 +229,29 @@ def test_interface_without_an_outward_direction_is_a_clear_error():
                    np.zeros(3, bool), np.eye(2))
     with pytest.raises(ValueError, match="interface point 1 point in opposite directions"):
         padding_layer(surf, 0.5)
+
+
+def test_a_rotated_scene_gets_the_same_padding_layer_count_at_a_tie():
+    """Issue 24, item 20: the layer count was ceil(thickness / spacing), and at an exact tie the rounding of a
+    rotated scene's face sizes (3.0000000000000004 for 3) gave 4 layers where the unrotated one had 3, a
+    basis 13-17 % apart; the count now allows a relative 1e-9."""
+    from scipy.spatial.transform import Rotation
+    from cbc_ros.core.fem.mesh import Mesh
+
+    def layers(R):
+        mesh = box_mesh([0.06, 0.06, 0.03], [6, 6, 3])
+        bottom = mesh.node_sets["min2"]
+        mesh = Mesh(mesh.points @ R.T, mesh.cells, mesh.labels, mesh.node_sets)
+        roi = RoiModel(mesh, {1: Material(1.0e3, 0.3)}, [], bottom, "strain", 1.0)
+        surf = interface_surface(roi)[0]
+        spacing = float(np.median(np.sqrt(2.0 * surf.sizes)))
+        return padding_layer(surf, 0.03)[1], 0.03 / spacing
+
+    ratios = {}
+    for seed in range(8):
+        count, ratios[seed] = layers(Rotation.random(random_state=seed).as_matrix())
+        assert count == 3, (seed, ratios[seed])
+    assert any(r > 3 for r in ratios.values())                 # the tie is really hit from above
+    assert layers(np.eye(3))[0] == 3
+    surf = interface_surface(slab(3))[0]                        # spacing 1/3 m: a real excess still counts
+    assert padding_layer(surf, 1.0 * (1 + 1e-6))[1] == 4 and padding_layer(surf, 1.0)[1] == 3

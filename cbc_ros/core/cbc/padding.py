@@ -47,6 +47,7 @@ log = logging.getLogger(__name__)
 
 THICKNESSES = (0.5, 1.0)           # default padding thicknesses, fractions of the ROI's median extent
 _CACHED_BASES = 4                  # padding bases kept per ROI object by cached_basis
+LAYER_TIE = 1e-9                   # thickness / spacing within this above an integer: that many layers
 
 
 def label_key(label) -> str:
@@ -95,7 +96,10 @@ def _prisms(faces_local, m: int, layers: int, d: int) -> np.ndarray:
 
 
 def padding_layer(surf: Surface, thickness: float):
-    """The padding extruded from ``surf``: ``(Mesh, layers)``; layer 0 is the surface's points."""
+    """The padding extruded from ``surf``: ``(Mesh, layers)``; layer 0 is the surface's points.  ``layers``
+    is ``ceil(thickness / spacing)`` (at least 2; spacing: the median face size), where a ratio within
+    ``LAYER_TIE`` above an integer counts as that integer: the rounding of a rotated scene's face sizes
+    (3.0000000000000004 for 3) must not add a layer."""
     d = surf.points.shape[1]
     vn = vertex_normals(surf.faces, surf.normals, surf.sizes, len(surf.points))
     flat = np.flatnonzero(~np.any(vn, axis=1))
@@ -104,7 +108,7 @@ def padding_layer(surf: Surface, thickness: float):
                          f"directions (no outward normal; {flat.size} such points): the interface is too thin "
                          "there to extrude a padding")
     spacing = float(np.median(surf.sizes if d == 2 else np.sqrt(2.0 * surf.sizes)))
-    layers = max(2, int(np.ceil(thickness / spacing)))
+    layers = max(2, int(np.ceil(thickness / spacing - LAYER_TIE)))    # a tie is not a layer more
     offsets = np.linspace(0.0, thickness, layers + 1)
     points = np.concatenate([surf.points + s * vn for s in offsets])
     cells = orient_cells(points, _prisms(surf.faces, len(surf.points), layers, d))
