@@ -24,6 +24,7 @@ from cbc_ros.ros.msgs.compliance_cloud import compliance_from_cloud, compliance_
 from cbc_ros.ros.msgs.observation_cloud import observation_from_cloud, observation_to_cloud
 from cbc_ros.ros.msgs.point_cloud import CloudError
 from cbc_ros.ros.msgs.queries import query_to_cloud
+from cbc_ros.ros.msgs.rules import observation_stamp
 from cbc_ros.ros.nodes.estimator_node import ComplianceEstimator
 from cbc_ros.ros.nodes.scanner_node import PhantomScanner
 from cbc_ros.ros.nodes.server_node import DeformationServer
@@ -196,6 +197,7 @@ def _accepted(rig, topic, msg) -> bool:
     """Whether the node's own parser takes ``msg`` (the oracle for a changed estimate or model)."""
     try:
         if topic == "observations":
+            observation_stamp(msg.header)                # a stamp before the epoch is refused (issue 24)
             obs = observation_from_cloud(msg, rig.est.roi, rig.srv.locator.nodes, "roi", 1e-6)
             rig.est.bounds.check_displacements(obs.u)
             rig.est.estimator.admit(obs)               # the paper's fit (SMALL): full fields only

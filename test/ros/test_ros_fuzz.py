@@ -19,6 +19,7 @@ from cbc_ros.ros.msgs.compliance_cloud import K_NAMES, compliance_from_cloud, co
 from cbc_ros.ros.msgs.observation_cloud import observation_from_cloud
 from cbc_ros.ros.msgs.point_cloud import CloudError, create_cloud
 from cbc_ros.ros.msgs.queries import query_to_cloud
+from cbc_ros.ros.msgs.rules import observation_stamp
 from cbc_ros.ros.nodes.estimator_node import ComplianceEstimator
 from cbc_ros.ros.nodes.scanner_node import PhantomScanner
 from cbc_ros.ros.nodes.server_node import DeformationServer
@@ -79,7 +80,8 @@ def send(rig, topic, msg):
 def check_unchanged_or_taken(rig, topic, msg, state_before):
     """State unchanged unless the node's own conversion accepts the message (then it was taken in)."""
     if topic == "observations":
-        try:                                    # the node's checks: the layout, the bound, the assumption
+        try:                                    # the node's checks: stamp, layout, bound, assumption
+            observation_stamp(msg.header)
             obs = observation_from_cloud(msg, rig.roi, rig.srv.locator.nodes, "roi", 1e-6)
             rig.est.bounds.check_displacements(obs.u)
             check_assumptions(rig.roi, obs.u, obs.manipulated, layout=obs.layout)
