@@ -82,3 +82,117 @@ def test_diagnostics_warn_while_the_state_file_is_behind_not_for_ever():
     node.persist_error = None                          # the next save went through: the file is current
     name, level, message, values = estimator_status(node)
     assert level == OK and values["persistence_errors"] == 1
+
+
+def _observations(roi, k):
+    """``k`` full-field observation clouds stamped 30 s, 31 s, ..."""
+    from cbc_ros.ros.msgs.observation_cloud import observation_to_cloud
+    from std_msgs.msg import Header
+    rng = np.random.default_rng(24)
+    out = []
+    for i in range(k):
+        msg = observation_to_cloud(Header(frame_id="roi"), roi.mesh.points,
+                                   rng.normal(scale=1e-4, size=roi.mesh.points.shape), [5])
+        msg.header.stamp.sec = 30 + i
+        out.append(msg)
+    return out
+
+
+def _estimator(h, ns, path):
+    """An equation-error estimator in namespace ``ns`` keeping its state in ``path``, and a publisher to it."""
+    from rclpy.node import Node
+    from sensor_msgs.msg import PointCloud2
+    from cbc_ros.ros.nodes.estimator_node import ComplianceEstimator
+    from cbc_ros.ros.runtime.plumbing import RELIABLE
+    from ros_harness import SMALL, overrides
+    est = h.add_node(ComplianceEstimator(context=h.context, namespace=ns,
+                                         parameter_overrides=overrides(SMALL, state_file=str(path))))
+    source = h.add_node(Node("src", namespace=ns, context=h.context))
+    pub = source.create_publisher(PointCloud2, "observations", RELIABLE)
+    h.wait_matched(pub)
+    return est, pub
+
+
+def test_observations_queued_behind_the_worker_are_journaled_when_accepted(tmp_path):
+    """Item 3: the journal used to take a batch only when the worker started fitting it, so what waited behind
+    the padding warm-up or a fit was in memory only, and a signal lost it."""
+    import threading
+    from ros_harness import Harness
+    path = tmp_path / "s.json"
+    h = Harness()
+    gate = threading.Event()
+    try:
+        est, pub = _estimator(h, "/j3a", path)
+        est._loop._warm = lambda: gate.wait(30)          # the worker busy (as during the padding warm-up)
+        est._worker.put(("warm",))
+        for msg in _observations(est.roi, 3):
+            pub.publish(msg)
+        assert h.spin_until(lambda: est.n_received == 3)
+        records, problem = Journal(str(path)).read(est.roi.mesh.n_nodes, 3, 0)
+        assert problem is None and [r[0] for r in records] == [1, 2, 3]     # on disk before any fit
+        gate.set()
+        assert est.wait_idle(30) and est.estimator.n_observations == 3
+    finally:
+        gate.set()
+        h.close()
+
+
+def test_a_save_names_only_what_its_estimate_includes_and_keeps_the_rest_journaled(tmp_path):
+    """Item 3: an observation accepted during a fit is journaled at once; the save of that fit records the
+    journal_seq of what its estimate includes, and keeps the later record, so that a crash right after the
+    save restores one and replays the other: both, neither lost nor counted twice."""
+    import json
+    import shutil
+    import threading
+    from ros_harness import Harness
+    path, crash = tmp_path / "s.json", tmp_path / "crash"
+    h = Harness()
+    gate, inside = threading.Event(), threading.Event()
+    try:
+        est, pub = _estimator(h, "/j3b", path)
+        update, publish = est.estimator.update, est._loop._publish
+
+        def slow_update(*args):                          # the first fit waits until the second observation is in
+            inside.set()
+            gate.wait(30)
+            return update(*args)
+
+        def publish_and_crash(comp, stamp):             # the files as a kill right after the first save leaves them
+            if not crash.exists():
+                shutil.copytree(tmp_path, crash, ignore=shutil.ignore_patterns("crash"))
+            publish(comp, stamp)
+        est.estimator.update, est._loop._publish = slow_update, publish_and_crash
+        first, second = _observations(est.roi, 2)
+        pub.publish(first)
+        assert h.spin_until(inside.is_set)
+        pub.publish(second)
+        assert h.spin_until(lambda: est.n_received == 2)
+        gate.set()
+        assert h.spin_until(lambda: est.wait_idle(0) and est.estimator.n_observations == 2, 30)
+        assert json.loads((crash / "s.json").read_text())["meta"]["journal_seq"] == 1
+    finally:
+        gate.set()
+        h.close()
+    h = Harness()
+    try:
+        again, _ = _estimator(h, "/j3c", crash / "s.json")
+        assert h.spin_until(lambda: again.wait_idle(0) and again.latest is not None and again.latest[1] == [31, 0], 30)
+        assert again.estimator.n_observations == 2
+    finally:
+        h.close()
+
+
+def test_a_save_drops_the_journal_up_to_what_it_includes_only(tmp_path):
+    """Item 3: the journal keeps the records after the saved journal_seq (accepted during the fit), and a record
+    it cannot parse (a kill during an append) with everything after it; the replay reads them as before."""
+    path = str(tmp_path / "state.json")
+    j = Journal(path)
+    j.append([record(i) for i in range(4)])
+    with open(j.path, "ab") as fh:
+        fh.write(b"CBJ1\x04\x00")
+    j.drop_through(2)
+    records, problem = Journal(path).read(N, D, 0)
+    assert [r[0] for r in records] == [3, 4] and "cut short" in problem
+    np.testing.assert_array_equal(records[0][1], record(2)[0])
+    j.drop_through(4)
+    assert not (tmp_path / "state.json.journal").exists()

@@ -187,7 +187,7 @@ def test_journal_keeps_partial_observations_for_the_replay(tmp_path):
     assert problem is None and [r[0] for r in records] == [1, 2, 3] and records[0][4] is None
     items, bad = replay_items(records, None, n, cache)
     assert bad == 0 and len(items) == 3
-    for (_, obs, stamp), sent in zip(items[1:], batch[1:]):
+    for (_, obs, stamp, _, _), sent in zip(items[1:], batch[1:]):
         np.testing.assert_array_equal(obs.u, sent[0])
         np.testing.assert_array_equal(obs.layout.node, layout.node)
         assert abs(obs.layout.W - layout.W).max() == 0 and stamp == sent[2]

@@ -18,7 +18,7 @@ points; stamp: the time of the reset), so that late joiners get "no estimate" ra
 pre-reset one; the next observation brings a new estimate.
 Persistence (``persist``, default true): the estimate and the statistics are written to ``state_file``
 after every fit, before the estimate is published (:mod:`cbc_ros.ros.runtime.fit_loop`; observations are journaled
-before their fit, :mod:`cbc_ros.ros.runtime.journal`), and reloaded at start-up; ``-p persist:=false`` keeps nothing
+when accepted, before they are queued, :mod:`cbc_ros.ros.runtime.journal`), and reloaded at start-up; ``-p persist:=false`` keeps nothing
 (rcl cannot parse an empty ``-p state_file:=``; in a parameter file ``state_file: ''`` also turns it off).
 """
 from __future__ import annotations
@@ -108,13 +108,14 @@ class ComplianceEstimator(Node):
         self._pub = self.create_publisher(PointCloud2, "compliance", LATCHED)
         self.meter = LossMeter(self.get_logger())
         self._journal = Journal(self._path) if self._path else None
+        self._after = 0                         # the last journal record the restored estimate includes
         replay = self._restore()
-        self._counted = threading.Lock()
+        self._counted, self._accepting = threading.Lock(), threading.Lock()   # _accepting: journal and queue order
         self._ready = threading.Event()         # the estimator's admit is cheap (the padding basis is built)
         if not self._padding:
             self._ready.set()
         self._loop = FitLoop(self.estimator, self._path, self._publish, self.get_logger(), self._warm, self._journal,
-                             self._reject, self.latest[1] if self.latest else None)
+                             self._reject, self.latest[1] if self.latest else None, self._after)
         self._worker = BatchWorker(self._loop.handle, self._on_error, "compliance-fit")
         if self._padding:
             self._worker.put(("warm",))           # the padding basis (seconds in 3D) before the first fit
@@ -152,7 +153,7 @@ class ComplianceEstimator(Node):
             self.get_logger().info(f"restored {self.estimator.n_observations} observations from {self._path}")
 
     def _replayable(self, comp) -> list:
-        after = comp.meta.get("journal_seq", 0) if comp is not None else 0
+        after = self._after = comp.meta.get("journal_seq", 0) if comp is not None else 0
         try:
             records, problem = self._journal.read(self.roi.mesh.n_nodes, self.roi.dim, after)
         except OSError as exc:
@@ -181,7 +182,8 @@ class ComplianceEstimator(Node):
         except Exception as exc:  # noqa: BLE001  (whatever a parser raises, the node stays up)
             self._reject(f"{type(exc).__name__}: {exc}")
             return
-        self._worker.put(("obs", obs, stamp, admitted))
+        with self._accepting:                    # on disk before it waits behind the warm-up or a fit
+            self._worker.put(("obs", obs, stamp, admitted, self._loop.accept(obs, stamp)))
 
     def _reject(self, reason: str) -> None:
         """Count and log an observation that is not taken in (the callback's checks, or the worker's admit)."""
@@ -196,7 +198,8 @@ class ComplianceEstimator(Node):
         self._ready.set()
 
     def _on_reset(self, request, response):
-        self._worker.put(("reset",))
+        with self._accepting:                    # forgets the journal records of what came before it
+            self._worker.put(("reset", self._journal.seq if self._journal is not None else 0))
         response.success, response.message = True, "reset queued after the observations already received"
         return response
 

@@ -10,8 +10,10 @@ fit fails is rolled back out of the statistics, reported and counted in ``droppe
 to the state file (:mod:`.state`, atomic and fsynced) and only then published, so that an estimate a server
 uses is always on disk.  A failed save is reported as what it is ("estimate published but not saved"), kept in
 ``persist_error`` (None after the next good save) and does not stop the publication.
-Before the fit, the batch is appended to the observation journal (:mod:`.journal`), so that what was accepted
-survives a crash during the fit; a good save empties it.  Before that, each observation the node could not yet
+The node journals each observation when it accepts it (:meth:`FitLoop.accept`, :mod:`.journal`), so that what
+was accepted survives a crash while it waits or is fitted; the items carry its journal seq, a save records the
+largest seq its estimate includes (``journal_seq``) and drops the journal up to it, the records accepted
+meanwhile stay.  Before the fit, each observation the node could not yet
 check against the estimator (the padding model counts its unknowns only once its basis is built, on this
 thread) goes through the estimator's ``admit``: one it cannot take is rejected (``reject(reason)``, the node
 counts and logs it) and changes nothing.
@@ -38,12 +40,16 @@ def update_args(obs) -> tuple:
 
 
 class FitLoop:
-    """Handles the worker's batches: ``("warm",)``, ``("reset",)``, ``("replay", items)`` and
-    ``("obs", Observation, stamp, admitted)`` (``admitted``: the node already ran the estimator's ``admit``)."""
+    """Handles the worker's batches: ``("warm",)``, ``("reset"[, seq])``, ``("replay", items)`` and
+    ``("obs", Observation, stamp[, admitted[, seq]])`` (``admitted``: the node already ran the estimator's
+    ``admit``; ``seq``: its journal record, 0 or absent for none; a reset's ``seq``: the last record it forgets).
+    ``journal_seq``: the last journal record the restored estimate includes."""
 
-    def __init__(self, estimator, path: str, publish, logger, warm=None, journal=None, reject=None, stamp=None):
+    def __init__(self, estimator, path: str, publish, logger, warm=None, journal=None, reject=None, stamp=None,
+                 journal_seq: int = 0):
         self.estimator, self._path, self._publish, self._log, self._warm = estimator, path, publish, logger, warm
         self.journal, self._reject = journal, reject
+        self.included = journal_seq              # the last journal record handled (in the estimate, or dropped)
         self.stamp = None if stamp is None else tuple(stamp)     # the newest stamp taken in (None: none yet)
         self.n_dropped = 0                       # observations rolled back because their fit failed
         self.persist_error = None                # the last save's failure (None: the file is current)
@@ -60,23 +66,38 @@ class FitLoop:
                     self._warm()
             elif item[0] == "reset":
                 pending.clear()
-                self.reset()
+                self.reset(item[1] if len(item) > 1 else None)
             elif item[0] == "replay":                # journal records after a restart: already on disk
-                self._take(item[1], journaled=True)
+                pending.extend(item[1])
             else:
                 pending.append(item)
         if pending:
             self._take(pending)
 
-    def reset(self) -> None:
-        """Forget every observation, delete the state file, publish "no estimate"."""
+    def accept(self, obs, stamp) -> int:
+        """Journal one accepted observation (the node's callback, before it is queued); returns its seq for the
+        worker item (0: no journal, or the append failed: reported, counted, and the observation still fitted)."""
+        if self.journal is None:
+            return 0
+        try:
+            return self.journal.append([(obs.u, obs.manipulated, stamp, partial_layout(obs), obs.sigma)])
+        except Exception as exc:  # noqa: BLE001  (the fit goes on; the state file still follows it)
+            self.persist_error = f"journal: {type(exc).__name__}: {exc}"
+            self.n_persist_errors += 1
+            self._log.error(f"observation not journaled to {self.journal.path}: {self.persist_error}")
+            return 0
+
+    def reset(self, through: int | None = None) -> None:
+        """Forget every observation (the journal's records up to ``through``; None: all), delete the state file,
+        publish "no estimate"."""
         self.estimator.reset()
         self.stamp = None
         if self._path:
             state.remove(self._path)
             persist.clean_stale(self._path)
         if self.journal is not None:
-            self.journal.clear()
+            self.included = self.journal.seq if through is None else max(self.included, through)
+            self.journal.drop_through(self.included)
         self.persist_error = None
         self._publish(None, None)
         self._log.info("reset: every observation forgotten, empty compliance published")
@@ -96,14 +117,12 @@ class FitLoop:
             kept.append(item)
         return kept
 
-    def _take(self, pending, journaled: bool = False) -> None:
+    def _take(self, pending) -> None:
         self._failed = False
-        if not journaled:
-            pending = self._admitted(pending)
-            if not pending:
-                return
-        if self.journal is not None and not journaled:
-            self._journal(pending)
+        self.included = max([self.included] + [it[4] for it in pending if len(it) > 4])
+        pending = self._admitted(pending)
+        if not pending:
+            return
         t0 = time.monotonic()
         out = guard.apply(self.estimator, [update_args(it[1]) for it in pending])
         fit_s = time.monotonic() - t0
@@ -121,22 +140,12 @@ class FitLoop:
         self._log.info(f"estimate of {self.estimator.n_observations} observation(s) published (stamp {list(stamp)}, "
                        f"fit {fit_s:.2f} s)", throttle_duration_sec=1.0)
 
-    def _journal(self, pending) -> None:
-        try:
-            self.journal.append([(it[1].u, it[1].manipulated, it[2], partial_layout(it[1]), it[1].sigma)
-                                 for it in pending])
-        except Exception as exc:  # noqa: BLE001  (the fit goes on; the state file still follows it)
-            self.persist_error = f"journal: {type(exc).__name__}: {exc}"
-            self._count_failure()
-            self._log.error(f"observations not journaled to {self.journal.path}: {self.persist_error}")
-
     def _save(self, comp, stamp) -> None:
         if not self._path:
             return
         t0 = time.monotonic()
-        seq = self.journal.seq if self.journal is not None else 0
         try:
-            state.save(self._path, comp, self.estimator, stamp, seq)
+            state.save(self._path, comp, self.estimator, stamp, self.included)
         except Exception as exc:  # noqa: BLE001  (a full disk must not stop the estimator)
             self.persist_error = f"{type(exc).__name__}: {exc}"
             self._count_failure()
@@ -145,7 +154,10 @@ class FitLoop:
             return
         self.persist_error = None
         if self.journal is not None:
-            self.journal.clear()
+            try:
+                self.journal.drop_through(self.included)
+            except OSError as exc:                  # kept whole: the replay skips what the state file has
+                self._log.warning(f"journal {self.journal.path} not compacted: {type(exc).__name__}: {exc}")
         self.n_saves += 1
         self.last_save_s = time.monotonic() - t0
 

@@ -1,10 +1,13 @@
 """The observation journal beside the state file: accepted observations on disk before they are fitted.
 
 A fit takes seconds in 3D (the first one, with the padding basis build, about 11 s after the first scan), and
-the state file is only written after it.  So that a crash meanwhile loses nothing that was accepted, every batch
-of observations is appended to ``<state_file>.journal`` (binary, fsynced) before the fit starts; a good save
-of the state file records the journal's last sequence number in ``meta.journal_seq`` and empties the journal.
+the state file is only written after it.  So that a crash meanwhile loses nothing that was accepted, every
+observation is appended to ``<state_file>.journal`` (binary, fsynced) when the node accepts it (in the
+subscription callback, after validation), also while it waits behind the worker (the padding warm-up, a fit).
+A good save of the state file records in ``meta.journal_seq`` the last sequence number its estimate includes
+and drops the records up to it (:meth:`Journal.drop_through`: the records accepted during the fit stay).
 At start-up the records newer than the saved ``journal_seq`` are replayed into the estimator and fitted.
+Appends (the executor's thread) and drops (the worker's) take the journal's lock.
 
 Record (little-endian) of a full-field observation: magic ``CBJ1``, uint64 seq, int32 sec, uint32 nanosec,
 uint32 n nodes, uint32 d, uint32 k manipulated, then n*d float64 displacements and k int64 node indices.  A
@@ -19,10 +22,13 @@ from __future__ import annotations
 
 import os
 import struct
+import threading
 
 from types import SimpleNamespace
 
 import numpy as np
+
+from . import persist
 
 MAGIC, MAGIC2 = b"CBJ1", b"CBJ2"
 HEAD = struct.Struct("<4sQiIIII")
@@ -41,11 +47,16 @@ class Journal:
     def __init__(self, state_file: str):
         self.path = journal_path(state_file)
         self.seq = 0                               # the last sequence number written (or saved)
+        self._lock = threading.Lock()
 
     def append(self, batch) -> int:
         """Append ``batch`` durably; returns its last seq.  Items: ``(u (n, d), manipulated, stamp)``, or
         ``(u (q, d), manipulated, stamp, layout, sigma)`` with ``layout`` None for the full field (u (n, d))
         and ``sigma`` None or (q,) m."""
+        with self._lock:
+            return self._append(batch)
+
+    def _append(self, batch) -> int:
         chunks = []
         for item in batch:
             u, manipulated, stamp = item[:3]
@@ -77,11 +88,32 @@ class Journal:
         return self.seq
 
     def clear(self) -> None:
-        """Empty the journal (everything in it is in the state file now)."""
-        try:
-            os.remove(self.path)
-        except OSError:                           # absent, or a directory that cannot be written: kept
-            pass
+        """Empty the journal (everything in it is in the state file now, or forgotten)."""
+        with self._lock:
+            _remove(self.path)
+
+    def drop_through(self, seq: int) -> None:
+        """Drop the records up to ``seq`` (in the state file now, or forgotten by a reset); the later ones (accepted
+        meanwhile) are kept, rewritten atomically.  A record that cannot be parsed keeps itself and all after it."""
+        with self._lock:
+            if self.seq <= seq:
+                _remove(self.path)
+                return
+            try:
+                with open(self.path, "rb") as fh:
+                    data = fh.read()
+            except FileNotFoundError:
+                return
+            kept, at = [], 0
+            while at < len(data):
+                rseq, size = _extent(data, at)
+                if size == 0:
+                    kept.append(data[at:])
+                    break
+                if rseq > seq:
+                    kept.append(data[at:at + size])
+                at += size
+            persist.write_bytes(self.path, b"".join(kept))
 
     def read(self, n: int, d: int, after: int = 0):
         """Records newer than ``after`` for an ROI of ``n`` nodes in ``d`` D: ``(records, problem)``, records as
@@ -90,6 +122,7 @@ class Journal:
         ``after`` and the records' seqs, also when there is no journal file, so the next append continues
         after the state file's ``journal_seq``."""
         self.seq = max(self.seq, after)           # also without a file: new records come after ``after``
+        persist.clean_stale(self.path)            # a drop's temporary file, left by a kill
         try:
             with open(self.path, "rb") as fh:
                 data = fh.read()
@@ -119,6 +152,27 @@ class Journal:
             problem = "; ".join(filter(None, [f"{repeated} record(s) repeat an earlier sequence number and were "
                                                "skipped", problem]))
         return out, problem
+
+
+def _remove(path) -> None:
+    try:
+        os.remove(path)
+    except OSError:                               # absent, or a directory that cannot be written: kept
+        pass
+
+
+def _extent(data, at) -> tuple:
+    """``(seq, size)`` of the record at ``at`` from its head alone (size 0: no whole record there)."""
+    magic = data[at:at + 4]
+    if magic == MAGIC and len(data) - at >= HEAD.size:
+        _, seq, _, _, rn, rd, k = HEAD.unpack_from(data, at)
+        size = HEAD.size + 8 * (rn * rd + k)
+    elif magic == MAGIC2 and len(data) - at >= HEAD2.size:
+        _, seq, _, _, _, rd, k, q, flags = HEAD2.unpack_from(data, at)
+        size = HEAD2.size + 8 * (q * (1 + 2 * rd + (flags & 1)) + k)
+    else:
+        return 0, 0
+    return (seq, size) if len(data) - at >= size else (0, 0)
 
 
 def _full(data, at, n, d):
@@ -157,11 +211,12 @@ def _partial(data, at, n, d):
 
 
 def replay_items(records, bounds=None, n_nodes=None, layouts=None) -> tuple:
-    """Worker items ``("obs", observation, stamp)`` of journal ``records`` that are finite, within ``bounds``,
-    stamped at or after the epoch and name existing nodes (partial ones: a valid layout, built by ``layouts``, a
-    :class:`~cbc_ros.ros.msgs.observation_cloud.LayoutCache`), and the number of records left out."""
+    """Worker items ``("obs", observation, stamp, True, seq)`` of journal ``records`` that are finite, within
+    ``bounds``, stamped at or after the epoch and name existing nodes (partial ones: a valid layout, built by
+    ``layouts``, a :class:`~cbc_ros.ros.msgs.observation_cloud.LayoutCache`), and the number of records left out.
+    The items count as admitted (the estimator's ``update`` checks again)."""
     items, bad = [], 0
-    for _, u, m, stamp, where in records:
+    for seq, u, m, stamp, where in records:
         ok = stamp[0] >= 0 and np.isfinite(u).all() and (n_nodes is None or ((m >= 0) & (m < n_nodes)).all())
         if ok and bounds is not None:
             try:
@@ -176,7 +231,7 @@ def replay_items(records, bounds=None, n_nodes=None, layouts=None) -> tuple:
                 obs = None
             ok = obs is not None
         if ok:
-            items.append(("obs", obs, stamp))
+            items.append(("obs", obs, stamp, True, seq))
         else:
             bad += 1
     return items, bad

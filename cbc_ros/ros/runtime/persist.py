@@ -1,9 +1,9 @@
-"""Durable, atomic writes of the state file; standard library only.
+"""Durable, atomic writes of the state file (and of a compacted journal); standard library only.
 
-:func:`write_json` writes to ``<path>.tmp``, flushes and fsyncs it, renames it over ``path`` and fsyncs the
-directory, so that after a crash at any moment the file is either the old one or the new one, whole.  A
-failure (ENOSPC, EIO, a read-only directory) removes the temporary file before it raises; a temporary file
-left by a killed process (kill -9 during a write) is removed by :func:`clean_stale` at start-up.
+:func:`write_json` (:func:`write_bytes`) writes to ``<path>.tmp``, flushes and fsyncs it, renames it over
+``path`` and fsyncs the directory, so that after a crash at any moment the file is either the old one or the new
+one, whole.  A failure (ENOSPC, EIO, a read-only directory) removes the temporary file before it raises; a
+temporary file left by a killed process (kill -9 during a write) is removed by :func:`clean_stale` at start-up.
 """
 from __future__ import annotations
 
@@ -22,12 +22,16 @@ def write_json(path, data) -> int:
 
     OSError (or a serialisation error) leaves ``path`` as it was and no temporary file behind.
     """
-    text = json.dumps(data, allow_nan=False).encode("utf-8")
+    return write_bytes(path, json.dumps(data, allow_nan=False).encode("utf-8"))
+
+
+def write_bytes(path, data: bytes) -> int:
+    """Write ``data`` to ``path`` atomically and durably (as :func:`write_json`); returns the bytes written."""
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_path(path)
     try:
         with open(tmp, "wb") as fh:
-            fh.write(text)
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -35,7 +39,7 @@ def write_json(path, data) -> int:
         _unlink(tmp)
         raise
     _fsync_dir(Path(path).parent)
-    return len(text)
+    return len(data)
 
 
 def clean_stale(path) -> bool:
