@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from cbc_ros.core.fem.assembly import stiffness
-from cbc_ros.core.fem.mesh import Mesh, MeshError, box_mesh, orient_cells, signed_volumes, validate_mesh
+from cbc_ros.core.fem.mesh import (Mesh, MeshError, box_mesh, drop_unused_nodes, orient_cells, signed_volumes,
+                                   validate_mesh)
 from cbc_ros.core.fem.mesh_io import load_mesh
 
 UNIT_TRI = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
@@ -158,7 +159,21 @@ def test_unused_nodes_are_reported(caplog):
     mesh.points = np.vstack([mesh.points, [[5.0, 5.0], [6.0, 6.0]]])
     with caplog.at_level(logging.WARNING, logger="cbc_ros.core.fem.mesh"):
         validate_mesh(mesh)
-    assert [r.getMessage() for r in caplog.records] == ["mesh has 2 unused node(s) (not referenced by any cell)"]
+    assert [r.getMessage() for r in caplog.records] == [
+        "mesh has 2 unused node(s) (not referenced by any cell): [4, 5]; they have no stiffness, drop them "
+        "(drop_unused_nodes)"]
+
+
+def test_dropping_unused_nodes_renumbers_cells_and_node_sets():
+    mesh = two_triangles()
+    mesh = Mesh(np.insert(mesh.points, 1, [[5.0, 5.0]], axis=0), np.where(mesh.cells >= 1, mesh.cells + 1, 0),
+                None, {"a": [1, 2, 4], "b": [1]})
+    kept, unused = drop_unused_nodes(mesh)
+    assert unused.tolist() == [1]
+    np.testing.assert_array_equal(kept.points, two_triangles().points)
+    np.testing.assert_array_equal(kept.cells, two_triangles().cells)
+    assert kept.node_sets["a"].tolist() == [1, 3] and kept.node_sets["b"].size == 0
+    assert drop_unused_nodes(kept)[0] is kept
 
 
 # --- load_mesh --------------------------------------------------------------------------------------

@@ -368,3 +368,21 @@ def test_the_scanner_scans_each_distinct_direction_once_and_says_how_many(capfd)
     finally:
         h.close()
     assert "9 distinct directions (grid [3, 4]: 12, 3 repeated)" in capfd.readouterr().err
+
+
+def test_the_cores_warnings_are_logged_as_the_nodes_own(capfd):
+    """Issue 24, item 13: a core warning (unused mesh nodes dropped) was a bare stderr line beside the node's log."""
+    import logging
+    from cbc_ros.ros.runtime.plumbing import _ToRclpy
+    core = logging.getLogger("cbc_ros.core.scene.config")
+    handler = _ToRclpy("phantom_scanner")
+    logging.getLogger("cbc_ros").addHandler(handler)
+    try:
+        capfd.readouterr()
+        core.warning("m.vtu: dropped %d unused node(s)", 2)
+        core.info("not forwarded")
+    finally:
+        logging.getLogger("cbc_ros").removeHandler(handler)
+    lines = [x for x in capfd.readouterr().err.splitlines() if "unused" in x or "forwarded" in x]
+    assert len(lines) == 1 and lines[0].startswith("[WARN]") and "[phantom_scanner]: cbc_ros.core.scene.config: " \
+        "m.vtu: dropped 2 unused node(s)" in lines[0]

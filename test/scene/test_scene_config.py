@@ -58,3 +58,53 @@ def test_conventional_boundaries_hold_what_they_say():
     assert np.array_equal(np.union1d(held, skin), np.union1d(pelvis.mesh.boundary_nodes(), skin))
     with pytest.raises(ValueError, match="unknown conventional boundary 'cbc'"):
         conventional_boundary(roi, "cbc")
+
+
+def _write_with_unused(path, mesh, sets, at):
+    """``mesh`` as a VTU with point-data node ``sets``, plus nodes no cell uses inserted before file nodes ``at``
+    (so that every later node moves up); the first unused node is put into every set.  Returns their indices."""
+    import meshio
+    at = np.asarray(at)
+    new = np.arange(mesh.n_nodes) + np.searchsorted(at, np.arange(mesh.n_nodes), side="right")
+    unused = at + np.arange(at.size)
+    points = np.zeros((mesh.n_nodes + at.size, mesh.dim))
+    points[new], points[unused] = mesh.points, 1.0 + np.arange(at.size)[:, None]
+    data = {}
+    for name, nodes in sets.items():
+        flag = np.zeros(len(points), np.uint8)
+        flag[new[nodes]] = 1
+        flag[unused[0]] = 1
+        data[name] = flag
+    meshio.write(path, meshio.Mesh(points, [("tetra", new[mesh.cells])], point_data=data))
+    return unused
+
+
+def test_unused_mesh_nodes_are_dropped_with_a_warning_and_the_numbering_follows(tmp_path, caplog):
+    """Item 13 of issue 24: a mesh with nodes no cell uses stopped the scanner with "stiffness matrix is not
+    positive definite ... held against rigid motion?" (the cause only a bare warning).  They are dropped with
+    a warning naming them; the node sets, the ROI and the interface are those of the mesh without them."""
+    import logging
+    from cbc_ros.core.fem.mesh import box_mesh
+    from cbc_ros.core.linalg.solve import LinearSolver, node_dofs
+    from cbc_ros.core.scene.config import roi_from_config
+    box = {"roi_box": [0.01, 0.01, 0.02, 0.03, 0.03, 0.04], "fixed_sets": ["bottom"]}
+    clean = box_mesh([0.04] * 3, [4] * 3)
+    ref = scene_from_config(dict(box, box_lengths=[0.04] * 3, box_divisions=[4] * 3, fixed_sets=["min2"]))
+    full = tmp_path / "full.vtu"
+    unused = _write_with_unused(full, clean, {"bottom": clean.node_sets["min2"]}, [7, 40])
+    with caplog.at_level(logging.WARNING, logger="cbc_ros.core.scene.config"):
+        scene = scene_from_config(dict(box, mesh_file=str(full)))
+    assert f"dropped 2 unused node(s) (no cell uses them): {unused.tolist()}" in caplog.text
+    np.testing.assert_array_equal(scene.full.points, ref.full.points)
+    np.testing.assert_array_equal(scene.fixed, ref.fixed)
+    np.testing.assert_array_equal(scene.roi.mesh.points, ref.roi.mesh.points)
+    np.testing.assert_array_equal(scene.roi.interface, ref.roi.interface)
+    LinearSolver(scene.K_full, node_dofs(scene.fixed, 3))                # held: factorises
+    roi = ref.roi
+    part = tmp_path / "roi.vtu"
+    _write_with_unused(part, roi.mesh, {"cut": roi.interface}, [0, roi.mesh.n_nodes])    # first and last
+    alone = roi_from_config({"mesh_file": str(part), "roi_only": True, "interface_sets": ["cut"], "fixed_sets": []},
+                            need_interface=True)
+    np.testing.assert_array_equal(alone.mesh.points, roi.mesh.points)
+    np.testing.assert_array_equal(alone.mesh.cells, roi.mesh.cells)
+    np.testing.assert_array_equal(alone.interface, roi.interface)   # the unused node in the set: gone with it

@@ -14,7 +14,6 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 
-
 class MeshError(ValueError):
     """A mesh that cannot be used, with the reason (element index, value) in the message."""
 
@@ -84,12 +83,13 @@ def signed_volumes(points: np.ndarray, cells: np.ndarray) -> np.ndarray:
     return np.linalg.det(jac) / (2.0 if dim == 2 else 6.0)
 
 
-def validate_mesh(mesh: Mesh, materials=None, rel_tol: float = 1e-12) -> None:
-    """Raise :class:`MeshError` for a mesh the FEM cannot use; log unused nodes.
+def validate_mesh(mesh: Mesh, materials=None, rel_tol: float = 1e-12, warn_unused: bool = True) -> None:
+    """Raise :class:`MeshError` for a mesh the FEM cannot use; log unused nodes (``warn_unused``).
 
     Checks: shapes, finite coordinates, connectivity in range and without repeated nodes, positive
     signed volume (relative to the mesh's size scale), node sets in range, and (when ``materials``
-    is given) that every label has a material.
+    is given) that every label has a material.  Nodes no cell uses have no stiffness (a solve then fails as
+    if the model were not held): they are named in a warning; :func:`drop_unused_nodes` removes them.
     """
     pts, cells = mesh.points, mesh.cells
     if pts.ndim != 2 or pts.shape[1] not in (2, 3):
@@ -125,9 +125,31 @@ def validate_mesh(mesh: Mesh, materials=None, rel_tol: float = 1e-12) -> None:
             raise MeshError(f"node set '{name}' has indices outside [0, {len(pts)})")
     if materials is not None:
         check_materials(mesh, materials)
-    unused = len(pts) - len(used)
-    if unused:
-        log.warning("mesh has %d unused node(s) (not referenced by any cell)", unused)
+    if warn_unused and len(used) < len(pts):
+        unused = np.setdiff1d(np.arange(len(pts)), used)
+        log.warning("mesh has %d unused node(s) (not referenced by any cell): %s; they have no stiffness, drop "
+                    "them (drop_unused_nodes)", unused.size, _first(unused))
+
+
+def drop_unused_nodes(mesh: Mesh) -> tuple:
+    """``(mesh without the nodes no cell uses, their indices)``; ``mesh`` itself when there are none.
+
+    The other nodes keep their order (node i becomes i minus the number of unused nodes before it); the cells
+    and the node sets are renumbered the same way, and the unused nodes leave the sets.
+    """
+    used = np.unique(mesh.cells)
+    if used.size == mesh.n_nodes:
+        return mesh, np.empty(0, np.int64)
+    new = np.full(mesh.n_nodes, -1, np.int64)
+    new[used] = np.arange(used.size)
+    sets = {name: new[nodes][new[nodes] >= 0] for name, nodes in mesh.node_sets.items()}
+    return Mesh(mesh.points[used], new[mesh.cells], mesh.labels, sets), np.setdiff1d(np.arange(mesh.n_nodes), used)
+
+
+def _first(nodes, k: int = 10) -> str:
+    """``[a, b, ...]``: the first ``k`` of ``nodes``, and how many more."""
+    more = f" and {nodes.size - k} more" if nodes.size > k else ""
+    return f"{nodes[:k].tolist()}{more}"
 
 
 def check_materials(mesh: Mesh, materials) -> None:

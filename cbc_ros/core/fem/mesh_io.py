@@ -70,8 +70,10 @@ def _point_dim(points: np.ndarray, cell_type: str) -> int:
     return 2 if np.ptp(z) == 0.0 else 3
 
 
-def mesh_from_meshio(m, path, scale: float = 1.0, label_key: str | None = None, orient: bool = False) -> Mesh:
-    """:func:`load_mesh` of a meshio.Mesh ``m`` read from ``path`` (named in the errors)."""
+def mesh_from_meshio(m, path, scale: float = 1.0, label_key: str | None = None, orient: bool = False,
+                     warn_unused: bool = True) -> Mesh:
+    """:func:`load_mesh` of a meshio.Mesh ``m`` read from ``path`` (named in the errors); ``warn_unused``: log
+    the nodes no cell uses (a caller that drops them says so itself)."""
     types = {b.type for b in m.cells}
     vol = types & set(_SIMPLEX)
     if "tetra" in vol:
@@ -102,7 +104,7 @@ def mesh_from_meshio(m, path, scale: float = 1.0, label_key: str | None = None, 
         cells = orient_cells(points, cells)
     mesh = Mesh(points, cells, labels, node_sets)
     try:
-        validate_mesh(mesh)
+        validate_mesh(mesh, warn_unused=warn_unused)
     except MeshError as exc:
         raise MeshError(f"{path}: {exc}") from None
     return mesh

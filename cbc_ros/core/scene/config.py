@@ -4,7 +4,8 @@ Palpation directions, observation noise and the needle load are in :mod:`.intera
 
 A scene configuration is a flat dictionary (the ROS nodes fill it from their ``scene.*`` parameters):
 
-``mesh_file``       meshio file (empty: a structured box from ``box_lengths`` / ``box_divisions``)
+``mesh_file``       meshio file (empty: a structured box from ``box_lengths`` / ``box_divisions``); nodes no cell
+                    uses are dropped with a warning naming them (the later ones renumbered, node sets following)
 ``mesh_scale``      file units -> metres (1e-3 for mm)
 ``label_field``     cell data with the material labels (empty: ``gmsh:physical``, else ``material``, else all 1)
 ``material_labels``, ``youngs_modulus`` (Pa), ``poisson_ratio``: one material per cell label
@@ -29,7 +30,7 @@ import logging
 
 import numpy as np
 
-from ..fem.mesh import MeshError, box_mesh
+from ..fem.mesh import MeshError, box_mesh, drop_unused_nodes
 from ..fem.mesh_io import mesh_from_meshio, read_file
 from ..fem.node_sets import with_node_sets
 from ..fem.submodel import cells_in_box
@@ -113,18 +114,29 @@ def roi_from_config(config: dict, need_interface: bool = False) -> RoiModel:
 
 def _mesh(cfg):
     """(mesh with the configured node sets, the meshio.Mesh read or None for a box)."""
-    if cfg["mesh_file"]:
-        path = cfg["mesh_file"]
-        source = read_file(path)
-        mesh = mesh_from_meshio(source, path, float(cfg["mesh_scale"]), cfg["label_field"] or None)
-    else:
+    if not cfg["mesh_file"]:
         lengths, div = list(cfg["box_lengths"]), list(cfg["box_divisions"])
         if len(lengths) not in (2, 3) or len(div) != len(lengths):
             raise ValueError(f"box_lengths {lengths} and box_divisions {div} must both have 2 or 3 entries")
         if min(lengths) <= 0 or min(div) < 1:
             raise ValueError(f"box_lengths {lengths} must be > 0 and box_divisions {div} >= 1")
-        source, mesh = None, box_mesh(lengths, div)
-    return with_node_sets(mesh, cfg["node_sets"], source), source
+        return with_node_sets(box_mesh(lengths, div), cfg["node_sets"], None), None
+    path = cfg["mesh_file"]
+    source = read_file(path)
+    mesh = mesh_from_meshio(source, path, float(cfg["mesh_scale"]), cfg["label_field"] or None, warn_unused=False)
+    return _without_unused(with_node_sets(mesh, cfg["node_sets"], source), path), source
+
+
+def _without_unused(mesh, path):
+    """``mesh`` without the nodes no cell uses (no stiffness: a solve would fail as if the model were not held),
+    dropped after the node sets are made (the file's selectors count the file's nodes), with a warning."""
+    mesh, unused = drop_unused_nodes(mesh)
+    if unused.size:
+        more = f" and {unused.size - 10} more" if unused.size > 10 else ""
+        log.warning("%s: dropped %d unused node(s) (no cell uses them): %s%s; each later node's index goes down "
+                    "by the number dropped before it (node sets follow)", path, unused.size, unused[:10].tolist(),
+                    more)
+    return mesh
 
 
 def _materials(cfg):

@@ -1,6 +1,7 @@
 """Node plumbing shared by the executables: a background batch worker, QoS profiles and ``main``."""
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 
@@ -79,6 +80,19 @@ class BatchWorker:
         self._thread.join(timeout)
 
 
+class _ToRclpy(logging.Handler):
+    """The core's warnings and errors (``logging.getLogger(__name__)`` under ``cbc_ros``) in the node's log, as
+    ``[WARN] [<node>]: ...`` lines instead of Python's bare last-resort stderr line."""
+
+    def __init__(self, name: str):
+        super().__init__(logging.WARNING)
+        self._log = rclpy.logging.get_logger(name)
+
+    def emit(self, record) -> None:
+        text = f"{record.name}: {record.getMessage()}"
+        (self._log.error if record.levelno >= logging.ERROR else self._log.warning)(text)
+
+
 def _build(node_class):
     """``node_class()`` on a thread, the main thread polling for a stop (a model build takes seconds and sits in
     numpy/scipy calls that a signal handler cannot interrupt).  Returns the node, or None after a stop request
@@ -112,9 +126,11 @@ def run(node_class, args=None) -> int:
     ``rclpy.init`` a signal is handled by :mod:`.startup` (exit 0).  A worker still busy ``STOP_WAIT`` s after
     the stop (a fit, a model build) is abandoned: the process then ends without the interpreter's
     finalisation.  The state file is written atomically, so abandoning a save loses that save only.
+    The core's warnings (e.g. unused mesh nodes dropped) are logged as the node's own (:class:`_ToRclpy`).
     """
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     startup.release()
+    logging.getLogger("cbc_ros").addHandler(_ToRclpy(node_class.NAME))
     node, code = None, 0
     try:
         node = _build(node_class)
