@@ -41,6 +41,27 @@ def test_files_meshio_rejects_are_mesh_errors_naming_file_and_reason(tmp_path, c
     assert out.out == out.err == "", "meshio's own printing is captured into the error"
 
 
+@pytest.mark.parametrize("name", ["gmsh1.msh", "gmsh1.txt"])
+def test_a_gmsh_1_file_is_named_with_how_to_convert_it(tmp_path, name):
+    """Issue 24, item 15: meshio's "Couldn't read file ... as either of ansys, gmsh" did not say the file is Gmsh 1
+    nor what to do; the command the message gives turns it into a file that loads."""
+    import shlex
+    import shutil
+    path = tmp_path / name
+    path.write_text(GMSH1)
+    with pytest.raises(MeshError) as err:
+        read_file(path)
+    text = str(err.value)
+    assert text.startswith(f"{path}: meshio cannot read it: a Gmsh 1 file ($NOD / $ELM sections, no $MeshFormat)")
+    command = text.split("convert it with `")[1].split("`")[0]
+    assert command == f"gmsh {path} -save -format msh22 -o {tmp_path / 'gmsh1.msh22.msh'}"
+    if shutil.which("gmsh") is None:
+        pytest.skip("no gmsh executable to try the conversion")
+    subprocess.run(shlex.split(command), capture_output=True, timeout=60, check=True)
+    mesh = load_mesh(tmp_path / "gmsh1.msh22.msh")
+    assert mesh.cells.shape == (1, 4) and mesh.n_nodes == 4
+
+
 @pytest.mark.parametrize("n", [200, 3000])
 def test_truncated_files_are_mesh_errors(tmp_path, n):
     path = tmp_path / "cut.vtu"

@@ -3,7 +3,9 @@
 meshio reports a file it cannot parse by printing to stdout and stderr and calling ``sys.exit(1)``; other
 readers raise whatever their parser raises (XML, zlib, index, unicode errors).  :func:`read_file` runs
 the reader with both streams captured and turns every one of those outcomes, ``SystemExit`` included,
-into a MeshError carrying meshio's own words; warnings of a successful read go to the log.
+into a MeshError carrying meshio's own words; warnings of a successful read go to the log.  A Gmsh 1 file
+(``$NOD`` / ``$ELM`` sections, no ``$MeshFormat``; meshio reads Gmsh 2.2 and 4.1 only) is named as such, with
+the gmsh command that converts it.
 
 :func:`facet_nodes` and :func:`point_data_nodes` give node sets from a file's facet labels (the cell
 data of lower-dimensional cells, e.g. gmsh physical surfaces) and point-data arrays, for the node-set
@@ -40,15 +42,31 @@ def read_file(path):
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), _unwrapped():
             mesh = meshio.read(path)
     except SystemExit:
-        raise MeshError(f"{path}: meshio cannot read it: {_said(out, err) or 'no reader accepted it'}") from None
+        said = _said(out, err) or "no reader accepted it"
+        raise MeshError(f"{path}: meshio cannot read it: {_gmsh1(path, said) or said}") from None
     except Exception as exc:  # noqa: BLE001  (every parser error is a bad file to the caller)
-        said = _said(out, err)
-        raise MeshError(f"{path}: meshio cannot read it: {type(exc).__name__}: {exc}"
-                        + (f" ({said})" if said else "")) from None
+        said = f"{type(exc).__name__}: {exc}" + (f" ({_said(out, err)})" if _said(out, err) else "")
+        raise MeshError(f"{path}: meshio cannot read it: {_gmsh1(path, said) or said}") from None
     said = _said(out, err)
     if said:
         log.warning("%s: meshio: %s", path, said)
     return mesh
+
+
+def _gmsh1(path: Path, said: str) -> str:
+    """The reason to give for a Gmsh 1 file that meshio refused (``said``), or "" for any other file."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(1 << 16)
+    except OSError:
+        return ""
+    lines = {line.strip() for line in head.splitlines()}
+    if not lines & {b"$NOD", b"$ELM"} or b"$MeshFormat" in lines:
+        return ""
+    out = path.with_name(f"{path.stem}.msh22.msh")
+    return (f"a Gmsh 1 file ($NOD / $ELM sections, no $MeshFormat), which meshio does not read (it reads Gmsh 2.2 "
+            f"and 4.1); convert it with `gmsh {path} -save -format msh22 -o {out}` (`pip install gmsh` has the "
+            f"executable) and use that file (meshio said: {said})")
 
 
 def load_mesh(path, scale: float = 1.0, label_key: str | None = None, orient: bool = False) -> Mesh:
