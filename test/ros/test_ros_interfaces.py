@@ -209,4 +209,4 @@ def test_a_failed_state_file_write_is_counted_and_reported(h, tmp_path):
     assert h.spin_until(lambda: _status(arrays, name) is not None)
     status = _status(arrays, name)
     assert status.level == DiagnosticStatus.WARN and "state file write" in status.message
-    assert {kv.key: kv.value for kv in status.values}["persistence_errors"] == "1"
+    assert {kv.key: kv.value for kv in status.values}["persistence_errors"] == "2"      # the journal append, the save

@@ -53,8 +53,7 @@ class FitLoop:
         self.stamp = None if stamp is None else tuple(stamp)     # the newest stamp taken in (None: none yet)
         self.n_dropped = 0                       # observations rolled back because their fit failed
         self.persist_error = None                # the last save's failure (None: the file is current)
-        self.n_saves = self.n_persist_errors = 0     # n_persist_errors: batches whose journal or save failed
-        self._failed = False
+        self.n_saves = self.n_persist_errors = 0     # n_persist_errors: failed journal appends and saves
         self.last_save_s = None                  # duration of the last good save
 
     def handle(self, items) -> None:
@@ -118,7 +117,6 @@ class FitLoop:
         return kept
 
     def _take(self, pending) -> None:
-        self._failed = False
         self.included = max([self.included] + [it[4] for it in pending if len(it) > 4])
         pending = self._admitted(pending)
         if not pending:
@@ -148,7 +146,7 @@ class FitLoop:
             state.save(self._path, comp, self.estimator, stamp, self.included)
         except Exception as exc:  # noqa: BLE001  (a full disk must not stop the estimator)
             self.persist_error = f"{type(exc).__name__}: {exc}"
-            self._count_failure()
+            self.n_persist_errors += 1
             self._log.error(f"estimate published but not saved to {self._path}: {self.persist_error}; a restart "
                             "would go back to the last saved estimate")
             return
@@ -160,11 +158,6 @@ class FitLoop:
                 self._log.warning(f"journal {self.journal.path} not compacted: {type(exc).__name__}: {exc}")
         self.n_saves += 1
         self.last_save_s = time.monotonic() - t0
-
-    def _count_failure(self) -> None:
-        if not self._failed:
-            self.n_persist_errors += 1
-        self._failed = True
 
     def status(self) -> dict:
         """Fields for the node's ~/status."""
