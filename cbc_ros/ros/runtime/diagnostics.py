@@ -4,7 +4,8 @@ diagnostic_aggregator) read it: one DiagnosticStatus per node every ``diagnostic
 Status ``name`` ``<node's fully qualified name without the leading slash>: <task>``, ``hardware_id`` the
 frame id, ``level`` OK or WARN, a one-line ``message`` and string ``values`` (key/value); the keys of each
 node are listed in docs/interfaces.md and built by :func:`server_status`, :func:`estimator_status` and
-:func:`scanner_status` from the node's counters.
+:func:`scanner_status` from the node's counters.  The period is wall-clock time (a steady timer), so the reports
+go on under ``use_sim_time`` without ``/clock``; the header stamp and the ages are the node's clock.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Header
 
 from .params import Spec
+from .plumbing import wall_timer
 
 DIAGNOSTICS = Spec("diagnostics_period", 1.0, "s between health reports on /diagnostics "
                    "(diagnostic_msgs/DiagnosticArray); 0: none", 0.0, 3600.0)
@@ -34,7 +36,7 @@ def attach(node, period: float, collect):
         status = DiagnosticStatus(level=level, name=f"{name}: {task}", message=message, hardware_id=frame,
                                   values=[KeyValue(key=k, value=_text(v)) for k, v in values.items()])
         pub.publish(DiagnosticArray(header=_header(node), status=[status]))
-    return node.create_timer(period, publish)
+    return wall_timer(node, period, publish)
 
 
 def _header(node):

@@ -1,4 +1,5 @@
-"""Node plumbing shared by the executables: a background batch worker, QoS profiles and ``main``."""
+"""Node plumbing shared by the executables: a background batch worker, QoS profiles, wall-clock timers and
+``main``."""
 from __future__ import annotations
 
 import logging
@@ -8,6 +9,7 @@ import threading
 import rclpy
 import rclpy.logging
 from rclpy.exceptions import ParameterException
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
@@ -24,6 +26,13 @@ _STOP = object()
 _POLL = 0.1           # s: longest wait of the spin loop before it looks at the stop flag again
 _BUILD_POLL = 0.05    # s: the same while the node is built
 STOP_WAIT = 0.3       # s: how long a stop waits for a worker's current batch
+
+
+def wall_timer(node, period: float, callback):
+    """``node.create_timer`` on the steady (wall) clock: it fires every ``period`` s also under
+    ``use_sim_time:=true`` with no ``/clock`` publisher, where a timer on the node's own clock never fires.  For
+    health and display (``/diagnostics``, the marker), never for simulated time."""
+    return node.create_timer(period, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
 
 class BatchWorker:

@@ -14,7 +14,7 @@ from ..msgs.marker import deformation_marker, surface_triangles
 from ..msgs.roi_cloud import roi_from_cloud, roi_to_cloud
 from ..msgs.rules import MessageError
 from .params import Spec
-from .plumbing import LATCHED
+from .plumbing import LATCHED, wall_timer
 
 #: Reliable, volatile, depth 1: a slow viewer gets the newest surface, not a backlog.
 QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
@@ -53,7 +53,8 @@ class MarkerPublisher:
 
     Building one costs milliseconds (a Point per triangle corner: ~10 ms for the 3D phantom's 528
     triangles), so with ``period`` > 0 only the newest answer's marker is sent, by a timer, at most once per
-    ``period`` s (a viewer's rate); ``period`` 0: after every answer.
+    ``period`` s of wall-clock time (a viewer's rate; also under ``use_sim_time`` without ``/clock``); ``period``
+    0: after every answer.
     """
 
     def __init__(self, node, mesh, period: float = 0.1, topic: str = "deformation_marker"):
@@ -61,7 +62,7 @@ class MarkerPublisher:
         self._pub = node.create_publisher(Marker, topic, QOS)
         self._pending = None                       # (header, u) of the newest answer not drawn yet
         self.n_sent = 0
-        self._timer = node.create_timer(period, self._flush) if period > 0 else None
+        self._timer = wall_timer(node, period, self._flush) if period > 0 else None
 
     def publish(self, header, u) -> bool:
         """Draw ``u`` (n, d) with ``header`` (now, or at the next tick); False when nobody listens."""
