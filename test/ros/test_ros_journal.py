@@ -1,6 +1,7 @@
 """The observation journal across restarts (issue 24): nothing journaled is lost, nothing is replayed twice."""
 from __future__ import annotations
 
+import os
 from types import SimpleNamespace
 
 import numpy as np
@@ -196,3 +197,37 @@ def test_a_save_drops_the_journal_up_to_what_it_includes_only(tmp_path):
     np.testing.assert_array_equal(records[0][1], record(2)[0])
     j.drop_through(4)
     assert not (tmp_path / "state.json.journal").exists()
+
+
+def test_the_worker_fsyncs_the_journal_before_a_fit(tmp_path):
+    """Item 3: the callback's append is a write (no fsync: 0.1 ms instead of 3 ms per observation); the worker
+    fsyncs the journal once per batch, before the fit."""
+    from cbc_ros.ros.runtime.fit_loop import FitLoop
+    events = []
+
+    class Spy(Journal):
+        def sync(self):
+            events.append("sync")
+            super().sync()
+
+    class Est:
+        n_observations = 0
+
+        def admit(self, obs):
+            pass
+
+        def update(self, *args):
+            events.append("update")
+
+        def estimate(self):
+            raise ValueError("no estimate: this test stops at the fit")
+
+        state = load_state = lambda self, *a: None                 # noqa: E731
+
+    log = SimpleNamespace(info=lambda *a, **k: None, error=lambda *a, **k: None)
+    loop = FitLoop(Est(), "", lambda *a: None, log, journal=Spy(str(tmp_path / "s.json")))
+    obs = SimpleNamespace(u=record(0)[0], manipulated=np.array([224]), layout=None, sigma=None)
+    seq = loop.accept(obs, (1, 0))
+    assert seq == 1 and events == [] and os.path.getsize(tmp_path / "s.json.journal") > 0
+    loop.handle([("obs", obs, (1, 0), True, seq)])
+    assert events[:2] == ["sync", "update"]

@@ -11,7 +11,8 @@ to the state file (:mod:`.state`, atomic and fsynced) and only then published, s
 uses is always on disk.  A failed save is reported as what it is ("estimate published but not saved"), kept in
 ``persist_error`` (None after the next good save) and does not stop the publication.
 The node journals each observation when it accepts it (:meth:`FitLoop.accept`, :mod:`.journal`), so that what
-was accepted survives a crash while it waits or is fitted; the items carry its journal seq, a save records the
+was accepted survives a crash while it waits or is fitted (written at once, fsynced before the batch's fit);
+the items carry its journal seq, a save records the
 largest seq its estimate includes (``journal_seq``) and drops the journal up to it, the records accepted
 meanwhile stay.  Before the fit, each observation the node could not yet
 check against the estimator (the padding model counts its unknowns only once its basis is built, on this
@@ -79,7 +80,8 @@ class FitLoop:
         if self.journal is None:
             return 0
         try:
-            return self.journal.append([(obs.u, obs.manipulated, stamp, partial_layout(obs), obs.sigma)])
+            return self.journal.append([(obs.u, obs.manipulated, stamp, partial_layout(obs), obs.sigma)],
+                                       durable=False)
         except Exception as exc:  # noqa: BLE001  (the fit goes on; the state file still follows it)
             self.persist_error = f"journal: {type(exc).__name__}: {exc}"
             self.n_persist_errors += 1
@@ -117,6 +119,7 @@ class FitLoop:
         return kept
 
     def _take(self, pending) -> None:
+        self._sync()
         self.included = max([self.included] + [it[4] for it in pending if len(it) > 4])
         pending = self._admitted(pending)
         if not pending:
@@ -137,6 +140,17 @@ class FitLoop:
         self._publish(out.estimate, stamp)
         self._log.info(f"estimate of {self.estimator.n_observations} observation(s) published (stamp {list(stamp)}, "
                        f"fit {fit_s:.2f} s)", throttle_duration_sec=1.0)
+
+    def _sync(self) -> None:
+        """fsync the journal's records of this batch (written, not yet fsynced, by :meth:`accept`)."""
+        if self.journal is None:
+            return
+        try:
+            self.journal.sync()
+        except OSError as exc:  # the fit goes on; the state file still follows it
+            self.persist_error = f"journal: {type(exc).__name__}: {exc}"
+            self.n_persist_errors += 1
+            self._log.error(f"journal {self.journal.path} not synced to disk: {self.persist_error}")
 
     def _save(self, comp, stamp) -> None:
         if not self._path:

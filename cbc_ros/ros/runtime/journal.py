@@ -2,8 +2,10 @@
 
 A fit takes seconds in 3D (the first one, with the padding basis build, about 11 s after the first scan), and
 the state file is only written after it.  So that a crash meanwhile loses nothing that was accepted, every
-observation is appended to ``<state_file>.journal`` (binary, fsynced) when the node accepts it (in the
-subscription callback, after validation), also while it waits behind the worker (the padding warm-up, a fit).
+observation is appended to ``<state_file>.journal`` (binary) when the node accepts it (in the subscription
+callback, after validation; written, so that a signal or kill -9 loses nothing: about 0.1 ms), also while it
+waits behind the worker (the padding warm-up, a fit); the worker fsyncs the journal before each fit (3-10 ms
+here, so once per batch rather than per observation), so that a power loss loses nothing fitted either.
 A good save of the state file records in ``meta.journal_seq`` the last sequence number its estimate includes
 and drops the records up to it (:meth:`Journal.drop_through`: the records accepted during the fit stay).
 At start-up the records newer than the saved ``journal_seq`` are replayed into the estimator and fitted.
@@ -49,14 +51,27 @@ class Journal:
         self.seq = 0                               # the last sequence number written (or saved)
         self._lock = threading.Lock()
 
-    def append(self, batch) -> int:
-        """Append ``batch`` durably; returns its last seq.  Items: ``(u (n, d), manipulated, stamp)``, or
+    def append(self, batch, durable: bool = True) -> int:
+        """Append ``batch``; returns its last seq.  Items: ``(u (n, d), manipulated, stamp)``, or
         ``(u (q, d), manipulated, stamp, layout, sigma)`` with ``layout`` None for the full field (u (n, d))
-        and ``sigma`` None or (q,) m."""
+        and ``sigma`` None or (q,) m.  ``durable``: fsynced before it returns; else written (in the OS, so a
+        signal or kill -9 of the process loses nothing) and fsynced by the next :meth:`sync`."""
         with self._lock:
-            return self._append(batch)
+            return self._append(batch, durable)
 
-    def _append(self, batch) -> int:
+    def sync(self) -> None:
+        """fsync what was appended without ``durable`` (a power loss then loses nothing of it either)."""
+        with self._lock:
+            try:
+                fd = os.open(self.path, os.O_RDONLY)
+            except (FileNotFoundError, NotADirectoryError):     # nothing appended (or the append failed: counted)
+                return
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+
+    def _append(self, batch, durable: bool) -> int:
         chunks = []
         for item in batch:
             u, manipulated, stamp = item[:3]
@@ -84,7 +99,8 @@ class Journal:
         with open(self.path, "ab") as fh:
             fh.write(b"".join(chunks))
             fh.flush()
-            os.fsync(fh.fileno())
+            if durable:
+                os.fsync(fh.fileno())
         return self.seq
 
     def clear(self) -> None:
