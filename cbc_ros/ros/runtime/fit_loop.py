@@ -11,13 +11,12 @@ to the state file (:mod:`.state`, atomic and fsynced) and only then published, s
 uses is always on disk.  A failed save is reported as what it is ("estimate published but not saved"), kept in
 ``persist_error`` (None after the next good save) and does not stop the publication.
 The node journals each observation when it accepts it (:meth:`FitLoop.accept`, :mod:`.journal`), so that what
-was accepted survives a crash while it waits or is fitted (written at once, fsynced before the batch's fit);
-the items carry its journal seq, a save records the
-largest seq its estimate includes (``journal_seq``) and drops the journal up to it, the records accepted
-meanwhile stay.  Before the fit, each observation the node could not yet
-check against the estimator (the padding model counts its unknowns only once its basis is built, on this
-thread) goes through the estimator's ``admit``: one it cannot take is rejected (``reject(reason)``, the node
-counts and logs it) and changes nothing.
+was accepted survives a crash while it waits or is fitted (written at once, fsynced before the batch's fit).
+The items carry their journal seq; a save records the largest seq its estimate includes (``journal_seq``) and
+drops the journal up to it, so the records accepted meanwhile stay.  Before the fit, each observation the node
+could not yet check against the estimator (the padding model counts its unknowns only once its basis is built,
+on this thread) goes through the estimator's ``admit``: one it cannot take is rejected (``reject(reason)``, the
+node counts and logs it) and changes nothing.
 """
 from __future__ import annotations
 
