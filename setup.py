@@ -6,6 +6,7 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = 'cbc_ros'
+NODES = ('compliance_estimator', 'deformation_server', 'phantom_scanner')
 
 setup(
     name=PACKAGE,
@@ -24,11 +25,8 @@ setup(
     maintainer_email='cbc-ros-dev@example.com',
     description='Compliance boundary conditions for ROI soft-tissue FEM, with ROS 2 Jazzy nodes.',
     license='Apache-2.0',
-    entry_points={
-        'console_scripts': [
-            'compliance_estimator = cbc_ros.ros.nodes.compliance_estimator:main',
-            'deformation_server = cbc_ros.ros.nodes.deformation_server:main',
-            'phantom_scanner = cbc_ros.ros.nodes.phantom_scanner:main',
-        ],
-    },
+    # Scripts, not console_scripts: a console script runs site and importlib.metadata (about 100 ms)
+    # before the package's first line, and a SIGINT meanwhile ended it with a traceback
+    # (cbc_ros/ros/runtime/startup.py).  Each bin/<node> calls cbc_ros.ros.nodes.<node>:main.
+    scripts=['bin/' + node for node in NODES],
 )

@@ -72,12 +72,16 @@ def test_setup_py_installs_index_marker_manifest_config_and_meshes(setup_kwargs)
     assert data['share/' + NAME + '/meshes'] == meshes
 
 
-def test_console_scripts_are_the_nodes_main_functions(setup_kwargs):
-    scripts = {}
-    for spec in setup_kwargs['entry_points']['console_scripts']:
-        name, target = (part.strip() for part in spec.split('='))
-        scripts[name] = target
-    assert scripts == {node: f'{NAME}.ros.nodes.{node}:main' for node in NODES}
+def test_executables_are_scripts_that_run_the_nodes_main_functions(setup_kwargs):
+    """bin/<node>: a shell script (copied as it is, also by --symlink-install) starting python3 -S on
+    cbc_ros.ros.nodes.<node>.main (issue 24 item 11: no console script's 100 ms before the first line)."""
+    assert 'console_scripts' not in setup_kwargs.get('entry_points', {})
+    assert sorted(setup_kwargs['scripts']) == sorted('bin/' + node for node in NODES)
+    for node in NODES:
+        text = (ROOT / 'bin' / node).read_text()
+        assert text.startswith('#!/bin/sh\n') and ' -S -c ' in text, node
+        assert f'from {NAME}.ros.nodes.{node} import main' in text, node
+        assert (ROOT / 'bin' / node).stat().st_mode & 0o111, f'bin/{node} is not executable'
 
 
 def test_setup_cfg_puts_scripts_where_ros2_run_looks():

@@ -212,10 +212,17 @@ def test_partial_scans_feed_the_default_estimator_to_a_published_estimate(h, tmp
             p.stop(signal.SIGKILL)
 
 
+def _signal_mask(pid: int, field: str, sig: int) -> bool:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:                             # gone already
+        return False
+    mask = int(next(line.split()[1] for line in status.splitlines() if line.startswith(field + ":")), 16)
+    return bool(mask >> (sig - 1) & 1)
+
+
 def _catches_sigterm(pid: int) -> bool:
-    status = Path(f"/proc/{pid}/status").read_text()
-    mask = int(next(line.split()[1] for line in status.splitlines() if line.startswith("SigCgt:")), 16)
-    return bool(mask >> (signal.SIGTERM - 1) & 1)
+    return _signal_mask(pid, "SigCgt", signal.SIGTERM)
 
 
 def _rclpy_loaded(pid: int) -> bool:
@@ -259,6 +266,28 @@ def test_a_signal_at_any_moment_of_start_up_ends_the_process_cleanly(tmp_path, n
         assert code == 0, f"{name}, {sig.name} after {delay} s: exit {code}\n{err}"
         assert "Traceback" not in err and "Exception ignored" not in err, err
         assert took < 3.0, f"{name}, {sig.name} after {delay} s: {took:.2f} s to stop"
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs /proc (Linux)")
+@pytest.mark.parametrize("name", ["compliance_estimator", "deformation_server", "phantom_scanner"])
+def test_sigint_in_the_first_100_ms_exits_0_without_a_traceback(tmp_path, name):
+    """SIGINT at once and 5 to 100 ms after the executable's first line (during site and the imports):
+    exit 0, no traceback (issue 24 item 11: exit -2 with a KeyboardInterrupt traceback).  The first line
+    holds SIGINT and SIGTERM (SigBlk); what comes before it is the interpreter's own start."""
+    params = tmp_path / "params.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    persist: false\n")
+    for delay in (0.0, 0.005, 0.01, 0.025, 0.05, 0.075, 0.1):
+        proc = Proc(name, params, tmp_path)
+        deadline = time.monotonic() + 10
+        while (proc.popen.poll() is None and not _signal_mask(proc.popen.pid, "SigBlk", signal.SIGINT)
+               and not _rclpy_loaded(proc.popen.pid) and time.monotonic() < deadline):
+            time.sleep(0.0002)
+        held = _signal_mask(proc.popen.pid, "SigBlk", signal.SIGINT) and not _rclpy_loaded(proc.popen.pid)
+        time.sleep(delay)                      # a moment in the process' life, not a wait for a condition
+        code, err = proc.stop(signal.SIGINT)
+        assert held, f"{name}: SIGINT was not held from the first line\n{err}"
+        assert code == 0, f"{name}, SIGINT {delay} s after the first line: exit {code}\n{err}"
+        assert "Traceback" not in err and "Exception ignored" not in err, err
 
 
 def test_kill_9_loops_around_the_saves_never_lose_the_saved_estimate(h, tmp_path):

@@ -17,6 +17,8 @@ def main(args=None):
 
 
 def __getattr__(name):
+    if name.startswith("__"):   # the import system asks for __path__ on `from ... import main`: not a node name
+        raise AttributeError(name)
     from . import scanner_node
     return getattr(scanner_node, name)
 

@@ -8,6 +8,13 @@ a flag, :func:`stop_requested`, which :func:`cbc_ros.ros.runtime.plumbing.run` p
 built on a thread, every 0.1 s while it spins).  rclpy's own handlers are not used: with them, about one
 SIGTERM in eight (measured: 1 of 8 runs of the process test, on an idle machine) left the server blocked
 in ``rclpy.spin`` with its context never shut down.
+
+The installed executables (``bin/<node>``, shell scripts) start ``python3 -S`` whose first line blocks
+SIGINT and SIGTERM and only then runs ``site``; :func:`guard` unblocks them, so one that came meanwhile is
+delivered to its handler and ends the process with 0.  A console script ran ``site`` (the ROS wheels'
+bootstrapper imports pathlib) and ``importlib.metadata`` first, about 100 ms in which a SIGINT printed a
+``KeyboardInterrupt`` traceback.  Before the first line (the interpreter's own start, 20-30 ms here) the
+kernel's default stands: the process ends by the signal (-2, -15) without a word.
 """
 from __future__ import annotations
 
@@ -20,6 +27,7 @@ import sys
 # setting of these variables wins.
 _BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
+_STOP = {signal.SIGINT, signal.SIGTERM}
 _state = {"armed": False, "stop": False}
 
 
@@ -52,6 +60,8 @@ def guard() -> None:
     _state["armed"] = True
     signal.signal(signal.SIGTERM, _on_early)
     signal.signal(signal.SIGINT, _on_early)
+    if hasattr(signal, "pthread_sigmask"):   # the executables in bin/ hold both from their first line
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP)
 
 
 def release() -> None:
