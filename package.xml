@@ -23,11 +23,15 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-meshio</exec_depend>
+  <!-- launch/demo.launch.py (ros2 launch cbc_ros demo.launch.py) -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <!-- Optional, so not declared: python3-pyamg (Debian/Ubuntu package) speeds up full models above
        core.solve.DIRECT_MAX_DOFS free DOFs (AMG-preconditioned CG; without it the core's own two-level CG).
        rosdistro has no rosdep key for it, and format 3 has no optional dependency tag. -->
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>launch_testing</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -45,6 +45,8 @@ def test_package_xml_is_a_valid_format_3_ament_python_package(package):
 def test_package_xml_declares_run_and_test_dependencies(package):
     assert EXEC_DEPENDS <= {dep.name for dep in package.exec_depends}
     assert 'python3-pytest' in {dep.name for dep in package.test_depends}
+    assert {'launch', 'launch_ros'} <= {dep.name for dep in package.exec_depends}
+    assert 'launch_testing' in {dep.name for dep in package.test_depends}
 
 
 def test_setup_py_agrees_with_package_xml(package, setup_kwargs):
@@ -70,6 +72,7 @@ def test_setup_py_installs_index_marker_manifest_config_and_meshes(setup_kwargs)
     meshes = sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / 'meshes').glob('*')
                     if p.is_file() and not p.name.startswith('.'))
     assert data['share/' + NAME + '/meshes'] == meshes
+    assert data['share/' + NAME + '/launch'] == ['launch/demo.launch.py']
 
 
 def test_executables_are_scripts_that_run_the_nodes_main_functions(setup_kwargs):
@@ -118,3 +121,35 @@ def test_colcon_install_space_is_an_ament_package():
     assert (prefix / 'share' / NAME / 'package.xml').is_file()
     installed = {p.name for p in (prefix / 'lib' / NAME).iterdir()}
     assert NODES <= installed
+
+
+LAUNCH = ROOT / 'launch' / 'demo.launch.py'
+
+
+def _launch_calls(tree, name):
+    """The keyword arguments of every call of ``name`` in ``tree``: literals, and module-level constants
+    by their value."""
+    consts = {t.id: n.value.value for n in tree.body if isinstance(n, ast.Assign) and isinstance(n.value, ast.Constant)
+              for t in n.targets if isinstance(t, ast.Name)}
+    value = lambda v: v.value if isinstance(v, ast.Constant) else consts.get(getattr(v, 'id', None))  # noqa: E731
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and getattr(node.func, 'id', None) == name:
+            yield {kw.arg: value(kw.value) for kw in node.keywords if value(kw.value) is not None}
+
+
+def test_demo_launch_file_uses_launch_names_only_and_starts_the_three_nodes(setup_kwargs):
+    """launch_ros is not installable here: the file parses, imports only launch / launch_ros, defines
+    generate_launch_description, and its Nodes name declared executables and existing parameter files."""
+    tree = ast.parse(LAUNCH.read_text(), filename=str(LAUNCH))
+    roots = {m.split('.')[0] for m in _imported_roots(LAUNCH)}
+    assert roots == {'launch', 'launch_ros'}, roots
+    assert 'generate_launch_description' in {f.name for f in tree.body if isinstance(f, ast.FunctionDef)}
+    nodes = list(_launch_calls(tree, 'Node'))
+    declared = {Path(s).name for s in setup_kwargs['scripts']}
+    assert sorted(n['executable'] for n in nodes) == sorted(NODES) and set(NODES) <= declared
+    assert all(n['package'] == NAME for n in nodes)
+    defaults = {a['default_value'] for a in _launch_calls(tree, 'DeclareLaunchArgument') if 'default_value' in a}
+    assert 'pelvis' in defaults
+    for suffix in ('.yaml', '_roi.yaml'):                  # _config(scene, suffix) with scene := pelvis
+        assert (ROOT / 'config' / ('pelvis' + suffix)).is_file()
+        assert f"_config(scene, '{suffix}')" in LAUNCH.read_text()
