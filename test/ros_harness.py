@@ -15,11 +15,12 @@ from rclpy.parameter import Parameter
 # 60 mm cube at 10 mm, bottom fixed; ROI the upper half of a central 40 x 40 mm column: 100 nodes.
 SMALL = {"scene.box_lengths": [0.06, 0.06, 0.06], "scene.box_divisions": [6, 6, 6],
          "scene.roi_box": [0.01, 0.01, 0.03, 0.05, 0.05, 0.06], "palpation_points": [0.03, 0.03, 0.06],
-         "frame_id": "roi", "estimator": "equation_error", "model": "diag"}
+         "frame_id": "roi", "estimator": "equation_error", "model": "diag",
+         "estimator_node": ""}                  # the tests' own nodes publish compliance to the server
 # 40 mm cube at 10 mm; ROI a 20 mm cube at the top centre: 27 nodes (output-error fits in well under 1 s).
 TINY = {"scene.box_lengths": [0.04, 0.04, 0.04], "scene.box_divisions": [4, 4, 4],
         "scene.roi_box": [0.01, 0.01, 0.02, 0.03, 0.03, 0.04], "palpation_points": [0.02, 0.02, 0.04],
-        "frame_id": "roi"}
+        "frame_id": "roi", "estimator_node": ""}
 
 
 def overrides(*dicts, **extra) -> list:

@@ -6,7 +6,9 @@ Topics: ``compliance`` (sub, transient local; only with boundary 'cbc'), ``force
 (pub, the newest answer at most every ``marker_period`` s, while subscribed: :mod:`cbc_ros.ros.msgs.marker`),
 ``/diagnostics`` (:mod:`cbc_ros.ros.runtime.diagnostics`).  A query that cannot be answered gets one warning
 naming the reason and an empty deformation cloud with its stamp.
-A compliance that cannot be used gets one warning and is dropped; the model in use stays.
+A compliance that cannot be used gets one warning and is dropped; the model in use stays.  Compliance is
+adopted only while ``estimator_node`` is the topic's only publisher (:mod:`cbc_ros.ros.runtime.provenance`)
+and rebuilt at most ``max_rebuild_rate`` times a second (:mod:`cbc_ros.ros.runtime.rebuild`).
 Parameter ``model`` picks the layout of the compliance topic, as the estimator's: 'padding' (default;
 :mod:`cbc_ros.ros.msgs.padding_cloud`: the padding basis is rebuilt from this ROI on the model-build worker,
 once, at start-up) or node-wise springs 'diag' / 'block'
@@ -45,7 +47,9 @@ from ..runtime import diagnostics
 from ..runtime.bounds import PARAMS as BOUNDS, Bounds
 from ..runtime.overload import LossMeter
 from ..runtime.params import FLOAT_TYPE, MODELS, SCENE, SNAP, Spec, choice, declare, float_type, follow, scene_config
-from ..runtime.plumbing import LATCHED, RELIABLE, BatchWorker
+from ..runtime.plumbing import LATCHED, RELIABLE, BatchWorker, wall_timer
+from ..runtime.provenance import foreign_publishers
+from ..runtime.rebuild import RebuildGate
 from ..runtime.publishers import MARKER, MARKER_PERIOD, MarkerPublisher, publish_roi
 
 PARAMS = [
@@ -55,6 +59,10 @@ PARAMS = [
     Spec("free_set", "skin", "boundary 'all': the node set left free (every other ROI surface node is fixed)"),
     Spec("precompute_mib", PRECOMPUTE_BYTES / 2**20, "MiB: largest ROI response matrix built with each model "
          "(force queries then cost one small product; 0: never, every force query is a sparse solve)", 0.0, 1e6),
+    Spec("max_rebuild_rate", 2.0, "Hz: most models built a second from received compliance; one arriving sooner "
+         "waits, and only the newest waiting one is built (0: no limit)", 0.0, 1e3),
+    Spec("estimator_node", "compliance_estimator", "the node whose compliance is adopted (a name in this "
+         "namespace, or /ns/name): while another node publishes on compliance, every one is dropped; '': any"),
     SNAP, FLOAT_TYPE, MARKER, MARKER_PERIOD, diagnostics.DIAGNOSTICS,
 ]
 
@@ -92,7 +100,8 @@ class DeformationServer(Node):
         self._packer = DeformationPacker(self.roi.mesh.points, self._dtype)
         self._marker = MarkerPublisher(self, self.roi.mesh, p["marker_period"]) if p["marker"] else None
         self.model = None                        # replaced whole, never mutated
-        self.n_received = self.n_rejected = 0
+        self.n_received = self.n_rejected = self.n_foreign = 0
+        self._gate, self._estimator = RebuildGate(p["max_rebuild_rate"]), p["estimator_node"]
         self.estimate_reset = False
         self._pub = self.create_publisher(PointCloud2, "deformation", RELIABLE)
         self.meter = LossMeter(self.get_logger())
@@ -100,7 +109,9 @@ class DeformationServer(Node):
         if self.boundary == "cbc":
             if self._model_name == "padding":
                 self._worker.put(_WARM)           # the padding basis (seconds in 3D), before the first estimate
-            self.create_subscription(PointCloud2, "compliance", self._on_compliance, LATCHED)  # depth 1: newest wins
+            self._comp_sub = self.create_subscription(PointCloud2, "compliance", self._on_compliance, LATCHED)
+            if self._gate.interval:
+                wall_timer(self, min(self._gate.interval, 0.1), self._on_rebuild_due)
         else:
             kw = conventional_boundary(self.roi, self.boundary, p["free_set"])
             self.model = Model(RoiSolver(self.roi, **kw, precompute_bytes=self._precompute), 1, self.boundary)
@@ -115,6 +126,13 @@ class DeformationServer(Node):
 
     def _on_compliance(self, msg):
         self.n_received += 1
+        foreign = foreign_publishers(self, self._comp_sub.topic_name, self._estimator)
+        if foreign:
+            self.n_foreign += 1
+            self.get_logger().warning(f"compliance dropped, model unchanged: {', '.join(foreign)} publish(es) on "
+                                      f"{self._comp_sub.topic_name} besides estimator_node {self._estimator!r}",
+                                      throttle_duration_sec=5)
+            return
         try:
             if self._model_name == "padding":     # checked here; the basis is matched on the worker
                 comp = padding_from_cloud(msg, self.roi, self._frame, allow_empty=True)
@@ -125,7 +143,11 @@ class DeformationServer(Node):
             self.n_rejected += 1
             self.get_logger().warning(f"compliance dropped, model unchanged: {type(exc).__name__}: {exc}")
             return
-        self._worker.put(comp)                    # None (a reset) too: in order with the estimates
+        if self._gate.offer(comp, time.monotonic()):   # None (a reset) too: in order with the estimates
+            self._worker.put(comp)
+
+    def _on_rebuild_due(self):
+        self._gate.due(time.monotonic(), self._worker.put)   # the newest compliance held back by max_rebuild_rate
 
     def _build(self, items):
         if any(i is _WARM for i in items):
@@ -205,12 +227,19 @@ class DeformationServer(Node):
         response.message = json.dumps({"boundary": self.boundary, "version": model.version if model else 0,
                                        "stamp": stamp, "estimate_reset": self.estimate_reset,
                                        "received": self.n_received, "rejected": self.n_rejected,
+                                       "foreign": self.n_foreign, **self._gate.status(),
                                        **self.meter.status()})
         return response
 
     def wait_idle(self, timeout=None) -> bool:
-        """Block until every accepted compliance (or reset) is handled (tests, scripts)."""
-        return self._worker.wait_idle(timeout)
+        """Block until every accepted compliance (or reset) is handled, one held back by ``max_rebuild_rate``
+        included (tests, scripts; the node must be spun meanwhile for that one)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self._gate.pending:
+            if deadline is not None and time.monotonic() >= deadline:
+                return False
+            time.sleep(0.01)
+        return self._worker.wait_idle(None if deadline is None else max(0.0, deadline - time.monotonic()))
 
     def destroy_node(self):
         """Stop the worker, then destroy the node."""

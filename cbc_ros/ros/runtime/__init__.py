@@ -7,6 +7,7 @@
 - :mod:`.fit_loop`: the estimator's fits on its worker; :mod:`.bounds`: plausibility bounds of messages;
   :mod:`.overload`: lost-message counting; :mod:`.diagnostics`: ``/diagnostics``
 - :mod:`.publishers`: the latched ``roi`` cloud and the deformation marker
+- :mod:`.rebuild`: the server's rebuild rate limit; :mod:`.provenance`: whose compliance it adopts
 
 May import rclpy, :mod:`cbc_ros.ros.msgs` and :mod:`cbc_ros.core`; never the nodes.
 """

@@ -79,7 +79,8 @@ def server_status(node):
     stamp = list(model.stamp) if model and model.stamp is not None else None
     values = {"boundary": node.boundary, "model_version": model.version if model else 0,
               "estimate_stamp": stamp and f"{stamp[0]}.{stamp[1]:09d}", "estimate_age_s": age(node, stamp),
-              "estimate_reset": node.estimate_reset, **_counts(node)}
+              "estimate_reset": node.estimate_reset, **_counts(node), "foreign": node.n_foreign,
+              **node._gate.status()}
     if model is None:
         return "model", WARN, "no compliance estimate yet: queries are rejected", values
     if node.estimate_reset:
