@@ -72,8 +72,10 @@ class OutputErrorEstimator:
         self._prior.reset()
 
     def admit(self, obs: Observation) -> None:
-        """Raise ObservationError when ``obs`` has fewer informative values than the estimator's unknowns."""
+        """Raise ObservationError when ``obs`` has fewer informative values than the estimator's unknowns, or
+        would be one distinct layout too many for its probe set (:mod:`~cbc_ros.core.observations.stats`)."""
         require_information(self.roi, obs, self.n_unknowns, f"oe_{self.model}")
+        self.stats.check_room(obs)
 
     def update(self, u, manipulated=(), layout=None, sigma=None) -> None:
         """Add one observation (an :class:`Observation`, or its arrays; validated first: a rejected one
@@ -200,7 +202,7 @@ class OutputErrorEstimator:
         if state["estimator"] != "output_error" or state["model"] != self.model or \
                 not np.array_equal(np.asarray(state["nodes"], np.int64), self.nodes):
             raise ValueError("saved estimator state is for another model or interface node set")
-        stats = ObservationStats(self.roi)
+        stats = ObservationStats(self.roi, self.stats.max_layouts)
         stats.load_state(state["sets"], state["n_observations"])
         prior = EquationErrorEstimator(self.roi, self.model)
         prior.load_state(state["prior"])

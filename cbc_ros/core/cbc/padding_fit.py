@@ -105,8 +105,10 @@ class PaddingEstimator:
 
     def admit(self, obs: Observation) -> None:
         """Raise ObservationError when ``obs`` has fewer informative values than the estimator's moduli (a
-        partial observation builds the basis, if not yet built, to count them)."""
+        partial observation builds the basis, if not yet built, to count them), or when it would be one
+        distinct layout too many for its probe set (:mod:`~cbc_ros.core.observations.stats`)."""
         require_information(self.roi, obs, 0 if obs.layout.full else self.n_unknowns, "oe_padding")
+        self._stats.check_room(obs)
 
     def update(self, u, manipulated=(), layout=None, sigma=None) -> None:
         """Add one observation (an :class:`Observation`, or its arrays; validated first, all or nothing: a
@@ -263,7 +265,7 @@ class PaddingEstimator:
                 raise ValueError(f"padding estimator state lacks the field '{key}'")
         if state["estimator"] != "padding" or tuple(state["thicknesses"]) != self.thicknesses:
             raise ValueError("saved estimator state is for another estimator or padding thicknesses")
-        stats = ObservationStats(self.roi)
+        stats = ObservationStats(self.roi, self._stats.max_layouts)
         stats.load_state(state["sets"], state["n_observations"])
         self._stats = stats
 

@@ -1,5 +1,16 @@
 """Streamed statistics of observations, grouped by probe set, layout and weights (the output-error
-estimators' sufficient statistics: :mod:`.layout`, module docstring)."""
+estimators' sufficient statistics: :mod:`.layout`, module docstring).
+
+Each distinct layout (and weighting) of a probe set is one group, and every fit visits every group (the
+padding fit factorises one small matrix and keeps one reduction per group), so distinct layouts cost time
+and memory that identical ones do not: 1,000 marker layouts took one batch fit to 57 s and an estimator to
+4.6 GiB.  A probe set holds at most ``max_layouts`` groups (:data:`MAX_LAYOUTS`); an observation that would
+open one more is refused with an :class:`~.layout.ObservationError` naming the probe set and the cap, the
+statistics unchanged (merging is not possible: observations on different points share no statistics).
+The statistics then hold at most ``max_layouts`` times :meth:`ObservationStats.group_bytes_bound` bytes per
+probe set (:meth:`ObservationStats.nbytes` counts them), and a fit's cost per probe set is at most
+``max_layouts`` groups.
+"""
 from __future__ import annotations
 
 import hashlib
@@ -10,7 +21,10 @@ import scipy.sparse as sp
 from ..fem.locate import Locator
 from ..linalg.solve import node_dofs
 from ..scene.model import RoiModel
-from .layout import Layout, Observation, check_observation, full_layout, informative_rows, make_layout
+from .layout import (Layout, Observation, ObservationError, check_observation, full_layout, informative_rows,
+                     make_layout)
+
+MAX_LAYOUTS = 64     # distinct layouts (groups) held per probe set; a tracker with occlusions needs a few
 
 
 def group_key(obs: Observation) -> tuple:
@@ -31,6 +45,13 @@ class Group:
         q = manipulated.size * d
         self.G, self.H, self.yy, self.count = np.zeros((q, q)), np.zeros((rows.size * d, q)), 0.0, 0
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the group's arrays, its layout's included."""
+        W = self.layout.W
+        return sum(a.nbytes for a in (self.G, self.H, self.w, self.rows, self.layout.node, self.layout.points,
+                                      W.data, W.indices, W.indptr))
+
     def add(self, y: np.ndarray, g: np.ndarray) -> None:
         """Take in one observation's informative values ``y`` and probe displacements ``g``; all or nothing:
         ValueError, the group unchanged, if the sums would not be finite."""
@@ -49,8 +70,8 @@ class ObservationStats:
     """Streamed, grouped statistics of observations on ``roi`` (module docstring): :attr:`groups` maps
     :func:`group_key` to a :class:`Group`; observations without a probe count only."""
 
-    def __init__(self, roi: RoiModel):
-        self.roi = roi
+    def __init__(self, roi: RoiModel, max_layouts: int = MAX_LAYOUTS):
+        self.roi, self.max_layouts = roi, int(max_layouts)
         self.reset()
 
     def reset(self) -> None:
@@ -65,9 +86,39 @@ class ObservationStats:
             self.groups[group.key] = group
         self.n_observations += 1
 
-    def _group(self, obs: Observation, rows=None, keep: bool = True) -> Group:
-        """The group ``obs`` belongs to (made empty if new, and kept unless ``keep`` is false)."""
+    def check_room(self, obs: Observation) -> None:
+        """Raise ObservationError if ``obs`` would open a group beyond ``max_layouts`` for its probe set."""
+        if obs.manipulated.size:
+            self._room(group_key(obs))
+
+    def _room(self, key) -> None:
+        if key in self.groups:
+            return
+        held = sum(1 for k in self.groups if k[0] == key[0])
+        if held >= self.max_layouts:
+            raise ObservationError(f"probe set {list(key[0])} already holds {held} distinct observation layouts "
+                                   f"(max_layouts {self.max_layouts}): one with another layout is refused; observe "
+                                   "the same points each time, or reset the estimator")
+
+    def nbytes(self) -> int:
+        """Bytes held by every group's arrays (see the module docstring for the bound)."""
+        return sum(g.nbytes for g in self.groups.values())
+
+    def group_bytes_bound(self, k: int, p: int) -> int:
+        """Most bytes one group of a ``k``-point layout with ``p`` probe nodes holds: ``G`` (q x q, q = p d),
+        ``H`` (k d x q), the weights and rows, and the layout (nodes, rest positions, interpolation weights
+        of at most one cell's nodes per point)."""
+        d, per_cell = self.roi.dim, self.roi.mesh.cells.shape[1]
+        q = p * d
+        return 8 * (q * q + k * d * q + k * d + k) + 8 * k * (1 + d) + 16 * k * per_cell + 8 * (k + 1)
+
+    def _group(self, obs: Observation, rows=None, keep: bool = True, cap: bool = True) -> Group:
+        """The group ``obs`` belongs to (made empty if new, and kept unless ``keep`` is false); a new one
+        beyond ``max_layouts`` raises ObservationError unless ``cap`` is false (a saved state is restored as
+        it was)."""
         key = group_key(obs)
+        if cap:
+            self._room(key)
         if key not in self.groups:
             rows = informative_rows(self.roi, obs) if rows is None else rows
             group = Group(key, obs.manipulated, obs.layout, obs.sigma, rows, self.roi.dim)
@@ -112,7 +163,7 @@ class ObservationStats:
     def load_state(self, entries: list, n_observations: int) -> None:
         """Restore :meth:`state` output (raises ValueError naming the bad entry; nothing changes then)."""
         roi, d = self.roi, self.roi.dim
-        fresh = ObservationStats(roi)
+        fresh = ObservationStats(roi, self.max_layouts)
         locator = None
         for i, e in enumerate(entries):
             try:
@@ -141,6 +192,6 @@ class ObservationStats:
                                      f"{(q, q)}, {(rows.size * d, q)})")
             except (KeyError, TypeError, ValueError) as exc:
                 raise ValueError(f"observation statistics: entry {i}: {exc}") from None
-            group = fresh._group(obs, rows)
+            group = fresh._group(obs, rows, cap=False)
             group.G, group.H, group.yy, group.count = G, H, yy, int(e["count"])
         self.groups, self.n_observations = fresh.groups, int(n_observations)
