@@ -233,12 +233,13 @@ class DeformationServer(Node):
 
     def wait_idle(self, timeout=None) -> bool:
         """Block until every accepted compliance (or reset) is handled, one held back by ``max_rebuild_rate``
-        included (tests, scripts; the node must be spun meanwhile for that one)."""
+        included (tests, scripts; released here when due, also while nothing spins the node)."""
         deadline = None if timeout is None else time.monotonic() + timeout
         while self._gate.pending:
             if deadline is not None and time.monotonic() >= deadline:
                 return False
-            time.sleep(0.01)
+            if self._gate.due(time.monotonic(), self._worker.put) is None:
+                time.sleep(0.01)
         return self._worker.wait_idle(None if deadline is None else max(0.0, deadline - time.monotonic()))
 
     def destroy_node(self):
