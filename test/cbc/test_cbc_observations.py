@@ -89,3 +89,72 @@ def test_rejected_updates_are_as_if_never_offered(setting, cls, model):
     est.update(*obs[3])
     twin.update(*obs[3])
     assert np.array_equal(est.estimate().blocks, twin.estimate().blocks)
+
+
+@pytest.mark.parametrize("tiny", [1e-300, 1e-160, 1e-30])
+def test_implausibly_small_sigma_is_refused_naming_the_field_and_the_value(setting, tiny):
+    """Issue 24, item 1: a sigma of 1e-300 m made every weight overflow and poisoned the estimator (and its
+    saves); sigma below SIGMA_MIN_RELATIVE times the ROI's extent is refused, and the estimators unchanged."""
+    from cbc_ros.core.observations.plausible import SIGMA_MIN_RELATIVE, roi_extent
+    roi, obs = setting
+    u, m = obs[0]
+    sigma = np.full(roi.mesh.n_nodes, 1e-4)
+    sigma[5] = tiny
+    with pytest.raises(ObservationError, match=r"sigma of point 5 is %g m" % tiny):
+        check_observation(roi, u, m, sigma=sigma)
+    floor = SIGMA_MIN_RELATIVE * roi_extent(roi)
+    sigma[5] = floor
+    assert check_observation(roi, u, m, sigma=sigma).sigma[5] == floor
+    sigma[5] = tiny
+    for cls in (EquationErrorEstimator, OutputErrorEstimator):
+        est, twin = fed(cls, roi, "diag", obs[:3]), fed(cls, roi, "diag", obs[:3])
+        with pytest.raises(ObservationError, match="sigma"):
+            est.update(u, m, None, sigma)
+        assert est.state() == twin.state()
+
+
+@pytest.mark.parametrize("cls", [EquationErrorEstimator, OutputErrorEstimator], ids=["ee", "oe"])
+def test_absurd_displacements_are_refused_by_the_core_and_leave_the_estimator_as_it_was(setting, cls):
+    """Issue 24, item 6: u = 1e300 passed check_observation and poisoned a core estimator for every later
+    fit; the core refuses any displacement beyond 1000 times the ROI's extent (the node's bound, 1 times by
+    default, guards the physics; the core's the numbers), whether given
+    as arrays or as an Observation built by hand, and the estimator is exactly as before."""
+    from cbc_ros.core.observations.layout import Observation, full_layout
+    from cbc_ros.core.observations.plausible import displacement_ceiling
+    roi, obs = setting
+    u, m = obs[0]
+    big = u.copy()
+    big[11] = [1e300, 0.0]
+    with pytest.raises(ObservationError, match=r"displacement of node 11 is 1e\+300 m, beyond"):
+        check_observation(roi, big, m)
+    edge = u.copy()
+    edge[11] = [displacement_ceiling(roi), 0.0]
+    check_observation(roi, edge, m)
+    est, twin = fed(cls, roi, "diag", obs[:3]), fed(cls, roi, "diag", obs[:3])
+    forged = Observation(np.full_like(u, 1e300), m, full_layout(roi.mesh), np.full_like(u, 1e300)[m])
+    for bad in ((big, m), (forged,)):
+        with pytest.raises(ObservationError, match="beyond"):
+            est.update(*bad)
+        assert est.state() == twin.state()
+    est.update(*obs[3])
+    twin.update(*obs[3])
+    np.testing.assert_array_equal(est.estimate().blocks, twin.estimate().blocks)
+
+
+def test_an_update_that_fails_half_way_leaves_the_estimator_as_it_was(setting, monkeypatch):
+    """Issue 24, item 6: an update is all or nothing.  The output-error estimator takes a full field into its
+    equation-error prior and then into its statistics; a failure of the second leaves the first undone."""
+    from cbc_ros.core.observations.stats import ObservationStats
+    roi, obs = setting
+    est, twin = fed(OutputErrorEstimator, roi, "diag", obs[:3]), fed(OutputErrorEstimator, roi, "diag", obs[:3])
+
+    def fail(*args, **kwargs):
+        raise MemoryError("injected")
+    monkeypatch.setattr(ObservationStats, "add", fail)
+    with pytest.raises(MemoryError):
+        est.update(*obs[3])
+    monkeypatch.undo()
+    assert est.state() == twin.state()
+    est.update(*obs[3])
+    twin.update(*obs[3])
+    assert est.state() == twin.state()

@@ -149,6 +149,8 @@ def test_layout_cache_locates_a_repeated_cloud_once(monkeypatch):
      "point 3 is flagged manipulated but is not a ROI node"),
     (lambda c: c | {"sigma": np.where(np.arange(c["x"].size) == 2, 0.0, 1e-5)}, "sigma of point 2 must be"),
     (lambda c: c | {"sigma": np.full(c["x"].size, -1e-5)}, "sigma of point 0 must be"),
+    (lambda c: c | {"sigma": np.where(np.arange(c["x"].size) == 2, 1e-300, 1e-5)},   # issue 24, item 1
+     "sigma of point 2 is 1e-300 m, below the plausible floor"),
     (lambda c: c | {"node": np.where(np.arange(c["x"].size) == 1, 7, c["node"]).astype(np.uint32),
                     "x": np.where(np.arange(c["x"].size) == 1, c["x"][0], c["x"]),
                     "y": np.where(np.arange(c["x"].size) == 1, c["y"][0], c["y"]),
@@ -185,7 +187,7 @@ def test_journal_keeps_partial_observations_for_the_replay(tmp_path):
     assert problem is None and [r[0] for r in records] == [1, 2, 3] and records[0][4] is None
     items, bad = replay_items(records, None, n, cache)
     assert bad == 0 and len(items) == 3
-    for (_, obs, stamp), sent in zip(items[1:], batch[1:]):
+    for (_, obs, stamp, _, _), sent in zip(items[1:], batch[1:]):
         np.testing.assert_array_equal(obs.u, sent[0])
         np.testing.assert_array_equal(obs.layout.node, layout.node)
         assert abs(obs.layout.W - layout.W).max() == 0 and stamp == sent[2]

@@ -72,17 +72,25 @@ class OutputErrorEstimator:
         self._prior.reset()
 
     def admit(self, obs: Observation) -> None:
-        """Raise ObservationError when ``obs`` has fewer informative values than the estimator's unknowns."""
+        """Raise ObservationError when ``obs`` has fewer informative values than the estimator's unknowns, or
+        would be one distinct layout too many for its probe set (:mod:`~cbc_ros.core.observations.stats`)."""
         require_information(self.roi, obs, self.n_unknowns, f"oe_{self.model}")
+        self.stats.check_room(obs)
 
     def update(self, u, manipulated=(), layout=None, sigma=None) -> None:
         """Add one observation (an :class:`Observation`, or its arrays; validated first: a rejected one
-        changes nothing)."""
+        changes nothing; all or nothing: a failed one too)."""
         obs = as_observation(self.roi, u, manipulated, layout, sigma)
         self.admit(obs)
+        prior = self._prior
+        before = prior.M, prior.Q, prior.n_observations        # its update makes new arrays
         if obs.layout.full:
-            self._prior.update(obs)
-        self.stats.add(obs)
+            prior.update(obs)
+        try:
+            self.stats.add(obs)
+        except BaseException:
+            prior.M, prior.Q, prior.n_observations = before
+            raise
 
     # -- the objective -------------------------------------------------------------------------------
     def _blocks(self, x):
@@ -194,7 +202,7 @@ class OutputErrorEstimator:
         if state["estimator"] != "output_error" or state["model"] != self.model or \
                 not np.array_equal(np.asarray(state["nodes"], np.int64), self.nodes):
             raise ValueError("saved estimator state is for another model or interface node set")
-        stats = ObservationStats(self.roi)
+        stats = ObservationStats(self.roi, self.stats.max_layouts)
         stats.load_state(state["sets"], state["n_observations"])
         prior = EquationErrorEstimator(self.roi, self.model)
         prior.load_state(state["prior"])

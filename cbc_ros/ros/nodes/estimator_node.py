@@ -18,7 +18,7 @@ points; stamp: the time of the reset), so that late joiners get "no estimate" ra
 pre-reset one; the next observation brings a new estimate.
 Persistence (``persist``, default true): the estimate and the statistics are written to ``state_file``
 after every fit, before the estimate is published (:mod:`cbc_ros.ros.runtime.fit_loop`; observations are journaled
-before their fit, :mod:`cbc_ros.ros.runtime.journal`), and reloaded at start-up; ``-p persist:=false`` keeps nothing
+when accepted, before they are queued, :mod:`cbc_ros.ros.runtime.journal`), and reloaded at start-up; ``-p persist:=false`` keeps nothing
 (rcl cannot parse an empty ``-p state_file:=``; in a parameter file ``state_file: ''`` also turns it off).
 """
 from __future__ import annotations
@@ -41,6 +41,7 @@ from ..msgs.compliance_cloud import compliance_to_cloud
 from ..msgs.observation_cloud import LayoutCache, observation_from_cloud
 from ..msgs.padding_cloud import padding_to_cloud, warm_up
 from ..msgs.point_cloud import CloudError
+from ..msgs.rules import observation_stamp
 from ..runtime import diagnostics, persist, state
 from ..runtime.bounds import PARAMS as BOUNDS, Bounds
 from ..runtime.fit_loop import FitLoop
@@ -96,6 +97,8 @@ class ComplianceEstimator(Node):
         self.roi = roi_from_config(scene_config(p), need_interface=True)
         self._frame, self._tol, self._load_tol = p["frame_id"], p["position_tolerance"], p["load_tolerance"]
         self._path = expand(p["state_file"]) if p["persist"] and p["state_file"] else ""
+        if self._path:
+            state.make_directory(self._path)
         self.estimator = state.make_estimator(self._kind, self.roi, model, p["alpha"])
         self._tree = cKDTree(self.roi.mesh.points)
         self.layouts = LayoutCache(self.roi, self._tol, tree=self._tree)
@@ -105,13 +108,14 @@ class ComplianceEstimator(Node):
         self._pub = self.create_publisher(PointCloud2, "compliance", LATCHED)
         self.meter = LossMeter(self.get_logger())
         self._journal = Journal(self._path) if self._path else None
+        self._after = 0                         # the last journal record the restored estimate includes
         replay = self._restore()
-        self._counted = threading.Lock()
+        self._counted, self._accepting = threading.Lock(), threading.Lock()   # _accepting: journal and queue order
         self._ready = threading.Event()         # the estimator's admit is cheap (the padding basis is built)
         if not self._padding:
             self._ready.set()
         self._loop = FitLoop(self.estimator, self._path, self._publish, self.get_logger(), self._warm, self._journal,
-                             self._reject)
+                             self._reject, self.latest[1] if self.latest else None, self._after)
         self._worker = BatchWorker(self._loop.handle, self._on_error, "compliance-fit")
         if self._padding:
             self._worker.put(("warm",))           # the padding basis (seconds in 3D) before the first fit
@@ -149,7 +153,7 @@ class ComplianceEstimator(Node):
             self.get_logger().info(f"restored {self.estimator.n_observations} observations from {self._path}")
 
     def _replayable(self, comp) -> list:
-        after = comp.meta.get("journal_seq", 0) if comp is not None else 0
+        after = self._after = comp.meta.get("journal_seq", 0) if comp is not None else 0
         try:
             records, problem = self._journal.read(self.roi.mesh.n_nodes, self.roi.dim, after)
         except OSError as exc:
@@ -165,6 +169,7 @@ class ComplianceEstimator(Node):
     def _on_observation(self, msg):
         self.n_received += 1
         try:
+            stamp = observation_stamp(msg.header)
             obs = observation_from_cloud(msg, self.roi, self._tree, self._frame, self._tol, self.layouts)
             self.bounds.check_displacements(obs.u)
             check_assumptions(self.roi, obs.u, obs.manipulated, self._load_tol, obs.layout)
@@ -177,7 +182,8 @@ class ComplianceEstimator(Node):
         except Exception as exc:  # noqa: BLE001  (whatever a parser raises, the node stays up)
             self._reject(f"{type(exc).__name__}: {exc}")
             return
-        self._worker.put(("obs", obs, (msg.header.stamp.sec, msg.header.stamp.nanosec), admitted))
+        with self._accepting:                    # on disk before it waits behind the warm-up or a fit
+            self._worker.put(("obs", obs, stamp, admitted, self._loop.accept(obs, stamp)))
 
     def _reject(self, reason: str) -> None:
         """Count and log an observation that is not taken in (the callback's checks, or the worker's admit)."""
@@ -192,7 +198,8 @@ class ComplianceEstimator(Node):
         self._ready.set()
 
     def _on_reset(self, request, response):
-        self._worker.put(("reset",))
+        with self._accepting:                    # forgets the journal records of what came before it
+            self._worker.put(("reset", self._journal.seq if self._journal is not None else 0))
         response.success, response.message = True, "reset queued after the observations already received"
         return response
 
@@ -222,6 +229,11 @@ class ComplianceEstimator(Node):
         stamp = self._now() if stamp is None else stamp
         self._pub.publish(self._cloud(comp, stamp))
         self.latest = (comp, list(stamp)) if comp is not None else None
+
+    @property
+    def persist_error(self):
+        """Why the last journal append or save failed; None while the state file is current."""
+        return self._loop.persist_error
 
     @property
     def n_persist_errors(self) -> int:

@@ -4,7 +4,8 @@ diagnostic_aggregator) read it: one DiagnosticStatus per node every ``diagnostic
 Status ``name`` ``<node's fully qualified name without the leading slash>: <task>``, ``hardware_id`` the
 frame id, ``level`` OK or WARN, a one-line ``message`` and string ``values`` (key/value); the keys of each
 node are listed in docs/interfaces.md and built by :func:`server_status`, :func:`estimator_status` and
-:func:`scanner_status` from the node's counters.
+:func:`scanner_status` from the node's counters.  The period is wall-clock time (a steady timer), so the reports
+go on under ``use_sim_time`` without ``/clock``; the header stamp and the ages are the node's clock.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Header
 
 from .params import Spec
+from .plumbing import wall_timer
 
 DIAGNOSTICS = Spec("diagnostics_period", 1.0, "s between health reports on /diagnostics "
                    "(diagnostic_msgs/DiagnosticArray); 0: none", 0.0, 3600.0)
@@ -34,7 +36,7 @@ def attach(node, period: float, collect):
         status = DiagnosticStatus(level=level, name=f"{name}: {task}", message=message, hardware_id=frame,
                                   values=[KeyValue(key=k, value=_text(v)) for k, v in values.items()])
         pub.publish(DiagnosticArray(header=_header(node), status=[status]))
-    return node.create_timer(period, publish)
+    return wall_timer(node, period, publish)
 
 
 def _header(node):
@@ -77,7 +79,8 @@ def server_status(node):
     stamp = list(model.stamp) if model and model.stamp is not None else None
     values = {"boundary": node.boundary, "model_version": model.version if model else 0,
               "estimate_stamp": stamp and f"{stamp[0]}.{stamp[1]:09d}", "estimate_age_s": age(node, stamp),
-              "estimate_reset": node.estimate_reset, **_counts(node)}
+              "estimate_reset": node.estimate_reset, **_counts(node), "foreign": node.n_foreign,
+              **node._gate.status()}
     if model is None:
         return "model", WARN, "no compliance estimate yet: queries are rejected", values
     if node.estimate_reset:
@@ -86,14 +89,16 @@ def server_status(node):
 
 
 def estimator_status(node):
-    """compliance_estimator: observations in the estimate, its age, persistence errors."""
+    """compliance_estimator: observations in the estimate, its age, persistence errors (WARN while the last
+    journal append or save failed; the count stays in ``persistence_errors``)."""
     stamp = node.latest[1] if node.latest else None
     errors = getattr(node, "n_persist_errors", 0)
     values = {"n_observations": node.estimator.n_observations,
               "estimate_stamp": stamp and f"{stamp[0]}.{stamp[1]:09d}", "estimate_age_s": age(node, stamp),
               **_counts(node), "persistence_errors": errors, "state_file": node._path or "none"}
-    if errors:
-        return "estimate", WARN, f"{errors} state file write(s) failed", values
+    problem = getattr(node, "persist_error", None)
+    if problem:                                  # WARN while the state file is behind, OK after a good save
+        return "estimate", WARN, f"state file write failed ({errors} failure(s) so far): {problem}", values
     if stamp is None:
         return "estimate", OK, "no estimate yet: waiting for observations", values
     return "estimate", OK, f"estimate of {node.estimator.n_observations} observation(s)", values
