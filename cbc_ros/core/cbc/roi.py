@@ -182,7 +182,7 @@ class RoiSolver:
         cached response columns at the loaded DOFs, else one sparse solve (see the module docstring)."""
         loaded = np.flatnonzero(F.any(axis=0))
         R = self.response[loaded] if self.response is not None else \
-            self._responses.get(loaded, self._response_columns)
+            self._responses.get(loaded, self.response_columns)
         if R is None:
             u = (self.T @ self._solver.displacements(self._Tt @ F.T)).T
         else:
@@ -191,9 +191,14 @@ class RoiSolver:
             raise SolveError("solve produced non-finite displacements")
         return u
 
-    def _response_columns(self, loaded: np.ndarray) -> np.ndarray:
-        """``R_L^T`` (k, n d): the displacement of every DOF per unit load at each loaded DOF."""
-        E = self._Tt[:, loaded].toarray()
+    def response_columns(self, dofs: np.ndarray) -> np.ndarray:
+        """``R_L^T`` (k, n d): the displacement of every DOF per unit load at each of the k DOFs ``dofs``
+        (ROI DOF indices, node-major): rows of the precomputed response matrix when there is one (R is
+        symmetric), else one multi-right-hand-side solve of the factor on the k unit loads."""
+        dofs = np.asarray(dofs, np.int64).ravel()
+        if self.response is not None:
+            return self.response[dofs]
+        E = self._Tt[:, dofs].toarray()
         return np.ascontiguousarray((self.T @ self._solver.displacements(E)).T)
 
     def reactions(self, u: np.ndarray, forces=None) -> np.ndarray:
