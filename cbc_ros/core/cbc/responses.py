@@ -32,9 +32,10 @@ import threading
 import time
 
 import numpy as np
-import scipy.linalg as sla
+import scipy.linalg.lapack as lapack
 import scipy.sparse as sp
 
+from ..linalg.solve import SolveError
 from .roi import RoiSolver
 
 log = logging.getLogger(__name__)
@@ -81,8 +82,10 @@ class Responses:
         self.solver, self.dtype = solver, np.dtype(str(dtype))
         n, d = solver.roi.mesh.n_nodes, solver.roi.dim
         self.nodes = loadable_nodes(solver.roi, nodes)
+        self._n, self._d = n, d
         self.position = np.full(n, -1, np.int64)
         self.position[self.nodes] = np.arange(self.nodes.size)
+        self._rows = np.where(self.position[:, None] < 0, -1, self.position[:, None] * d + np.arange(d))
         self._prescribable = np.zeros(n, bool)
         self._prescribable[list(solver.node_cols)] = True
         dofs = (self.nodes[:, None] * d + np.arange(d)).ravel()
@@ -113,11 +116,8 @@ class Responses:
 
     def _cols(self, nodes: np.ndarray):
         """Rows of the columns for nodes (k,) or (q, k) -> (kd,) or (q, kd); None if one is not loadable."""
-        pos = self.position[nodes]
-        if pos.size == 0 or pos.min() < 0:
-            return None
-        d = self.solver.roi.dim
-        return (pos[..., None] * d + np.arange(d)).reshape(*nodes.shape[:-1], -1)
+        cols = self._rows[nodes].reshape(*nodes.shape[:-1], -1)
+        return None if cols.min() < 0 else cols
 
     def _field(self, cols, f) -> np.ndarray:
         """``f R_L[:, cols]^T`` (q, n d) for f (q, kd): one product for shared cols, a sparse one per case."""
@@ -131,7 +131,7 @@ class Responses:
     def forces(self, nodes, forces) -> np.ndarray:
         """Full field (n, d) or (q, n, d) for forces (k, d) or (q, k, d) at ``nodes`` (k,) or (q, k)."""
         nodes, f, q = self._query(nodes, forces, "forces")
-        n, d = self.solver.roi.mesh.n_nodes, self.solver.roi.dim
+        n, d = self._n, self._d
         cols = self._cols(nodes)
         if cols is None:
             u = self.solver.solve(forces=self._dense(nodes, f)).reshape(-1, n * d)
@@ -144,14 +144,14 @@ class Responses:
     def contact(self, nodes, forces) -> np.ndarray:
         """Displacements (k, d) or (q, k, d) at the loaded ``nodes`` only, for forces at them (the haptic path)."""
         nodes, f, q = self._query(nodes, forces, "forces")
-        d = self.solver.roi.dim
+        d = self._d
         cols = self._cols(nodes)
         if cols is None:
             u = self.solver.solve(forces=self._dense(nodes, f))
             u = u.reshape(-1, *u.shape[-2:])[np.arange(f.shape[0])[:, None], nodes]
             self._count("solve", f.shape[0])
         elif cols.ndim == 1:
-            u = f.reshape(f.shape[0], -1) @ self.block[np.ix_(cols, cols)]
+            u = f.reshape(f.shape[0], -1) @ self.block[cols[:, None], cols]
             self._count("columns", f.shape[0])
         else:
             u = np.einsum("qij,qj->qi", self.block[cols[:, :, None], cols[:, None, :]], f.reshape(f.shape[0], -1))
@@ -163,7 +163,7 @@ class Responses:
         the full field (n, d) / (q, n, d) (None when ``field`` is false: the contact-only answer) and the
         reactions ``(K + C) u`` at those nodes (k, d) / (q, k, d), the forces the probe applies."""
         nodes, g, q = self._query(nodes, values, "values")
-        n, d = self.solver.roi.mesh.n_nodes, self.solver.roi.dim
+        n, d = self._n, self._d
         bad = nodes[~self._prescribable[nodes]]
         if bad.size or np.any(np.diff(np.sort(nodes, axis=-1), axis=-1) == 0):
             raise ValueError(f"cannot prescribe displacement at held, constrained or repeated node(s) "
@@ -175,7 +175,11 @@ class Responses:
             self._count("solve", g.shape[0])
         else:
             if cols.ndim == 1:
-                lam = sla.cho_solve(sla.cho_factor(self.block[np.ix_(cols, cols)]), g.T).T
+                _, x, info = lapack.dposv(self.block[cols[:, None], cols], g.T)
+                if info != 0:
+                    raise SolveError(f"capacitance matrix of nodes {nodes.tolist()} is not positive definite "
+                                     f"(LAPACK dposv info {info})")
+                lam = x.T
             else:
                 lam = np.linalg.solve(self.block[cols[:, :, None], cols[:, None, :]], g[..., None])[..., 0]
             u = self._field(cols, lam) if field else None
@@ -187,7 +191,7 @@ class Responses:
 
     def _displace_by_solve(self, nodes, g):
         """The fallback of :meth:`displace`: the solver's solve, one node set at a time."""
-        s, n, d = self.solver, self.solver.roi.mesh.n_nodes, self.solver.roi.dim
+        s, n, d = self.solver, self._n, self._d
         sets = np.broadcast_to(np.atleast_2d(nodes), (g.shape[0], nodes.shape[-1]))
         u = np.stack([s.solve(nodes=row, values=gi.reshape(-1, d)) for row, gi in zip(sets, g)])
         lam = np.stack([s.reactions(ui)[row] for row, ui in zip(sets, u)])
@@ -196,7 +200,7 @@ class Responses:
     def solve(self, forces) -> np.ndarray:
         """Displacements (n, d) or (q, n, d) for nodal forces over all nodes (n, d) or (q, n, d), like
         :meth:`RoiSolver.solve`: a product when every loaded node is loadable, else the solver's solve."""
-        n, d = self.solver.roi.mesh.n_nodes, self.solver.roi.dim
+        n, d = self._n, self._d
         F = np.asarray(forces, float)
         if F.shape[-2:] != (n, d) or F.ndim not in (2, 3):
             raise ValueError(f"forces must have shape ({n}, {d}) or (q, {n}, {d}), got {F.shape}")
@@ -219,7 +223,7 @@ class Responses:
 
     def _query(self, nodes, a, name: str):
         """Nodes (k,) / (q, k) as int64 and ``a`` as (q, k, d), plus the batch size (None for one case)."""
-        n, d = self.solver.roi.mesh.n_nodes, self.solver.roi.dim
+        n, d = self._n, self._d
         nodes = np.asarray(nodes)
         if nodes.ndim not in (1, 2) or nodes.shape[-1] == 0 or nodes.dtype.kind not in "iu" \
                 or nodes.min() < 0 or nodes.max() >= n:
@@ -237,7 +241,7 @@ class Responses:
 
     def _dense(self, nodes, f) -> np.ndarray:
         """Forces (q, k, d) at nodes (k,) / (q, k) spread over all nodes: (q, n, d) (repeats add up)."""
-        F = np.zeros((f.shape[0], self.solver.roi.mesh.n_nodes, self.solver.roi.dim))
+        F = np.zeros((f.shape[0], self._n, self._d))
         idx = np.broadcast_to(np.atleast_2d(nodes), f.shape[:2])
         np.add.at(F, (np.arange(f.shape[0])[:, None], idx), f)
         return F
