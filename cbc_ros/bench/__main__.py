@@ -23,6 +23,7 @@ SUBCOMMANDS = {
     "cholesky": ("cbc_ros.bench.cholesky", "sparse direct solvers: SuperLU against the supernodal Cholesky, 2D and 3D"),
     "resolution": ("cbc_ros.bench.resolution", "every model at real resolution: estimate, memory, build, query, error"),
     "ros": ("cbc_ros.bench.ros", "through ROS: server round trip vs a bare echo, 1 kHz sustained load, estimator rate"),
+    "queries": ("cbc_ros.bench.queries", "query paths on precomputed responses: force, contact-only, displacement, batch"),
     "observations": ("cbc_ros.bench.observations", "observation clouds of markers: first parse (located) vs repeated (cached)"),
 }
 
