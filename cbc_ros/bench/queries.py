@@ -5,10 +5,12 @@ finer divisions), with the default estimate (fitted on palpations the ROI answer
 ``bench resolution`` does where the full model is not solved) or a conventional baseline (``--model``).
 The loadable set is the ROI's free skin plus a declared needle path (the free nodes within 1.5 h of the
 phantom's needle); the response columns (:class:`~cbc_ros.core.cbc.responses.Responses`) are built in
-float64 and float32 (build time, bytes, peak traced memory).  Per path, ``--queries`` queries at new load
+float64 and float32 by one multi-right-hand-side solve of the sparse factor (build time, bytes, peak
+traced memory; where the solver also holds the whole response matrix, the time to take its rows instead).
+The solve paths (fallback, before) use the sparse factor too.  Per path, ``--queries`` queries at new load
 sets (nodes drawn at random; the undeclared interior force and the sparse solve: ``--solves`` distinct
 nodes): median and p99 latency, and the answers' largest difference against the sparse solve (max |u - u_ref|
-/ max |u_ref| over the first ``--check`` queries).  The growth exponents are fitted over the sizes run.
+/ max |u_ref| over the first ``--check`` queries; one batch of each batch path).  The growth exponents are fitted over the sizes run.
 """
 from __future__ import annotations
 
@@ -133,16 +135,18 @@ def run_size(exp, h: float, args, log=print) -> dict:
     row = {"h_mm": h, "roi_nodes": roi.mesh.n_nodes, "roi_dofs": roi.mesh.n_dofs, "loadable_nodes": loadable.size,
            "skin_nodes": int(roi.classes["surface"].size), "model": args.model, "fit_s": fit_s,
            "solver_build_s": solver_s, "dense_response": solver.response is not None, "paths": {}}
+    if solver.response is not None:            # what a server with the whole response matrix does: its rows
+        row["columns_from_dense_response_s"] = Responses(solver, loadable, budget=args.budget).build_s
     built = {}
-    for dtype in ("float64", "float32"):
-        built[dtype], peak = _build(solver, loadable, dtype, args.budget)
+    for dtype in ("float64", "float32"):       # one multi-right-hand-side solve of the sparse factor
+        built[dtype], peak = _build(ref, loadable, dtype, args.budget)
         row[dtype] = {"build_s": built[dtype].build_s, "bytes": built[dtype].nbytes, "peak_traced_bytes": peak}
     R64, R32 = built["float64"], built["float32"]
     log(f"h = {h:.3g} mm: {roi.mesh.n_dofs} DOFs, {loadable.size} loadable nodes, columns "
         f"{R64.nbytes / 2**20:.1f} MiB in {R64.build_s:.2f} s", flush=True)
     for name, (fn, qs, answer) in cases(exp, R64, ref, args.queries, args.solves).items():
         lat = _latency(lambda a: fn(R64, a), qs)
-        refs = [answer(a) for a in qs[:args.check]]
+        refs = [answer(a) for a in qs[:1 if name.startswith("batch") else args.check]]
         lat["max_rel_diff"] = max(_rel(fn(R64, a), r) for a, r in zip(qs, refs))
         lat["max_rel_diff_float32"] = max(_rel(fn(R32, a), r) for a, r in zip(qs, refs))
         row["paths"][name] = lat
@@ -188,6 +192,8 @@ def report(rows, expo, command: str) -> str:
         lines.append(f"| {r['h_mm']:.3g} | {r['roi_dofs']} | {r['loadable_nodes']} | {a['bytes'] / 2**20:.1f} | "
                      f"{a['build_s']:.3f} | {a['peak_traced_bytes'] / 2**20:.1f} | {b['bytes'] / 2**20:.1f} | "
                      f"{b['build_s']:.3f} | {r['solver_build_s']:.2f} |")
+    lines += [f"At {r['h_mm']:.3g} mm the solver holds the whole response matrix: taking the columns from its rows "
+              f"takes {r['columns_from_dense_response_s'] * 1e3:.2f} ms." for r in rows if "columns_from_dense_response_s" in r]
     lines += ["", "| path | " + " | ".join(f"{r['h_mm']:.3g} mm" for r in rows) + " |", "|" + "---|" * (len(rows) + 1)]
     for p in rows[0]["paths"]:
         cells = [f"{x['median_s'] * 1e3:.4f} / {x['p99_s'] * 1e3:.4f}, diff {x['max_rel_diff']:.0e} "
@@ -216,7 +222,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--queries", type=int, default=500, help="queries per path")
     p.add_argument("--solves", type=int, default=30, help="queries of the solve paths")
     p.add_argument("--check", type=int, default=5, help="queries per path checked against the sparse solve")
-    p.add_argument("--budget", type=int, default=RESPONSE_BUDGET, help="bytes allowed for the columns")
+    p.add_argument("--budget", type=int, default=2 * RESPONSE_BUDGET,
+                   help="bytes allowed for the columns (default 2 GiB, issue 21's limit at 2.5 mm)")
     return p.parse_args(argv)
 
 

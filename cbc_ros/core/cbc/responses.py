@@ -85,7 +85,9 @@ class Responses:
         self._n, self._d = n, d
         self.position = np.full(n, -1, np.int64)
         self.position[self.nodes] = np.arange(self.nodes.size)
-        self._rows = np.where(self.position[:, None] < 0, -1, self.position[:, None] * d + np.arange(d))
+        # each node's rows of the columns (-1: not loadable); n more rows of -1 catch negative node indices
+        rows = np.where(self.position[:, None] < 0, -1, self.position[:, None] * d + np.arange(d))
+        self._rows = np.vstack([rows, np.full((n, d), -1)])
         self._prescribable = np.zeros(n, bool)
         self._prescribable[list(solver.node_cols)] = True
         dofs = (self.nodes[:, None] * d + np.arange(d)).ravel()
@@ -116,13 +118,21 @@ class Responses:
 
     def _cols(self, nodes: np.ndarray):
         """Rows of the columns for nodes (k,) or (q, k) -> (kd,) or (q, kd); None if one is not loadable."""
-        cols = self._rows[nodes].reshape(*nodes.shape[:-1], -1)
-        return None if cols.min() < 0 else cols
+        try:
+            cols = self._rows.take(nodes, 0)
+        except IndexError:
+            cols = None
+        if cols is None or cols.min() < 0:
+            if nodes.min() < 0 or nodes.max() >= self._n:
+                raise ValueError(f"nodes must be (k,) or (q, k) integers in [0, {self._n}), got "
+                                 f"{nodes.ravel()[:10].tolist()}")
+            return None
+        return cols.reshape(*nodes.shape[:-1], -1)
 
     def _field(self, cols, f) -> np.ndarray:
         """``f R_L[:, cols]^T`` (q, n d) for f (q, kd): one product for shared cols, a sparse one per case."""
         if cols.ndim == 1:
-            return f @ self.columns[cols]
+            return f @ self.columns.take(cols, 0)
         q, kd = f.shape
         F = sp.csr_matrix((f.ravel().astype(self.dtype), cols.ravel(), np.arange(q + 1) * kd),
                           shape=(q, self.columns.shape[0]))
@@ -151,7 +161,7 @@ class Responses:
             u = u.reshape(-1, *u.shape[-2:])[np.arange(f.shape[0])[:, None], nodes]
             self._count("solve", f.shape[0])
         elif cols.ndim == 1:
-            u = f.reshape(f.shape[0], -1) @ self.block[cols[:, None], cols]
+            u = f.reshape(f.shape[0], -1) @ self.block.take(cols, 0).take(cols, 1)
             self._count("columns", f.shape[0])
         else:
             u = np.einsum("qij,qj->qi", self.block[cols[:, :, None], cols[:, None, :]], f.reshape(f.shape[0], -1))
@@ -164,18 +174,18 @@ class Responses:
         reactions ``(K + C) u`` at those nodes (k, d) / (q, k, d), the forces the probe applies."""
         nodes, g, q = self._query(nodes, values, "values")
         n, d = self._n, self._d
-        bad = nodes[~self._prescribable[nodes]]
-        if bad.size or np.any(np.diff(np.sort(nodes, axis=-1), axis=-1) == 0):
+        cols = self._cols(nodes)                                  # checks the range
+        ok = self._prescribable.take(nodes)
+        if not ok.all() or (nodes.shape[-1] > 1 and np.any(np.diff(np.sort(nodes, axis=-1), axis=-1) == 0)):
             raise ValueError(f"cannot prescribe displacement at held, constrained or repeated node(s) "
-                             f"{np.unique(bad).tolist() or nodes.tolist()}")
-        cols = self._cols(nodes)
+                             f"{np.unique(nodes[~ok]).tolist() or nodes.tolist()}")
         g = g.reshape(g.shape[0], -1)
         if cols is None:
             u, lam = self._displace_by_solve(nodes, g)
             self._count("solve", g.shape[0])
         else:
             if cols.ndim == 1:
-                _, x, info = lapack.dposv(self.block[cols[:, None], cols], g.T)
+                _, x, info = lapack.dposv(self.block.take(cols, 0).take(cols, 1), g.T)
                 if info != 0:
                     raise SolveError(f"capacitance matrix of nodes {nodes.tolist()} is not positive definite "
                                      f"(LAPACK dposv info {info})")
@@ -222,11 +232,11 @@ class Responses:
         return u.reshape(F.shape)
 
     def _query(self, nodes, a, name: str):
-        """Nodes (k,) / (q, k) as int64 and ``a`` as (q, k, d), plus the batch size (None for one case)."""
+        """Nodes (k,) / (q, k) as int64 and ``a`` as (q, k, d), plus the batch size (None for one case); the
+        nodes' range is checked by :meth:`_cols`."""
         n, d = self._n, self._d
         nodes = np.asarray(nodes)
-        if nodes.ndim not in (1, 2) or nodes.shape[-1] == 0 or nodes.dtype.kind not in "iu" \
-                or nodes.min() < 0 or nodes.max() >= n:
+        if nodes.ndim not in (1, 2) or nodes.shape[-1] == 0 or nodes.dtype.kind not in "iu":
             raise ValueError(f"nodes must be (k,) or (q, k) integers in [0, {n}), got shape {nodes.shape}")
         nodes = nodes.astype(np.int64, copy=False)
         k = nodes.shape[-1]
