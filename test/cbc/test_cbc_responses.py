@@ -141,7 +141,7 @@ def test_the_budget_is_checked_and_named():
     with pytest.raises(BudgetError, match=rf"budget of .* \(budget={need - 1}\)") as exc:
         Responses(fast, budget=need - 1)
     assert f"{need / 2**20:.1f} MiB" in str(exc.value)
-    small = Responses(fast, chunk_bytes=1)                    # one unit load per chunk: the same columns
+    small = Responses(fast, chunk_bytes=1, min_chunk=1)       # one unit load per chunk: the same columns
     assert rel_err(small.columns, Responses(fast).columns) <= 1e-12
     with pytest.raises(ValueError, match="dtype"):
         Responses(fast, dtype="float16")

@@ -4,7 +4,7 @@ Loads in real use act on a small, known set of nodes L (the ROI's free skin, a p
 response columns ``R_L = T (T^T A T)^-1 T^T E_L`` (n d x |L| d, A = K + C, T the solver's constraint basis,
 E_L the unit loads on L's DOFs) are computed once per model by one multi-right-hand-side solve of the
 solver's factorisation (:meth:`~cbc_ros.core.cbc.roi.RoiSolver.response_columns`, a chunk of unit loads
-at a time so that the temporaries stay under ``chunk_bytes``; rows of the whole response matrix when the
+at a time so that the temporaries stay near ``chunk_bytes``; rows of the whole response matrix when the
 solver holds it).  Then, for loads f on nodes of L (James and Pai's precomputed Green's functions):
 
 - force query, full field: ``u = R_L[:, cols] f`` (:meth:`Responses.forces`, :meth:`Responses.solve`);
@@ -42,6 +42,7 @@ log = logging.getLogger(__name__)
 
 RESPONSE_BUDGET = 2**30        # default bytes for the columns and their block (Responses' budget)
 CHUNK_BYTES = 64 * 2**20       # default bytes of the temporaries per chunk of unit loads
+MIN_CHUNK = 64                 # default least unit loads per chunk: the factor is read once per 64 columns at most
 DTYPES = ("float64", "float32")
 
 
@@ -70,12 +71,14 @@ class Responses:
     solver: any RoiSolver (node-wise, coupled or low-rank compliance, conventional conditions); nodes:
     'skin', 'all' or node indices (:func:`loadable_nodes`); dtype: 'float64' or 'float32' for the columns;
     budget: bytes allowed for columns and block (:class:`BudgetError` above it); chunk_bytes: temporaries
-    per chunk of the build.  Attributes: ``nodes``, ``columns`` (``R_L^T``, |L| d x n d), ``block``
+    per chunk of the build (about 4 arrays of n d doubles per unit load), but at least ``min_chunk`` unit
+    loads per chunk (a solve reads the whole factor: at 2.5 mm 64 loads at once build the columns 25 %
+    faster than 33).  Attributes: ``nodes``, ``columns`` (``R_L^T``, |L| d x n d), ``block``
     (``R_LL``), ``nbytes``, ``build_s``, ``counts`` ({'columns', 'solve'}: cases per path).
     """
 
     def __init__(self, solver: RoiSolver, nodes="skin", dtype: str = "float64", budget: int = RESPONSE_BUDGET,
-                 chunk_bytes: int = CHUNK_BYTES):
+                 chunk_bytes: int = CHUNK_BYTES, min_chunk: int = MIN_CHUNK):
         if str(dtype) not in DTYPES:
             raise ValueError(f"dtype must be one of {DTYPES}, got {dtype!r}")
         t0 = time.perf_counter()
@@ -100,7 +103,7 @@ class Responses:
                               f"or a larger budget")
         self.columns = np.empty((m, n * d), self.dtype)
         self.block = np.empty((m, m))
-        step = max(1, int(chunk_bytes) // (n * d * 8 * 4))         # E, the solve's two copies, T v
+        step = max(1, int(min_chunk), int(chunk_bytes) // (n * d * 8 * 4))    # E, the solve's copies, T v
         for s in range(0, m, step):
             R = solver.response_columns(dofs[s:s + step])
             self.block[s:s + step] = R[:, dofs]
