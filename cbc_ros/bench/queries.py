@@ -9,7 +9,8 @@ float64 and float32 by one multi-right-hand-side solve of the sparse factor (bui
 traced memory; where the solver also holds the whole response matrix, the time to take its rows instead).
 The solve paths (fallback, before) use the sparse factor too.  Per path, ``--queries`` queries at new load
 sets (nodes drawn at random; the undeclared interior force and the sparse solve: ``--solves`` distinct
-nodes): median and p99 latency, and the answers' largest difference against the sparse solve (max |u - u_ref|
+interior nodes each, the solve's never queried before, so that the solver's cache of response columns
+per load set answers none of them): median and p99 latency, and the answers' largest difference against the sparse solve (max |u - u_ref|
 / max |u_ref| over the first ``--check`` queries; one batch of each batch path).  The growth exponents are fitted over the sizes run.
 """
 from __future__ import annotations
@@ -94,7 +95,9 @@ def cases(exp, R, ref_solver, count, solves, seed=0):
                            tip + rng.uniform(-jitter, jitter, 3)) for _ in range(max(8, count // 25))]
     needles = [(ld.nodes, 1e-2 * ld.forces) for ld in needles] * (count // len(needles) + 1)
     inner = np.setdiff1d(roi.classes["interior"], R.nodes)
-    off = [(np.array([i]), f(1)) for i in rng.choice(inner, min(solves, inner.size), replace=False)]
+    picks = rng.choice(inner, min(2 * solves, inner.size), replace=False)
+    off = [(np.array([i]), f(1)) for i in picks[:solves]]
+    fresh = [(np.array([i]), f(1)) for i in picks[solves:]]     # never queried before: no cached columns
     batches = [(rng.choice(skin, (BATCH, 1)), rng.standard_normal((BATCH, 1, d)) * 1e-2) for _ in range(max(5, count // 20))]
     ref = lambda a: ref_solver.solve(forces=_dense(n, d, *a))                             # noqa: E731
     batch_ref = lambda a: np.stack([ref_solver.solve(forces=_dense(n, d, s, g)) for s, g in zip(*a)])  # noqa: E731
@@ -113,7 +116,7 @@ def cases(exp, R, ref_solver, count, solves, seed=0):
         "batch 100 full field": (lambda R, a: R.forces(*a), batches, batch_ref),
         "batch 100 contact-only": (lambda R, a: R.contact(*a), batches,
                                    lambda a: batch_ref(a)[np.arange(BATCH)[:, None], a[0]]),
-        "sparse solve 1 interior node (before)": (lambda R, a: ref(a), off, ref),
+        "sparse solve 1 interior node (before)": (lambda R, a: ref(a), fresh or off, ref),
     }
 
 
@@ -192,7 +195,7 @@ def report(rows, expo, command: str) -> str:
         lines.append(f"| {r['h_mm']:.3g} | {r['roi_dofs']} | {r['loadable_nodes']} | {a['bytes'] / 2**20:.1f} | "
                      f"{a['build_s']:.3f} | {a['peak_traced_bytes'] / 2**20:.1f} | {b['bytes'] / 2**20:.1f} | "
                      f"{b['build_s']:.3f} | {r['solver_build_s']:.2f} |")
-    lines += [f"At {r['h_mm']:.3g} mm the solver holds the whole response matrix: taking the columns from its rows "
+    lines += [f"\nAt {r['h_mm']:.3g} mm the solver holds the whole response matrix: taking the columns from its rows "
               f"takes {r['columns_from_dense_response_s'] * 1e3:.2f} ms." for r in rows if "columns_from_dense_response_s" in r]
     lines += ["", "| path | " + " | ".join(f"{r['h_mm']:.3g} mm" for r in rows) + " |", "|" + "---|" * (len(rows) + 1)]
     for p in rows[0]["paths"]:
