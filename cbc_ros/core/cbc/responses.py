@@ -44,6 +44,7 @@ RESPONSE_BUDGET = 2**30        # default bytes for the columns and their block (
 CHUNK_BYTES = 64 * 2**20       # default bytes of the temporaries per chunk of unit loads
 MIN_CHUNK = 64                 # default least unit loads per chunk: the factor is read once per 64 columns at most
 DTYPES = ("float64", "float32")
+_COUNT_LOCK = threading.Lock()    # one for every instance: a counts dict may be shared
 
 
 class BudgetError(ValueError):
@@ -73,12 +74,13 @@ class Responses:
     budget: bytes allowed for columns and block (:class:`BudgetError` above it); chunk_bytes: temporaries
     per chunk of the build (about 4 arrays of n d doubles per unit load), but at least ``min_chunk`` unit
     loads per chunk (a solve reads the whole factor: at 2.5 mm 64 loads at once build the columns 25 %
-    faster than 33).  Attributes: ``nodes``, ``columns`` (``R_L^T``, |L| d x n d), ``block``
+    faster than 33); counts: a dict to count into (e.g. shared by a server's successive models), else a new
+    one.  Attributes: ``nodes``, ``columns`` (``R_L^T``, |L| d x n d), ``block``
     (``R_LL``), ``nbytes``, ``build_s``, ``counts`` ({'columns', 'solve'}: cases per path).
     """
 
     def __init__(self, solver: RoiSolver, nodes="skin", dtype: str = "float64", budget: int = RESPONSE_BUDGET,
-                 chunk_bytes: int = CHUNK_BYTES, min_chunk: int = MIN_CHUNK):
+                 chunk_bytes: int = CHUNK_BYTES, min_chunk: int = MIN_CHUNK, counts: dict | None = None):
         if str(dtype) not in DTYPES:
             raise ValueError(f"dtype must be one of {DTYPES}, got {dtype!r}")
         t0 = time.perf_counter()
@@ -109,14 +111,15 @@ class Responses:
             self.block[s:s + step] = R[:, dofs]
             self.columns[s:s + step] = R
         self.block = 0.5 * (self.block + self.block.T)
-        self.counts = {"columns": 0, "solve": 0}
-        self._lock = threading.Lock()
+        self.counts = {"columns": 0, "solve": 0} if counts is None else counts
+        for key in ("columns", "solve"):
+            self.counts.setdefault(key, 0)
         self.build_s = time.perf_counter() - t0
         log.info("response columns: %d loadable nodes, %d x %d %s, %.1f MiB in %.3f s", self.nodes.size, m, n * d,
                  self.dtype, self.nbytes / 2**20, self.build_s)
 
     def _count(self, path: str, q: int) -> None:
-        with self._lock:
+        with _COUNT_LOCK:
             self.counts[path] += q
 
     def _cols(self, nodes: np.ndarray):

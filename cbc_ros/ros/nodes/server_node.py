@@ -12,7 +12,13 @@ Parameter ``model`` picks the layout of the compliance topic, as the estimator's
 once, at start-up) or node-wise springs 'diag' / 'block'
 (:func:`cbc_ros.ros.msgs.compliance_cloud.compliance_from_cloud`).
 Service ``~/status`` (Trigger, JSON): boundary, model version, ``stamp`` of the compliance in use
-([sec, nanosec]; null when there is none: no estimate yet, or a conventional boundary), ``estimate_reset``.
+([sec, nanosec]; null when there is none: no estimate yet, or a conventional boundary), ``estimate_reset``,
+``paths`` (queries answered from the response columns, ``columns``, and by a sparse solve, ``solve``).
+
+Parameter ``loadable`` ('skin', 'all', a node set of the ROI mesh, '' for none) names the nodes whose
+response columns (:mod:`cbc_ros.core.cbc.responses`) are built with each model, within ``loadable_mib``:
+force queries loaded there and displacement queries prescribed there are products (the capacitance
+matrix for displacements); any other query is the solve, as without columns.
 
 An empty compliance cloud (the estimator was reset, see :mod:`.estimator_node`) is not an estimate:
 the server keeps answering with the last good model (or keeps rejecting queries if it never had
@@ -33,6 +39,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
+from cbc_ros.core.cbc.responses import RESPONSE_BUDGET, BudgetError, Responses
 from cbc_ros.core.cbc.roi import PRECOMPUTE_BYTES, RoiSolver
 from cbc_ros.core.fem.locate import Locator
 from cbc_ros.core.linalg.solve import SolveError
@@ -44,7 +51,8 @@ from ..msgs.queries import DeformationPacker, deformation_to_cloud, displacement
 from ..runtime import diagnostics
 from ..runtime.bounds import PARAMS as BOUNDS, Bounds
 from ..runtime.overload import LossMeter
-from ..runtime.params import FLOAT_TYPE, MODELS, SCENE, SNAP, Spec, choice, declare, float_type, follow, scene_config
+from ..runtime.params import (FLOAT_TYPE, MODELS, SCENE, SNAP, ParameterError, Spec, choice, declare, float_type, follow,
+                              scene_config)
 from ..runtime.plumbing import LATCHED, RELIABLE, BatchWorker
 from ..runtime.publishers import MARKER, MARKER_PERIOD, MarkerPublisher, publish_roi
 
@@ -55,6 +63,11 @@ PARAMS = [
     Spec("free_set", "skin", "boundary 'all': the node set left free (every other ROI surface node is fixed)"),
     Spec("precompute_mib", PRECOMPUTE_BYTES / 2**20, "MiB: largest ROI response matrix built with each model "
          "(force queries then cost one small product; 0: never, every force query is a sparse solve)", 0.0, 1e6),
+    Spec("loadable", "skin", "nodes whose response columns are built with each model: 'skin' (the ROI's free "
+         "surface), 'all', the name of a node set of the ROI mesh, or '' (none); queries loaded there are "
+         "products with them, others a sparse solve (~/status counts both)"),
+    Spec("loadable_mib", RESPONSE_BUDGET / 2**20, "MiB allowed for the response columns; a model whose columns "
+         "would need more answers every query by a solve (one warning)", 0.0, 1e6),
     SNAP, FLOAT_TYPE, MARKER, MARKER_PERIOD, diagnostics.DIAGNOSTICS,
 ]
 
@@ -70,6 +83,16 @@ class Model:
     version: int
     source: str
     stamp: tuple | None = None                 # of the compliance; None: a conventional boundary
+    responses: Responses | None = None         # columns on the loadable nodes; None: every query solves
+
+    def forces(self, forces):
+        """Displacements for nodal forces (n, d): a product on loadable nodes, else the solve."""
+        return self.responses.solve(forces) if self.responses else self.solver.solve(forces=forces)
+
+    def displace(self, nodes, values):
+        """Displacements for prescribed ``values`` (k, d) at ``nodes`` (k,): capacitance or the solve."""
+        return self.responses.displace(nodes, values)[0] if self.responses else \
+            self.solver.solve(nodes=nodes, values=values)
 
 
 class DeformationServer(Node):
@@ -85,6 +108,8 @@ class DeformationServer(Node):
         self.roi = roi_from_config(scene_config(p), need_interface=self.boundary == "cbc")
         self._frame, self._tol, self.snap = p["frame_id"], p["position_tolerance"], p["snap_distance"]
         self._precompute = int(p["precompute_mib"] * 2**20)
+        self._loadable, self._loadable_bytes = _loadable(self.roi, p["loadable"]), int(p["loadable_mib"] * 2**20)
+        self.paths = {"columns": 0, "solve": 0}  # load cases per path, over every model
         follow(self, {"snap_distance": "snap"})
         self.locator = Locator(self.roi.mesh)
         self.bounds = Bounds.from_params(self.roi, p)
@@ -103,7 +128,8 @@ class DeformationServer(Node):
             self.create_subscription(PointCloud2, "compliance", self._on_compliance, LATCHED)  # depth 1: newest wins
         else:
             kw = conventional_boundary(self.roi, self.boundary, p["free_set"])
-            self.model = Model(RoiSolver(self.roi, **kw, precompute_bytes=self._precompute), 1, self.boundary)
+            solver = RoiSolver(self.roi, **kw, precompute_bytes=self._precompute)
+            self.model = Model(solver, 1, self.boundary, None, self._responses(solver))
         self.create_subscription(PointCloud2, "force_query", self.meter.wrap("force_query", self._on_force), RELIABLE)
         self.create_subscription(PointCloud2, "displacement_query",
                                  self.meter.wrap("displacement_query", self._on_displacement), RELIABLE)
@@ -148,7 +174,7 @@ class DeformationServer(Node):
             solver = RoiSolver(self.roi, comp, precompute_bytes=self._precompute)
             first, version = self.model is None, self.model.version + 1 if self.model else 1
             self.estimate_reset = items[-1] is None   # before the swap: no one sees the new model with a stale flag
-            self.model = Model(solver, version, "cbc", tuple(comp.meta["stamp"]))
+            self.model = Model(solver, version, "cbc", tuple(comp.meta["stamp"]), self._responses(solver))
             text = f"model version {version} in use (estimate stamp {list(comp.meta['stamp'])}, built in " \
                    f"{time.monotonic() - t0:.2f} s)"
             self.get_logger().info(text + ": ready") if first else self.get_logger().info(text, throttle_duration_sec=1)
@@ -161,6 +187,16 @@ class DeformationServer(Node):
             self.get_logger().info(f"empty compliance: the estimate was reset upstream; {kept} until a new "
                                    "estimate arrives")
 
+    def _responses(self, solver):
+        """The response columns of the loadable nodes for a new model, or None (none declared, over budget)."""
+        if self._loadable is None:
+            return None
+        try:
+            return Responses(solver, self._loadable, budget=self._loadable_bytes, counts=self.paths)
+        except BudgetError as exc:
+            self.get_logger().warning(f"no response columns, every query solves: {exc}", once=True)
+            return None
+
     def _on_error(self, exc):
         self.get_logger().warning(f"compliance not used, model unchanged: {type(exc).__name__}: {exc}")
 
@@ -168,15 +204,20 @@ class DeformationServer(Node):
         def solve(model):
             forces = forces_from_cloud(msg, self.roi, self.locator, self._frame, self._tol)
             self.bounds.check_forces(forces, "nodal force")
-            return model.solver.solve(forces=forces)
+            return self._count(model, model.forces(forces))
         self._answer(msg, solve)
 
     def _on_displacement(self, msg):
         def solve(model):
             nodes, values = displacements_from_cloud(msg, self.roi, self.locator, self._frame, self._tol, self.snap)
             self.bounds.check_displacements(values)
-            return model.solver.solve(nodes=nodes, values=values)
+            return self._count(model, model.displace(nodes, values))
         self._answer(msg, solve)
+
+    def _count(self, model, u):
+        if model.responses is None:               # the Responses count their own answers
+            self.paths["solve"] += 1
+        return u
 
     def _answer(self, msg, solve):
         self.n_received += 1
@@ -205,6 +246,7 @@ class DeformationServer(Node):
         response.message = json.dumps({"boundary": self.boundary, "version": model.version if model else 0,
                                        "stamp": stamp, "estimate_reset": self.estimate_reset,
                                        "received": self.n_received, "rejected": self.n_rejected,
+                                       "paths": dict(self.paths),
                                        **self.meter.status()})
         return response
 
@@ -217,3 +259,14 @@ class DeformationServer(Node):
         self._worker.stop()
         return super().destroy_node()
 
+
+def _loadable(roi, name: str):
+    """The ``loadable`` parameter as ``Responses`` takes it: 'skin', 'all', a node set's nodes, or None."""
+    if name in ("skin", "all"):
+        return name
+    if name == "":
+        return None
+    if name not in roi.mesh.node_sets:
+        raise ParameterError(f"parameter 'loadable' must be 'skin', 'all', '' or a node set of the ROI mesh "
+                             f"{sorted(roi.mesh.node_sets)}, got {name!r}")
+    return roi.mesh.node_sets[name]
