@@ -10,8 +10,9 @@ traced memory; where the solver also holds the whole response matrix, the time t
 The solve paths (fallback, before) use the sparse factor too.  Per path, ``--queries`` queries at new load
 sets (nodes drawn at random; the undeclared interior force and the sparse solve: ``--solves`` distinct
 interior nodes each, the solve's never queried before, so that the solver's cache of response columns
-per load set answers none of them): median and p99 latency, and the answers' largest difference against the sparse solve (max |u - u_ref|
-/ max |u_ref| over the first ``--check`` queries; one batch of each batch path).  The growth exponents are fitted over the sizes run.
+per load set answers none of them): median and p99 latency, and the answers' largest difference against
+the sparse solve (max |u - u_ref| / max |u_ref| over the first ``--check`` queries; one batch of each batch
+path).  The growth exponents are fitted over the sizes run.
 """
 from __future__ import annotations
 
@@ -98,7 +99,8 @@ def cases(exp, R, ref_solver, count, solves, seed=0):
     picks = rng.choice(inner, min(2 * solves, inner.size), replace=False)
     off = [(np.array([i]), f(1)) for i in picks[:solves]]
     fresh = [(np.array([i]), f(1)) for i in picks[solves:]]     # never queried before: no cached columns
-    batches = [(rng.choice(skin, (BATCH, 1)), rng.standard_normal((BATCH, 1, d)) * 1e-2) for _ in range(max(5, count // 20))]
+    batches = [(rng.choice(skin, (BATCH, 1)), rng.standard_normal((BATCH, 1, d)) * 1e-2)
+               for _ in range(max(5, count // 20))]
     ref = lambda a: ref_solver.solve(forces=_dense(n, d, *a))                             # noqa: E731
     batch_ref = lambda a: np.stack([ref_solver.solve(forces=_dense(n, d, s, g)) for s, g in zip(*a)])  # noqa: E731
     return {
@@ -179,8 +181,9 @@ def exponents(rows) -> dict:
         return {}
     x = np.log([r["roi_dofs"] for r in rows])
     keys = {"columns build": lambda r: r["float64"]["build_s"], "columns bytes": lambda r: r["float64"]["bytes"],
-            **{p: (lambda r, p=p: r["paths"][p]["median_s"]) for p in
-               ("skin force 10 nodes", "contact 1 node", "batch 100 full field", "undeclared interior force (fallback)")}}
+            **{p: (lambda r, p=p: r["paths"][p]["median_s"]) for p in ("skin force 10 nodes", "contact 1 node",
+                                                                        "batch 100 full field",
+                                                                        "undeclared interior force (fallback)")}}
     return {k: float(np.polyfit(x, np.log([f(r) for r in rows]), 1)[0]) for k, f in keys.items()}
 
 
@@ -196,7 +199,8 @@ def report(rows, expo, command: str) -> str:
                      f"{a['build_s']:.3f} | {a['peak_traced_bytes'] / 2**20:.1f} | {b['bytes'] / 2**20:.1f} | "
                      f"{b['build_s']:.3f} | {r['solver_build_s']:.2f} |")
     lines += [f"\nAt {r['h_mm']:.3g} mm the solver holds the whole response matrix: taking the columns from its rows "
-              f"takes {r['columns_from_dense_response_s'] * 1e3:.2f} ms." for r in rows if "columns_from_dense_response_s" in r]
+              f"takes {r['columns_from_dense_response_s'] * 1e3:.2f} ms." for r in rows
+              if "columns_from_dense_response_s" in r]
     lines += ["", "| path | " + " | ".join(f"{r['h_mm']:.3g} mm" for r in rows) + " |", "|" + "---|" * (len(rows) + 1)]
     for p in rows[0]["paths"]:
         cells = [f"{x['median_s'] * 1e3:.4f} / {x['p99_s'] * 1e3:.4f}, diff {x['max_rel_diff']:.0e} "

@@ -116,7 +116,8 @@ def test_displacement_queries_equal_the_sparse_solve_with_reactions_in_equilibri
 def kw_held(case):
     """Node arrays held or normal-constrained by the case's conventional boundary (reactions there)."""
     kw = setting(case)[1]
-    return [np.asarray(a).ravel() for a in kw.get("fixed", [])] + [np.asarray(n).ravel() for n, _ in kw.get("normal", [])]
+    return [np.asarray(a).ravel() for a in kw.get("fixed", [])] + \
+        [np.asarray(n).ravel() for n, _ in kw.get("normal", [])]
 
 
 @pytest.mark.parametrize("case", ["node-wise", "low-rank"])

@@ -51,8 +51,8 @@ from ..msgs.queries import DeformationPacker, deformation_to_cloud, displacement
 from ..runtime import diagnostics
 from ..runtime.bounds import PARAMS as BOUNDS, Bounds
 from ..runtime.overload import LossMeter
-from ..runtime.params import (FLOAT_TYPE, MODELS, SCENE, SNAP, ParameterError, Spec, choice, declare, float_type, follow,
-                              scene_config)
+from ..runtime.params import (FLOAT_TYPE, MODELS, SCENE, SNAP, ParameterError, Spec, choice, declare, float_type,
+                              follow, scene_config)
 from ..runtime.plumbing import LATCHED, RELIABLE, BatchWorker
 from ..runtime.publishers import MARKER, MARKER_PERIOD, MarkerPublisher, publish_roi
 
