@@ -143,23 +143,28 @@ def forces_from_cloud(msg, roi, locator, frame_id: str, tol: float) -> np.ndarra
 def displacements_from_cloud(msg, roi, locator, frame_id: str, tol: float, snap: float):
     """``(nodes (k,), values (k, d))`` of a displacement query; see the module docstring for points."""
     cols = _query_cols(msg, frame_id, ("dx", "dy", "dz"))
-    d = roi.dim
-    v = vectors(cols, ("dx", "dy", "dz"), d, "displacement")
-    if "node" in cols:
-        node = match_nodes(cols, roi.mesh.points, locator.nodes, tol, require_xyz=False)
-    elif all(k in cols for k in XYZ):
-        try:
-            node, dist = locator.nearest_vertex(vectors(cols, XYZ, d, "position"))
-        except OutsideMeshError as exc:
-            raise MessageError(str(exc)) from exc
-        if dist.max() > snap:
-            i = int(dist.argmax())
-            raise MessageError(f"point {i} is {dist[i]:.3g} m from the nearest node of its element (snap distance "
-                               f"{snap} m): displacement is prescribed at nodes only")
-    else:
-        raise MessageError("a query needs a 'node' field or x, y, z")
+    v = vectors(cols, ("dx", "dy", "dz"), roi.dim, "displacement")
+    node = displacement_nodes(cols, roi, locator, tol, snap)
     unique_nodes(node, "displacement query")
     return node, v
+
+
+def displacement_nodes(cols, roi, locator, tol: float, snap: float) -> np.ndarray:
+    """The node of every point of a displacement query: its ``node`` field (with x y z within ``tol`` of it),
+    or the vertex nearest to x y z of the element holding the point, within ``snap`` m (:mod:`.rules`)."""
+    if "node" in cols:
+        return match_nodes(cols, roi.mesh.points, locator.nodes, tol, require_xyz=False)
+    if not all(k in cols for k in XYZ):
+        raise MessageError("a query needs a 'node' field or x, y, z")
+    try:
+        node, dist = locator.nearest_vertex(vectors(cols, XYZ, roi.dim, "position"))
+    except OutsideMeshError as exc:
+        raise MessageError(str(exc)) from exc
+    if dist.max() > snap:
+        i = int(dist.argmax())
+        raise MessageError(f"point {i} is {dist[i]:.3g} m from the nearest node of its element (snap distance "
+                           f"{snap} m): displacement is prescribed at nodes only")
+    return node
 
 
 def query_to_cloud(header, kind: str, vectors, nodes=None, points=None) -> object:

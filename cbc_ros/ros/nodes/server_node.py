@@ -1,9 +1,11 @@
 """The deformation_server node: the ROI model answering force and displacement queries.
 
 Topics: ``compliance`` (sub, transient local; only with boundary 'cbc'), ``force_query`` and
-``displacement_query`` (sub), ``deformation`` (pub; header stamp copied from the query; float fields of
-``float_type``), ``roi`` (pub once, transient local: :mod:`cbc_ros.ros.msgs.roi_cloud`), ``deformation_marker``
-(pub, the newest answer at most every ``marker_period`` s, while subscribed: :mod:`cbc_ros.ros.msgs.marker`),
+``displacement_query`` (sub; with a ``case`` field a batch, :mod:`cbc_ros.ros.msgs.cases`), ``deformation``
+(pub; header stamp copied from the query; float fields of ``float_type``), ``contact_query`` (sub) and
+``contact`` (pub: the answers at the query's own nodes only, float64), ``roi`` (pub once, transient local:
+:mod:`cbc_ros.ros.msgs.roi_cloud`), ``deformation_marker`` (pub, the newest answer at most every
+``marker_period`` s, while subscribed: :mod:`cbc_ros.ros.msgs.marker`),
 ``/diagnostics`` (:mod:`cbc_ros.ros.runtime.diagnostics`).  A query that cannot be answered gets one warning
 naming the reason and an empty deformation cloud with its stamp.
 A compliance that cannot be used gets one warning and is dropped; the model in use stays.
@@ -39,11 +41,13 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
+from cbc_ros.core.cbc.cases import answer
 from cbc_ros.core.cbc.responses import RESPONSE_BUDGET, BudgetError, Responses
 from cbc_ros.core.cbc.roi import PRECOMPUTE_BYTES, RoiSolver
 from cbc_ros.core.fem.locate import Locator
 from cbc_ros.core.linalg.solve import SolveError
 from cbc_ros.core.scene.config import CONVENTIONAL, conventional_boundary, roi_from_config
+from ..msgs.cases import batch_deformation_to_cloud, cases_from_cloud, contact_kind, contact_to_cloud, empty_contact
 from ..msgs.compliance_cloud import compliance_from_cloud
 from ..msgs.padding_cloud import MessageError, PaddingEntries, padding_from_cloud, warm_up
 from ..msgs.point_cloud import CloudError
@@ -120,6 +124,7 @@ class DeformationServer(Node):
         self.n_received = self.n_rejected = 0
         self.estimate_reset = False
         self._pub = self.create_publisher(PointCloud2, "deformation", RELIABLE)
+        self._contact_pub = self.create_publisher(PointCloud2, "contact", RELIABLE)
         self.meter = LossMeter(self.get_logger())
         self._worker = BatchWorker(self._build, self._on_error, "model-build")
         if self.boundary == "cbc":
@@ -133,6 +138,8 @@ class DeformationServer(Node):
         self.create_subscription(PointCloud2, "force_query", self.meter.wrap("force_query", self._on_force), RELIABLE)
         self.create_subscription(PointCloud2, "displacement_query",
                                  self.meter.wrap("displacement_query", self._on_displacement), RELIABLE)
+        self.create_subscription(PointCloud2, "contact_query",
+                                 self.meter.wrap("contact_query", lambda m: self._on_cases(m, None, True)), RELIABLE)
         self.create_service(Trigger, "~/status", self._on_status)
         self._roi_pub = publish_roi(self, self.roi, self._frame, self._dtype)          # latched, once
         diagnostics.attach(self, p["diagnostics_period"], diagnostics.server_status)
@@ -229,15 +236,41 @@ class DeformationServer(Node):
             u = solve(model)
             answer = self._packer.pack(header, u)                          # packing can fail too (float32)
         except Exception as exc:  # noqa: BLE001  (whatever a query raises: one warning, an empty answer)
-            self.n_rejected += 1
-            reason = exc if isinstance(exc, (CloudError, ValueError, SolveError)) else f"{type(exc).__name__}: {exc}"
-            self.get_logger().warning(f"query at t={msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d} "
-                                      f"not answered: {reason}")
-            empty = self.roi.mesh.points[:0]
-            answer, u = deformation_to_cloud(header, empty, empty, self._dtype), None
+            self._reject(msg, exc)
+            answer, u = self._empty_deformation(header), None
         self._pub.publish(answer)
         if self._marker is not None and u is not None:
             self._marker.publish(header, u)
+
+    def _on_cases(self, msg, kind, contact):
+        """A batch (``case`` field) or contact-only query: every case answered in one cloud."""
+        self.n_received += 1
+        model = self.model
+        header = Header(stamp=msg.header.stamp, frame_id=self._frame)
+        try:
+            if model is None:
+                raise CloudError("no compliance estimate received yet")
+            kind = kind or contact_kind(msg)
+            cases = cases_from_cloud(msg, self.roi, self.locator, self._frame, self._tol, self.snap, kind)
+            check = self.bounds.check_forces if kind == "force" else self.bounds.check_displacements
+            check(cases.values, kind)
+            a = answer(model.solver, model.responses, cases, contact, self.paths)
+            out = contact_to_cloud(header, cases, a.contact, a.reactions) if contact else \
+                batch_deformation_to_cloud(header, self.roi.mesh.points, a.u, self._dtype)
+        except Exception as exc:  # noqa: BLE001  (as in _answer)
+            self._reject(msg, exc)
+            out = empty_contact(header) if contact else self._empty_deformation(header)
+        (self._contact_pub if contact else self._pub).publish(out)
+
+    def _reject(self, msg, exc):
+        self.n_rejected += 1
+        reason = exc if isinstance(exc, (CloudError, ValueError, SolveError)) else f"{type(exc).__name__}: {exc}"
+        self.get_logger().warning(f"query at t={msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d} "
+                                  f"not answered: {reason}")
+
+    def _empty_deformation(self, header):
+        empty = self.roi.mesh.points[:0]
+        return deformation_to_cloud(header, empty, empty, self._dtype)
 
     def _on_status(self, request, response):
         model = self.model

@@ -1,0 +1,141 @@
+"""Batch and contact-only clouds <-> :class:`~cbc_ros.core.cbc.cases.LoadCases`: the ``case`` field of
+``force_query`` / ``displacement_query`` (many load cases, one answer), the ``contact_query`` topic
+(answers at the query's own nodes only, on ``contact``) and their answers.  Layouts: docs/interfaces.md.
+
+A batch or contact query addresses nodes: a ``node`` field, or x y z within ``tol`` of a node (forces)
+or within ``snap`` of an element's vertex (displacements, the rule of :mod:`.queries`).  ``case`` (any
+integer field) numbers the load cases 0..q-1, each with at least one point, q <= :data:`MAX_CASES`;
+without it every point belongs to case 0.  Every problem raises :class:`~.rules.MessageError` naming it.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from cbc_ros.core.cbc.cases import LoadCases
+from .point_cloud import cloud_to_arrays, create_cloud
+from .queries import U_NAMES, displacement_nodes
+from .rules import FLOAT, INT, XYZ, MessageError, check_frame, match_nodes, pad3, vectors
+
+CASE = "case"
+MAX_CASES = 10000
+F_NAMES, D_NAMES = ("fx", "fy", "fz"), ("dx", "dy", "dz")
+NAMES = {"force": F_NAMES, "displacement": D_NAMES}
+
+
+def has_case(msg) -> bool:
+    """True when the cloud has a ``case`` field (a batch)."""
+    return any(f.name == CASE for f in msg.fields)
+
+
+def contact_kind(msg) -> str:
+    """'force' (fields fx fy fz) or 'displacement' (dx dy dz) of a ``contact_query``; MessageError otherwise."""
+    names = {f.name for f in msg.fields}
+    kinds = [k for k, fields in NAMES.items() if names & set(fields)]
+    if len(kinds) != 1:
+        raise MessageError(f"a contact query has fields fx fy fz (forces) or dx dy dz (displacements), "
+                           f"not {'both' if kinds else 'neither'}; cloud has {sorted(names)}")
+    return kinds[0]
+
+
+def cases_from_cloud(msg, roi, locator, frame_id: str, tol: float, snap: float, kind: str) -> LoadCases:
+    """The load cases of a batch or contact query of ``kind`` ('force' / 'displacement')."""
+    check_frame(msg, frame_id)
+    names, d = NAMES[kind], roi.dim
+    cols = cloud_to_arrays(msg, dict.fromkeys(names, FLOAT), {"node": INT, CASE: INT, **dict.fromkeys(XYZ, FLOAT)})
+    values = vectors(cols, names, d, kind)
+    if kind == "displacement":
+        node = displacement_nodes(cols, roi, locator, tol, snap)
+    elif "node" in cols or all(k in cols for k in XYZ):
+        node = match_nodes(cols, roi.mesh.points, locator.nodes, tol, require_xyz=False)
+    else:
+        raise MessageError("a batch or contact force query needs a 'node' field or x, y, z at nodes")
+    case, q = _cases(cols.get(CASE), node.size)
+    if kind == "displacement":
+        _unique_per_case(node, case)
+    return LoadCases(kind, node, values, case, q)
+
+
+def _cases(case, p: int):
+    """Case of every point (p,) and their number; MessageError naming the field ``case``."""
+    if case is None:
+        return np.zeros(p, np.int64), 1
+    if case.min() < 0 or case.max() >= MAX_CASES:
+        i = int(np.flatnonzero((case < 0) | (case >= MAX_CASES))[0])
+        raise MessageError(f"field 'case': value {case[i]} at point {i} is outside 0..{MAX_CASES - 1}")
+    q = int(case.max()) + 1
+    empty = np.flatnonzero(np.bincount(case, minlength=q) == 0)
+    if empty.size:
+        raise MessageError(f"field 'case': cases are numbered 0..{q - 1} without gaps; case {empty[0]} has no "
+                           f"point ({empty.size} missing)")
+    return case, q
+
+
+def _unique_per_case(node, case):
+    order = np.lexsort((node, case))
+    same = (np.diff(node[order]) == 0) & (np.diff(case[order]) == 0)
+    if same.any():
+        i = order[int(np.flatnonzero(same)[0])]
+        raise MessageError(f"duplicate node {node[i]} in case {case[i]} of a displacement query")
+
+
+def contact_to_cloud(header, cases: LoadCases, contact, reactions=None) -> object:
+    """The ``contact`` answer: per query point (query order) node uint32, case uint32, ux uy uz float64,
+    and for displacement queries fx fy fz float64 (the reactions)."""
+    fields = {"node": cases.node, CASE: cases.case}
+    types = {"node": np.uint32, CASE: np.uint32}
+    U = pad3(contact)
+    fields.update({k: U[:, a] for a, k in enumerate(U_NAMES)})
+    if reactions is not None:
+        R = pad3(reactions)
+        fields.update({k: R[:, a] for a, k in enumerate(F_NAMES)})
+    return create_cloud(header, fields, dtypes=types)
+
+
+def empty_contact(header) -> object:
+    """A rejected contact query's answer: the layout with no points."""
+    fields = {"node": np.zeros(0, np.uint32), CASE: np.zeros(0, np.uint32), **{k: np.zeros(0) for k in U_NAMES}}
+    return create_cloud(header, fields)
+
+
+def contact_from_cloud(msg) -> dict:
+    """``{'node', 'case', 'u', 'f'}`` of a ``contact`` answer (f None for a force query's answer)."""
+    cols = cloud_to_arrays(msg, {"node": INT, **dict.fromkeys(U_NAMES, FLOAT)},
+                           {CASE: INT, **dict.fromkeys(F_NAMES, FLOAT)}, allow_empty=True)
+    node = cols["node"]
+    return {"node": node, "case": cols.get(CASE, np.zeros(node.size, np.int64)),
+            "u": np.stack([cols[k] for k in U_NAMES], axis=1),
+            "f": np.stack([cols[k] for k in F_NAMES], axis=1) if "fx" in cols else None}
+
+
+def batch_deformation_to_cloud(header, points, u, dtype=np.float32) -> object:
+    """A batch's ``deformation`` answer: the deformation layout of :mod:`.queries` per case, case after case,
+    with ``case`` uint32 after ``node``; ``u`` (q, n, d)."""
+    u = np.asarray(u, float)
+    q, n, d = u.shape
+    rest = np.tile(pad3(points), (q, 1))
+    U = pad3(u.reshape(q * n, d))
+    fields = {k: rest[:, a] + U[:, a] for a, k in enumerate(XYZ)}
+    fields.update({k: U[:, a] for a, k in enumerate(U_NAMES)})
+    fields["node"] = np.tile(np.arange(n), q)
+    fields[CASE] = np.repeat(np.arange(q), n)
+    types = {**dict.fromkeys(XYZ + U_NAMES, np.dtype(dtype)), "node": np.uint32, CASE: np.uint32}
+    return create_cloud(header, fields, dtypes=types)
+
+
+def batch_from_cloud(msg):
+    """``(case (p,), node (p,), u (p, 3))`` of a ``deformation`` answer (case zeros for a single answer)."""
+    cols = cloud_to_arrays(msg, {"node": INT, **dict.fromkeys(U_NAMES, FLOAT)}, {CASE: INT}, allow_empty=True)
+    node = cols["node"]
+    return cols.get(CASE, np.zeros(node.size, np.int64)), node, np.stack([cols[k] for k in U_NAMES], axis=1)
+
+
+def cases_to_cloud(header, kind: str, vectors, nodes, case=None) -> object:
+    """A batch / contact query at ROI ``nodes`` (p,): node uint32, [case uint32], then fx fy fz or dx dy dz
+    float64 (``vectors`` (p, d))."""
+    V = pad3(vectors)
+    fields = {"node": np.asarray(nodes, np.int64).ravel()}
+    types = {"node": np.uint32}
+    if case is not None:
+        fields[CASE], types[CASE] = np.asarray(case, np.int64).ravel(), np.uint32
+    fields.update({k: V[:, a] for a, k in enumerate(NAMES[kind])})
+    return create_cloud(header, fields, dtypes=types)
