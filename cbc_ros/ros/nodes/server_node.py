@@ -47,7 +47,8 @@ from cbc_ros.core.cbc.roi import PRECOMPUTE_BYTES, RoiSolver
 from cbc_ros.core.fem.locate import Locator
 from cbc_ros.core.linalg.solve import SolveError
 from cbc_ros.core.scene.config import CONVENTIONAL, conventional_boundary, roi_from_config
-from ..msgs.cases import batch_deformation_to_cloud, cases_from_cloud, contact_kind, contact_to_cloud, empty_contact
+from ..msgs.cases import (batch_deformation_to_cloud, cases_from_cloud, contact_kind, contact_to_cloud, empty_contact,
+                          has_case)
 from ..msgs.compliance_cloud import compliance_from_cloud
 from ..msgs.padding_cloud import MessageError, PaddingEntries, padding_from_cloud, warm_up
 from ..msgs.point_cloud import CloudError
@@ -208,6 +209,9 @@ class DeformationServer(Node):
         self.get_logger().warning(f"compliance not used, model unchanged: {type(exc).__name__}: {exc}")
 
     def _on_force(self, msg):
+        if has_case(msg):
+            return self._on_cases(msg, "force", False)
+
         def solve(model):
             forces = forces_from_cloud(msg, self.roi, self.locator, self._frame, self._tol)
             self.bounds.check_forces(forces, "nodal force")
@@ -215,6 +219,9 @@ class DeformationServer(Node):
         self._answer(msg, solve)
 
     def _on_displacement(self, msg):
+        if has_case(msg):
+            return self._on_cases(msg, "displacement", False)
+
         def solve(model):
             nodes, values = displacements_from_cloud(msg, self.roi, self.locator, self._frame, self._tol, self.snap)
             self.bounds.check_displacements(values)
