@@ -55,12 +55,21 @@ def groups(case: np.ndarray, q: int):
         yield sel, order[starts[sel][:, None] + np.arange(k)]
 
 
+def _split(parts, node, responses):
+    """The groups again, each split into its cases loaded on loadable nodes only and the others."""
+    for sel, idx in parts:
+        ok = np.ones(len(sel), bool) if responses is None else (responses.position[node[idx]] >= 0).all(axis=1)
+        for part in (ok, ~ok):
+            if part.any():
+                yield sel[part], idx[part]
+
+
 def answer(solver: RoiSolver, responses: Responses | None, cases: LoadCases, contact: bool,
            counts: dict | None = None) -> Answer:
     """Every case of ``cases``: the full fields, or (``contact``) the answers at the query's own points.
 
-    With ``responses`` None every case is a solve, counted in ``counts['solve']`` (the responses count
-    their own cases).  Raises ValueError / SolveError as the solver and the responses do."""
+    Cases loaded on loadable nodes only are products with ``responses``; every other case (and every case
+    when ``responses`` is None) is a solve, counted in ``counts['solve']`` (the responses count their own).  Raises ValueError / SolveError as the solver and the responses do."""
     if cases.kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {cases.kind!r}")
     n, d = solver.roi.mesh.n_nodes, solver.roi.dim
@@ -68,21 +77,22 @@ def answer(solver: RoiSolver, responses: Responses | None, cases: LoadCases, con
     u = None if contact else np.empty((cases.q, n, d))
     at = np.empty((p, d)) if contact else None
     lam = np.empty((p, d)) if contact and cases.kind == "displacement" else None
-    for sel, idx in groups(cases.case, cases.q):
+    for sel, idx in _split(groups(cases.case, cases.q), cases.node, responses):
         nodes, vals = cases.node[idx], cases.values[idx]
-        if responses is not None and (nodes == nodes[0]).all():
+        use = responses if responses is not None and (responses.position[nodes] >= 0).all() else None
+        if use is not None and (nodes == nodes[0]).all():
             nodes = nodes[0]                      # the same nodes in every case: one product for all
         if cases.kind == "force":
-            field, local = _forces(solver, responses, nodes, vals, contact)
+            field, local = _forces(solver, use, nodes, vals, contact)
         else:
-            field, local = _displace(solver, responses, nodes, vals, contact)
+            field, local = _displace(solver, use, nodes, vals, contact)
             if contact:
                 at[idx], lam[idx] = vals, local
         if contact and cases.kind == "force":
             at[idx] = local
         if not contact:
             u[sel] = field
-        if responses is None and counts is not None:
+        if use is None and counts is not None:
             counts["solve"] = counts.get("solve", 0) + len(sel)
     return Answer(u, at, lam)
 
