@@ -17,6 +17,7 @@ with the scene's parameter file, and a bare rclpy echo node (a small python subp
 - combined (:mod:`.ros_load`): observations at 200/s while queries run at 1 kHz for ``--combined-seconds``
   s; per topic sent / received / answered / rejected / lost (as the nodes count it) / unaccounted.
 Writes ``ros.json`` to --out and prints a markdown table.  Every process is stopped with SIGINT.
+``--scenario queries``: contact-only queries at 1 kHz per server executor instead (:mod:`.ros_queries`).
 """
 from __future__ import annotations
 
@@ -44,15 +45,26 @@ from cbc_ros.ros.msgs.queries import deformation_to_cloud
 from cbc_ros.ros.runtime.plumbing import RELIABLE
 rclpy.init()
 node = Node("bench_echo")
-n = int(sys.argv[1])
-answer = deformation_to_cloud(Header(frame_id="echo"), np.zeros((n, 3)), np.zeros((n, 3)))
+n, layout = int(sys.argv[1]), sys.argv[2] if len(sys.argv) > 2 else "deformation"
+if layout == "contact":                      # the contact answer's layout, n points
+    from cbc_ros.core.cbc.cases import LoadCases
+    from cbc_ros.ros.msgs.cases import contact_to_cloud
+    zero = np.zeros(n, np.int64)
+    answer = contact_to_cloud(Header(frame_id="echo"), LoadCases("force", zero, np.zeros((n, 3)), zero, 1),
+                              np.zeros((n, 3)))
+else:
+    answer = deformation_to_cloud(Header(frame_id="echo"), np.zeros((n, 3)), np.zeros((n, 3)))
 pub = node.create_publisher(PointCloud2, "echo_answer", RELIABLE)
 def on_query(msg):
     answer.header.stamp = msg.header.stamp
     pub.publish(answer)
 node.create_subscription(PointCloud2, "echo_query", on_query, RELIABLE)
+from cbc_ros.ros.runtime.plumbing import make_executor
+executor = make_executor(sys.argv[3] if len(sys.argv) > 3 else "single")
+executor.add_node(node)
 try:
-    rclpy.spin(node)
+    while rclpy.ok():                        # spin_once: rclpy 7.1.6's EventsExecutor.spin() ran no callback here
+        executor.spin_once(timeout_sec=0.1)
 except (KeyboardInterrupt, ExternalShutdownException):
     pass
 finally:
@@ -117,7 +129,7 @@ def stats_ms(seconds) -> dict:
 class Prober:
     """Publishes query clouds with stamp (tag, seq) and times the answers matched by stamp."""
 
-    def __init__(self, node, query_topic, answer_topic, frame_id, probe_node, tag):
+    def __init__(self, node, query_topic, answer_topic, frame_id, probe_node, tag, query=None):
         from sensor_msgs.msg import PointCloud2
         from std_msgs.msg import Header
 
@@ -127,7 +139,8 @@ class Prober:
         self.sub = node.create_subscription(PointCloud2, answer_topic, self._on_answer, RELIABLE)
         self.tag = tag
         # The same query every time (0.5 N at the probe node): built once, only the stamp changes.
-        self.query = query_to_cloud(Header(frame_id=frame_id), "force", [[0.0, 0.0, 0.5]], nodes=[probe_node])
+        self.query = query if query is not None else \
+            query_to_cloud(Header(frame_id=frame_id), "force", [[0.0, 0.0, 0.5]], nodes=[probe_node])
         self.query.header.stamp.sec = tag
         self.reset()
 
@@ -447,12 +460,27 @@ def main(argv=None) -> int:
     parser.add_argument("--params-file", type=Path, help="a parameter file of one scene instead of --config")
     parser.add_argument("--queries", type=int, default=1000, help="sequential round trips each (server, echo)")
     parser.add_argument("--warmup", type=int, default=100, help="round trips first, not counted")
-    parser.add_argument("--duration", type=float, default=60.0, help="seconds of 1 kHz queries")
+    parser.add_argument("--duration", type=float, help="seconds of 1 kHz queries (default 60; scenario queries 15)")
     parser.add_argument("--obs-seconds", type=float, default=10.0, help="seconds of 100 Hz observations")
     parser.add_argument("--fits", type=int, default=5, help="in-process estimator fits timed")
     parser.add_argument("--combined-seconds", type=float, default=30.0,
                         help="seconds of 200/s observations with 1 kHz queries together (0: skip)")
+    parser.add_argument("--scenario", choices=("all", "queries"), default="all",
+                        help="all: the figures above; queries: contact-only queries per executor (.ros_queries)")
+    parser.add_argument("--executors", nargs="+", default=["single", "events"], choices=("single", "events"),
+                        help="scenario queries: the server's executors measured, one after the other")
+    parser.add_argument("--bench-executor", default="events", choices=("single", "events"),
+                        help="scenario queries: the executor of the bench's own node")
     args = parser.parse_args(argv)
+    if args.scenario == "queries":
+        from . import ros_queries
+        args.duration = 15.0 if args.duration is None else args.duration
+        res = ros_queries.run(args)
+        res["command"] = "python -m cbc_ros.bench ros " + " ".join(argv if argv is not None else sys.argv[1:])
+        (args.out / "ros_queries.json").write_text(json.dumps(res, indent=2) + "\n")
+        print(ros_queries.table(res))
+        return 0
+    args.duration = 60.0 if args.duration is None else args.duration
     res = run(args)
     (args.out / "ros.json").write_text(json.dumps(res, indent=2) + "\n")
     print(table(res))

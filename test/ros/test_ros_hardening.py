@@ -348,7 +348,7 @@ def test_case9_queries_dropped_in_dds_are_counted_and_reported(tmp_path, capfd):
     answered or counted as lost, and the server says it is overloaded."""
     h = Harness()
     try:
-        srv = isolated(h, "/t9", DeformationServer, boundary="bottom")
+        srv = isolated(h, "/t9", DeformationServer, boundary="bottom", executor="single")   # counts losses
         node = plain(h, "/t9")
         pub = node.create_publisher(PointCloud2, "force_query", RELIABLE)
         h.wait_matched(pub)

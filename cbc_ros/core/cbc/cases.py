@@ -77,7 +77,8 @@ def answer(solver: RoiSolver, responses: Responses | None, cases: LoadCases, con
     u = None if contact else np.empty((cases.q, n, d))
     at = np.empty((p, d)) if contact else None
     lam = np.empty((p, d)) if contact and cases.kind == "displacement" else None
-    for sel, idx in _split(groups(cases.case, cases.q), cases.node, responses):
+    one = [(np.zeros(1, np.int64), np.arange(p)[None])] if cases.q == 1 else groups(cases.case, cases.q)
+    for sel, idx in _split(one, cases.node, responses):
         nodes, vals = cases.node[idx], cases.values[idx]
         use = responses if responses is not None and (responses.position[nodes] >= 0).all() else None
         if use is not None and (nodes == nodes[0]).all():

@@ -9,7 +9,11 @@ without it every point belongs to case 0.  Every problem raises :class:`~.rules.
 """
 from __future__ import annotations
 
+import array
+
 import numpy as np
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Header
 
 from cbc_ros.core.cbc.cases import LoadCases
 from .point_cloud import cloud_to_arrays, create_cloud
@@ -37,10 +41,47 @@ def contact_kind(msg) -> str:
     return kinds[0]
 
 
+def _client_layout(kind: str, case: bool):
+    """The fields of :func:`cases_to_cloud`'s clouds (node, [case], 3 float64 values) and their dtype."""
+    head = (("node", 0, 6, 1), (CASE, 4, 6, 1)) if case else (("node", 0, 6, 1),)
+    at = 4 * len(head)
+    fields = head + tuple((k, at + 8 * a, 8, 1) for a, k in enumerate(NAMES[kind]))
+    names, formats = ["node", CASE][:len(head)] + ["v"], ["<u4"] * len(head) + [("<f8", 3)]
+    dtype = np.dtype({"names": names, "formats": formats, "offsets": [0, 4][:len(head)] + [at], "itemsize": at + 24})
+    return fields, dtype
+
+
+_LAYOUTS = {(kind, case): _client_layout(kind, case) for kind in NAMES for case in (False, True)}
+
+
+def _fast(msg, kind: str, n: int, d: int):
+    """``(node, case or None, values)`` of a valid cloud in a layout of :func:`cases_to_cloud`; None for any
+    other cloud and for any problem (the full parser then reports it)."""
+    p = msg.width * msg.height
+    fields, dtype = _LAYOUTS[(kind, len(msg.fields) == 5)] if len(msg.fields) in (4, 5) else (None, None)
+    if (dtype is None or msg.is_bigendian or msg.point_step != dtype.itemsize or p == 0
+            or msg.row_step != dtype.itemsize * msg.width or len(msg.data) != dtype.itemsize * p
+            or tuple((f.name, f.offset, f.datatype, f.count) for f in msg.fields) != fields):
+        return None
+    points = np.frombuffer(msg.data, dtype, count=p)
+    node, v = points["node"].astype(np.int64), points["v"]
+    if node.max() >= n or not np.isfinite(v).all() or (d == 2 and v[:, 2].any()):
+        return None
+    case = points[CASE].astype(np.int64) if CASE in dtype.names else None
+    return node, case, v[:, :d].copy()
+
+
 def cases_from_cloud(msg, roi, locator, frame_id: str, tol: float, snap: float, kind: str) -> LoadCases:
     """The load cases of a batch or contact query of ``kind`` ('force' / 'displacement')."""
     check_frame(msg, frame_id)
     names, d = NAMES[kind], roi.dim
+    fast = _fast(msg, kind, roi.mesh.n_nodes, d)
+    if fast is not None:
+        node, case, values = fast
+        case, q = _cases(case, node.size)
+        if kind == "displacement":
+            _unique_per_case(node, case)
+        return LoadCases(kind, node, values, case, q)
     cols = cloud_to_arrays(msg, dict.fromkeys(names, FLOAT), {"node": INT, CASE: INT, **dict.fromkeys(XYZ, FLOAT)})
     values = vectors(cols, names, d, kind)
     if kind == "displacement":
@@ -78,9 +119,53 @@ def _unique_per_case(node, case):
         raise MessageError(f"duplicate node {node[i]} in case {case[i]} of a displacement query")
 
 
+class ContactPacker:
+    """``contact`` answers packed fast: one layout per (points, reactions or not), built once and reused; each
+    answer fills a new buffer.  Byte for byte the clouds of :func:`contact_to_cloud`."""
+
+    def __init__(self):
+        self._templates = {}
+
+    def pack(self, header, cases: LoadCases, contact, reactions=None) -> object:
+        """The answer cloud (see :func:`contact_to_cloud`)."""
+        p, with_f = cases.node.size, reactions is not None
+        entry = self._templates.get((p, with_f))
+        if entry is None:
+            if len(self._templates) >= 64:         # queries of many sizes: start again
+                self._templates.clear()
+            t = _contact_cloud(Header(), cases, contact, reactions)
+            entry = self._templates[(p, with_f)] = (t, _contact_dtype(t))
+        t, dtype = entry
+        out = np.zeros(p, dtype)
+        out["node"], out[CASE] = cases.node, cases.case
+        d = np.shape(contact)[1]
+        out["u"][:, :d] = contact
+        if with_f:
+            out["f"][:, :d] = reactions
+        cloud = PointCloud2(header=header, height=1, width=p, fields=list(t.fields), is_bigendian=False,
+                            point_step=t.point_step, row_step=t.row_step,
+                            is_dense=bool(np.isfinite(out["u"]).all() and (not with_f or np.isfinite(out["f"]).all())))
+        data = array.array("B")
+        data.frombytes(out.view(np.uint8))
+        cloud.data = data
+        return cloud
+
+
+def _contact_dtype(t):
+    offsets = {f.name: f.offset for f in t.fields}
+    names, formats, offs = ["node", CASE, "u"], ["<u4", "<u4", ("<f8", 3)], [0, 4, offsets["ux"]]
+    if "fx" in offsets:
+        names, formats, offs = names + ["f"], formats + [("<f8", 3)], offs + [offsets["fx"]]
+    return np.dtype({"names": names, "formats": formats, "offsets": offs, "itemsize": t.point_step})
+
+
 def contact_to_cloud(header, cases: LoadCases, contact, reactions=None) -> object:
     """The ``contact`` answer: per query point (query order) node uint32, case uint32, ux uy uz float64,
     and for displacement queries fx fy fz float64 (the reactions)."""
+    return _contact_cloud(header, cases, contact, reactions)
+
+
+def _contact_cloud(header, cases, contact, reactions):
     fields = {"node": cases.node, CASE: cases.case}
     types = {"node": np.uint32, CASE: np.uint32}
     U = pad3(contact)

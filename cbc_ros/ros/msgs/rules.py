@@ -21,6 +21,10 @@ Layouts (what the nodes send):
   the server and the scanner alike): the ROI solver prescribes nodal DOFs only, and a multi-point
   constraint ``sum_k w_k u_k = d`` is not supported.
 - deformation: x y z (deformed) float32, ux uy uz float64, node uint32, one point per ROI node
+- batches: a ``case`` field in a query numbers its load cases 0..q-1; the answer adds ``case`` uint32
+  after ``node`` (:mod:`.cases`)
+- contact_query: node or x y z at nodes, [case], fx fy fz or dx dy dz; its answer ``contact``: node,
+  case uint32, ux uy uz, for displacements fx fy fz float64, one point per query point (:mod:`.cases`)
 
 The query and deformation clouds are converted in :mod:`.queries`, the ROI's own cloud in
 :mod:`.roi_cloud`, the deformation marker in :mod:`.marker`.

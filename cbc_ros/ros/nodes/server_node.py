@@ -22,6 +22,10 @@ response columns (:mod:`cbc_ros.core.cbc.responses`) are built with each model, 
 force queries loaded there and displacement queries prescribed there are products (the capacitance
 matrix for displacements); any other query is the solve, as without columns.
 
+Parameter ``executor`` ('events', default, or 'single') is the executor :func:`cbc_ros.ros.runtime.plumbing.run`
+spins the node in; with 'events' the subscriptions take no MessageInfo (rclpy 7.1.6's EventsExecutor fails on
+it), so ``lost`` is not counted.
+
 An empty compliance cloud (the estimator was reset, see :mod:`.estimator_node`) is not an estimate:
 the server keeps answering with the last good model (or keeps rejecting queries if it never had
 one), logs that the estimate was reset and reports ``estimate_reset: true`` until a new one arrives.
@@ -47,7 +51,7 @@ from cbc_ros.core.cbc.roi import PRECOMPUTE_BYTES, RoiSolver
 from cbc_ros.core.fem.locate import Locator
 from cbc_ros.core.linalg.solve import SolveError
 from cbc_ros.core.scene.config import CONVENTIONAL, conventional_boundary, roi_from_config
-from ..msgs.cases import (batch_deformation_to_cloud, cases_from_cloud, contact_kind, contact_to_cloud, empty_contact,
+from ..msgs.cases import (ContactPacker, batch_deformation_to_cloud, cases_from_cloud, contact_kind, empty_contact,
                           has_case)
 from ..msgs.compliance_cloud import compliance_from_cloud
 from ..msgs.padding_cloud import MessageError, PaddingEntries, padding_from_cloud, warm_up
@@ -58,7 +62,7 @@ from ..runtime.bounds import PARAMS as BOUNDS, Bounds
 from ..runtime.overload import LossMeter
 from ..runtime.params import (FLOAT_TYPE, MODELS, SCENE, SNAP, ParameterError, Spec, choice, declare, float_type,
                               follow, scene_config)
-from ..runtime.plumbing import LATCHED, RELIABLE, BatchWorker
+from ..runtime.plumbing import EXECUTORS, LATCHED, RELIABLE, BatchWorker
 from ..runtime.publishers import MARKER, MARKER_PERIOD, MarkerPublisher, publish_roi
 
 PARAMS = [
@@ -73,6 +77,9 @@ PARAMS = [
          "products with them, others a sparse solve (~/status counts both)"),
     Spec("loadable_mib", RESPONSE_BUDGET / 2**20, "MiB allowed for the response columns; a model whose columns "
          "would need more answers every query by a solve (one warning)", 0.0, 1e6),
+    Spec("executor", "events", "executor the node spins in: 'events' (rclpy.experimental.EventsExecutor: about "
+         "half the CPU per query; ~/status 'lost' is not counted) or 'single' (rclpy's SingleThreadedExecutor); "
+         "measured in docs/speed_accuracy.md"),
     SNAP, FLOAT_TYPE, MARKER, MARKER_PERIOD, diagnostics.DIAGNOSTICS,
 ]
 
@@ -110,6 +117,8 @@ class DeformationServer(Node):
         p = declare(self, SCENE + PARAMS + BOUNDS)
         self.boundary = choice(p, "boundary", ("cbc",) + CONVENTIONAL)
         self._model_name = choice(p, "model", MODELS)
+        self.executor_name = choice(p, "executor", EXECUTORS)   # read by plumbing.run
+        info = self.executor_name != "events"      # its callbacks cannot take a MessageInfo: losses not counted
         self.roi = roi_from_config(scene_config(p), need_interface=self.boundary == "cbc")
         self._frame, self._tol, self.snap = p["frame_id"], p["position_tolerance"], p["snap_distance"]
         self._precompute = int(p["precompute_mib"] * 2**20)
@@ -120,6 +129,7 @@ class DeformationServer(Node):
         self.bounds = Bounds.from_params(self.roi, p)
         self._dtype = float_type(p)
         self._packer = DeformationPacker(self.roi.mesh.points, self._dtype)
+        self._contact_packer = ContactPacker()
         self._marker = MarkerPublisher(self, self.roi.mesh, p["marker_period"]) if p["marker"] else None
         self.model = None                        # replaced whole, never mutated
         self.n_received = self.n_rejected = 0
@@ -136,11 +146,9 @@ class DeformationServer(Node):
             kw = conventional_boundary(self.roi, self.boundary, p["free_set"])
             solver = RoiSolver(self.roi, **kw, precompute_bytes=self._precompute)
             self.model = Model(solver, 1, self.boundary, None, self._responses(solver))
-        self.create_subscription(PointCloud2, "force_query", self.meter.wrap("force_query", self._on_force), RELIABLE)
-        self.create_subscription(PointCloud2, "displacement_query",
-                                 self.meter.wrap("displacement_query", self._on_displacement), RELIABLE)
-        self.create_subscription(PointCloud2, "contact_query",
-                                 self.meter.wrap("contact_query", lambda m: self._on_cases(m, None, True)), RELIABLE)
+        for topic, callback in (("force_query", self._on_force), ("displacement_query", self._on_displacement),
+                                ("contact_query", lambda m: self._on_cases(m, None, True))):
+            self.create_subscription(PointCloud2, topic, self.meter.wrap(topic, callback, info=info), RELIABLE)
         self.create_service(Trigger, "~/status", self._on_status)
         self._roi_pub = publish_roi(self, self.roi, self._frame, self._dtype)          # latched, once
         diagnostics.attach(self, p["diagnostics_period"], diagnostics.server_status)
@@ -262,7 +270,7 @@ class DeformationServer(Node):
             check = self.bounds.check_forces if kind == "force" else self.bounds.check_displacements
             check(cases.values, kind)
             a = answer(model.solver, model.responses, cases, contact, self.paths)
-            out = contact_to_cloud(header, cases, a.contact, a.reactions) if contact else \
+            out = self._contact_packer.pack(header, cases, a.contact, a.reactions) if contact else \
                 batch_deformation_to_cloud(header, self.roi.mesh.points, a.u, self._dtype)
         except Exception as exc:  # noqa: BLE001  (as in _answer)
             self._reject(msg, exc)

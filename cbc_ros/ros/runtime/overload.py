@@ -27,10 +27,17 @@ class LossMeter:
         self.lost, self.received = {}, {}
         self._last_warn, self._unreported = -float("inf"), 0
 
-    def wrap(self, topic: str, callback):
-        """``callback(msg)`` as a ``callback(msg, info)`` that counts ``topic``'s losses first."""
+    def wrap(self, topic: str, callback, info: bool = True):
+        """``callback(msg)`` as a ``callback(msg, info)`` that counts ``topic``'s losses first; with ``info`` false
+        a ``callback(msg)`` that counts what it receives only (no losses: ``lost`` stays 0; rclpy 7.1.6's
+        EventsExecutor raises SystemError on callbacks that take a MessageInfo)."""
         self.lost.setdefault(topic, 0)
         self.received.setdefault(topic, 0)
+        if not info:
+            def received(msg):
+                self.received[topic] += 1
+                callback(msg)
+            return received
 
         def counted(msg, info):
             self.count(topic, info)

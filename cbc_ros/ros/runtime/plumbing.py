@@ -19,6 +19,10 @@ LATCHED = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=Relia
 #: Observations, queries and answers: reliable, deep enough for a burst of queries from a planner.
 RELIABLE = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
 
+#: The executors a node may spin in (parameter ``executor`` of the server): rclpy's SingleThreadedExecutor, or
+#: ``rclpy.experimental.EventsExecutor`` (C++ event queue; measured in docs/speed_accuracy.md).
+EXECUTORS = ("single", "events")
+
 _STOP = object()
 _POLL = 0.1           # s: longest wait of the spin loop before it looks at the stop flag again
 _BUILD_POLL = 0.05    # s: the same while the node is built
@@ -79,6 +83,16 @@ class BatchWorker:
         self._thread.join(timeout)
 
 
+def make_executor(name: str = "single", context=None):
+    """A new executor of kind ``name`` (one of :data:`EXECUTORS`)."""
+    if name == "events":
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    if name != "single":
+        raise ValueError(f"executor must be one of {EXECUTORS}, got {name!r}")
+    return SingleThreadedExecutor(context=context)
+
+
 def _build(node_class):
     """``node_class()`` on a thread, the main thread polling for a stop (a model build takes seconds and sits in
     numpy/scipy calls that a signal handler cannot interrupt).  Returns the node, or None after a stop request
@@ -115,13 +129,13 @@ def run(node_class, args=None) -> int:
     """
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     startup.release()
-    node, code = None, 0
+    node, code, executor = None, 0, None
     try:
         node = _build(node_class)
         if node is None:
             rclpy.try_shutdown()
             startup.exit_now(0)
-        executor = SingleThreadedExecutor()
+        executor = make_executor(getattr(node, "executor_name", "single"))   # the node's parameter, if it has one
         executor.add_node(node)
         while rclpy.ok() and not startup.stop_requested():
             executor.spin_once(timeout_sec=_POLL)
@@ -133,6 +147,8 @@ def run(node_class, args=None) -> int:
     finally:
         if node is not None:
             node.destroy_node()
+        if executor is not None:
+            executor.shutdown()
         rclpy.try_shutdown()
     if any(t.is_alive() for t in threading.enumerate() if t is not threading.main_thread()):
         startup.exit_now(code)                   # an abandoned worker: do not finalise under it
