@@ -21,7 +21,7 @@ import sys
 import time
 
 from .ros_load import _status
-from .ros import ECHO, Procs, Prober, cpu_seconds, round_trip, sequential, spin_until, sustained
+from .ros_rig import ECHO, Procs, Prober, cpu_seconds, round_trip, sequential, spin_until, sustained
 
 TARGET_CPU = 0.5
 
@@ -98,7 +98,7 @@ def run(args) -> dict:
 
     from cbc_ros.ros.runtime.plumbing import make_executor
 
-    from .ros import ROOT, ros_env
+    from .ros_rig import ROOT, ros_env
     ros_env()
     args.install = getattr(args, "install", None) or ROOT / "install"
     share = args.install / "cbc_ros" / "share" / "cbc_ros" / "config"
