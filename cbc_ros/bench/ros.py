@@ -266,6 +266,8 @@ def main(argv=None) -> int:
                         help="all: the figures above; queries: contact-only queries per executor (.ros_queries)")
     parser.add_argument("--executors", nargs="+", default=["single", "events"], choices=("single", "events"),
                         help="scenario queries: the server's executors measured, one after the other")
+    parser.add_argument("--batch-queries", type=int, default=50,
+                        help="scenario queries: sequential round trips of a batch of 100 cases, each kind")
     parser.add_argument("--bench-executor", default="events", choices=("single", "events"),
                         help="scenario queries: the executor of the bench's own node")
     args = parser.parse_args(argv)

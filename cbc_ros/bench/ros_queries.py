@@ -10,7 +10,8 @@ skin node nearest the palpation point on ``contact_query``, answered from the re
 - round trip: ``--queries`` sequential contact queries to the server and to the echo, interleaved in blocks;
   median / p99, and the server's median over the echo's (target <= 1.5);
 - sustained: contact queries at 1 kHz for ``--duration`` s: sent, received, lost, latency, the server's CPU
-  (user + system from /proc over the soak, as a fraction of one core; target: nothing lost on <= 0.5 core).
+  (user + system from /proc over the soak, as a fraction of one core; target: nothing lost on <= 0.5 core);
+- batches: ``--batch-queries`` sequential round trips of 100 cases in one message, contact-only and full fields.
 
 Writes ``ros_queries.json`` to --out and prints a markdown table.  Loopback only (:func:`.ros.ros_env`).
 """
@@ -48,6 +49,30 @@ def contact_query(frame_id: str, node: int):
     return cases_to_cloud(Header(frame_id=frame_id), "force", [[0.0, 0.0, -0.5]], [node])
 
 
+def batches(executor, node, frame_id: str, probe: int, count: int, q: int = 100) -> dict:
+    """Sequential round trips of a batch of ``q`` force cases at the probe node: contact-only (``contact_query``)
+    and full fields (``force_query`` -> ``deformation``, q ROI fields in one answer)."""
+    import numpy as np
+    from std_msgs.msg import Header
+
+    from cbc_ros.ros.msgs.cases import cases_to_cloud
+    from .ros_rig import stats_ms
+    f = np.random.default_rng(0).normal(scale=0.2, size=(q, 3))
+    out = {"cases": q}
+    for name, topic, answer, tag in (("contact", "contact_query", "contact", 13),
+                                     ("full", "force_query", "deformation", 14)):
+        msg = cases_to_cloud(Header(frame_id=frame_id), "force", f, np.full(q, probe), case=np.arange(q))
+        pr = Prober(node, topic, answer, frame_id, probe, tag, query=msg)
+        spin_until(executor, pr.ready, 30)
+        sequential(executor, pr, 3, timeout=5.0)            # warm-up
+        pr.reset()
+        lat = sequential(executor, pr, count, timeout=5.0)
+        out[name] = {**stats_ms(lat), "rejected": pr.empty}
+        node.destroy_publisher(pr.pub)
+        node.destroy_subscription(pr.sub)
+    return out
+
+
 def one_executor(executor, node, kind, args, params, probe, frame_id, log_dir) -> dict:
     """Start the server and the echo in ``kind``, measure the round trip and the soak, stop them."""
     procs = Procs(log_dir)
@@ -83,6 +108,7 @@ def one_executor(executor, node, kind, args, params, probe, frame_id, log_dir) -
         b["server_lost_counted"] = info.get("lost", {}).get("contact_query")        # single only
         b["server_cpu_ms_per_query"] = 1e3 * b["server_cpu_total_s"] / max(1, b["server_delivered"])
         res["sustained"]["met_cpu"] = bool(res["sustained"]["server_cpu_fraction"] <= TARGET_CPU)
+        res["batch"] = batches(executor, node, frame_id, probe, args.batch_queries)
         for p in (srv, echo):
             node.destroy_publisher(p.pub)
             node.destroy_subscription(p.sub)
@@ -130,7 +156,7 @@ def table(res: dict) -> str:
              f"{res['loadavg_start'][0]:.1f} at the start", "",
              "| executor | round trip server / echo median (p99), ms | ratio | 1 kHz: sent / taken in by the server / "
              "answers received / lost | soak latency median / p99, ms | server CPU (cores; ms per query taken in) | "
-             "targets |", "|---|---|---|---|---|---|---|"]
+             "batch of 100: contact-only / full fields, median (p99), ms | targets |", "|---|---|---|---|---|---|---|---|"]
     for r in res["runs"]:
         a, b = r["round_trip"], r["sustained"]
         met = a["met"] and b["met"] and b["met_cpu"]
@@ -138,6 +164,13 @@ def table(res: dict) -> str:
                      f"({f(a['server']['p99_ms'])} / {f(a['echo']['p99_ms'])}) | {a['ratio_median']:.2f} | "
                      f"{b['sent']} / {b['server_delivered']} / {b['received']} / {b['lost']} | "
                      f"{f(b['latency']['median_ms'])} / {f(b['latency']['p99_ms'])} | {b['server_cpu_fraction']:.2f}; "
-                     f"{b['server_cpu_ms_per_query']:.3f} | "
+                     f"{b['server_cpu_ms_per_query']:.3f} | {_batch_cell(r.get('batch'), f)} | "
                      f"{'met' if met else 'NOT met'} |")
     return "\n".join(lines)
+
+
+def _batch_cell(batch, f) -> str:
+    if not batch:
+        return "-"
+    c, u = batch["contact"], batch["full"]
+    return f"{f(c['median_ms'])} ({f(c['p99_ms'])}) / {f(u['median_ms'])} ({f(u['p99_ms'])})"

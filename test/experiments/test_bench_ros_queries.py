@@ -24,7 +24,7 @@ def test_both_executors_are_measured_and_every_answer_is_accounted_for(tmp_path)
     params = tmp_path / "tiny.yaml"
     params.write_text(yaml.safe_dump({"/**": {"ros__parameters": PARAMS}}))
     code = bench.main(["ros", "--scenario", "queries", "--out", str(tmp_path), "--params-file", str(params),
-                       "--queries", "10", "--warmup", "2", "--duration", "0.5"])
+                       "--queries", "10", "--warmup", "2", "--duration", "0.5", "--batch-queries", "3"])
     assert code == 0
     res = json.loads((tmp_path / "ros_queries.json").read_text())
     assert [r["executor"] for r in res["runs"]] == ["single", "events"]
@@ -33,4 +33,6 @@ def test_both_executors_are_measured_and_every_answer_is_accounted_for(tmp_path)
         s = r["sustained"]
         assert s["sent"] == 500 and s["received"] + s["lost"] == s["sent"] and s["rejected"] == 0
         assert s["server_delivered"] >= s["received"] and s["server_cpu_fraction"] > 0
+        assert r["batch"]["contact"]["n"] == 3 and r["batch"]["full"]["n"] == 3
+        assert r["batch"]["contact"]["rejected"] == 0 and r["batch"]["full"]["rejected"] == 0
         assert r["exit_codes"] and all(c == 0 for c in r["exit_codes"].values()), r["exit_codes"]

@@ -9,6 +9,8 @@
   paddings) and its fit
 - :mod:`.roi`: :class:`~.roi.RoiSolver`, the ROI solve ``(K + C) u = f`` under CBC or conventional
   boundaries
+- :mod:`.responses`: precomputed response columns on a loadable node set; :mod:`.cases`: the load cases of
+  one query (batches, contact-only answers) answered by them or by the solve
 - :mod:`.registry`: estimators by name; :mod:`.assumptions`: what each one requires; :mod:`.guard`:
   plausibility of an estimate
 
