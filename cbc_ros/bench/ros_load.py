@@ -4,7 +4,8 @@ Both streams go out on one schedule from the bench's own node; the server answer
 estimator, beside it on the same cores, takes the observations in and fits.  Per topic: sent, received
 (the node's callback ran: ``delivered`` in its ``~/status``), answered / rejected (queries: answers with
 points / empty answers; observations: taken in / rejected), ``lost_counted`` (what the node itself counted as
-lost in its subscription queue: ``lost`` in its status) and ``unaccounted`` (sent but neither received nor
+lost in its subscription queue: ``lost`` in its status; 0 for a server on its default executor ``events``, which
+cannot count them, so its losses show as unaccounted) and ``unaccounted`` (sent but neither received nor
 counted lost: DDS dropped it where the node cannot see, e.g. in the bench's own writer).
 """
 from __future__ import annotations
