@@ -1,9 +1,11 @@
 """The deformation_server node: the ROI model answering force and displacement queries.
 
 Topics: ``compliance`` (sub, transient local; only with boundary 'cbc'), ``force_query`` and
-``displacement_query`` (sub), ``deformation`` (pub; header stamp copied from the query; float fields of
-``float_type``), ``roi`` (pub once, transient local: :mod:`cbc_ros.ros.msgs.roi_cloud`), ``deformation_marker``
-(pub, the newest answer at most every ``marker_period`` s, while subscribed: :mod:`cbc_ros.ros.msgs.marker`),
+``displacement_query`` (sub; with a ``case`` field a batch, :mod:`cbc_ros.ros.msgs.cases`), ``deformation``
+(pub; header stamp copied from the query; float fields of ``float_type``), ``contact_query`` (sub) and
+``contact`` (pub: the answers at the query's own nodes only, float64), ``roi`` (pub once, transient local:
+:mod:`cbc_ros.ros.msgs.roi_cloud`), ``deformation_marker`` (pub, the newest answer at most every
+``marker_period`` s, while subscribed: :mod:`cbc_ros.ros.msgs.marker`),
 ``/diagnostics`` (:mod:`cbc_ros.ros.runtime.diagnostics`).  A query that cannot be answered gets one warning
 naming the reason and an empty deformation cloud with its stamp.
 A compliance that cannot be used gets one warning and is dropped; the model in use stays.  Compliance is
@@ -14,7 +16,17 @@ Parameter ``model`` picks the layout of the compliance topic, as the estimator's
 once, at start-up) or node-wise springs 'diag' / 'block'
 (:func:`cbc_ros.ros.msgs.compliance_cloud.compliance_from_cloud`).
 Service ``~/status`` (Trigger, JSON): boundary, model version, ``stamp`` of the compliance in use
-([sec, nanosec]; null when there is none: no estimate yet, or a conventional boundary), ``estimate_reset``.
+([sec, nanosec]; null when there is none: no estimate yet, or a conventional boundary), ``estimate_reset``,
+``paths`` (queries answered from the response columns, ``columns``, and by a sparse solve, ``solve``).
+
+Parameter ``loadable`` ('skin', 'all', a node set of the ROI mesh, '' for none) names the nodes whose
+response columns (:mod:`cbc_ros.core.cbc.responses`) are built with each model, within ``loadable_mib``:
+force queries loaded there and displacement queries prescribed there are products (the capacitance
+matrix for displacements); any other query is the solve, as without columns.
+
+Parameter ``executor`` ('events', default, or 'single') is the executor :func:`cbc_ros.ros.runtime.plumbing.run`
+spins the node in; with 'events' the subscriptions take no MessageInfo (rclpy 7.1.6's EventsExecutor fails on
+it), so ``lost`` is not counted.
 
 An empty compliance cloud (the estimator was reset, see :mod:`.estimator_node`) is not an estimate:
 the server keeps answering with the last good model (or keeps rejecting queries if it never had
@@ -35,10 +47,14 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
+from cbc_ros.core.cbc.cases import answer
+from cbc_ros.core.cbc.responses import RESPONSE_BUDGET, BudgetError, Responses
 from cbc_ros.core.cbc.roi import PRECOMPUTE_BYTES, RoiSolver
 from cbc_ros.core.fem.locate import Locator
 from cbc_ros.core.linalg.solve import SolveError
 from cbc_ros.core.scene.config import CONVENTIONAL, conventional_boundary, roi_from_config
+from ..msgs.cases import (ContactPacker, batch_deformation_to_cloud, cases_from_cloud, contact_kind, empty_contact,
+                          has_case)
 from ..msgs.compliance_cloud import compliance_from_cloud
 from ..msgs.padding_cloud import MessageError, PaddingEntries, padding_from_cloud, warm_up
 from ..msgs.point_cloud import CloudError
@@ -46,8 +62,9 @@ from ..msgs.queries import DeformationPacker, deformation_to_cloud, displacement
 from ..runtime import diagnostics
 from ..runtime.bounds import PARAMS as BOUNDS, Bounds
 from ..runtime.overload import LossMeter
-from ..runtime.params import FLOAT_TYPE, MODELS, SCENE, SNAP, Spec, choice, declare, float_type, follow, scene_config
-from ..runtime.plumbing import LATCHED, RELIABLE, BatchWorker, wall_timer
+from ..runtime.params import (FLOAT_TYPE, MODELS, SCENE, SNAP, ParameterError, Spec, choice, declare, float_type,
+                              follow, scene_config)
+from ..runtime.plumbing import EXECUTORS, LATCHED, RELIABLE, BatchWorker, wall_timer
 from ..runtime.provenance import foreign_publishers
 from ..runtime.rebuild import RebuildGate
 from ..runtime.publishers import MARKER, MARKER_PERIOD, MarkerPublisher, publish_roi
@@ -63,6 +80,14 @@ PARAMS = [
          "waits, and only the newest waiting one is built (0: no limit)", 0.0, 1e3),
     Spec("estimator_node", "compliance_estimator", "the node whose compliance is adopted (a name in this "
          "namespace, or /ns/name): while another node publishes on compliance, every one is dropped; '': any"),
+    Spec("loadable", "skin", "nodes whose response columns are built with each model: 'skin' (the ROI's free "
+         "surface), 'all', the name of a node set of the ROI mesh, or '' (none); queries loaded there are "
+         "products with them, others a sparse solve (~/status counts both)"),
+    Spec("loadable_mib", RESPONSE_BUDGET / 2**20, "MiB allowed for the response columns; a model whose columns "
+         "would need more answers every query by a solve (one warning)", 0.0, 1e6),
+    Spec("executor", "events", "executor the node spins in: 'events' (rclpy.experimental.EventsExecutor: about "
+         "half the CPU per query; ~/status 'lost' is not counted) or 'single' (rclpy's SingleThreadedExecutor); "
+         "measured in docs/speed_accuracy.md"),
     SNAP, FLOAT_TYPE, MARKER, MARKER_PERIOD, diagnostics.DIAGNOSTICS,
 ]
 
@@ -78,6 +103,16 @@ class Model:
     version: int
     source: str
     stamp: tuple | None = None                 # of the compliance; None: a conventional boundary
+    responses: Responses | None = None         # columns on the loadable nodes; None: every query solves
+
+    def forces(self, forces):
+        """Displacements for nodal forces (n, d): a product on loadable nodes, else the solve."""
+        return self.responses.solve(forces) if self.responses else self.solver.solve(forces=forces)
+
+    def displace(self, nodes, values):
+        """Displacements for prescribed ``values`` (k, d) at ``nodes`` (k,): capacitance or the solve."""
+        return self.responses.displace(nodes, values)[0] if self.responses else \
+            self.solver.solve(nodes=nodes, values=values)
 
 
 class DeformationServer(Node):
@@ -90,20 +125,26 @@ class DeformationServer(Node):
         p = declare(self, SCENE + PARAMS + BOUNDS)
         self.boundary = choice(p, "boundary", ("cbc",) + CONVENTIONAL)
         self._model_name = choice(p, "model", MODELS)
+        self.executor_name = choice(p, "executor", EXECUTORS)   # read by plumbing.run
+        info = self.executor_name != "events"      # its callbacks cannot take a MessageInfo: losses not counted
         self.roi = roi_from_config(scene_config(p), need_interface=self.boundary == "cbc")
         self._frame, self._tol, self.snap = p["frame_id"], p["position_tolerance"], p["snap_distance"]
         self._precompute = int(p["precompute_mib"] * 2**20)
+        self._loadable, self._loadable_bytes = _loadable(self.roi, p["loadable"]), int(p["loadable_mib"] * 2**20)
+        self.paths = {"columns": 0, "solve": 0}  # load cases per path, over every model
         follow(self, {"snap_distance": "snap"})
         self.locator = Locator(self.roi.mesh)
         self.bounds = Bounds.from_params(self.roi, p)
         self._dtype = float_type(p)
         self._packer = DeformationPacker(self.roi.mesh.points, self._dtype)
+        self._contact_packer = ContactPacker()
         self._marker = MarkerPublisher(self, self.roi.mesh, p["marker_period"]) if p["marker"] else None
         self.model = None                        # replaced whole, never mutated
         self.n_received = self.n_rejected = self.n_foreign = 0
         self._gate, self._estimator = RebuildGate(p["max_rebuild_rate"]), p["estimator_node"]
         self.estimate_reset = False
         self._pub = self.create_publisher(PointCloud2, "deformation", RELIABLE)
+        self._contact_pub = self.create_publisher(PointCloud2, "contact", RELIABLE)
         self.meter = LossMeter(self.get_logger())
         self._worker = BatchWorker(self._build, self._on_error, "model-build")
         if self.boundary == "cbc":
@@ -114,10 +155,11 @@ class DeformationServer(Node):
                 wall_timer(self, min(self._gate.interval, 0.1), self._on_rebuild_due)
         else:
             kw = conventional_boundary(self.roi, self.boundary, p["free_set"])
-            self.model = Model(RoiSolver(self.roi, **kw, precompute_bytes=self._precompute), 1, self.boundary)
-        self.create_subscription(PointCloud2, "force_query", self.meter.wrap("force_query", self._on_force), RELIABLE)
-        self.create_subscription(PointCloud2, "displacement_query",
-                                 self.meter.wrap("displacement_query", self._on_displacement), RELIABLE)
+            solver = RoiSolver(self.roi, **kw, precompute_bytes=self._precompute)
+            self.model = Model(solver, 1, self.boundary, None, self._responses(solver))
+        for topic, callback in (("force_query", self._on_force), ("displacement_query", self._on_displacement),
+                                ("contact_query", lambda m: self._on_cases(m, None, True))):
+            self.create_subscription(PointCloud2, topic, self.meter.wrap(topic, callback, info=info), RELIABLE)
         self.create_service(Trigger, "~/status", self._on_status)
         self._roi_pub = publish_roi(self, self.roi, self._frame, self._dtype)          # latched, once
         diagnostics.attach(self, p["diagnostics_period"], diagnostics.server_status)
@@ -170,7 +212,7 @@ class DeformationServer(Node):
             solver = RoiSolver(self.roi, comp, precompute_bytes=self._precompute)
             first, version = self.model is None, self.model.version + 1 if self.model else 1
             self.estimate_reset = items[-1] is None   # before the swap: no one sees the new model with a stale flag
-            self.model = Model(solver, version, "cbc", tuple(comp.meta["stamp"]))
+            self.model = Model(solver, version, "cbc", tuple(comp.meta["stamp"]), self._responses(solver))
             text = f"model version {version} in use (estimate stamp {list(comp.meta['stamp'])}, built in " \
                    f"{time.monotonic() - t0:.2f} s)"
             self.get_logger().info(text + ": ready") if first else self.get_logger().info(text, throttle_duration_sec=1)
@@ -183,22 +225,43 @@ class DeformationServer(Node):
             self.get_logger().info(f"empty compliance: the estimate was reset upstream; {kept} until a new "
                                    "estimate arrives")
 
+    def _responses(self, solver):
+        """The response columns of the loadable nodes for a new model, or None (none declared, over budget)."""
+        if self._loadable is None:
+            return None
+        try:
+            return Responses(solver, self._loadable, budget=self._loadable_bytes, counts=self.paths)
+        except BudgetError as exc:
+            self.get_logger().warning(f"no response columns, every query solves: {exc}", once=True)
+            return None
+
     def _on_error(self, exc):
         self.get_logger().warning(f"compliance not used, model unchanged: {type(exc).__name__}: {exc}")
 
     def _on_force(self, msg):
+        if has_case(msg):
+            return self._on_cases(msg, "force", False)
+
         def solve(model):
             forces = forces_from_cloud(msg, self.roi, self.locator, self._frame, self._tol)
             self.bounds.check_forces(forces, "nodal force")
-            return model.solver.solve(forces=forces)
+            return self._count(model, model.forces(forces))
         self._answer(msg, solve)
 
     def _on_displacement(self, msg):
+        if has_case(msg):
+            return self._on_cases(msg, "displacement", False)
+
         def solve(model):
             nodes, values = displacements_from_cloud(msg, self.roi, self.locator, self._frame, self._tol, self.snap)
             self.bounds.check_displacements(values)
-            return model.solver.solve(nodes=nodes, values=values)
+            return self._count(model, model.displace(nodes, values))
         self._answer(msg, solve)
+
+    def _count(self, model, u):
+        if model.responses is None:               # the Responses count their own answers
+            self.paths["solve"] += 1
+        return u
 
     def _answer(self, msg, solve):
         self.n_received += 1
@@ -210,15 +273,41 @@ class DeformationServer(Node):
             u = solve(model)
             answer = self._packer.pack(header, u)                          # packing can fail too (float32)
         except Exception as exc:  # noqa: BLE001  (whatever a query raises: one warning, an empty answer)
-            self.n_rejected += 1
-            reason = exc if isinstance(exc, (CloudError, ValueError, SolveError)) else f"{type(exc).__name__}: {exc}"
-            self.get_logger().warning(f"query at t={msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d} "
-                                      f"not answered: {reason}")
-            empty = self.roi.mesh.points[:0]
-            answer, u = deformation_to_cloud(header, empty, empty, self._dtype), None
+            self._reject(msg, exc)
+            answer, u = self._empty_deformation(header), None
         self._pub.publish(answer)
         if self._marker is not None and u is not None:
             self._marker.publish(header, u)
+
+    def _on_cases(self, msg, kind, contact):
+        """A batch (``case`` field) or contact-only query: every case answered in one cloud."""
+        self.n_received += 1
+        model = self.model
+        header = Header(stamp=msg.header.stamp, frame_id=self._frame)
+        try:
+            if model is None:
+                raise CloudError("no compliance estimate received yet")
+            kind = kind or contact_kind(msg)
+            cases = cases_from_cloud(msg, self.roi, self.locator, self._frame, self._tol, self.snap, kind)
+            check = self.bounds.check_forces if kind == "force" else self.bounds.check_displacements
+            check(cases.values, kind)
+            a = answer(model.solver, model.responses, cases, contact, self.paths)
+            out = self._contact_packer.pack(header, cases, a.contact, a.reactions) if contact else \
+                batch_deformation_to_cloud(header, self.roi.mesh.points, a.u, self._dtype)
+        except Exception as exc:  # noqa: BLE001  (as in _answer)
+            self._reject(msg, exc)
+            out = empty_contact(header) if contact else self._empty_deformation(header)
+        (self._contact_pub if contact else self._pub).publish(out)
+
+    def _reject(self, msg, exc):
+        self.n_rejected += 1
+        reason = exc if isinstance(exc, (CloudError, ValueError, SolveError)) else f"{type(exc).__name__}: {exc}"
+        self.get_logger().warning(f"query at t={msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d} "
+                                  f"not answered: {reason}")
+
+    def _empty_deformation(self, header):
+        empty = self.roi.mesh.points[:0]
+        return deformation_to_cloud(header, empty, empty, self._dtype)
 
     def _on_status(self, request, response):
         model = self.model
@@ -228,6 +317,7 @@ class DeformationServer(Node):
                                        "stamp": stamp, "estimate_reset": self.estimate_reset,
                                        "received": self.n_received, "rejected": self.n_rejected,
                                        "foreign": self.n_foreign, **self._gate.status(),
+                                       "paths": dict(self.paths),
                                        **self.meter.status()})
         return response
 
@@ -247,3 +337,14 @@ class DeformationServer(Node):
         self._worker.stop()
         return super().destroy_node()
 
+
+def _loadable(roi, name: str):
+    """The ``loadable`` parameter as ``Responses`` takes it: 'skin', 'all', a node set's nodes, or None."""
+    if name in ("skin", "all"):
+        return name
+    if name == "":
+        return None
+    if name not in roi.mesh.node_sets:
+        raise ParameterError(f"parameter 'loadable' must be 'skin', 'all', '' or a node set of the ROI mesh "
+                             f"{sorted(roi.mesh.node_sets)}, got {name!r}")
+    return roi.mesh.node_sets[name]
