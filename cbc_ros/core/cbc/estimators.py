@@ -20,6 +20,7 @@ import numpy as np
 
 from ..observations.layout import (Observation, ObservationError, as_observation, check_observation, missing_nodes,
                                    require_information)
+from ..observations.stats import forget_factor
 from ..scene.model import RoiModel
 from .compliance import Compliance, project_psd
 
@@ -49,13 +50,16 @@ class EquationErrorEstimator:
 
     model: 'diag' or 'block'; psd: keep every block PSD (recommended: the true C is PSD).  K is applied to
     the observed field, so every observation must give every ROI node's displacement (``partial`` false);
-    per-point ``sigma`` weights each node's equations by 1 / sigma^2.
+    per-point ``sigma`` weights each node's equations by 1 / sigma^2; forget_half_life: observations after
+    which an observation's weight in M and Q halves (0: never; :func:`~cbc_ros.core.observations.stats.forget_factor`).
     """
 
     partial = False
 
-    def __init__(self, roi: RoiModel, model: str = "diag", psd: bool = True, rcond: float = 1e-10):
+    def __init__(self, roi: RoiModel, model: str = "diag", psd: bool = True, rcond: float = 1e-10,
+                 forget_half_life: float = 0.0):
         self.roi, self.model, self.psd, self.rcond = roi, model, psd, rcond
+        self._forget, self.forget_half_life = forget_factor(forget_half_life), float(forget_half_life)
         self.E = basis(model, roi.dim)
         self.nodes = roi.interface
         self.reset()
@@ -94,9 +98,18 @@ class EquationErrorEstimator:
         if obs.sigma is not None:
             keep = keep / obs.sigma[self.nodes] ** 2
         ui, bi = obs.u[self.nodes], b[self.nodes]
+        if self._forget != 1.0:
+            self.discount(self._forget)
         self.M += keep[:, None, None] * np.einsum("na,nb->nab", ui, ui)
         self.Q += keep[:, None, None] * np.einsum("na,nb->nab", ui, bi)
         self.n_observations += 1
+
+    def discount(self, factor: float) -> None:
+        """Scale M and Q by ``factor`` in [0, 1]: the past observations weigh that much less."""
+        if not 0.0 <= factor <= 1.0:
+            raise ValueError(f"discount factor must be in [0, 1], got {factor!r}")
+        self.M *= factor
+        self.Q *= factor
 
     def normal_equations(self):
         """Per-node normal matrices N (n, p, p) and right-hand sides h (n, p)."""
@@ -146,7 +159,7 @@ class EquationErrorEstimator:
     def state(self) -> dict:
         """Sufficient statistics for saving; :meth:`load_state` restores them."""
         return {"M": self.M.tolist(), "Q": self.Q.tolist(), "n_observations": self.n_observations,
-                "model": self.model, "nodes": self.nodes.tolist()}
+                "model": self.model, "nodes": self.nodes.tolist(), "forget_half_life": self.forget_half_life}
 
     def load_state(self, state: dict) -> None:
         """Restore :meth:`state` output (raises ValueError when it does not match this ROI)."""
@@ -164,4 +177,7 @@ class EquationErrorEstimator:
                 raise ValueError(f"field {name!r} of the saved estimator state must be finite with shape {shape}, "
                                  f"got {a.shape}")
             arrays[name] = a
+        h = float(state.get("forget_half_life", self.forget_half_life))
+        self._forget = forget_factor(h)
+        self.forget_half_life = h
         self.M, self.Q, self.n_observations = arrays["M"], arrays["Q"], int(state["n_observations"])

@@ -41,17 +41,21 @@ _FLOOR = 1e-6
 class OutputErrorEstimator:
     """Streaming displacement-space fit of node-wise compliance on ``roi.interface``.
 
-    model: 'diag' or 'block'; alpha: relative ridge weight towards the prior; max_iter: optimiser cap.
+    model: 'diag' or 'block'; alpha: relative ridge weight towards the prior; max_iter: optimiser cap;
+    forget_half_life: observations after which an observation's weight halves (0: never;
+    :mod:`cbc_ros.core.observations.stats`).
     """
 
     partial = True
 
-    def __init__(self, roi: RoiModel, model: str = "diag", alpha: float = 0.0, max_iter: int = 60):
+    def __init__(self, roi: RoiModel, model: str = "diag", alpha: float = 0.0, max_iter: int = 60,
+                 forget_half_life: float = 0.0):
         self.roi, self.model, self.alpha, self.max_iter = roi, model, alpha, max_iter
         self.E = basis(model, roi.dim)
         self.nodes = roi.interface
-        self._prior = EquationErrorEstimator(roi, model)
-        self.stats = ObservationStats(roi)
+        self.stats = ObservationStats(roi, forget_half_life)
+        self.forget_half_life = self.stats.half_life
+        self._prior = EquationErrorEstimator(roi, model, forget_half_life=forget_half_life)
         d = roi.dim
         self._scale = float(np.median(roi.K.diagonal()[node_dofs(self.nodes, d)])) if self.nodes.size else 1.0
         self.reset()
@@ -71,6 +75,11 @@ class OutputErrorEstimator:
         self.stats.reset()
         self._prior.reset()
 
+    def discount(self, factor: float) -> None:
+        """Scale every stored sum (statistics and prior) by ``factor`` in [0, 1]."""
+        self.stats.discount(factor)
+        self._prior.discount(factor)
+
     def admit(self, obs: Observation) -> None:
         """Raise ObservationError when ``obs`` has fewer informative values than the estimator's unknowns."""
         require_information(self.roi, obs, self.n_unknowns, f"oe_{self.model}")
@@ -82,6 +91,8 @@ class OutputErrorEstimator:
         self.admit(obs)
         if obs.layout.full:
             self._prior.update(obs)
+        elif self._prior._forget != 1.0:
+            self._prior.discount(self._prior._forget)          # the prior ages with every observation too
         self.stats.add(obs)
 
     # -- the objective -------------------------------------------------------------------------------
@@ -184,7 +195,8 @@ class OutputErrorEstimator:
     def state(self) -> dict:
         """JSON-ready sufficient statistics; :meth:`load_state` restores them exactly."""
         return {"estimator": "output_error", "model": self.model, "nodes": self.nodes.tolist(),
-                "n_observations": self.n_observations, "sets": self.stats.state(), "prior": self._prior.state()}
+                "n_observations": self.n_observations, "sets": self.stats.state(), "prior": self._prior.state(),
+                "forget_half_life": self.forget_half_life}
 
     def load_state(self, state: dict) -> None:
         """Restore :meth:`state` output; raises ValueError naming the bad field and changes nothing then."""
@@ -194,8 +206,9 @@ class OutputErrorEstimator:
         if state["estimator"] != "output_error" or state["model"] != self.model or \
                 not np.array_equal(np.asarray(state["nodes"], np.int64), self.nodes):
             raise ValueError("saved estimator state is for another model or interface node set")
-        stats = ObservationStats(self.roi)
+        h = state.get("forget_half_life", self.forget_half_life)
+        stats = ObservationStats(self.roi, h)
         stats.load_state(state["sets"], state["n_observations"])
-        prior = EquationErrorEstimator(self.roi, self.model)
+        prior = EquationErrorEstimator(self.roi, self.model, forget_half_life=h)
         prior.load_state(state["prior"])
-        self.stats, self._prior = stats, prior
+        self.stats, self._prior, self.forget_half_life = stats, prior, stats.half_life

@@ -58,16 +58,20 @@ class PaddingEstimator:
 
     thicknesses: padding thicknesses as fractions of the ROI's median extent; max_iter: bound on the
     Gauss-Newton iterations (a fit that reaches it says so: ``meta['converged']`` false); max_nodes: moving
-    interface nodes above which the padding is built on a coarse surface (:mod:`~cbc_ros.core.scene.surface`).  The
+    interface nodes above which the padding is built on a coarse surface (:mod:`~cbc_ros.core.scene.surface`);
+    forget_half_life: observations after which an observation's weight halves (0: never;
+    :mod:`cbc_ros.core.observations.stats`).  The
     basis is built on first use (a few seconds for a 3D ROI of a few hundred interface nodes).
     """
 
     model = "coupled"
     partial = True
 
-    def __init__(self, roi: RoiModel, thicknesses=THICKNESSES, max_iter: int = 200, max_nodes: int = MAX_NODES):
+    def __init__(self, roi: RoiModel, thicknesses=THICKNESSES, max_iter: int = 200, max_nodes: int = MAX_NODES,
+                 forget_half_life: float = 0.0):
         self.roi, self.thicknesses, self.max_iter, self.max_nodes = roi, tuple(thicknesses), max_iter, max_nodes
-        self._stats = ObservationStats(roi)
+        self._stats = ObservationStats(roi, forget_half_life)
+        self.forget_half_life = self._stats.half_life
         self._basis = self._mats = self._last = None
         self._geometry_cache, self._layout_cache = {}, {}
         self._E = _mean_modulus(roi)
@@ -97,6 +101,10 @@ class PaddingEstimator:
     def reset(self) -> None:
         """Forget every observation (the basis is kept)."""
         self._stats.reset()
+
+    def discount(self, factor: float) -> None:
+        """Scale every stored sum by ``factor`` in [0, 1]: the past observations weigh that much less."""
+        self._stats.discount(factor)
 
     @property
     def n_unknowns(self) -> int:
@@ -252,7 +260,8 @@ class PaddingEstimator:
     def state(self) -> dict:
         """JSON-ready sufficient statistics; :meth:`load_state` restores them exactly."""
         return {"estimator": "padding", "thicknesses": list(self.thicknesses),
-                "n_observations": self.n_observations, "sets": self._stats.state()}
+                "n_observations": self.n_observations, "sets": self._stats.state(),
+                "forget_half_life": self.forget_half_life}
 
     def load_state(self, state: dict) -> None:
         """Restore :meth:`state` output; raises ValueError naming the bad field and changes nothing then."""
@@ -263,9 +272,9 @@ class PaddingEstimator:
                 raise ValueError(f"padding estimator state lacks the field '{key}'")
         if state["estimator"] != "padding" or tuple(state["thicknesses"]) != self.thicknesses:
             raise ValueError("saved estimator state is for another estimator or padding thicknesses")
-        stats = ObservationStats(self.roi)
+        stats = ObservationStats(self.roi, state.get("forget_half_life", self.forget_half_life))
         stats.load_state(state["sets"], state["n_observations"])
-        self._stats = stats
+        self._stats, self.forget_half_life = stats, stats.half_life
 
 
 def _hit(cache: dict, key):

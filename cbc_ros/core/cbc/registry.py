@@ -35,7 +35,9 @@ def accepts_partial(name: str) -> bool:
     return _entry(name)[0].partial
 
 
-def make_estimator(name: str, roi, **kwargs):
-    """A new streaming estimator by name (see ``ESTIMATORS``); raises ValueError for an unknown name."""
+def make_estimator(name: str, roi, forget_half_life: float = 0.0, **kwargs):
+    """A new streaming estimator by name (see ``ESTIMATORS``); raises ValueError for an unknown name.
+    forget_half_life: observations after which an observation's weight halves (0: never forget,
+    :func:`~cbc_ros.core.observations.stats.forget_factor`)."""
     cls, fixed = _entry(name)
-    return cls(roi, **fixed, **kwargs)
+    return cls(roi, **fixed, forget_half_life=forget_half_life, **kwargs)

@@ -1,5 +1,11 @@
 """Streamed statistics of observations, grouped by probe set, layout and weights (the output-error
-estimators' sufficient statistics: :mod:`.layout`, module docstring)."""
+estimators' sufficient statistics: :mod:`.layout`, module docstring).
+
+Forgetting: with a half-life h > 0 (in observations) every stored sum is scaled by
+``lambda = 2^(-1/h)`` (:func:`forget_factor`) before a new observation is added, so an observation of age
+a (0 for the newest) weighs ``lambda^a``; h = 0 keeps every observation at weight 1 (no scaling at all).
+:meth:`ObservationStats.discount` scales every sum once (a detected change down-weights the past).
+"""
 from __future__ import annotations
 
 import hashlib
@@ -11,6 +17,15 @@ from ..fem.locate import Locator
 from ..linalg.solve import node_dofs
 from ..scene.model import RoiModel
 from .layout import Layout, Observation, check_observation, full_layout, informative_rows, make_layout
+
+
+def forget_factor(half_life: float) -> float:
+    """``lambda = 2^(-1/half_life)``, the factor applied to the stored sums per new observation (1.0 for a
+    half-life of 0: no forgetting); raises ValueError naming the value unless it is finite and >= 0."""
+    h = float(half_life)
+    if not np.isfinite(h) or h < 0:
+        raise ValueError(f"forget_half_life must be a finite number >= 0 (0: no forgetting), got {half_life!r}")
+    return 1.0 if h == 0 else float(2.0 ** (-1.0 / h))
 
 
 def group_key(obs: Observation) -> tuple:
@@ -37,6 +52,12 @@ class Group:
         self.yy += float(y @ (self.w * y))
         self.count += 1
 
+    def scale(self, factor: float) -> None:
+        """Multiply every sum by ``factor`` (the observation count stays a count)."""
+        self.G *= factor
+        self.H *= factor
+        self.yy *= factor
+
     def operator(self, d: int) -> sp.csr_matrix:
         """The informative rows of the layout, DOF by DOF: (r d) x (n d), ``O u`` = observed components."""
         return sp.kron(self.layout.W[self.rows], sp.identity(d), format="csr")
@@ -44,10 +65,13 @@ class Group:
 
 class ObservationStats:
     """Streamed, grouped statistics of observations on ``roi`` (module docstring): :attr:`groups` maps
-    :func:`group_key` to a :class:`Group`; observations without a probe count only."""
+    :func:`group_key` to a :class:`Group`; observations without a probe count only.  half_life: in
+    observations, 0 for none (module docstring)."""
 
-    def __init__(self, roi: RoiModel):
+    def __init__(self, roi: RoiModel, half_life: float = 0.0):
         self.roi = roi
+        self.forget = forget_factor(half_life)
+        self.half_life = float(half_life)
         self.reset()
 
     def reset(self) -> None:
@@ -55,11 +79,21 @@ class ObservationStats:
         self.n_observations = 0
 
     def add(self, obs: Observation, rows: np.ndarray | None = None) -> None:
+        """Add ``obs`` (after scaling the stored sums by the forgetting factor, if any)."""
+        if self.forget != 1.0:
+            self.discount(self.forget)
         self.n_observations += 1
         if obs.manipulated.size == 0:
             return                               # no probe: the model predicts zero; nothing to fit
         group = self._group(obs, rows)
         group.add(obs.u[group.rows].ravel(), obs.g.ravel())
+
+    def discount(self, factor: float) -> None:
+        """Scale every group's sums by ``factor`` in [0, 1] (0 keeps the groups' layouts, weightless)."""
+        if not 0.0 <= factor <= 1.0:
+            raise ValueError(f"discount factor must be in [0, 1], got {factor!r}")
+        for group in self.groups.values():
+            group.scale(factor)
 
     def _group(self, obs: Observation, rows=None) -> Group:
         """The group ``obs`` belongs to (made empty if new)."""
@@ -105,7 +139,7 @@ class ObservationStats:
     def load_state(self, entries: list, n_observations: int) -> None:
         """Restore :meth:`state` output (raises ValueError naming the bad entry; nothing changes then)."""
         roi, d = self.roi, self.roi.dim
-        fresh = ObservationStats(roi)
+        fresh = ObservationStats(roi, self.half_life)
         locator = None
         for i, e in enumerate(entries):
             try:

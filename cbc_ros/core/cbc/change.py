@@ -1,0 +1,151 @@
+"""Change detection: each new observation is first predicted by the current model; a prediction error far
+above what the noise and the fit quality explain says the body has changed.
+
+Statistic.  For an observation y (the informative points of its layout, :func:`informative_rows`, weights
+w = 1 / sigma^2 or 1) and the prediction y^ of the ROI model of the last estimate driven by the
+observation's probe displacement, the residual per observed component is ``e = |w^1/2 (y - y^)|^2 / dof``
+(dof: the observed components).  The detector keeps ``s2``, the median of ``e`` over the last ``window``
+observations that raised no alarm: the noise variance plus the model's own prediction error on this
+body (at SNR 20 on the phantom the noise dominates: U(-a, a) has variance a^2 / 3).  The statistic is
+the normalised prediction residual ``r = e / s2``; stationary observations give r near 1 (over about a
+thousand observed components e is a mean of many squares, so r scatters little), a change of the
+exterior r >> 1.  A change is declared when ``r > threshold``.  No test is made until ``warmup``
+residuals have been collected after a start or a detected change (s2 is being learnt then); the median
+lets the large residuals of the first, poorly determined fits drop out of s2 within ``window``
+observations.
+
+:data:`DEFAULT_THRESHOLD` was calibrated on the 3D phantom at SNR 20 (docs/results.md, "Tracking"):
+2,000 stationary palpations gave no false alarm (the largest r seen is stated there), while every change
+of the tracking experiment gave r far above it on its first observation.
+
+Actions on a change (``action``): ``drop``: the estimator forgets every earlier observation (reset; the new
+one is the first of the new body); ``downweight``: the earlier observations' sums are scaled by
+``factor``; ``warn``: nothing but the record.  The decision of the last observation is :attr:`last`, the
+counters :attr:`counts`, and the estimate's ``meta["change"]`` carries both.
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from ..observations.layout import as_observation, informative_rows
+from .roi import RoiSolver
+
+log = logging.getLogger(__name__)
+
+CHANGE_ACTIONS = ("drop", "downweight", "warn")
+DEFAULT_THRESHOLD = 2.0          # r above this declares a change (module docstring: calibration)
+DEFAULT_ACTION = "drop"
+DEFAULT_FACTOR = 0.05            # 'downweight': the weight left to the observations before a change
+WARMUP = 3                       # residuals collected after a start or a change before the first test
+WINDOW = 10                      # s2: the median of the last this many residuals without alarm
+
+
+def check_change_args(action: str, threshold: float, factor: float) -> None:
+    """Raise ValueError naming the field and value for a bad change action, threshold or factor."""
+    if action not in CHANGE_ACTIONS:
+        raise ValueError(f"change_action must be one of {CHANGE_ACTIONS}, got {action!r}")
+    if not np.isfinite(threshold) or threshold <= 1.0:
+        raise ValueError(f"change_threshold must be a finite number > 1 (r is about 1 without a change), "
+                         f"got {threshold!r}")
+    if not 0.0 <= factor < 1.0:
+        raise ValueError(f"change_factor must be in [0, 1), got {factor!r}")
+
+
+class ChangeDetector:
+    """A streaming estimator (``update`` / ``estimate`` / ``reset`` / ``discount``) watched for changes of the
+    body (module docstring).  :meth:`update` returns the decision; :meth:`estimate` fits and keeps the
+    model that predicts the next observations."""
+
+    def __init__(self, estimator, action: str = DEFAULT_ACTION, threshold: float = DEFAULT_THRESHOLD,
+                 factor: float = DEFAULT_FACTOR, warmup: int = WARMUP, window: int = WINDOW):
+        check_change_args(action, threshold, factor)
+        self.estimator, self.action, self.threshold, self.factor = estimator, action, float(threshold), factor
+        self.warmup, self.window = max(int(warmup), 1), max(int(window), 1)
+        self.roi = estimator.roi
+        self._solver = None
+        self.counts = {"checked": 0, "changes": 0, "dropped": 0, "downweighted": 0, "warned": 0}
+        self.last: dict = {}
+        self._restart()
+
+    def _restart(self) -> None:
+        self._recent: list = []
+
+    @property
+    def s2(self):
+        """The residual scale: the median of the recent residuals without alarm (None while warming up)."""
+        return float(np.median(self._recent)) if len(self._recent) >= self.warmup else None
+
+    def residual(self, obs) -> float:
+        """``e``: the squared prediction error per observed component of ``obs`` (module docstring)."""
+        rows = informative_rows(self.roi, obs)
+        u = self._solver.solve(nodes=obs.manipulated, values=obs.g)
+        diff = obs.u[rows] - obs.layout.W[rows] @ u
+        w = 1.0 if obs.sigma is None else 1.0 / obs.sigma[rows, None] ** 2
+        return float(np.sum(w * diff * diff) / max(diff.size, 1))
+
+    def update(self, u, manipulated=(), layout=None, sigma=None) -> dict:
+        """Test the observation against the current model, act on a change, then add it to the estimator.
+        Returns the decision ``{"observation", "r", "change", "action"}`` (r None when not tested)."""
+        obs = as_observation(self.roi, u, manipulated, layout, sigma)
+        self.estimator.admit(obs)
+        decision = {"observation": self.estimator.n_observations + 1, "r": None, "change": False, "action": None}
+        if self._solver is not None and obs.manipulated.size:
+            e, s2 = self.residual(obs), self.s2
+            if s2:
+                self.counts["checked"] += 1
+                decision["r"] = e / s2
+                if decision["r"] > self.threshold:
+                    decision.update(change=True, action=self.action)
+                    self._act(decision)
+            if not decision["change"]:
+                self._recent = (self._recent + [e])[-self.window:]
+        self.estimator.update(obs)
+        self.last = decision
+        return decision
+
+    def _act(self, decision: dict) -> None:
+        self.counts["changes"] += 1
+        log.warning("change of the body at observation %d: normalised prediction residual r = %.3g > %.3g; "
+                    "action: %s", decision["observation"], decision["r"], self.threshold, self.action)
+        if self.action == "drop":
+            self.estimator.reset()
+            self.counts["dropped"] += 1
+        elif self.action == "downweight":
+            self.estimator.discount(self.factor)
+            self.counts["downweighted"] += 1
+        else:
+            self.counts["warned"] += 1
+            return
+        self._solver = None              # the old model no longer predicts the body
+        self._restart()
+
+    def estimate(self):
+        """Fit the estimator; the result predicts the next observations.  ``meta["change"]`` holds the
+        counters, the last decision and the current s2."""
+        est = self.estimator.estimate()
+        self._solver = RoiSolver(self.roi, est)
+        est.meta["change"] = {**self.counts, "last": dict(self.last), "s2": self.s2, "threshold": self.threshold,
+                              "action": self.action}
+        return est
+
+    def reset(self) -> None:
+        """Forget every observation and the residual scale (the counters are kept)."""
+        self.estimator.reset()
+        self._solver = None
+        self._restart()
+
+    def state(self) -> dict:
+        """JSON-ready: the estimator's state and the detector's counters and scale."""
+        return {"estimator": self.estimator.state(), "counts": dict(self.counts), "recent": list(self._recent)}
+
+    def load_state(self, state: dict) -> None:
+        """Restore :meth:`state` output (ValueError naming a missing field; nothing changes then).  The
+        model that predicts is rebuilt by the next :meth:`estimate`."""
+        for key in ("estimator", "counts", "recent"):
+            if key not in state:
+                raise ValueError(f"change detector state lacks the field '{key}'")
+        self.estimator.load_state(state["estimator"])
+        self.counts = {**self.counts, **{k: int(v) for k, v in state["counts"].items()}}
+        self._recent, self._solver = [float(v) for v in state["recent"]][-self.window:], None
