@@ -1,8 +1,10 @@
-"""``python -m cbc_ros.experiments {table1,fig3,all,coverage} --out DIR [options]``: the paper's experiments.
+"""``python -m cbc_ros.experiments {table1,fig3,all,coverage,tracking} --out DIR [options]``: the paper's experiments.
 
 Prints markdown tables (the paper's figures in brackets), writes ``table1.json/.md/.png`` and
 ``fig3.json/.md/.png`` into DIR (``all``: both), and shows progress on stderr.  ``coverage`` (not part of
-``all``) writes ``coverage.json/.md/.png``: the estimators with partial observations (:mod:`.coverage`).
+``all``) writes ``coverage.json/.md/.png``: the estimators with partial observations (:mod:`.coverage`);
+``tracking`` (not part of ``all``) writes ``tracking.json/.md/.png``: change detection when the body
+changes mid-stream (:mod:`.tracking`).
 """
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ from pathlib import Path  # noqa: E402
 
 from cbc_ros.core.cbc.registry import DEFAULT, ESTIMATORS  # noqa: E402
 from cbc_ros.core.scene.interactions import NOISE_MODES  # noqa: E402
-from . import coverage, report, scenes  # noqa: E402
+from . import coverage, report, scenes, tracking  # noqa: E402
 from .fig3 import DEFAULT_MS, fig3  # noqa: E402
 from .plots import plot_fig3, plot_table1  # noqa: E402
 from .table1 import pelvis_table, phantom_table  # noqa: E402
@@ -44,7 +46,7 @@ def _box(text: str):
 def parser() -> argparse.ArgumentParser:
     """The command-line options (lengths in m)."""
     p = argparse.ArgumentParser(prog="python -m cbc_ros.experiments", description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=("table1", "fig3", "all", "coverage"))
+    p.add_argument("what", choices=("table1", "fig3", "all", "coverage", "tracking"))
     p.add_argument("--out", type=Path, default=Path("results"), help="output directory")
     p.add_argument("--estimators", type=lambda s: s.split(","), default=None,
                    help=f"comma-separated subset of {','.join(ESTIMATORS)} (default: all registered)")
@@ -71,6 +73,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--fig3-M", type=_ints, default=DEFAULT_MS, help="Fig. 3 values of M")
     p.add_argument("--layouts", type=lambda s: s.split(","), default=list(coverage.LAYOUTS),
                    help=f"coverage layouts (default {','.join(coverage.LAYOUTS)})")
+    p.add_argument("--calibration", type=int, default=2000,
+                   help="tracking: stationary observations of the false-alarm calibration (0: skip)")
+    p.add_argument("--refit-every", type=int, default=50, help="tracking calibration: refit period")
     return p
 
 
@@ -132,6 +137,24 @@ def run_coverage(a, est) -> dict:
     return doc
 
 
+def run_tracking(a, est) -> dict:
+    """The tracking experiment on the 3D phantom and the pelvis (default estimator); the JSON document."""
+    sc = {}
+    if "3D" in a.scenes:
+        sc["3D"] = scenes.phantom3d(divisions=a.div3d, roi_box=a.roi3d, nu=a.nu)
+    if "pelvis" in a.scenes:
+        sc["pelvis"] = scenes.pelvis(a.pelvis_mesh, nu=a.nu)
+    doc = tracking.tracking(sc, a.snr, a.seed, a.jobs)
+    if a.calibration and "3D" in sc:
+        doc["calibration"] = tracking.calibrate(sc["3D"], a.calibration, a.refit_every, a.snr, a.seed)
+    text = "### Tracking: recovery after a change of the body, SNR %g\n\n" % a.snr + tracking.markdown(doc)
+    print(text, flush=True)
+    (a.out / "tracking.md").write_text(text, encoding="utf-8")
+    report.write_json(a.out / "tracking.json", doc)
+    tracking.plot(doc, a.out / "tracking.png")
+    return doc
+
+
 def main(argv=None) -> int:
     """Run the chosen experiments; returns the process exit code."""
     a = parser().parse_args(argv)
@@ -143,8 +166,9 @@ def main(argv=None) -> int:
             return 2
     a.out.mkdir(parents=True, exist_ok=True)
     timings = {}
-    for name, fn in (("table1", run_table1), ("fig3", run_fig3), ("coverage", run_coverage)):
-        if a.what == name or (a.what == "all" and name != "coverage"):
+    for name, fn in (("table1", run_table1), ("fig3", run_fig3), ("coverage", run_coverage),
+                     ("tracking", run_tracking)):
+        if a.what == name or (a.what == "all" and name not in ("coverage", "tracking")):
             start = time.perf_counter()
             print(f"{name}: running ...", file=sys.stderr, flush=True)
             fn(a, est)

@@ -3,7 +3,7 @@ by an extra node set (a retractor, a second instrument).
 
 The ground truth of a changed body is the full model rebuilt with the change (a new
 :class:`~cbc_ros.core.scene.model.Scene` on the same mesh and ROI cells, so the ROI's nodes, cells and own
-stiffness are unchanged) and its ROI response to the same palpations.
+stiffness are unchanged, :mod:`cbc_ros.core.scene.changes`) and its ROI response to the same palpations.
 """
 from __future__ import annotations
 
@@ -11,35 +11,12 @@ import dataclasses
 
 import numpy as np
 
-from cbc_ros.core.fem.materials import Material
+from cbc_ros.core.scene.changes import held_exterior, scaled_exterior
 from cbc_ros.core.scene.model import Scene
 
 CHANGES = {"stiffer x3": ("scale", 3.0), "softer x1/3": ("scale", 1.0 / 3.0), "held region": ("held", None)}
 HELD_RADIUS = 0.4      # held region: exterior nodes within this fraction of the ROI's smallest extent ...
 HELD_OFFSET = 0.75     # ... of a point this fraction of the ROI's x extent beside its centre, at 3/4 height
-
-
-def exterior_cells(scene: Scene) -> np.ndarray:
-    """Boolean mask of the full model's cells outside the ROI."""
-    mask = np.ones(len(scene.full.cells), bool)
-    mask[scene.sub.cell_map] = False
-    return mask
-
-
-def scaled_exterior(scene: Scene, factor: float) -> Scene:
-    """``scene`` with every exterior cell's Young's modulus times ``factor`` (new labels for those cells)."""
-    if not np.isfinite(factor) or factor <= 0:
-        raise ValueError(f"exterior stiffness factor must be finite and > 0, got {factor!r}")
-    full, ext = scene.full, exterior_cells(scene)
-    offset = int(max(scene.materials)) + 1
-    labels = full.labels.copy()
-    labels[ext] += offset
-    materials = dict(scene.materials)
-    for k in np.unique(full.labels[ext]):
-        m = scene.materials[int(k)]
-        materials[int(k) + offset] = Material(m.E * factor, m.nu)
-    return Scene(dataclasses.replace(full, labels=labels), materials, scene.fixed, scene.roi_cells, scene.plane,
-                 scene.thickness, scene.up)
 
 
 def held_nodes(scene: Scene) -> np.ndarray:
@@ -69,8 +46,7 @@ def changed(exp, change: str):
     if kind == "scale":
         scene = scaled_exterior(sc, factor)
     else:
-        scene = Scene(sc.full, sc.materials, np.union1d(sc.fixed, held_nodes(sc)), sc.roi_cells, sc.plane,
-                      sc.thickness, sc.up)
+        scene = held_exterior(sc, held_nodes(sc))
     if not np.array_equal(scene.sub.node_map, sc.sub.node_map):
         raise ValueError(f"change {change!r} altered the ROI's node numbering")
     return dataclasses.replace(exp, scene=scene, meta=dict(exp.meta, change=change))

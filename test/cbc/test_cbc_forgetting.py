@@ -126,3 +126,21 @@ def test_detector_arguments_are_checked():
                           ({"factor": 1.5}, "change_factor")):
         with pytest.raises(ValueError, match=field):
             ChangeDetector(make_estimator("oe_diag", roi), **kwargs)
+
+
+def test_detector_stands_in_for_its_estimator_and_round_trips():
+    roi, _, obs, _ = stream()
+    det = ChangeDetector(make_estimator("oe_diag", roi, forget_half_life=4.0), action="warn")
+    for u, m in obs[:4]:
+        det.update(u, m)
+        det.estimate()
+    assert det.n_observations == 4 and det.model == "diag" and det.forget_half_life == 4.0
+    saved = json.loads(json.dumps(det.state()))
+    assert saved["change"]["counts"] == det.counts and saved["forget_half_life"] == 4.0
+    other = ChangeDetector(make_estimator("oe_diag", roi))
+    other.load_state(saved)
+    assert json.dumps(other.state()) == json.dumps(det.state())
+    plain = make_estimator("oe_diag", roi)
+    plain.load_state({k: v for k, v in saved.items() if k != "change"})     # a file without detection loads
+    other.load_state(plain.state())
+    assert other.counts == det.counts

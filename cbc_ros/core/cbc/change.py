@@ -21,7 +21,9 @@ of the tracking experiment gave r far above it on its first observation.
 Actions on a change (``action``): ``drop``: the estimator forgets every earlier observation (reset; the new
 one is the first of the new body); ``downweight``: the earlier observations' sums are scaled by
 ``factor``; ``warn``: nothing but the record.  The decision of the last observation is :attr:`last`, the
-counters :attr:`counts`, and the estimate's ``meta["change"]`` carries both.
+counters :attr:`counts`, and the estimate's ``meta["change"]`` carries both.  The detector stands in for
+the estimator it wraps (other attributes are the estimator's), and its :meth:`ChangeDetector.state` is the
+estimator's with one more key, ``"change"``, so files written with or without detection load either way.
 """
 from __future__ import annotations
 
@@ -59,8 +61,9 @@ class ChangeDetector:
     model that predicts the next observations."""
 
     def __init__(self, estimator, action: str = DEFAULT_ACTION, threshold: float = DEFAULT_THRESHOLD,
-                 factor: float = DEFAULT_FACTOR, warmup: int = WARMUP, window: int = WINDOW):
+                 factor: float = DEFAULT_FACTOR, warmup: int = WARMUP, window: int = WINDOW, on_change=None):
         check_change_args(action, threshold, factor)
+        self.on_change = on_change                   # called with the decision of every detected change
         self.estimator, self.action, self.threshold, self.factor = estimator, action, float(threshold), factor
         self.warmup, self.window = max(int(warmup), 1), max(int(window), 1)
         self.roi = estimator.roi
@@ -68,6 +71,11 @@ class ChangeDetector:
         self.counts = {"checked": 0, "changes": 0, "dropped": 0, "downweighted": 0, "warned": 0}
         self.last: dict = {}
         self._restart()
+
+    def __getattr__(self, name):
+        if name == "estimator":                      # not yet set (copy, unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.estimator, name)
 
     def _restart(self) -> None:
         self._recent: list = []
@@ -109,6 +117,8 @@ class ChangeDetector:
         self.counts["changes"] += 1
         log.warning("change of the body at observation %d: normalised prediction residual r = %.3g > %.3g; "
                     "action: %s", decision["observation"], decision["r"], self.threshold, self.action)
+        if self.on_change is not None:
+            self.on_change(decision)
         if self.action == "drop":
             self.estimator.reset()
             self.counts["dropped"] += 1
@@ -125,7 +135,7 @@ class ChangeDetector:
         """Fit the estimator; the result predicts the next observations.  ``meta["change"]`` holds the
         counters, the last decision and the current s2."""
         est = self.estimator.estimate()
-        self._solver = RoiSolver(self.roi, est)
+        self._solver = RoiSolver(self.roi, est, precompute_bytes=0)     # palpations use the sparse factor
         est.meta["change"] = {**self.counts, "last": dict(self.last), "s2": self.s2, "threshold": self.threshold,
                               "action": self.action}
         return est
@@ -137,15 +147,18 @@ class ChangeDetector:
         self._restart()
 
     def state(self) -> dict:
-        """JSON-ready: the estimator's state and the detector's counters and scale."""
-        return {"estimator": self.estimator.state(), "counts": dict(self.counts), "recent": list(self._recent)}
+        """JSON-ready: the estimator's state plus ``"change"`` (the counters and the recent residuals)."""
+        return {**self.estimator.state(), "change": {"counts": dict(self.counts), "recent": list(self._recent)}}
 
     def load_state(self, state: dict) -> None:
-        """Restore :meth:`state` output (ValueError naming a missing field; nothing changes then).  The
-        model that predicts is rebuilt by the next :meth:`estimate`."""
-        for key in ("estimator", "counts", "recent"):
-            if key not in state:
-                raise ValueError(f"change detector state lacks the field '{key}'")
-        self.estimator.load_state(state["estimator"])
-        self.counts = {**self.counts, **{k: int(v) for k, v in state["counts"].items()}}
-        self._recent, self._solver = [float(v) for v in state["recent"]][-self.window:], None
+        """Restore :meth:`state` output, or a plain estimator state (counters kept, scale relearnt);
+        ValueError naming the bad field, nothing changed then.  The model that predicts is rebuilt by the
+        next :meth:`estimate`."""
+        change = state.get("change", {"counts": self.counts, "recent": []})
+        try:
+            counts = {k: int(change["counts"][k]) for k in self.counts}
+            recent = [float(v) for v in change["recent"]][-self.window:]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"change detector state: bad field 'change' ({type(exc).__name__}: {exc})") from None
+        self.estimator.load_state({k: v for k, v in state.items() if k != "change"})
+        self.counts, self._recent, self._solver = counts, recent, None

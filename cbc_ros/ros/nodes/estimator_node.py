@@ -12,6 +12,10 @@ Observation clouds may hold any subset of the ROI, at nodes or between them
 (:mod:`cbc_ros.ros.msgs.observation_cloud`);
 ``observe`` declares what the node will be fed and is checked against the estimator at start-up.  Health on
 ``/diagnostics`` (:mod:`cbc_ros.ros.runtime.diagnostics`).
+Changes of the body (:mod:`cbc_ros.core.cbc.change`): ``forget_half_life`` lets old observations lose weight;
+``change_action`` ('off', 'warn', 'drop', 'downweight') tests every observation against the current
+estimate's prediction; a detected change is a WARN log line and is counted in ``~/status`` and
+``/diagnostics`` (``change``), and 'drop' / 'downweight' make the estimate follow the new body.
 Validation runs in the callback; updates and fits run on a worker thread, in arrival order (a burst
 of observations is fitted once).  A reset publishes an empty compliance cloud (the same fields, no
 points; stamp: the time of the reset), so that late joiners get "no estimate" rather than the
@@ -35,6 +39,7 @@ from std_srvs.srv import Trigger
 
 from cbc_ros.core.cbc import registry
 from cbc_ros.core.cbc.assumptions import check_assumptions
+from cbc_ros.core.cbc.change import CHANGE_ACTIONS, DEFAULT_THRESHOLD, ChangeDetector
 from cbc_ros.core.cbc.estimators import ObservationError
 from cbc_ros.core.scene.config import roi_from_config
 from ..msgs.compliance_cloud import compliance_to_cloud
@@ -66,8 +71,15 @@ PARAMS = [
     Spec("load_tolerance", 0.0, "reject an observation whose free-surface or interior nodes carry a load: largest "
          "|K u| there relative to the manipulated nodes' (noise-free data: ~1e-13; SNR 20: 2-8); 0: off",
          0.0, 1e9),
+    Spec("forget_half_life", 0.0, "observations after which an observation's weight in the statistics halves "
+         "(exponential forgetting); 0: every observation counts forever", 0.0, 1e9),
+    Spec("change_action", "warn", "on a detected change of the body (prediction residual r above "
+         "change_threshold): 'drop' the old observations, 'downweight' them, 'warn' only, or 'off' (no test)"),
+    Spec("change_threshold", DEFAULT_THRESHOLD, "normalised prediction residual above which an observation "
+         "signals a change (r is about 1 without one; docs/results.md, Tracking)", 1.01, 1e9),
     diagnostics.DIAGNOSTICS,
 ]
+CHANGE_CHOICES = ("off",) + CHANGE_ACTIONS
 
 
 def check_observe(kind: str, model: str, observe: str, load_tolerance: float) -> None:
@@ -96,7 +108,10 @@ class ComplianceEstimator(Node):
         self.roi = roi_from_config(scene_config(p), need_interface=True)
         self._frame, self._tol, self._load_tol = p["frame_id"], p["position_tolerance"], p["load_tolerance"]
         self._path = expand(p["state_file"]) if p["persist"] and p["state_file"] else ""
-        self.estimator = state.make_estimator(self._kind, self.roi, model, p["alpha"])
+        self.estimator = state.make_estimator(self._kind, self.roi, model, p["alpha"], p["forget_half_life"])
+        if choice(p, "change_action", CHANGE_CHOICES) != "off":
+            self.estimator = ChangeDetector(self.estimator, p["change_action"], p["change_threshold"],
+                                            on_change=self._on_change)
         self._tree = cKDTree(self.roi.mesh.points)
         self.layouts = LayoutCache(self.roi, self._tol, tree=self._tree)
         self.bounds = Bounds.from_params(self.roi, p)
@@ -191,6 +206,21 @@ class ComplianceEstimator(Node):
         self.estimator.basis                     # noqa: B018  (the estimator's own reference to it)
         self._ready.set()
 
+    def _on_change(self, decision: dict) -> None:
+        """A change of the body detected (on the worker): the WARN line."""
+        self.get_logger().warning(f"change of the body at observation {decision['observation']}: prediction "
+                                  f"residual r = {decision['r']:.3g} above {self.estimator.threshold:g}; "
+                                  f"action: {decision['action']}")
+
+    def change_status(self) -> dict | None:
+        """The change detector's counters and last test (None when change_action is 'off')."""
+        det = self.estimator
+        if not isinstance(det, ChangeDetector):
+            return None
+        return {**det.counts, "action": det.action, "threshold": det.threshold, "last_r": det.last.get("r"),
+                "last_change": bool(det.last.get("change", False)),
+                "forget_half_life": det.forget_half_life}
+
     def _on_reset(self, request, response):
         self._worker.put(("reset",))
         response.success, response.message = True, "reset queued after the observations already received"
@@ -206,7 +236,7 @@ class ComplianceEstimator(Node):
                                                                              "misses": self.layouts.misses},
                                        "stamp": latest, "interface_nodes": int(self.roi.interface.size),
                                        **self._loop.status(), "bounds": self.bounds.as_dict(),
-                                       **self.meter.status()})
+                                       **self.meter.status(), "change": self.change_status()})
         return response
 
     def _cloud(self, comp, stamp):

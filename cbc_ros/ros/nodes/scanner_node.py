@@ -13,6 +13,9 @@ server's code with the same ``snap_distance`` rule, so a query the server reject
 either) and publishes the full model's ROI displacements on ``ground_truth/deformation`` with the query's
 stamp (an empty cloud: no answer).  Its own topics, so that the planner's queries to the server do not
 cost a full-model solve each: send a query to both to compare.
+The body can change mid-stream (issue 23): the writable ``exterior_stiffness`` scales the Young's modulus
+of every cell outside the ROI (:func:`~cbc_ros.core.scene.changes.scaled_exterior`; 1: the configured
+body); the next scan and every later ground-truth answer come from the changed body.
 """
 from __future__ import annotations
 
@@ -25,6 +28,7 @@ from std_srvs.srv import Trigger
 from cbc_ros.core.fem.locate import Locator
 from cbc_ros.core.linalg.solve import LinearSolver, SolveError, node_dofs
 from cbc_ros.core.observations.layout import tracker_layout
+from cbc_ros.core.scene.changes import scaled_exterior
 from cbc_ros.core.scene.config import scene_from_config
 from cbc_ros.core.scene.interactions import add_noise, palpation_directions
 from ..msgs.observation_cloud import observation_to_cloud
@@ -48,6 +52,9 @@ PARAMS = [
          "that are not interface), 'markers' (random points inside the ROI, off the nodes); probe nodes always"),
     Spec("markers", 30, "observe 'markers': number of marker points", 1, 1_000_000),
     Spec("marker_seed", 0, "observe 'markers': seed of the marker positions", 0, 2**31 - 1),
+    Spec("exterior_stiffness", 1.0, "factor on the Young's modulus of every cell outside the ROI: set it to "
+         "change the body mid-stream (the next scans and ground truth come from the changed body)", 1e-6, 1e6,
+         read_only=False),
     SNAP, FLOAT_TYPE, diagnostics.DIAGNOSTICS,
 ]
 
@@ -77,10 +84,10 @@ class PhantomScanner(Node):
     def __init__(self, **kwargs):
         super().__init__(self.NAME, **kwargs)
         p = declare(self, SCENE + PARAMS + BOUNDS)
-        self.scene = scene = scene_from_config(scene_config(p))
+        self.body = scene = scene_from_config(scene_config(p))          # the configured body
         self._frame, self._tol, self._dtype = p["frame_id"], p["position_tolerance"], float_type(p)
         d = scene.dim
-        self.solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, d), points=scene.full.points)
+        self.set_exterior_stiffness(p["exterior_stiffness"])
         self.locator = Locator(scene.roi.mesh)
         self.bounds = Bounds.from_params(scene.roi, p)
         self.probes = probe_nodes(scene, p["palpation_points"])
@@ -94,6 +101,7 @@ class PhantomScanner(Node):
         self.directions = palpation_directions(d, p["palpation_grid"])
         self.d0, self.snr, self.snap = p["palpation_magnitude"], p["snr"], p["snap_distance"]
         follow(self, {"palpation_magnitude": "d0", "snr": "snr", "snap_distance": "snap"})
+        self.add_post_set_parameters_callback(self._on_parameters)
         self._rng = np.random.default_rng(p["seed"])
         self.n_scans = self.n_received = 0
         self._obs = self.create_publisher(PointCloud2, "observations", RELIABLE)
@@ -106,6 +114,19 @@ class PhantomScanner(Node):
         self.get_logger().info(f"full model of {scene.full.n_nodes} nodes; {len(self.probes)} probe node(s), "
                                f"{len(self.directions)} directions; observing {p['observe']} "
                                f"({self.layout.k} points, {int(np.sum(self.layout.node < 0))} off-node)")
+
+    def set_exterior_stiffness(self, factor: float) -> None:
+        """Serve the body whose exterior's Young's moduli are ``factor`` x the configured ones."""
+        self.scene = scaled_exterior(self.body, float(factor))
+        self.solver = LinearSolver(self.scene.K_full, node_dofs(self.scene.fixed, self.scene.dim),
+                                   points=self.scene.full.points)
+        self.exterior_stiffness = float(factor)
+
+    def _on_parameters(self, params):
+        for p in params:
+            if p.name == "exterior_stiffness" and p.value != self.exterior_stiffness:
+                self.set_exterior_stiffness(p.value)
+                self.get_logger().info(f"the body changed: exterior stiffness x {p.value:g}")
 
     def palpation(self, k: int):
         """Full-mesh probe node and displacement (m) of palpation ``k`` (cycling through the list)."""

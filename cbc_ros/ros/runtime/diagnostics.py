@@ -92,15 +92,21 @@ def estimator_status(node):
     values = {"n_observations": node.estimator.n_observations,
               "estimate_stamp": stamp and f"{stamp[0]}.{stamp[1]:09d}", "estimate_age_s": age(node, stamp),
               **_counts(node), "persistence_errors": errors, "state_file": node._path or "none"}
+    change = node.change_status() if hasattr(node, "change_status") else None
+    if change is not None:
+        values.update(change_detections=change["changes"], change_action=change["action"])
     if errors:
         return "estimate", WARN, f"{errors} state file write(s) failed", values
     if stamp is None:
         return "estimate", OK, "no estimate yet: waiting for observations", values
+    if change is not None and change["last_change"]:       # the newest observation signalled a change
+        return "estimate", WARN, (f"estimate of {node.estimator.n_observations} observation(s); "
+                                  f"{change['changes']} change(s) of the body detected"), values
     return "estimate", OK, f"estimate of {node.estimator.n_observations} observation(s)", values
 
 
 def scanner_status(node):
     """phantom_scanner: scans taken, ground-truth queries answered."""
     values = {"scans": node.n_scans, "ground_truth_queries": node.n_received,
-              "overloaded": overloaded(node)}
+              "overloaded": overloaded(node), "exterior_stiffness": getattr(node, "exterior_stiffness", 1.0)}
     return "scanner", OK, f"{node.n_scans} scan(s) taken", values

@@ -44,9 +44,11 @@ def registry_name(kind: str, model: str) -> str:
                          f"{sorted(REGISTRY_NAMES)}") from None
 
 
-def make_estimator(kind: str, roi, model: str, alpha: float):
+def make_estimator(kind: str, roi, model: str, alpha: float, forget_half_life: float = 0.0):
     """The core estimator ``kind`` ('output_error' or 'equation_error') of ``model`` ('diag', 'block' or
-    'padding': output_error only; ``alpha`` is not used by it) for ``roi``."""
+    'padding': output_error only; ``alpha`` is not used by it) for ``roi``, forgetting with
+    ``forget_half_life`` (observations; 0: never)."""
+    h = forget_half_life
     if kind not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {kind!r}")
     if model not in ("diag", "block", "padding"):
@@ -54,14 +56,15 @@ def make_estimator(kind: str, roi, model: str, alpha: float):
     if model == "padding":
         if kind != "output_error":
             raise ValueError(f"model 'padding' needs estimator 'output_error', got {kind!r}")
-        return registry.make_estimator("oe_padding", roi)
+        return registry.make_estimator("oe_padding", roi, h)
     if kind == "output_error":
-        return registry.make_estimator(registry_name(kind, model), roi, alpha=alpha)
-    return registry.make_estimator(registry_name(kind, model), roi)
+        return registry.make_estimator(registry_name(kind, model), roi, h, alpha=alpha)
+    return registry.make_estimator(registry_name(kind, model), roi, h)
 
 
 def _kind(est) -> str:
-    return "equation_error" if isinstance(est, EquationErrorEstimator) else "output_error"
+    inner = getattr(est, "estimator", est)          # a ChangeDetector stands in for the estimator it wraps
+    return "equation_error" if isinstance(inner, EquationErrorEstimator) else "output_error"
 
 
 def estimator_state(est) -> dict:
