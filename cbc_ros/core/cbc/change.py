@@ -31,6 +31,7 @@ import logging
 
 import numpy as np
 
+from ..linalg.solve import SolveError
 from ..observations.layout import as_observation, informative_rows
 from .roi import RoiSolver
 
@@ -100,14 +101,18 @@ class ChangeDetector:
         self.estimator.admit(obs)
         decision = {"observation": self.estimator.n_observations + 1, "r": None, "change": False, "action": None}
         if self._solver is not None and obs.manipulated.size:
-            e, s2 = self.residual(obs), self.s2
-            if s2:
+            try:
+                e, s2 = self.residual(obs), self.s2
+            except (SolveError, ValueError) as exc:  # the model cannot predict this probe: no test
+                log.info("observation not tested for a change: %s", exc)
+                e = s2 = None
+            if s2 and e is not None:
                 self.counts["checked"] += 1
                 decision["r"] = e / s2
                 if decision["r"] > self.threshold:
                     decision.update(change=True, action=self.action)
                     self._act(decision)
-            if not decision["change"]:
+            if not decision["change"] and e is not None:
                 self._recent = (self._recent + [e])[-self.window:]
         self.estimator.update(obs)
         self.last = decision
@@ -135,7 +140,11 @@ class ChangeDetector:
         """Fit the estimator; the result predicts the next observations.  ``meta["change"]`` holds the
         counters, the last decision and the current s2."""
         est = self.estimator.estimate()
-        self._solver = RoiSolver(self.roi, est, precompute_bytes=0)     # palpations use the sparse factor
+        try:                                     # palpations use the sparse factor: no dense response
+            self._solver = RoiSolver(self.roi, est, precompute_bytes=0)
+        except (SolveError, ValueError) as exc:  # an estimate that cannot predict: no test, the fit stands
+            log.info("change detection paused: the estimate cannot predict (%s)", exc)
+            self._solver = None
         est.meta["change"] = {**self.counts, "last": dict(self.last), "s2": self.s2, "threshold": self.threshold,
                               "action": self.action}
         return est
