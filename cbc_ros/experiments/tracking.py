@@ -123,36 +123,44 @@ def calibrate(exp, n: int = 2000, refit_every: int = 50, snr: float = 20.0, seed
     body = Body(exp, probes, ev)
     rng = noise_rng(seed, "tracking-calibration", exp.name)
     tracker = ChangeDetector(make_estimator(DEFAULT, exp.roi), action="warn")
-    rs = []
+    rs, cusum = [], []
     for i in range(n):
         node, u = body.observation(i, probes, snr, rng)
         d = tracker.update(u, [node])
         if d["r"] is not None:
             rs.append(d["r"])
+            cusum.append(d["cusum"])
         if i < 5 or (i + 1) % refit_every == 0:
             tracker.estimate()
     rs = np.asarray(rs)
     return {"scene": exp.name, "observations": n, "tested": int(rs.size), "refit_every": refit_every, "snr": snr,
-            "threshold": tracker.threshold, "false_alarms": int(tracker.counts["changes"]),
-            "r_max": float(rs.max()), "r_quantiles": {q: float(np.quantile(rs, float(q)))
+            "threshold": tracker.threshold, "cusum_limit": tracker.cusum_limit, "drift": tracker.drift,
+            "false_alarms": int(tracker.counts["changes"]), "r_max": float(rs.max()), "cusum_max": float(max(cusum)), "r_quantiles": {q: float(np.quantile(rs, float(q)))
                                                      for q in ("0.5", "0.99", "0.999")}}
 
 
 def markdown(doc: dict) -> str:
-    """The targets table, then the calibration line."""
-    lines = ["| scene | change | tracker / reference | detected at | target | met |", "|---|---|---|---|---|---|"]
-    det = {(r["scene"], r["change"] or "none"): r["detections"] for r in doc["runs"]}
+    """The targets table (errors in % of d0), then the calibration line."""
+    c = doc["change_at"]
+    lines = ["| scene | change | detected at | tracker at +1 / +%d | fresh fit | without detection | ratio | "
+             "target | met |" % RECOVERY_WITHIN, "|---|---|---|---|---|---|---|---|---|"]
+    runs = {(r["scene"], r["change"] or "none"): r for r in doc["runs"]}
     for t in doc["targets"]:
-        extra = f" (first within at +{t['recovered_after']})" if t.get("recovered_after") else ""
-        lines.append(f"| {t['scene']} | {t['change']} | {t['value']:.2f}{extra} | "
-                     f"{det[(t['scene'], t['change'])] or '-'} | {t['target']} | {'yes' if t['met'] else 'NO'} |")
+        run = runs[(t["scene"], t["change"])]
+        e = run["errors"]
+        extra = f" (within at +{t['recovered_after']})" if t.get("recovered_after") else ""
+        now = f"{e[c]:.2f} / {e[min(c + RECOVERY_WITHIN, len(e)) - 1]:.2f}" if "fresh" in run else f"final {e[-1]:.2f}"
+        fresh = f"{run['fresh']:.2f}" if "fresh" in run else "-"
+        lines.append(f"| {t['scene']} | {t['change']} | {run['detections'] or '-'} | {now} | {fresh} | "
+                     f"{run['today']:.2f} | {t['value']:.2f}{extra} | {t['target']} | {'yes' if t['met'] else 'NO'} |")
     cal = doc.get("calibration")
     if cal:
         lines += ["", f"Calibration ({cal['scene']}, SNR {cal['snr']:g}): {cal['false_alarms']} false alarm(s) in "
                       f"{cal['tested']} tested of {cal['observations']} stationary observations (refit every "
                       f"{cal['refit_every']}); r median {cal['r_quantiles']['0.5']:.2f}, 99.9 % "
                       f"{cal['r_quantiles']['0.999']:.2f}, max {cal['r_max']:.2f} against the threshold "
-                      f"{cal['threshold']:g}."]
+                      f"{cal['threshold']:g}; CUSUM (drift {cal['drift']:g}) max {cal['cusum_max']:.3f} against "
+                      f"the limit {cal['cusum_limit']:g}."]
     return "\n".join(lines) + "\n"
 
 

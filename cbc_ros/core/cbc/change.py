@@ -9,14 +9,18 @@ observations that raised no alarm: the noise variance plus the model's own predi
 body (at SNR 20 on the phantom the noise dominates: U(-a, a) has variance a^2 / 3).  The statistic is
 the normalised prediction residual ``r = e / s2``; stationary observations give r near 1 (over about a
 thousand observed components e is a mean of many squares, so r scatters little), a change of the
-exterior r >> 1.  A change is declared when ``r > threshold``.  No test is made until ``warmup``
+exterior r >> 1.  A change is declared when ``r > threshold`` (a jump), or when the cumulative sum
+``S = max(0, S + r - 1 - drift)`` exceeds ``cusum_limit`` (a CUSUM: a persistent small rise of r, as a
+stiffer exterior gives where the probes' fields change little; ``S`` restarts at 0 after a change).
+While S > 0 (a change suspected) residuals do not enter s2, so a slow change cannot teach s2 to hide it.  No test is made until ``warmup``
 residuals have been collected after a start or a detected change (s2 is being learnt then); the median
 lets the large residuals of the first, poorly determined fits drop out of s2 within ``window``
 observations.
 
 :data:`DEFAULT_THRESHOLD` was calibrated on the 3D phantom at SNR 20 (docs/results.md, "Tracking"):
-2,000 stationary palpations gave no false alarm (the largest r seen is stated there), while every change
-of the tracking experiment gave r far above it on its first observation.
+2,000 stationary palpations gave no false alarm (the largest r and S seen are stated there), while the
+changes of the tracking experiment gave r far above it on their first observation (3D phantom) or S
+above ``cusum_limit`` within a few observations (pelvis).
 
 Actions on a change (``action``): ``drop``: the estimator forgets every earlier observation (reset; the new
 one is the first of the new body); ``downweight``: the earlier observations' sums are scaled by
@@ -43,6 +47,8 @@ DEFAULT_ACTION = "drop"
 DEFAULT_FACTOR = 0.05            # 'downweight': the weight left to the observations before a change
 WARMUP = 3                       # residuals collected after a start or a change before the first test
 WINDOW = 10                      # s2: the median of the last this many residuals without alarm
+DRIFT = 0.1                      # CUSUM: the rise of r per observation that is not yet evidence
+CUSUM_LIMIT = 0.5                # CUSUM: S above this declares a change
 
 
 def check_change_args(action: str, threshold: float, factor: float) -> None:
@@ -62,11 +68,13 @@ class ChangeDetector:
     model that predicts the next observations."""
 
     def __init__(self, estimator, action: str = DEFAULT_ACTION, threshold: float = DEFAULT_THRESHOLD,
-                 factor: float = DEFAULT_FACTOR, warmup: int = WARMUP, window: int = WINDOW, on_change=None):
+                 factor: float = DEFAULT_FACTOR, warmup: int = WARMUP, window: int = WINDOW, drift: float = DRIFT,
+                 cusum_limit: float = CUSUM_LIMIT, on_change=None):
         check_change_args(action, threshold, factor)
         self.on_change = on_change                   # called with the decision of every detected change
         self.estimator, self.action, self.threshold, self.factor = estimator, action, float(threshold), factor
         self.warmup, self.window = max(int(warmup), 1), max(int(window), 1)
+        self.drift, self.cusum_limit = float(drift), float(cusum_limit)
         self.roi = estimator.roi
         self._solver = None
         self.counts = {"checked": 0, "changes": 0, "dropped": 0, "downweighted": 0, "warned": 0}
@@ -80,6 +88,7 @@ class ChangeDetector:
 
     def _restart(self) -> None:
         self._recent: list = []
+        self.cusum = 0.0
 
     @property
     def s2(self):
@@ -96,10 +105,11 @@ class ChangeDetector:
 
     def update(self, u, manipulated=(), layout=None, sigma=None) -> dict:
         """Test the observation against the current model, act on a change, then add it to the estimator.
-        Returns the decision ``{"observation", "r", "change", "action"}`` (r None when not tested)."""
+        Returns the decision ``{"observation", "r", "cusum", "change", "action"}`` (r None when not tested)."""
         obs = as_observation(self.roi, u, manipulated, layout, sigma)
         self.estimator.admit(obs)
-        decision = {"observation": self.estimator.n_observations + 1, "r": None, "change": False, "action": None}
+        decision = {"observation": self.estimator.n_observations + 1, "r": None, "cusum": None, "change": False,
+                    "action": None}
         if self._solver is not None and obs.manipulated.size:
             try:
                 e, s2 = self.residual(obs), self.s2
@@ -108,11 +118,12 @@ class ChangeDetector:
                 e = s2 = None
             if s2 and e is not None:
                 self.counts["checked"] += 1
-                decision["r"] = e / s2
-                if decision["r"] > self.threshold:
+                r = decision["r"] = e / s2
+                self.cusum = decision["cusum"] = max(0.0, self.cusum + r - 1.0 - self.drift)
+                if r > self.threshold or self.cusum > self.cusum_limit:
                     decision.update(change=True, action=self.action)
                     self._act(decision)
-            if not decision["change"] and e is not None:
+            if not decision["change"] and e is not None and self.cusum == 0.0:
                 self._recent = (self._recent + [e])[-self.window:]
         self.estimator.update(obs)
         self.last = decision
@@ -120,8 +131,9 @@ class ChangeDetector:
 
     def _act(self, decision: dict) -> None:
         self.counts["changes"] += 1
-        log.warning("change of the body at observation %d: normalised prediction residual r = %.3g > %.3g; "
-                    "action: %s", decision["observation"], decision["r"], self.threshold, self.action)
+        log.warning("change of the body at observation %d: normalised prediction residual r = %.3g (threshold "
+                    "%.3g), CUSUM %.3g (limit %.3g); action: %s", decision["observation"], decision["r"],
+                    self.threshold, decision["cusum"], self.cusum_limit, self.action)
         if self.on_change is not None:
             self.on_change(decision)
         if self.action == "drop":
@@ -145,8 +157,8 @@ class ChangeDetector:
         except (SolveError, ValueError) as exc:  # an estimate that cannot predict: no test, the fit stands
             log.info("change detection paused: the estimate cannot predict (%s)", exc)
             self._solver = None
-        est.meta["change"] = {**self.counts, "last": dict(self.last), "s2": self.s2, "threshold": self.threshold,
-                              "action": self.action}
+        est.meta["change"] = {**self.counts, "last": dict(self.last), "s2": self.s2, "cusum": self.cusum,
+                              "threshold": self.threshold, "action": self.action}
         return est
 
     def reset(self) -> None:
@@ -157,7 +169,8 @@ class ChangeDetector:
 
     def state(self) -> dict:
         """JSON-ready: the estimator's state plus ``"change"`` (the counters and the recent residuals)."""
-        return {**self.estimator.state(), "change": {"counts": dict(self.counts), "recent": list(self._recent)}}
+        return {**self.estimator.state(), "change": {"counts": dict(self.counts), "recent": list(self._recent),
+                                                      "cusum": self.cusum}}
 
     def load_state(self, state: dict) -> None:
         """Restore :meth:`state` output, or a plain estimator state (counters kept, scale relearnt);
@@ -167,7 +180,8 @@ class ChangeDetector:
         try:
             counts = {k: int(change["counts"][k]) for k in self.counts}
             recent = [float(v) for v in change["recent"]][-self.window:]
+            cusum = float(change.get("cusum", 0.0))
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"change detector state: bad field 'change' ({type(exc).__name__}: {exc})") from None
         self.estimator.load_state({k: v for k, v in state.items() if k != "change"})
-        self.counts, self._recent, self._solver = counts, recent, None
+        self.counts, self._recent, self._solver, self.cusum = counts, recent, None, cusum
