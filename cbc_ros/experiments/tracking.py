@@ -117,8 +117,9 @@ def targets(doc: dict) -> list:
 
 def calibrate(exp, n: int = 2000, refit_every: int = 50, snr: float = 20.0, seed: int = 0) -> dict:
     """False alarms on ``n`` stationary observations of the stream (action 'warn', so an alarm changes
-    nothing); the model that predicts is refitted after each of the first 5 observations, then every
-    ``refit_every`` (a stand-in for refitting after each: 2,000 fits take about an hour here)."""
+    nothing); the model that predicts is refitted after each of the first ``refit_every`` observations (as
+    in the streams and the node), then every ``refit_every`` (a stand-in for refitting after each: 2,000
+    fits take about an hour here)."""
     probes, ev = probe_plan(exp)
     body = Body(exp, probes, ev)
     rng = noise_rng(seed, "tracking-calibration", exp.name)
@@ -130,7 +131,7 @@ def calibrate(exp, n: int = 2000, refit_every: int = 50, snr: float = 20.0, seed
         if d["r"] is not None:
             rs.append(d["r"])
             cusum.append(d["cusum"])
-        if i < 5 or (i + 1) % refit_every == 0:
+        if i < refit_every or (i + 1) % refit_every == 0:
             tracker.estimate()
     rs = np.asarray(rs)
     return {"scene": exp.name, "observations": n, "tested": int(rs.size), "refit_every": refit_every, "snr": snr,
@@ -156,8 +157,8 @@ def markdown(doc: dict) -> str:
     cal = doc.get("calibration")
     if cal:
         lines += ["", f"Calibration ({cal['scene']}, SNR {cal['snr']:g}): {cal['false_alarms']} false alarm(s) in "
-                      f"{cal['tested']} tested of {cal['observations']} stationary observations (refit every "
-                      f"{cal['refit_every']}); r median {cal['r_quantiles']['0.5']:.2f}, 99.9 % "
+                      f"{cal['tested']} tested of {cal['observations']} stationary observations (refit after each "
+                      f"of the first {cal['refit_every']}, then every {cal['refit_every']}); r median {cal['r_quantiles']['0.5']:.2f}, 99.9 % "
                       f"{cal['r_quantiles']['0.999']:.2f}, max {cal['r_max']:.2f} against the threshold "
                       f"{cal['threshold']:g}; CUSUM (drift {cal['drift']:g}) max {cal['cusum_max']:.3f} against "
                       f"the limit {cal['cusum_limit']:g}."]

@@ -144,6 +144,7 @@ class ChangeDetector:
             self.counts["downweighted"] += 1
         else:
             self.counts["warned"] += 1
+            self.cusum = 0.0             # one warning per change, not one per observation after it
             return
         self._solver = None              # the old model no longer predicts the body
         self._restart()
