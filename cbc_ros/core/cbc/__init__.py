@@ -9,6 +9,8 @@
   paddings) and its fit
 - :mod:`.roi`: :class:`~.roi.RoiSolver`, the ROI solve ``(K + C) u = f`` under CBC or conventional
   boundaries
+- :mod:`.change`: :class:`~.change.ChangeDetector`, an estimator watched for changes of the body
+  (prediction residual, drop / down-weight / warn)
 - :mod:`.registry`: estimators by name; :mod:`.assumptions`: what each one requires; :mod:`.guard`:
   plausibility of an estimate
 

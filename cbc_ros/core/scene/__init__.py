@@ -6,6 +6,7 @@
 - :mod:`.frame`: the ROI's own frame (``up`` and the horizontal axes) and face groups in it
 - :mod:`.surface`: the ROI's interface surface and its coarse version
 - :mod:`.interactions`: palpation directions, observation noise, the needle load
+- :mod:`.changes`: the same ROI on a changed body (exterior scaled, or held at extra nodes)
 
 May import :mod:`cbc_ros.core.fem` and :mod:`cbc_ros.core.linalg`.
 """
