@@ -11,6 +11,8 @@
   boundaries
 - :mod:`.responses`: precomputed response columns on a loadable node set; :mod:`.cases`: the load cases of
   one query (batches, contact-only answers) answered by them or by the solve
+- :mod:`.change`: :class:`~.change.ChangeDetector`, an estimator watched for changes of the body
+  (prediction residual, drop / down-weight / warn)
 - :mod:`.registry`: estimators by name; :mod:`.assumptions`: what each one requires; :mod:`.guard`:
   plausibility of an estimate
 

@@ -10,6 +10,11 @@ statistics unchanged (merging is not possible: observations on different points 
 The statistics then hold at most ``max_layouts`` times :meth:`ObservationStats.group_bytes_bound` bytes per
 probe set (:meth:`ObservationStats.nbytes` counts them), and a fit's cost per probe set is at most
 ``max_layouts`` groups.
+
+Forgetting: with a half-life h > 0 (in observations) every stored sum is scaled by
+``lambda = 2^(-1/h)`` (:func:`forget_factor`) before a new observation is added, so an observation of age
+a (0 for the newest) weighs ``lambda^a``; h = 0 keeps every observation at weight 1 (no scaling at all).
+:meth:`ObservationStats.discount` scales every sum once (a detected change down-weights the past).
 """
 from __future__ import annotations
 
@@ -25,6 +30,15 @@ from .layout import (Layout, Observation, ObservationError, check_observation, f
                      make_layout)
 
 MAX_LAYOUTS = 64     # distinct layouts (groups) held per probe set; a tracker with occlusions needs a few
+
+
+def forget_factor(half_life: float) -> float:
+    """``lambda = 2^(-1/half_life)``, the factor applied to the stored sums per new observation (1.0 for a
+    half-life of 0: no forgetting); raises ValueError naming the value unless it is finite and >= 0."""
+    h = float(half_life)
+    if not np.isfinite(h) or h < 0:
+        raise ValueError(f"forget_half_life must be a finite number >= 0 (0: no forgetting), got {half_life!r}")
+    return 1.0 if h == 0 else float(2.0 ** (-1.0 / h))
 
 
 def group_key(obs: Observation) -> tuple:
@@ -52,14 +66,20 @@ class Group:
         return sum(a.nbytes for a in (self.G, self.H, self.w, self.rows, self.layout.node, self.layout.points,
                                       W.data, W.indices, W.indptr))
 
-    def add(self, y: np.ndarray, g: np.ndarray) -> None:
-        """Take in one observation's informative values ``y`` and probe displacements ``g``; all or nothing:
-        ValueError, the group unchanged, if the sums would not be finite."""
-        G, H, yy = self.G + np.outer(g, g), self.H + np.outer(y, g), self.yy + float(y @ (self.w * y))
+    def add(self, y: np.ndarray, g: np.ndarray, factor: float = 1.0) -> None:
+        """Take in one observation's informative values ``y`` and probe displacements ``g``, the stored sums
+        first scaled by ``factor`` (forgetting); all or nothing: ValueError, the group unchanged, if the sums
+        would not be finite."""
+        G = factor * self.G + np.outer(g, g)
+        H, yy = factor * self.H + np.outer(y, g), factor * self.yy + float(y @ (self.w * y))
         if not (np.isfinite(G).all() and np.isfinite(H).all() and np.isfinite(yy)):
             raise ValueError("the observation would make the statistics non-finite; it is not taken in")
         self.G, self.H, self.yy = G, H, yy
         self.count += 1
+
+    def scale(self, factor: float) -> None:
+        """Multiply every sum by ``factor`` (the observation count stays a count)."""
+        self.G, self.H, self.yy = self.G * factor, self.H * factor, self.yy * factor   # new arrays, as add
 
     def operator(self, d: int) -> sp.csr_matrix:
         """The informative rows of the layout, DOF by DOF: (r d) x (n d), ``O u`` = observed components."""
@@ -68,10 +88,13 @@ class Group:
 
 class ObservationStats:
     """Streamed, grouped statistics of observations on ``roi`` (module docstring): :attr:`groups` maps
-    :func:`group_key` to a :class:`Group`; observations without a probe count only."""
+    :func:`group_key` to a :class:`Group`; observations without a probe count only.  half_life: in
+    observations, 0 for none (module docstring)."""
 
-    def __init__(self, roi: RoiModel, max_layouts: int = MAX_LAYOUTS):
+    def __init__(self, roi: RoiModel, half_life: float = 0.0, max_layouts: int = MAX_LAYOUTS):
         self.roi, self.max_layouts = roi, int(max_layouts)
+        self.forget = forget_factor(half_life)
+        self.half_life = float(half_life)
         self.reset()
 
     def reset(self) -> None:
@@ -79,11 +102,18 @@ class ObservationStats:
         self.n_observations = 0
 
     def add(self, obs: Observation, rows: np.ndarray | None = None) -> None:
-        """Take in ``obs``; all or nothing (a ValueError leaves the statistics as they were)."""
+        """Take in ``obs`` after scaling the stored sums by the forgetting factor, if any; all or nothing (a
+        ValueError leaves the statistics as they were, unscaled)."""
         if obs.manipulated.size:                 # no probe: the model predicts zero; nothing to fit
             group = self._group(obs, rows, keep=False)
-            group.add(obs.u[group.rows].ravel(), obs.g.ravel())
+            group.add(obs.u[group.rows].ravel(), obs.g.ravel(), self.forget)
+            if self.forget != 1.0:
+                for other in self.groups.values():
+                    if other is not group:
+                        other.scale(self.forget)
             self.groups[group.key] = group
+        elif self.forget != 1.0:
+            self.discount(self.forget)
         self.n_observations += 1
 
     def check_room(self, obs: Observation) -> None:
@@ -111,6 +141,13 @@ class ObservationStats:
         d, per_cell = self.roi.dim, self.roi.mesh.cells.shape[1]
         q = p * d
         return 8 * (q * q + k * d * q + k * d + k) + 8 * k * (1 + d) + 16 * k * per_cell + 8 * (k + 1)
+
+    def discount(self, factor: float) -> None:
+        """Scale every group's sums by ``factor`` in [0, 1] (0 keeps the groups' layouts, weightless)."""
+        if not 0.0 <= factor <= 1.0:
+            raise ValueError(f"discount factor must be in [0, 1], got {factor!r}")
+        for group in self.groups.values():
+            group.scale(factor)
 
     def _group(self, obs: Observation, rows=None, keep: bool = True, cap: bool = True) -> Group:
         """The group ``obs`` belongs to (made empty if new, and kept unless ``keep`` is false); a new one
@@ -163,7 +200,7 @@ class ObservationStats:
     def load_state(self, entries: list, n_observations: int) -> None:
         """Restore :meth:`state` output (raises ValueError naming the bad entry; nothing changes then)."""
         roi, d = self.roi, self.roi.dim
-        fresh = ObservationStats(roi, self.max_layouts)
+        fresh = ObservationStats(roi, self.half_life, self.max_layouts)
         locator = None
         for i, e in enumerate(entries):
             try:
