@@ -2,7 +2,9 @@
 
 ``paper_diag`` / ``paper_block``: the paper's equation-error fit (PSD-constrained);
 ``oe_diag`` / ``oe_block``: the output-error (displacement-space) fit of node-wise springs;
-``oe_padding``: the output-error fit of a coupled compliance (moduli of condensed virtual paddings).  ``DEFAULT`` is the package's
+``oe_padding``: the output-error fit of a coupled compliance (moduli of condensed virtual paddings, on a series
+floating base where the data need one: :mod:`.series_fit`); ``oe_padding_plain``: the paddings alone (the
+default before the base, kept for comparison).  ``DEFAULT`` is the package's
 default estimator (see docs/results.md, "Choosing an estimator").
 """
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 from .estimators import EquationErrorEstimator
 from .output_error import OutputErrorEstimator
 from .padding_fit import PaddingEstimator
+from .series_fit import SeriesPaddingEstimator
 
 #: name -> (class, the arguments that make it that estimator)
 ESTIMATORS = {
@@ -17,7 +20,8 @@ ESTIMATORS = {
     "paper_block": (EquationErrorEstimator, {"model": "block"}),
     "oe_diag": (OutputErrorEstimator, {"model": "diag"}),
     "oe_block": (OutputErrorEstimator, {"model": "block"}),
-    "oe_padding": (PaddingEstimator, {}),
+    "oe_padding": (SeriesPaddingEstimator, {}),
+    "oe_padding_plain": (PaddingEstimator, {}),
 }
 DEFAULT = "oe_padding"
 

@@ -1,0 +1,266 @@
+"""The default fit: the padding, and a series floating base (:mod:`.series`) where the data need one.
+
+The padding fit (:mod:`.padding_fit`) explains the observations of compact bodies; on slender ones (an ROI
+on a neck, a column, a stalk) it cannot be stiff locally and soft against the interface's rigid motions at
+once, and its force answers err by tens of percent.  :class:`SeriesPaddingEstimator` therefore
+
+1. fits the plain padding, exactly as :class:`~.padding_fit.PaddingEstimator` does (same start, same
+   iterations: on compact bodies the answer is the padding's);
+2. scans one factor s (:data:`SCAN`): moduli ``s theta_pad`` on the base ``K_b = A s / (s - 1)``, ``A = R^T
+   C_pad R``, which keeps the padding's rigid-mode stiffness and makes the local response s times stiffer
+   (one residual each);
+3. keeps the padding when every scan point's loss exceeds :data:`SCAN_GATE` times the padding's (a stiffer
+   local response at the same global one only makes a compact body's fit worse);
+4. else fits moduli and base jointly from the best scan point (Gauss-Newton with geodesic acceleration once
+   the base is worth keeping: :func:`~cbc_ros.core.linalg.gauss_newton.geodesic_gauss_newton`), giving up
+   early when the run cannot reach the selection threshold;
+5. keeps the base only if its loss is at most :data:`SELECT` times the padding's (both losses hold the noise
+   floor, so under noise the base must explain a misfit that is large against the noise).
+
+Probe reaction forces (``Group.GF``, ``HF``, ``ff``: :mod:`cbc_ros.core.observations.stats`), when observed,
+add rows ``Phi Gh - H_f Gi`` per probe set, ``Phi = F0 - Psi (V0_a - V_a)`` the probe's reaction to unit
+probe fields (``F0 = K_mf X0 + K_mm``, ``Psi = K_mf Z_a S_aa^-1``; probe nodes outside the compliance's
+reach), with Jacobian ``-Psi T``; weighted by :func:`force_scale`.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+import scipy.linalg as sla
+
+from ..linalg.gauss_newton import bounded_gauss_newton, geodesic_gauss_newton
+from ..linalg.solve import SolveError
+from .compliance import CoupledCompliance
+from .padding import label_key
+from .padding_fit import _CEIL, _FLOOR, _RTOL, PaddingEstimator
+from .series import SeriesBase, compliance_map, rigid_basis, series_matrix
+
+log = logging.getLogger(__name__)
+
+SCAN = (1.5, 3.0, 10.0, 30.0, 100.0)   # local stiffening factors tried at the padding's rigid-mode stiffness
+SCAN_GATE = 1.02     # keep the padding when every scan point's loss is above this times the padding's
+SELECT = 0.3         # keep the base only if its loss is at most this times the padding's
+GIVE_UP = 5.0        # end the joint run when the gap to SELECT x the padding's loss exceeds this many last decreases
+RTOL, ATOL = 1e-5, 1e-10   # the joint run's stopping rule (relative; absolute, in units of the normalised loss)
+BASE_BOUND = 40.0    # |log| of the base's diagonal factors
+
+
+def force_scale(weighted: bool, norm: float, norm_force: float, force_weight: float) -> float:
+    """The factor on the squared force misfit: ``1 / norm`` (the displacements' own scale) when the forces
+    are weighted by their noise (``1 / sigma_f^2``, chi^2 units as sigma-weighted displacements), else the
+    relative ``force_weight / norm_force`` (the force misfit relative to the forces' sum of squares)."""
+    return 1.0 / norm if weighted else force_weight / max(norm_force, 1e-300)
+
+
+class SeriesPaddingEstimator(PaddingEstimator):
+    """The package's default estimator (module docstring): :class:`PaddingEstimator` with a series floating
+    base where the data need one.  force_weight: relative weight of the probe forces' misfit when the
+    observations carry no sigma (0: forces ignored).  ``meta['selected']`` says which model was kept."""
+
+    def __init__(self, roi, thicknesses=None, force_weight: float = 1.0, **kwargs):
+        super().__init__(roi, **({} if thicknesses is None else {"thicknesses": thicknesses}), **kwargs)
+        self.force_weight = float(force_weight)
+        self._with_base = False
+        self.x = None
+
+    # -- the model -----------------------------------------------------------------------------------
+    def _k(self) -> int:
+        return len(self._mats)
+
+    def _model(self, x):
+        """``(C, N, L)`` at parameters x (N, L None without the base)."""
+        Cp = self._E * np.tensordot(x[:self._k()], self._mats, 1)
+        if not self._with_base:
+            return Cp, None, None
+        L, Kb = self._base.stiffness(x[self._k():])
+        C, N = series_matrix(Cp, self._base.R, Kb)
+        return C, N, L
+
+    def _dC_times(self, Y, N, L):
+        """``(p, c, r)``: the derivative of C in each parameter applied to Y (c x r)."""
+        if N is None:
+            return self._E * (self._mats @ Y)
+        R = self._base.R
+        D = self._E * (self._mats @ (Y - R @ (N @ Y)))                 # C_k Pi Y
+        D = D - N.T @ (R.T @ D)                                        # Pi^T C_k Pi Y
+        dK = N.T @ self._base.dK_times(L, N @ Y)                       # N^T dK_b N Y
+        return np.concatenate([D, dK])
+
+    # -- residual and Jacobian -----------------------------------------------------------------------
+    def _evaluate(self, x, jacobian: bool):
+        key = x.tobytes() + bytes([self._with_base])
+        if self._last is None or self._last[0] != key:
+            try:
+                C, N, L = self._model(x)
+                solved = []
+                for a, j, D, q, V0 in self._systems:
+                    whole = j.size == 0
+                    factor = sla.cho_factor(D + (C if whole else C[np.ix_(a, a)]), check_finite=False)
+                    rhs = q if whole else q - C[np.ix_(a, j)] @ V0[j]
+                    solved.append((factor, sla.cho_solve(factor, rhs, check_finite=False)))
+            except (np.linalg.LinAlgError, SolveError):
+                if self._n_res is None:
+                    raise SolveError("K + C is not positive definite at the start") from None
+                return np.full(self._n_res, 1e150), (np.zeros((self._n_res, x.size)) if jacobian else None)
+            self._last = (key, solved, N, L)
+        _, solved, N, L = self._last
+        res, Ys = [], []
+        for kind, s, scale, *rest in self._rows:
+            factor, Va = solved[s]
+            a, j, D, q, V0 = self._systems[s]
+            if kind == "u":
+                B, La, Gh = rest
+                res.append(scale * (La - B @ ((V0[a] - Va) @ Gh)).ravel())
+            else:
+                Psi, F0, Gh, HGi = rest
+                res.append(scale * ((F0 - Psi @ (V0[a] - Va)) @ Gh - HGi).ravel())
+            if jacobian:
+                V = V0.copy()
+                V[a] = Va
+                Ys.append(V @ Gh)
+        if not jacobian:
+            return np.concatenate(res), None
+        CY_all = self._dC_times(np.hstack(Ys), N, L)                    # the dictionary read once
+        jac, col = [], 0
+        for (kind, s, scale, M, *_), Y in zip(self._rows, Ys):
+            factor, _ = solved[s]
+            a, j = self._systems[s][:2]
+            CY = CY_all[:, :, col:col + Y.shape[1]]
+            col += Y.shape[1]
+            if j.size:
+                CY = CY[:, a]
+            p, c, r = CY.shape
+            T = sla.cho_solve(factor, np.ascontiguousarray(CY.transpose(1, 0, 2)).reshape(c, p * r),
+                              check_finite=False)
+            jac.append(-scale * (M @ T).reshape(-1, p, r).transpose(0, 2, 1).reshape(-1, p))
+        return np.concatenate(res), np.concatenate(jac)
+
+    # -- the rows of the fit -------------------------------------------------------------------------
+    def _prepare(self):
+        """The per-probe-set systems, the residual rows (displacements, then forces) and their constants;
+        ``_row_info`` holds ``(probe, constant, weighted yy)`` per row (the leave-one-probe-out split)."""
+        basis = self.basis
+        P = compliance_map(basis, self.roi.mesh.n_dofs, self.roi.dim)
+        R = rigid_basis(self.roi.mesh.points, P)
+        kappa = self._E * float(np.trace(R.T @ self._mats.mean(axis=0) @ R)) / R.shape[1]
+        self._base = SeriesBase(R, kappa)
+        self._norm = self._stats.norm()
+        self._systems, self._rows, self._row_info, self._offset = [], [], [], 0.0
+        self._forces_skipped = []
+        forces = []
+        for probe, groups in self._stats.by_probe().items():
+            free, m, Za, X0, a, j, Dm, Sinv, q, V0 = self._geometry(probe)
+            s = len(self._systems)
+            self._systems.append((a, j, Dm, q, V0))
+            for group in groups:
+                *_, B, La, _, _, Gh, const = self._reduce(group)
+                self._rows.append(("u", s, 1.0 / np.sqrt(self._norm), B, La, Gh))
+                self._row_info.append((probe, const / self._norm, group.yy / self._norm))
+                self._offset += const / self._norm
+            with_force = [g for g in groups if getattr(g, "nf", 0)]
+            if with_force:
+                forces.append((probe, s, with_force))
+        self._add_force_rows(forces)
+        self._last, self._n_res = None, None
+        self._n_res = self._evaluate(np.full(self._k(), 1.0 / self._k()), False)[0].size
+        return basis
+
+    def _add_force_rows(self, forces) -> None:
+        if not forces or self.force_weight <= 0 and not all(g.sigma is not None for *_, gs in forces for g in gs):
+            return
+        weighted = all(g.sigma is not None for *_, gs in forces for g in gs)
+        norm_f = sum(g.ff for *_, gs in forces for g in gs)
+        w = force_scale(weighted, self._norm, norm_f, self.force_weight)
+        K = self.roi.K
+        for probe, s, groups in forces:
+            free, m, Za, X0, a, j, Dm, Sinv, q, V0 = self._geometry(probe)
+            if np.abs(self._P[:, m]).max() > 0:                         # the compliance acts at the probe
+                self._forces_skipped.append(list(probe))
+                continue
+            G, Hf, ff = (sum(getattr(g, name) for g in groups) for name in ("GF", "HF", "ff"))
+            Kmf = K[m][:, free]
+            Psi = np.asarray(Kmf @ Za) @ Sinv
+            F0 = np.asarray(Kmf @ X0) + K[m][:, m].toarray()
+            lam, U = np.linalg.eigh(G)
+            keep = lam > 1e-12 * max(lam.max(), 1e-300)
+            Gh, Gi = U[:, keep] * np.sqrt(lam[keep]), U[:, keep] / np.sqrt(lam[keep])
+            HGi = Hf @ Gi
+            const = w * (float(ff) - float(np.sum(HGi * HGi)))
+            self._rows.append(("f", s, np.sqrt(w), Psi, F0, Gh, HGi))
+            self._row_info.append((probe, const, w * float(ff)))
+            self._offset += const
+
+    def _loss(self, x) -> float:
+        r, _ = self._evaluate(x, False)
+        return float(r @ r) + self._offset
+
+    # -- fitting -------------------------------------------------------------------------------------
+    def _bounds(self, k: int, ceil: float):
+        nb = self._base.size if self._with_base else 0
+        diag = self._base.diagonal[:nb] if nb else np.zeros(0, bool)
+        lower = np.concatenate([np.full(k, _FLOOR), np.where(diag, -BASE_BOUND, -np.inf)])
+        upper = np.concatenate([np.full(k, ceil), np.where(diag, BASE_BOUND, np.inf)])
+        return lower, upper
+
+    def _fit_padding(self):
+        """Today's padding fit through these rows: ``(theta, loss, iterations, converged)``."""
+        self._with_base, self._last = False, None
+        k = self._k()
+        lower, upper = self._bounds(k, _CEIL)
+        theta, it, ok = bounded_gauss_newton(self._evaluate, self._start(k), lower, upper, _RTOL, self.max_iter,
+                                             self._offset)
+        return theta, self._loss(theta), it, ok
+
+    def _scan(self, theta):
+        """``[(loss, s, x)]`` of the scan points, best first (empty when the padding's rigid-mode stiffness is
+        singular: nothing to scan from)."""
+        A = self._base.R.T @ self._model(theta)[0] @ self._base.R
+        self._with_base, self._last = True, None
+        out = []
+        for s in SCAN:
+            try:
+                x = np.concatenate([s * theta, self._base.params_of(A * s / (s - 1.0))])
+            except np.linalg.LinAlgError:
+                return []
+            out.append((self._loss(x), s, x))
+        return sorted(out, key=lambda c: c[0])
+
+    def estimate(self) -> CoupledCompliance:
+        """Fit (module docstring); raises ValueError with no probe observation."""
+        if not self._stats.groups:
+            raise ValueError("the padding estimator needs at least one observation with manipulated nodes")
+        t0 = time.perf_counter()
+        basis = self._prepare()
+        k = self._k()
+        theta, loss_pad, iterations, converged = self._fit_padding()
+        scan = self._scan(theta)
+        x, loss, selected, gate_closed = theta, loss_pad, "padding", not scan or scan[0][0] > SCAN_GATE * loss_pad
+        if not gate_closed:
+            target = SELECT * loss_pad
+            lower, upper = self._bounds(k, max(_CEIL, SCAN[-1] * float(theta.max())))
+            xs, it, ok = geodesic_gauss_newton(
+                self._evaluate, scan[0][2], lower, upper, RTOL, self.max_iter, self._offset, ATOL,
+                give_up=lambda i, f, fp: i >= 3 and f > target and f - target > GIVE_UP * (fp - f),
+                geodesic_below=target)
+            iterations += it
+            loss_s = self._loss(xs)
+            if loss_s <= target:
+                x, loss, selected, converged = xs, loss_s, "series", ok
+        self._with_base, self._last = selected == "series", None
+        self.x, self.selected = x, selected
+        weights = self._E * x[:k]
+        meta = {"estimator": "padding", "selected": selected, "n_observations": self.n_observations,
+                "iterations": iterations, "converged": converged, "loss": loss, "loss_padding": loss_pad,
+                "scan_gate_closed": gate_closed, "fit_s": time.perf_counter() - t0,
+                "weights_Pa": {label_key(lb): float(w) for lb, w in zip(basis.labels, weights)},
+                "force_rows": sum(1 for r in self._rows if r[0] == "f"), "rank_deficient_nodes": []}
+        if self._forces_skipped:
+            meta["forces_ignored_at_probes"] = self._forces_skipped
+        C, N, L = self._model(x)
+        if N is not None:
+            meta["series_base_N_per_m"] = self._base.stiffness(x[k:])[1].tolist()
+        R = self._base.R
+        meta["rigid_stiffness_N_per_m"] = np.linalg.eigvalsh(R.T @ C @ R).tolist()
+        return CoupledCompliance(basis.nodes, C, self.roi.dim, meta, basis.restriction)
