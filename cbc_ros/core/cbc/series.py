@@ -36,11 +36,18 @@ def n_rigid(dim: int) -> int:
     return 3 if dim == 2 else 6
 
 
-def rigid_basis(points: np.ndarray, P) -> np.ndarray:
-    """Orthonormal columns spanning the rigid modes of the compliance DOFs: ``qr(P @ rigid_modes(points))``
-    (``P`` the compliance's restriction or selection from the ROI's DOFs, ``points`` the ROI's nodes)."""
-    R, _ = np.linalg.qr(np.asarray(P @ rigid_modes(points)))
-    return R
+def rigid_basis(points: np.ndarray, P, frame: np.ndarray | None = None) -> np.ndarray:
+    """Orthonormal columns spanning the rigid modes of the compliance DOFs (``P`` the compliance's
+    restriction or selection from the ROI's DOFs, ``points`` the ROI's nodes): translations along the ROI
+    frame's axes and rotations about them (``frame`` d x d, columns the axes; None: the coordinate axes),
+    orthonormalised through the Cholesky factor of their Gram matrix.  Every step commutes with a rigid
+    rotation of the scene (the frame rotates with it), so a base ``K_b`` means the same in any pose."""
+    n, d = points.shape
+    F = np.eye(d) if frame is None else np.asarray(frame, float)
+    local = rigid_modes((points - points.mean(axis=0)) @ F).reshape(n, d, -1)
+    A = np.asarray(P @ np.einsum("ij,njk->nik", F, local).reshape(n * d, -1))
+    L = np.linalg.cholesky(A.T @ A)
+    return np.linalg.solve(L, A.T).T
 
 
 def series_matrix(Cp: np.ndarray, R: np.ndarray, Kb: np.ndarray):
@@ -126,11 +133,12 @@ def compliance_map(basis, n_dofs: int, dim: int):
     return sp.csr_matrix((np.ones(dofs.size), (np.arange(dofs.size), dofs)), shape=(dofs.size, n_dofs))
 
 
-def series_compliance(basis, points: np.ndarray, weights, Kb, dim: int, meta=None) -> CoupledCompliance:
+def series_compliance(basis, points: np.ndarray, weights, Kb, dim: int, meta=None,
+                      frame: np.ndarray | None = None) -> CoupledCompliance:
     """The coupled compliance of padding moduli ``weights`` (Pa) of ``basis`` on the base ``Kb`` (None: the
-    plain padding), for the ROI whose nodes are ``points``."""
+    plain padding), for the ROI whose nodes are ``points`` in its ``frame`` (:func:`rigid_basis`)."""
     if Kb is None:
         return basis.compliance(weights, dim, meta)
-    R = rigid_basis(points, compliance_map(basis, points.size, dim))
+    R = rigid_basis(points, compliance_map(basis, points.size, dim), frame)
     C, _ = series_matrix(basis.matrix(weights), R, np.asarray(Kb, float))
     return CoupledCompliance(basis.nodes, C, dim, meta, basis.restriction)

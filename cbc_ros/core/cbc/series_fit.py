@@ -32,6 +32,7 @@ import scipy.linalg as sla
 
 from ..linalg.gauss_newton import bounded_gauss_newton, geodesic_gauss_newton
 from ..linalg.solve import SolveError
+from ..scene.surface import interface_surface
 from .compliance import CoupledCompliance
 from .padding import label_key
 from .padding_fit import _CEIL, _FLOOR, _RTOL, PaddingEstimator
@@ -143,7 +144,7 @@ class SeriesPaddingEstimator(PaddingEstimator):
         ``_row_info`` holds ``(probe, constant, weighted yy)`` per row (the leave-one-probe-out split)."""
         basis = self.basis
         P = compliance_map(basis, self.roi.mesh.n_dofs, self.roi.dim)
-        R = rigid_basis(self.roi.mesh.points, P)
+        R = rigid_basis(self.roi.mesh.points, P, interface_surface(self.roi)[0].frame)
         kappa = self._E * float(np.trace(R.T @ self._mats.mean(axis=0) @ R)) / R.shape[1]
         self._base = SeriesBase(R, kappa)
         self._norm = self._stats.norm()

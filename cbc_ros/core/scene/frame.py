@@ -30,9 +30,14 @@ def unit_up(up, dim: int) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def roi_frame(normals: np.ndarray, sizes: np.ndarray, up=None) -> np.ndarray:
+def roi_frame(normals: np.ndarray, sizes: np.ndarray, up=None, fallback=None) -> np.ndarray:
     """Orthonormal frame ``F`` (d x d, columns e1 .. ed, det +1, ``ed = up``) fitted to faces with unit
-    ``normals`` (f, d) and areas ``sizes`` (f,) (module docstring).  Coordinates in it: ``x @ F``."""
+    ``normals`` (f, d) and areas ``sizes`` (f,) (module docstring).  Coordinates in it: ``x @ F``.
+
+    Faces that do not fix the horizontal axes (all of them horizontal, as the foot of an ROI on a column,
+    or a fourfold measure below ``1e-9`` of their area) leave them to ``fallback``, other faces
+    ``(normals, sizes)`` (e.g. the whole ROI boundary), and without those to the coordinate axes: the axes
+    are then not taken from round-off, so a rotated scene gets the rotated frame."""
     d = normals.shape[1]
     ez = unit_up(up, d)
     if d == 2:
@@ -42,11 +47,10 @@ def roi_frame(normals: np.ndarray, sizes: np.ndarray, up=None) -> np.ndarray:
     a = np.cross(helper, ez)
     a /= np.linalg.norm(a)
     b = np.cross(ez, a)
-    h = normals - np.outer(normals @ ez, ez)
-    x, y = h @ a, h @ b
-    weight = np.asarray(sizes, float) * (x * x + y * y) ** 2
-    z = np.sum(weight * np.exp(4j * np.arctan2(y, x)))
-    psi = np.angle(z) / 4.0 if abs(z) > 1e-12 * max(weight.sum(), 1e-300) else 0.0
+    z = _fourfold(normals, sizes, ez, a, b)
+    if z is None and fallback is not None:
+        z = _fourfold(*fallback, ez, a, b)
+    psi = 0.0 if z is None else np.angle(z) / 4.0
     e1 = np.cos(psi) * a + np.sin(psi) * b
     # the measure repeats every quarter turn: take the quarter turn nearest the first coordinate axis
     # (names only: '-x' is the group facing -e1), and the axis itself where it is that to round-off
@@ -54,6 +58,16 @@ def roi_frame(normals: np.ndarray, sizes: np.ndarray, up=None) -> np.ndarray:
     e1 = quarter[int(np.argmax([q[0] for q in quarter]))]
     F = np.stack([e1, np.cross(ez, e1), ez], axis=1)
     return np.where(np.abs(F - np.round(F)) < 1e-12, np.round(F), F)
+
+
+def _fourfold(normals, sizes, ez, a, b):
+    """``sum s_f exp(4 i phi_f)`` of the faces' horizontal parts (module docstring), or None when it is below
+    1e-9 of their area: they do not determine the horizontal axes."""
+    h = normals - np.outer(normals @ ez, ez)
+    x, y = h @ a, h @ b
+    sizes = np.asarray(sizes, float)
+    z = np.sum(sizes * (x * x + y * y) ** 2 * np.exp(4j * np.arctan2(y, x)))
+    return z if abs(z) > 1e-9 * max(sizes.sum(), 1e-300) else None
 
 
 def frame_extent(points: np.ndarray, frame: np.ndarray) -> np.ndarray:

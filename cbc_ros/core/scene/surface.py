@@ -108,7 +108,9 @@ def _interface_surface(roi: RoiModel):
     nodes = np.unique(faces)
     local = np.full(roi.mesh.n_nodes, -1)
     local[nodes] = np.arange(nodes.size)
-    frame = roi_frame(normals, sizes, roi.up)
+    boundary, opposite = roi.mesh.boundary_facets(opposite=True)
+    p = roi.mesh.points
+    frame = roi_frame(normals, sizes, roi.up, _face_geometry(p, boundary, p[opposite]))
     surf = Surface(roi.mesh.points[nodes], local[faces], normals, sizes, np.isin(nodes, roi.fixed), frame)
     return surf, nodes
 

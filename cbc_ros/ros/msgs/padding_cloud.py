@@ -12,6 +12,13 @@ interface nodes) is never sent.  The ``compliance`` cloud carries the moduli onl
   20 are refused
 - weight float64 (Pa): the modulus ``w_k >= 0``
 
+and, when the estimate rests on a series floating base (:mod:`cbc_ros.core.cbc.series`), one point per entry
+of the lower triangle of ``K_b`` (21 in 3D, 6 in 2D, row by row as ``numpy.tril_indices``): group 21
+(``base``), thickness 0, ``entry`` uint8 the entry's index, weight its value (N/m; off-diagonal entries may be
+negative).  ``entry`` is 0 on the padding points; a cloud without the field has no base.  The receiver
+rebuilds the rigid modes from its own ROI (:func:`~cbc_ros.core.cbc.series.rigid_basis`) and refuses a base
+that is not complete, finite, symmetric PSD.
+
 Header: frame_id = the ROI frame (checked), stamp = the newest observation in the estimate.  The same
 fields with zero points: "no estimate" (the estimator was reset).  The receiver rebuilds the basis from
 its own ROI (:func:`~cbc_ros.core.cbc.padding.cached_basis`, fractions = thickness / median ROI extent), so
@@ -28,6 +35,8 @@ import numpy as np
 
 from cbc_ros.core.cbc.compliance import CoupledCompliance
 from cbc_ros.core.cbc.padding import THICKNESSES, cached_basis, label_key, median_extent
+from cbc_ros.core.cbc.series import base_of, n_rigid, series_compliance
+from cbc_ros.core.scene.surface import interface_surface
 from .point_cloud import cloud_to_arrays, create_cloud
 from .rules import FLOAT, INT, MessageError, check_frame, header_stamp
 
@@ -35,6 +44,7 @@ GROUPS = ("-x", "+x", "-y", "+y", "-z", "+z", "all", "free",
           "-x:y", "-x:z", "+x:y", "+x:z", "-y:x", "-y:z", "+y:x", "+y:z", "-z:x", "-z:y", "+z:x", "+z:y")
 #: group label -> uint8 code of the ``group`` field (0 is no group: a zeroed field is refused).
 GROUP_CODES = {g: k + 1 for k, g in enumerate(GROUPS)}
+BASE_CODE = len(GROUPS) + 1                  # the group code of the series base's entries
 RTOL = 1e-9                                  # thicknesses match the rebuilt basis' to this, relative
 FRACTIONS = (1e-3, 10.0)                     # accepted thickness / median ROI extent
 MAX_THICKNESSES = 4                          # distinct thicknesses per cloud (one basis build each)
@@ -53,15 +63,24 @@ def weights_of(comp: CoupledCompliance, labels) -> np.ndarray:
 
 def padding_to_cloud(header, comp: CoupledCompliance | None, labels=()) -> object:
     """Padding compliance cloud: one point per basis label ``(H m, group)`` with its weight; None: no points."""
+    Kb = None
     if comp is None:
         labels, w = [], np.zeros(0)
     else:
         if not isinstance(comp, CoupledCompliance):
             raise ValueError(f"a padding cloud needs a coupled compliance, got model {comp.model!r}")
         w = weights_of(comp, labels)
-    fields = {"thickness": np.array([lb[0] for lb in labels], float),
-              "group": np.array([GROUP_CODES[lb[1]] for lb in labels], np.int64), "weight": w}
-    return create_cloud(header, fields, dtypes={"group": np.uint8})
+        Kb = base_of(comp.meta, n_rigid(comp.dim))
+    thickness = np.array([lb[0] for lb in labels], float)
+    group = np.array([GROUP_CODES[lb[1]] for lb in labels], np.int64)
+    entry = np.zeros(len(labels), np.int64)
+    if Kb is not None:
+        tril = Kb[np.tril_indices(len(Kb))]
+        thickness, w = np.concatenate([thickness, np.zeros(tril.size)]), np.concatenate([w, tril])
+        group = np.concatenate([group, np.full(tril.size, BASE_CODE)])
+        entry = np.concatenate([entry, np.arange(tril.size)])
+    fields = {"thickness": thickness, "group": group, "weight": w, "entry": entry}
+    return create_cloud(header, fields, dtypes={"group": np.uint8, "entry": np.uint8})
 
 
 @dataclass(frozen=True)
@@ -74,6 +93,7 @@ class PaddingEntries:
     weight: np.ndarray
     fractions: tuple
     stamp: list
+    base: np.ndarray | None = None
 
     def compliance(self, roi) -> CoupledCompliance:
         """The coupled compliance on ``roi``'s padding basis (built here if new, seconds in 3D: call it off
@@ -90,7 +110,10 @@ class PaddingEntries:
         if lack:
             raise MessageError(f"padding cloud lacks basis matrices {_names(lack)} of this ROI's basis")
         meta = {"stamp": list(self.stamp), "weights_Pa": {label_key(lb): float(x) for lb, x in zip(basis.labels, w)}}
-        return basis.compliance(w, roi.dim, meta)
+        if self.base is not None:
+            meta["series_base_N_per_m"] = self.base.tolist()
+        return series_compliance(basis, roi.mesh.points, w, self.base, roi.dim, meta,
+                                 interface_surface(roi)[0].frame)
 
 
 def _names(labels) -> list:
@@ -106,11 +129,15 @@ def padding_from_cloud(msg, roi, frame_id: str, allow_empty: bool = False) -> Pa
     distinct thicknesses raise MessageError naming the point and the value.
     """
     check_frame(msg, frame_id)
-    cols = cloud_to_arrays(msg, {"thickness": FLOAT, "group": INT, "weight": FLOAT}, allow_empty=allow_empty,
-                           check_finite=False)
+    cols = cloud_to_arrays(msg, {"thickness": FLOAT, "group": INT, "weight": FLOAT}, {"entry": INT},
+                           allow_empty=allow_empty, check_finite=False)
     h, code, w = cols["thickness"], cols["group"], cols["weight"]
     if h.size == 0:
         return None
+    on_base = code == BASE_CODE
+    base = _base(cols.get("entry"), on_base, h, w, n_rigid(roi.dim)) if on_base.any() else None
+    index = np.flatnonzero(~on_base)
+    h, code, w = h[index], code[index], w[index]
     extent = median_extent(roi)
     lo, hi = FRACTIONS
     checks = (("group", code, (code < 1) | (code > len(GROUPS)), f"unknown group code (codes: {GROUP_CODES})"),
@@ -120,18 +147,46 @@ def padding_from_cloud(msg, roi, frame_id: str, allow_empty: bool = False) -> Pa
     for name, col, bad, rule in checks:
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise MessageError(f"point {i}: field {name!r} = {col[i].item()!r}: {rule}")
+            raise MessageError(f"point {index[i]}: field {name!r} = {col[i].item()!r}: {rule}")
     order = np.lexsort((h, code))
     same = (np.diff(code[order]) == 0) & (np.abs(np.diff(h[order])) <= RTOL * h[order][1:])
     if same.any():
-        j, i = sorted(order[[int(np.flatnonzero(same)[0]), int(np.flatnonzero(same)[0]) + 1]])
-        raise MessageError(f"point {i} repeats point {j}: thickness {h[i].item()!r} m, "
-                           f"group {GROUPS[code[i] - 1]!r}")
+        j, i = sorted(index[order[[int(np.flatnonzero(same)[0]), int(np.flatnonzero(same)[0]) + 1]]])
+        raise MessageError(f"point {i} repeats point {j}: thickness {cols['thickness'][i].item()!r} m, "
+                           f"group {GROUPS[cols['group'][i] - 1]!r}")
     fractions = tuple(sorted({float(f"{x / extent:.12g}") for x in h}))         # 12 digits: 0.5 stays 0.5
     if len(fractions) > MAX_THICKNESSES:
         raise MessageError(f"padding cloud has {len(fractions)} distinct thicknesses; at most {MAX_THICKNESSES} "
                            f"are accepted (each is a basis build)")
-    return PaddingEntries(h, tuple(GROUPS[c - 1] for c in code), w, fractions, header_stamp(msg.header))
+    if h.size == 0:
+        raise MessageError("padding cloud has base points but no padding point")
+    return PaddingEntries(h, tuple(GROUPS[c - 1] for c in code), w, fractions, header_stamp(msg.header), base)
+
+
+def _base(entry, on_base, thickness, weight, nr: int) -> np.ndarray:
+    """The base stiffness K_b of a cloud's base points (module docstring); MessageError naming what is wrong."""
+    points = np.flatnonzero(on_base)
+    if entry is None:
+        raise MessageError(f"point {points[0]}: group {BASE_CODE} (base) needs the field 'entry'")
+    size = nr * (nr + 1) // 2
+    e, v = entry[points], weight[points]
+    for i, x, t in zip(points, e, thickness[points]):
+        if not 0 <= x < size:
+            raise MessageError(f"point {i}: field 'entry' = {int(x)}: a base entry index must be 0 to {size - 1}")
+        if t != 0:
+            raise MessageError(f"point {i}: field 'thickness' = {float(t)!r}: base points carry thickness 0")
+    if np.unique(e).size != e.size or e.size != size:
+        raise MessageError(f"the base needs each of its {size} entries once, got entries {sorted(e.tolist())}")
+    if not np.isfinite(v).all():
+        i = int(points[np.flatnonzero(~np.isfinite(v))[0]])
+        raise MessageError(f"point {i}: field 'weight' = {float(weight[i])!r}: a base entry must be finite")
+    Kb = np.zeros((nr, nr))
+    Kb[tuple(t[e] for t in np.tril_indices(nr))] = v
+    Kb = Kb + np.tril(Kb, -1).T
+    try:
+        return base_of({"series_base_N_per_m": Kb}, nr)
+    except ValueError as exc:
+        raise MessageError(f"base: {exc}") from None
 
 
 def warm_up(roi, thicknesses=THICKNESSES) -> None:

@@ -1,0 +1,153 @@
+"""The series floating base (core.cbc.series) and the default fit that uses it (core.cbc.series_fit).
+
+Bodies are built in code at 10 mm: a slender column (the ROI, its top 60 mm, moves almost rigidly under a
+palpation: the exterior has soft global modes) and a compact block (it does not).  Ground truth is the exact
+condensed compliance, which reproduces the full model on the ROI.
+"""
+import numpy as np
+import pytest
+
+from cbc_ros.core.cbc.condensation import exact_compliance_matrix
+from cbc_ros.core.cbc.registry import make_estimator
+from cbc_ros.core.cbc.roi import RoiSolver
+from cbc_ros.core.cbc.series import SeriesBase, rigid_basis, series_matrix
+from cbc_ros.core.fem.materials import Material
+from cbc_ros.core.fem.mesh import box_mesh
+from cbc_ros.core.fem.submodel import cells_in_box
+from cbc_ros.core.scene.interactions import palpation_directions
+from cbc_ros.core.scene.model import Scene
+
+
+def column(size, roi_height, h=0.01, rotation=None):
+    full = box_mesh(size, [int(round(s / h)) for s in size])
+    mask = cells_in_box(full, (0, 0, size[2] - roi_height), size)
+    if rotation is not None:
+        full.points[:] = full.points @ rotation.T
+    up = None if rotation is None else rotation[:, 2]
+    return Scene(full, {1: Material(15e3, 0.45)}, full.node_sets["min2"], mask, up=up)
+
+
+def top_skin(roi, fractions):
+    """ROI surface nodes of the top face nearest the given (x, y) fractions of its extent."""
+    pts = roi.mesh.points
+    top = np.flatnonzero(np.isclose(pts[:, 2], pts[:, 2].max()))
+    top = np.intersect1d(top, roi.classes["surface"])
+    lo, hi = pts[top].min(axis=0), pts[top].max(axis=0)
+    return [int(top[np.argmin(np.linalg.norm(pts[top, :2] - (lo[:2] + np.array(f) * (hi[:2] - lo[:2])),
+                                              axis=1))]) for f in fractions]
+
+
+def observe(scene, est, probes, d0):
+    truth = RoiSolver(scene.roi, exact_compliance_matrix(scene))
+    D = d0 * palpation_directions(3, (3, 3))
+    for node in probes:
+        U = truth.solve(nodes=[node], values=D[:, None, :])
+        for k in range(len(D)):
+            est.update(U[k], [node])
+    return truth
+
+
+def force_error(scene, truth, comp, sites, rotation=None) -> float:
+    """Mean nodal error / max of the true field (%) over forces of 1 mN along the axes (rotated by
+    ``rotation``) at ``sites``."""
+    n, d = scene.roi.mesh.n_nodes, scene.dim
+    F = np.zeros((len(sites) * d, n, d))
+    for i, s in enumerate(sites):
+        F[i * d:(i + 1) * d, s] = 1e-3 * (np.eye(d) if rotation is None else rotation.T)
+    U, V = truth.solve(forces=F), RoiSolver(scene.roi, comp).solve(forces=F)
+    return 100 * float(np.mean(np.linalg.norm(V - U, axis=2).mean(axis=1) / np.linalg.norm(U, axis=2).max(axis=1)))
+
+
+@pytest.fixture(scope="module")
+def slender():
+    sc = column((0.04, 0.04, 0.30), 0.06)
+    return sc, top_skin(sc.roi, [(1 / 3, 1 / 3), (2 / 3, 1 / 6), (1 / 6, 2 / 3)]), top_skin(sc.roi, [(0.5, 0.5), (1, 1)])
+
+
+def test_series_law_limits_and_psd():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(size=(12, 3))
+    R = rigid_basis(pts, np.eye(36))
+    assert np.allclose(R.T @ R, np.eye(6), atol=1e-12)
+    A = rng.standard_normal((36, 36))
+    Cp = A @ A.T + 36 * np.eye(36)
+    Kb = np.diag(rng.uniform(1, 5, 6))
+    C, _ = series_matrix(Cp, R, Kb)
+    assert np.linalg.eigvalsh(C).min() > -1e-9 * np.abs(Cp).max()
+    RA = R.T @ Cp @ R
+    assert np.allclose(R.T @ C @ R, np.linalg.inv(np.linalg.inv(RA) + np.linalg.inv(Kb)), rtol=1e-9)   # in series
+    assert np.allclose(series_matrix(Cp, R, 1e12 * np.eye(6))[0], Cp, rtol=1e-6, atol=1e-6)        # stiff: padding
+    soft = series_matrix(Cp, R, 1e-9 * np.eye(6))[0]
+    assert np.abs(R.T @ soft @ R).max() < 1e-8                                                       # soft: free
+    base = SeriesBase(R, 2.0)
+    l = rng.standard_normal(base.size)
+    assert np.allclose(base.params_of(base.stiffness(l)[1]), l, atol=1e-6)
+
+
+def test_jacobian_matches_finite_differences(slender):
+    sc, probes, _ = slender
+    est = make_estimator("oe_padding", sc.roi)
+    observe(sc, est, probes[:2], 1e-3)
+    est._prepare()
+    k = len(est.basis.labels)
+    rng = np.random.default_rng(1)
+    for with_base in (False, True):
+        est._with_base, est._last = with_base, None
+        x = rng.uniform(0.05, 0.3, k)
+        if with_base:
+            x = np.concatenate([x, 0.2 * rng.standard_normal(est._base.size)])
+        _, J = est._evaluate(x, True)
+        Jn = np.zeros_like(J)
+        for i in range(x.size):
+            e = np.zeros_like(x)
+            e[i] = 1e-6 * max(abs(x[i]), 1e-2)
+            Jn[:, i] = (est._evaluate(x + e, False)[0] - est._evaluate(x - e, False)[0]) / (2 * e[i])
+        assert np.abs(J - Jn).max() <= 1e-5 * np.abs(Jn).max()
+
+
+def test_slender_body_gets_the_base_and_its_force_answers(slender):
+    sc, probes, sites = slender
+    plain, series = make_estimator("oe_padding_plain", sc.roi), make_estimator("oe_padding", sc.roi)
+    observe(sc, plain, probes, 1e-3)
+    truth = observe(sc, series, probes, 1e-3)
+    c_plain, c_series = plain.estimate(), series.estimate()
+    assert c_series.meta["selected"] == "series" and c_series.meta["loss"] <= 0.3 * c_series.meta["loss_padding"]
+    e_plain, e_series = force_error(sc, truth, c_plain, sites), force_error(sc, truth, c_series, sites)
+    assert e_plain > 20 and e_series < 0.2 * e_plain        # the padding alone errs by tens of percent
+    assert np.linalg.eigvalsh(c_series.coupled).min() > -1e-9 * np.abs(c_series.coupled).max()
+    n = sc.roi.mesh.n_nodes                  # the padding alone is far too soft locally; the base lets it be stiff
+    trace = {k: float(c.matrix(n).diagonal().sum()) for k, c in (("plain", c_plain), ("series", c_series))}
+    exact = float(exact_compliance_matrix(sc).diagonal().sum())
+    assert abs(np.log(trace["series"] / exact)) < 0.5 * abs(np.log(trace["plain"] / exact))
+
+
+def test_compact_body_keeps_the_padding_exactly():
+    sc = column((0.10, 0.10, 0.10), 0.04)
+    probes = top_skin(sc.roi, [(1 / 3, 1 / 3), (2 / 3, 1 / 6)])
+    plain, series = make_estimator("oe_padding_plain", sc.roi), make_estimator("oe_padding", sc.roi)
+    observe(sc, plain, probes, 3e-4)
+    observe(sc, series, probes, 3e-4)
+    c_plain, c_series = plain.estimate(), series.estimate()
+    assert c_series.meta["selected"] == "padding" and "series_base_N_per_m" not in c_series.meta
+    assert np.allclose(c_series.coupled, c_plain.coupled, rtol=1e-12, atol=1e-12 * np.abs(c_plain.coupled).max())
+
+
+def test_fit_is_invariant_under_a_rigid_rotation(slender):
+    sc, probes, sites = slender
+    c, s = np.cos(0.7), np.sin(0.7)
+    Q = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.array([[1, 0, 0], [0, c, s], [0, -s, c]])
+    rot = column((0.04, 0.04, 0.30), 0.06, rotation=Q)
+    errors = []
+    for scene in (sc, rot):
+        est = make_estimator("oe_padding", scene.roi)
+        D = 1e-3 * palpation_directions(3, (3, 3))
+        truth = RoiSolver(scene.roi, exact_compliance_matrix(scene))
+        for node in probes:                                   # the same nodes: the rotated mesh keeps numbering
+            dirs = D if scene is sc else D @ Q.T
+            U = truth.solve(nodes=[node], values=dirs[:, None, :])
+            for k in range(len(D)):
+                est.update(U[k], [node])
+        comp = est.estimate()
+        assert comp.meta["selected"] == "series"
+        errors.append(force_error(scene, truth, comp, sites, None if scene is sc else Q))
+    assert abs(errors[0] - errors[1]) <= 1e-4 * errors[0]
