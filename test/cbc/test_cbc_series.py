@@ -151,3 +151,49 @@ def test_fit_is_invariant_under_a_rigid_rotation(slender):
         assert comp.meta["selected"] == "series"
         errors.append(force_error(scene, truth, comp, sites, None if scene is sc else Q))
     assert abs(errors[0] - errors[1]) <= 1e-4 * errors[0]
+
+
+def test_fit_quality_flags_the_plain_padding_and_ranks_models_by_lopo(slender):
+    """The padding alone on the slender body: its residual is far above what the series model leaves, so
+    ``model_off`` flags it; leave-one-probe-out ranks the two as their true force errors do."""
+    from cbc_ros.core.cbc.series_fit import SeriesPaddingEstimator
+    sc, probes, sites = slender
+    series = make_estimator("oe_padding", sc.roi)
+    truth = observe(sc, series, probes, 1e-3)
+    comp = series.estimate()
+    q = series.quality(comp)
+    plain = SeriesPaddingEstimator(sc.roi, base=False)        # the paddings alone, through the same code
+    observe(sc, plain, probes, 1e-3)
+    c_plain = plain.estimate()
+    q_plain = plain.quality(c_plain)
+    assert q_plain["model_off"] and not q["model_off"] and comp.meta["fit_quality"] is q
+    e = force_error(sc, truth, comp, sites), force_error(sc, truth, c_plain, sites)
+    assert (q["lopo_mean"] < q_plain["lopo_mean"]) == (e[0] < e[1])
+    assert not q["weak_force"]                                # noise-free: the answers are determined
+
+
+
+def noisy_fit(scene, probes, d0, snr, seed=0):
+    """The default fit of palpations with Gaussian noise of sigma = max |u| / snr on every node (sigma given)."""
+    rng = np.random.default_rng(seed)
+    est = make_estimator("oe_padding", scene.roi)
+    truth = RoiSolver(scene.roi, exact_compliance_matrix(scene))
+    D = d0 * palpation_directions(3, (3, 3))
+    for node in probes:
+        for u in truth.solve(nodes=[node], values=D[:, None, :]):
+            s = np.linalg.norm(u, axis=1).max() / snr
+            noisy = u + s * rng.standard_normal(u.shape)
+            noisy[node] = u[node]                              # the probe's own displacement is prescribed
+            est.update(noisy, [node], sigma=np.full(len(u), s))
+    comp = est.estimate()
+    return est, comp, est.quality(comp, lopo=False)
+
+
+def test_weak_force_answers_are_flagged_on_a_noisy_slender_fit_and_not_on_a_compact_body(slender):
+    sc, probes, _ = slender
+    _, comp, q = noisy_fit(sc, probes, 1e-3, 20)
+    assert comp.meta["selected"] == "series" and q["weak_force"] and not q["model_off"]
+    block = column((0.10, 0.10, 0.10), 0.04)
+    _, comp_b, q_b = noisy_fit(block, top_skin(block.roi, [(1 / 3, 1 / 3), (2 / 3, 1 / 6), (1 / 6, 2 / 3)]),
+                               3e-4, 20)
+    assert comp_b.meta["selected"] == "padding" and not q_b["weak_force"] and not q_b["model_off"]

@@ -57,7 +57,8 @@ def fitted():
 def test_round_trip_is_exact_on_a_basis_rebuilt_from_another_roi_object(fitted):
     roi, est, comp, msg = fitted
     kinds = {f.name: f.datatype for f in msg.fields}
-    assert kinds == {"thickness": PointField.FLOAT64, "group": PointField.UINT8, "weight": PointField.FLOAT64}
+    assert kinds == {"thickness": PointField.FLOAT64, "group": PointField.UINT8, "weight": PointField.FLOAT64,
+                     "entry": PointField.UINT8}
     assert msg.width == len(est.basis.labels)
     other = scene_from_config(CONFIG).roi                        # the server's own ROI: its own basis build
     got = padding_from_cloud(msg, other, "roi").compliance(other)

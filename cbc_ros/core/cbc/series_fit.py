@@ -34,6 +34,7 @@ from ..linalg.gauss_newton import bounded_gauss_newton, geodesic_gauss_newton
 from ..linalg.solve import SolveError
 from ..scene.surface import interface_surface
 from .compliance import CoupledCompliance
+from .fit_quality import fit_quality
 from .padding import label_key
 from .padding_fit import _CEIL, _FLOOR, _RTOL, PaddingEstimator
 from .series import SeriesBase, compliance_map, rigid_basis, series_matrix
@@ -58,11 +59,12 @@ def force_scale(weighted: bool, norm: float, norm_force: float, force_weight: fl
 class SeriesPaddingEstimator(PaddingEstimator):
     """The package's default estimator (module docstring): :class:`PaddingEstimator` with a series floating
     base where the data need one.  force_weight: relative weight of the probe forces' misfit when the
-    observations carry no sigma (0: forces ignored).  ``meta['selected']`` says which model was kept."""
+    observations carry no sigma (0: forces ignored); base: False never tries the base (the paddings alone,
+    with the forces and the quality report).  ``meta['selected']`` says which model was kept."""
 
-    def __init__(self, roi, thicknesses=None, force_weight: float = 1.0, **kwargs):
+    def __init__(self, roi, thicknesses=None, force_weight: float = 1.0, base: bool = True, **kwargs):
         super().__init__(roi, **({} if thicknesses is None else {"thicknesses": thicknesses}), **kwargs)
-        self.force_weight = float(force_weight)
+        self.force_weight, self.base = float(force_weight), bool(base)
         self._with_base = False
         self.x = None
 
@@ -144,7 +146,8 @@ class SeriesPaddingEstimator(PaddingEstimator):
         ``_row_info`` holds ``(probe, constant, weighted yy)`` per row (the leave-one-probe-out split)."""
         basis = self.basis
         P = compliance_map(basis, self.roi.mesh.n_dofs, self.roi.dim)
-        R = rigid_basis(self.roi.mesh.points, P, interface_surface(self.roi)[0].frame)
+        self._frame = interface_surface(self.roi)[0].frame
+        R = rigid_basis(self.roi.mesh.points, P, self._frame)
         kappa = self._E * float(np.trace(R.T @ self._mats.mean(axis=0) @ R)) / R.shape[1]
         self._base = SeriesBase(R, kappa)
         self._norm = self._stats.norm()
@@ -236,7 +239,7 @@ class SeriesPaddingEstimator(PaddingEstimator):
         basis = self._prepare()
         k = self._k()
         theta, loss_pad, iterations, converged = self._fit_padding()
-        scan = self._scan(theta)
+        scan = self._scan(theta) if self.base else []
         x, loss, selected, gate_closed = theta, loss_pad, "padding", not scan or scan[0][0] > SCAN_GATE * loss_pad
         if not gate_closed:
             target = SELECT * loss_pad
@@ -265,3 +268,11 @@ class SeriesPaddingEstimator(PaddingEstimator):
         R = self._base.R
         meta["rigid_stiffness_N_per_m"] = np.linalg.eigvalsh(R.T @ C @ R).tolist()
         return CoupledCompliance(basis.nodes, C, self.roi.dim, meta, basis.restriction)
+
+    def quality(self, comp: CoupledCompliance, lopo: bool = True) -> dict:
+        """:func:`~.fit_quality.fit_quality` of ``comp`` (this estimator's last estimate), also kept in
+        ``comp.meta['fit_quality']``."""
+        if self.x is None:
+            raise ValueError("fit quality needs an estimate first")
+        comp.meta["fit_quality"] = report = fit_quality(self, comp, lopo)
+        return report
