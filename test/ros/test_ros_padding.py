@@ -103,7 +103,7 @@ def test_2d_phantom_round_trip():
 def test_empty_cloud_means_no_estimate_and_a_coupled_compliance_is_never_sent_node_wise(fitted):
     roi, est, comp, _ = fitted
     empty = padding_to_cloud(Header(frame_id="roi"), None)
-    assert empty.width == 0 and {f.name for f in empty.fields} == {"thickness", "group", "weight"}
+    assert empty.width == 0 and {f.name for f in empty.fields} == {"thickness", "group", "weight", "entry"}
     assert padding_from_cloud(empty, roi, "roi", allow_empty=True) is None
     with pytest.raises(CloudError, match="empty"):
         padding_from_cloud(empty, roi, "roi")
@@ -135,7 +135,8 @@ MALFORMED = {
     "NaN weight": (_set("weight", 2, np.nan), "point 2: field 'weight' = nan"),
     "infinite weight": (_set("weight", 0, np.inf), "point 0: field 'weight' = inf"),
     "group code 0": (_set("group", 1, 0), "point 1: field 'group' = 0: unknown group code"),
-    "group code 21": (_set("group", 4, 21), "point 4: field 'group' = 21: unknown group code"),
+    "group code 22": (_set("group", 4, 22), "point 4: field 'group' = 22: unknown group code"),
+    "base point without entry field": (_set("group", 4, 21), "point 4: group 21 (base) needs the field 'entry'"),
     "zero thickness": (_set("thickness", 5, 0.0), "point 5: field 'thickness' = 0.0"),
     "thickness of 100 extents": (_set("thickness", 5, 2.0), "point 5: field 'thickness' = 2.0"),
     "duplicate entry": (lambda c: {k: np.append(v, v[2]) for k, v in c.items()}, "repeats point 2: thickness"),
@@ -271,7 +272,7 @@ def test_padding_estimate_over_ros_answers_as_the_core_and_survives_a_restart(h,
     assert isinstance(comp, CoupledCompliance) and rig.estimator.estimator.n_observations == 2
     expected = rig.core_estimate()
     np.testing.assert_allclose(comp.coupled, expected.coupled, rtol=1e-9, atol=1e-9 * np.abs(expected.coupled).max())
-    assert {f.name for f in rig.compliance[-1].fields} == {"thickness", "group", "weight"}
+    assert {f.name for f in rig.compliance[-1].fields} == {"thickness", "group", "weight", "entry"}
     f = np.zeros((roi.mesh.n_nodes, 3))
     f[_top(roi)] = [0.002, 0.0, -0.03]
     u_core = RoiSolver(roi, rig.estimator.estimator.estimate()).solve(forces=f)

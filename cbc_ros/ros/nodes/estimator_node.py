@@ -47,7 +47,7 @@ from ..msgs.observation_cloud import LayoutCache, observation_from_cloud
 from ..msgs.padding_cloud import padding_to_cloud, warm_up
 from ..msgs.point_cloud import CloudError
 from ..msgs.rules import observation_stamp
-from ..runtime import diagnostics, persist, state
+from ..runtime import diagnostics, persist, quality, state
 from ..runtime.bounds import PARAMS as BOUNDS, Bounds
 from ..runtime.fit_loop import FitLoop
 from ..runtime.journal import Journal, replay_items
@@ -74,6 +74,9 @@ PARAMS = [
          0.0, 1e9),
     Spec("forget_half_life", 0.0, "observations after which an observation's weight in the statistics halves "
          "(exponential forgetting); 0: every observation counts forever", 0.0, 1e9),
+    Spec("fit_quality", "full", "model padding: the quality report of each estimate in ~/status, /diagnostics "
+         "and the fit's log line: 'full' (residual, force-answer spread, and leave-one-probe-out while no "
+         "observation waits), 'quick' (no leave-one-probe-out) or 'off'"),
     Spec("change_action", "warn", "on a detected change of the body (prediction residual r above "
          "change_threshold): 'drop' the old observations, 'downweight' them, 'warn' only, or 'off' (no test)"),
     Spec("change_threshold", DEFAULT_THRESHOLD, "normalised prediction residual above which an observation "
@@ -130,7 +133,8 @@ class ComplianceEstimator(Node):
         if not self._padding:
             self._ready.set()
         self._loop = FitLoop(self.estimator, self._path, self._publish, self.get_logger(), self._warm, self._journal,
-                             self._reject, self.latest[1] if self.latest else None, self._after)
+                             self._reject, self.latest[1] if self.latest else None, self._after,
+                             choice(p, "fit_quality", quality.MODES), lambda: not self._worker.waiting())
         self._worker = BatchWorker(self._loop.handle, self._on_error, "compliance-fit")
         if self._padding:
             self._worker.put(("warm",))           # the padding basis (seconds in 3D) before the first fit

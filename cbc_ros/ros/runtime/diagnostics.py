@@ -13,6 +13,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Header
 
+from . import quality
 from .params import Spec
 from .plumbing import wall_timer
 
@@ -104,6 +105,13 @@ def estimator_status(node):
         return "estimate", WARN, f"state file write failed ({errors} failure(s) so far): {problem}", values
     if stamp is None:
         return "estimate", OK, "no estimate yet: waiting for observations", values
+    loop = getattr(node, "_loop", None)
+    report = getattr(loop, "quality", None)
+    if report:
+        values.update({f"fit_{k}": v for k, v in report.items()})
+        flag = quality.problem(report)
+        if flag:
+            return "estimate", WARN, f"estimate of {node.estimator.n_observations} observation(s): {flag}", values
     if change is not None and change["last_change"]:       # the newest observation signalled a change
         return "estimate", WARN, (f"estimate of {node.estimator.n_observations} observation(s); "
                                   f"{change['changes']} change(s) of the body detected"), values

@@ -23,7 +23,7 @@ from __future__ import annotations
 import time
 
 from cbc_ros.core.cbc import guard
-from . import persist, state
+from . import persist, quality, state
 
 
 def partial_layout(obs):
@@ -46,8 +46,10 @@ class FitLoop:
     ``journal_seq``: the last journal record the restored estimate includes."""
 
     def __init__(self, estimator, path: str, publish, logger, warm=None, journal=None, reject=None, stamp=None,
-                 journal_seq: int = 0):
+                 journal_seq: int = 0, quality: str = "full", idle=None):
         self.estimator, self._path, self._publish, self._log, self._warm = estimator, path, publish, logger, warm
+        self._quality_mode, self._idle = quality, idle or (lambda: True)
+        self.quality = None                      # the newest estimate's fit-quality summary (None: none)
         self.journal, self._reject = journal, reject
         self.included = journal_seq              # the last journal record handled (in the estimate, or dropped)
         self.stamp = None if stamp is None else tuple(stamp)     # the newest stamp taken in (None: none yet)
@@ -99,6 +101,7 @@ class FitLoop:
             self.included = self.journal.seq if through is None else max(self.included, through)
             self.journal.drop_through(self.included)
         self.persist_error = None
+        self.quality = None
         self._publish(None, None)
         self._log.info("reset: every observation forgotten, empty compliance published")
 
@@ -137,8 +140,16 @@ class FitLoop:
         self.stamp = stamp
         self._save(out.estimate, stamp)
         self._publish(out.estimate, stamp)
+        self.quality = self._report(out.estimate) if not out.dropped else None
         self._log.info(f"estimate of {self.estimator.n_observations} observation(s) published (stamp {list(stamp)}, "
-                       f"fit {fit_s:.2f} s)", throttle_duration_sec=1.0)
+                       f"fit {fit_s:.2f} s){quality.describe(self.quality)}", throttle_duration_sec=1.0)
+
+    def _report(self, comp):
+        try:
+            return quality.report(self.estimator, comp, self._quality_mode, self._idle())
+        except Exception as exc:  # noqa: BLE001  (a report that fails must not stop the estimator)
+            self._log.warning(f"fit quality not computed: {type(exc).__name__}: {exc}")
+            return None
 
     def _sync(self) -> None:
         """fsync the journal's records of this batch (written, not yet fsynced, by :meth:`accept`)."""
@@ -175,4 +186,4 @@ class FitLoop:
     def status(self) -> dict:
         """Fields for the node's ~/status."""
         return {"dropped": self.n_dropped, "persist_error": self.persist_error, "saves": self.n_saves,
-                "last_save_s": self.last_save_s}
+                "last_save_s": self.last_save_s, "fit_quality": self.quality}

@@ -81,6 +81,10 @@ class BatchWorker:
             if stop:
                 return
 
+    def waiting(self) -> bool:
+        """Whether items wait for the next batch (a batch running now does not count)."""
+        return not self._queue.empty()
+
     def wait_idle(self, timeout: float | None = None) -> bool:
         """Block until every queued item is handled (for tests and scripts, never from a callback)."""
         with self._idle:
