@@ -1,6 +1,8 @@
 """The coupled padding model over ROS: its compliance cloud, every malformed one, the nodes end to end."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -273,6 +275,11 @@ def test_padding_estimate_over_ros_answers_as_the_core_and_survives_a_restart(h,
     expected = rig.core_estimate()
     np.testing.assert_allclose(comp.coupled, expected.coupled, rtol=1e-9, atol=1e-9 * np.abs(expected.coupled).max())
     assert {f.name for f in rig.compliance[-1].fields} == {"thickness", "group", "weight", "entry"}
+    status = json.loads(h.call(rig.node.create_client(Trigger, "compliance_estimator/status"),
+                               Trigger.Request()).message)["fit_quality"]   # the core's report, as the node made it
+    report = rig.estimator.estimator.quality(comp, lopo=status["lopo_mean"] is not None)
+    assert status["selected"] == comp.meta["selected"] and status["model_off"] == report["model_off"]
+    assert status["rel_residual"] == pytest.approx(report["rel_residual"], rel=1e-9)
     f = np.zeros((roi.mesh.n_nodes, 3))
     f[_top(roi)] = [0.002, 0.0, -0.03]
     u_core = RoiSolver(roi, rig.estimator.estimator.estimate()).solve(forces=f)
