@@ -1,10 +1,11 @@
-"""``python -m cbc_ros.experiments {table1,fig3,all,coverage,tracking} --out DIR [options]``: the paper's experiments.
+"""``python -m cbc_ros.experiments {table1,fig3,all,coverage,tracking,forces} --out DIR [options]``: the experiments.
 
 Prints markdown tables (the paper's figures in brackets), writes ``table1.json/.md/.png`` and
 ``fig3.json/.md/.png`` into DIR (``all``: both), and shows progress on stderr.  ``coverage`` (not part of
 ``all``) writes ``coverage.json/.md/.png``: the estimators with partial observations (:mod:`.coverage`);
 ``tracking`` (not part of ``all``) writes ``tracking.json/.md/.png``: change detection when the body
-changes mid-stream (:mod:`.tracking`).
+changes mid-stream (:mod:`.tracking`); ``forces`` (not part of ``all``) writes ``forces.json/.md/.png``: force
+queries at unobserved sites on every shipped scene (:mod:`.forces`).
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ from pathlib import Path  # noqa: E402
 
 from cbc_ros.core.cbc.registry import DEFAULT, ESTIMATORS  # noqa: E402
 from cbc_ros.core.scene.interactions import NOISE_MODES  # noqa: E402
-from . import coverage, report, scenes, tracking  # noqa: E402
+from . import coverage, forces, report, scenes, tracking  # noqa: E402
 from .fig3 import DEFAULT_MS, fig3  # noqa: E402
 from .plots import plot_fig3, plot_table1  # noqa: E402
 from .table1 import pelvis_table, phantom_table  # noqa: E402
@@ -46,7 +47,7 @@ def _box(text: str):
 def parser() -> argparse.ArgumentParser:
     """The command-line options (lengths in m)."""
     p = argparse.ArgumentParser(prog="python -m cbc_ros.experiments", description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=("table1", "fig3", "all", "coverage", "tracking"))
+    p.add_argument("what", choices=("table1", "fig3", "all", "coverage", "tracking", "forces"))
     p.add_argument("--out", type=Path, default=Path("results"), help="output directory")
     p.add_argument("--estimators", type=lambda s: s.split(","), default=None,
                    help=f"comma-separated subset of {','.join(ESTIMATORS)} (default: all registered)")
@@ -155,6 +156,30 @@ def run_tracking(a, est) -> dict:
     return doc
 
 
+def run_forces(a, est) -> dict:
+    """Force queries at unobserved sites on every shipped scene (:mod:`.forces`); the JSON document."""
+    names = est or list(ESTIMATORS)
+    results = []
+    for factory in forces_scenes(a):
+        exp = factory()
+        print(f"forces: {exp.name} ...", file=sys.stderr, flush=True)
+        results.append(forces.run(exp, names, a.snr, min(a.trials, 3), a.seed))
+    text = forces.markdown(results)
+    print(text, flush=True)
+    (a.out / "forces.md").write_text(text, encoding="utf-8")
+    report.write_json(a.out / "forces.json", results)
+    forces.plot(results, a.out / "forces.png")
+    return results
+
+
+def forces_scenes(a) -> list:
+    """Factories of every shipped scene (the options' meshes and sizes)."""
+    return [lambda: scenes.phantom2d(a.mesh2d, divisions=a.div2d, roi_box=a.roi2d, nu=a.nu, plane=a.plane),
+            lambda: scenes.phantom3d(divisions=a.div3d, roi_box=a.roi3d, nu=a.nu),
+            lambda: scenes.pelvis(a.pelvis_mesh, nu=a.nu)] + [getattr(scenes, n) for n in ("slender", "stalk")
+                                                              if hasattr(scenes, n)]
+
+
 def main(argv=None) -> int:
     """Run the chosen experiments; returns the process exit code."""
     a = parser().parse_args(argv)
@@ -167,8 +192,8 @@ def main(argv=None) -> int:
     a.out.mkdir(parents=True, exist_ok=True)
     timings = {}
     for name, fn in (("table1", run_table1), ("fig3", run_fig3), ("coverage", run_coverage),
-                     ("tracking", run_tracking)):
-        if a.what == name or (a.what == "all" and name not in ("coverage", "tracking")):
+                     ("tracking", run_tracking), ("forces", run_forces)):
+        if a.what == name or (a.what == "all" and name not in ("coverage", "tracking", "forces")):
             start = time.perf_counter()
             print(f"{name}: running ...", file=sys.stderr, flush=True)
             fn(a, est)
