@@ -1,7 +1,8 @@
 """Regenerate the shipped meshes in ``meshes/`` with gmsh.
 
 Usage: ``python scripts/make_meshes.py [--out DIR]`` writes ``pelvis.vtu``, ``pelvis_fine.vtu`` (the same
-anatomy at about 3x the nodes), ``phantom2d.vtu`` and the ROI models of the shipped scenes as files of
+anatomy at about 3x the nodes), ``phantom2d.vtu``, the slender bodies ``slender.vtu`` and ``stalk.vtu``
+(:mod:`make_body_meshes`) and the ROI models of the shipped scenes as files of
 their own (``*_roi.vtu``, :mod:`make_roi_meshes`); ``--pelvis-size MM`` writes only a pelvis at that
 largest element size, as ``pelvis_<MM>mm.vtu``.  Development only: needs gmsh (the package reads the
 results with meshio).  gmsh runs single-threaded with a fixed seed, so a rerun writes the same files.
@@ -12,6 +13,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import make_body_meshes
 import make_pelvis_mesh
 import make_phantom2d_mesh
 import make_roi_meshes
@@ -29,6 +31,8 @@ def shipped(out: Path) -> None:
     _print("pelvis (synthetic)", make_pelvis_mesh.make(out / "pelvis.vtu"))
     _print("pelvis_fine (synthetic)", make_pelvis_mesh.make(out / "pelvis_fine.vtu", make_pelvis_mesh.FINE_MESH_SIZE))
     _print("phantom2d", make_phantom2d_mesh.make(out / "phantom2d.vtu"))
+    for name in make_body_meshes.BODIES:
+        _print(f"{name} (slender body)", make_body_meshes.make(name, out / f"{name}.vtu"))
     for name, report in make_roi_meshes.make(out, out).items():
         _print(f"{name} (ROI model alone)", report)
 

@@ -25,7 +25,9 @@ from cbc_ros.ros.runtime.params import read_params_file, scene_config
 ROI_FILES = {"pelvis_roi.vtu": ("pelvis.yaml", "pelvis.vtu"),
              "pelvis_fine_roi.vtu": ("pelvis_fine.yaml", "pelvis_fine.vtu"),
              "phantom2d_roi.vtu": ("phantom2d.yaml", "phantom2d.vtu"),
-             "phantom3d_roi.vtu": ("phantom3d.yaml", None)}
+             "phantom3d_roi.vtu": ("phantom3d.yaml", None),
+             "slender_roi.vtu": ("slender.yaml", "slender.vtu"),
+             "stalk_roi.vtu": ("stalk.yaml", "stalk.vtu")}
 
 
 def roi_in_file_units(config: str, mesh_file: str | None, mesh_dir: Path):
