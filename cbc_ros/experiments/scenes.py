@@ -1,4 +1,4 @@
-"""The experiments' models: 2D phantom, 3D phantom and synthetic pelvis, with ROI faces and baselines.
+"""The experiments' models: 2D and 3D phantoms, synthetic pelvis, slender bodies, with ROI faces and baselines.
 
 An :class:`ExperimentScene` wraps a core :class:`~cbc_ros.core.scene.model.Scene` with what the experiments
 need besides: the conventional boundary conditions of the paper (NOTES item 9) as keyword arguments of
@@ -39,8 +39,11 @@ def _shipped(name: str):
 
 PHANTOM_STRAIN = 0.003                     # palpation magnitude: 0.3 % of the full depth (NOTES item 6)
 # The paper's baseline labels -> conventional_boundary names (NOTES item 9).
+# The slender bodies' ROI meets the exterior on one face only (its side faces are free skin), so
+# ``all_fix`` would be ``bottom`` again: their one baseline is that face held.
 BASELINES = {"phantom": {"bottom": "bottom", "all fix": "all_fix"},
-             "pelvis": {"only bone": "only_bone", "all": "all"}}
+             "pelvis": {"only bone": "only_bone", "all": "all"},
+             "slender": {"bottom": "bottom"}}
 
 
 @dataclass
@@ -103,7 +106,7 @@ def _mesh_name(path) -> str:
 
 
 def paper_baselines(roi, kind: str) -> dict:
-    """Paper label -> RoiSolver keyword arguments of the ``kind`` ('phantom' or 'pelvis') baselines."""
+    """Paper label -> RoiSolver keyword arguments of the ``kind`` (a key of ``BASELINES``) baselines."""
     return {label: conventional_boundary(roi, name) for label, name in BASELINES[kind].items()}
 
 
@@ -155,6 +158,20 @@ def phantom2d(mesh_path=None, lengths=(0.14, 0.16), divisions=(21, 24), roi_box=
     return _phantom("2D", full, roi_cells, fixed, materials, plane, thickness, meta)
 
 
+def _shipped_body(name: str, mesh_path, moduli: dict, nu: float):
+    """(path, full mesh in m, ROI cell mask, materials) of a gmsh body in mm with cell data ``material`` and
+    ``roi`` (default ``meshes/<name>.vtu``); raises when the file is missing or a label has no modulus."""
+    path = (_shipped(f"{name}.vtu") or Path(f"meshes/{name}.vtu")) if mesh_path is None else Path(mesh_path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{name} mesh {path} not found (scripts/make_meshes.py writes it)")
+    full = load_mesh(path, scale=1e-3, label_key="material")
+    roi_cells = load_mesh(path, scale=1e-3, label_key="roi").labels == 1
+    missing = sorted(set(np.unique(full.labels).tolist()) - set(moduli))
+    if missing:
+        raise ValueError(f"{name} material label(s) {missing} have no Young's modulus")
+    return path, full, roi_cells, {int(k): Material(float(E), nu) for k, E in moduli.items()}
+
+
 # Synthetic pelvis (meshes/README.md): Young's moduli per material label, and the suggested needle (mm).
 PELVIS_MODULI = {1: 15e3, 2: 20e3, 3: 10e3}          # soft tissue, prostate, bladder (Pa)
 NEEDLE_MM = ((65.5, 85.0, 0.0), (65.5, 85.0, 60.0))  # skin entry, tip inside the prostate
@@ -166,16 +183,8 @@ def pelvis(mesh_path=None, nu: float = 0.49, moduli=None, needle_mm=NEEDLE_MM) -
     Baselines (NOTES item 9): ``only bone`` (the ROI's bone nodes, always held) and ``all`` (every ROI
     boundary node held except the inferior skin).  Probe surface: ROI skin nodes off the interface.
     """
-    path = (_shipped("pelvis.vtu") or Path("meshes/pelvis.vtu")) if mesh_path is None else Path(mesh_path)
-    if not path.is_file():
-        raise FileNotFoundError(f"pelvis mesh {path} not found (scripts/make_meshes.py writes it)")
-    full = load_mesh(path, scale=1e-3, label_key="material")
-    roi_cells = load_mesh(path, scale=1e-3, label_key="roi").labels == 1
     moduli = dict(PELVIS_MODULI if moduli is None else moduli)
-    missing = sorted(set(np.unique(full.labels).tolist()) - set(moduli))
-    if missing:
-        raise ValueError(f"pelvis material label(s) {missing} have no Young's modulus")
-    materials = {int(k): Material(float(E), nu) for k, E in moduli.items()}
+    path, full, roi_cells, materials = _shipped_body("pelvis", mesh_path, moduli, nu)
     scene = Scene(full, materials, full.node_sets["bone"], roi_cells)
     roi = scene.roi
     skin = roi.mesh.node_sets["skin"]
@@ -186,3 +195,34 @@ def pelvis(mesh_path=None, nu: float = 0.49, moduli=None, needle_mm=NEEDLE_MM) -
             "roi_bone_nodes": int(roi.fixed.size), "roi_skin_nodes": int(skin.size), "depth_m": depth,
             "needle_m": (np.asarray(needle_mm, float) * 1e-3).tolist()}
     return ExperimentScene("pelvis", scene, paper_baselines(roi, "pelvis"), probe, PHANTOM_STRAIN * depth, meta)
+
+
+# Slender bodies (issue 20, meshes/README.md): Young's moduli per material label (Pa) and Poisson's ratio.
+SLENDER_MODULI = {1: 15e3}                  # column and ROI alike
+STALK_MODULI = {1: 15e3, 2: 5e3}            # ROI block, stalk
+SLENDER_NU = 0.45
+
+
+def slender(mesh_path=None, nu: float = SLENDER_NU, moduli=None) -> ExperimentScene:
+    """A 40 x 40 x 300 mm column (``meshes/slender.vtu``), foot fixed, ROI its top 60 mm block."""
+    return _slender_body("slender", mesh_path, nu, SLENDER_MODULI if moduli is None else moduli)
+
+
+def stalk(mesh_path=None, nu: float = SLENDER_NU, moduli=None) -> ExperimentScene:
+    """A 60 mm cube on a soft 20 x 20 x 100 mm stalk (``meshes/stalk.vtu``), the stalk's foot fixed, ROI the cube."""
+    return _slender_body("stalk", mesh_path, nu, STALK_MODULI if moduli is None else moduli)
+
+
+def _slender_body(name, mesh_path, nu, moduli) -> ExperimentScene:
+    """A slender body from its mesh (mm; cell data ``material``, ``roi``; point data ``bottom``, ``top``):
+    ``bottom`` fixed; probe surface: the free skin nodes of the ROI top; d0 0.3 % of the full height;
+    baseline ``bottom``: the ROI's face where the column or stalk attaches, held."""
+    path, full, roi_cells, materials = _shipped_body(name, mesh_path, moduli, nu)
+    scene = Scene(full, materials, full.node_sets["bottom"], roi_cells)
+    roi = scene.roi
+    probe = np.intersect1d(roi.mesh.node_sets["top"], roi.classes["surface"])
+    height = float(np.ptp(full.points[:, 2]))
+    meta = {"mesh": _mesh_name(path), "nu": nu, "E_Pa": {int(k): float(v) for k, v in moduli.items()},
+            "full_nodes": full.n_nodes, "roi_nodes": roi.mesh.n_nodes, "interface_nodes": int(roi.interface.size),
+            "depth_m": height}
+    return ExperimentScene(name, scene, paper_baselines(roi, "slender"), probe, PHANTOM_STRAIN * height, meta)
