@@ -1,4 +1,5 @@
-"""The shipped meshes (meshes/pelvis.vtu, pelvis_fine.vtu, phantom2d.vtu) against their documentation.
+"""The shipped meshes (meshes/pelvis.vtu, pelvis_fine.vtu, phantom2d.vtu, slender.vtu, stalk.vtu) against their
+documentation.
 
 Only meshio and numpy (plus the package's own loader).  Every figure below is a documented target
 from meshes/README.md or the paper, with a tolerance; none is copied from a generator run.  The last
@@ -20,6 +21,9 @@ NEEDLE = (np.array([65.5, 85.0, 0.0]), np.array([65.5, 85.0, 60.0]))
 PHANTOM_EXTENT = np.array([140.0, 160.0])
 PHANTOM_ROI = (np.array([40.0, 80.0]), np.array([100.0, 160.0]))
 TOL = 1e-6   # mm; box-face coordinates are exact in the files
+# Slender bodies (issue 20): name -> parts (lo, hi, material label, documented element size), the ROI first.
+BODIES = {"slender": [((0.0, 0.0, 240.0), (40.0, 40.0, 300.0), 1, 8.0), ((0.0, 0.0, 0.0), (40.0, 40.0, 240.0), 1, 8.0)],
+          "stalk": [((0.0, 0.0, 100.0), (60.0, 60.0, 160.0), 1, 10.0), ((20.0, 20.0, 0.0), (40.0, 40.0, 100.0), 2, 5.0)]}
 
 
 PELVES = ("pelvis", "pelvis_fine")
@@ -38,6 +42,16 @@ def pelvis_fine():
 @pytest.fixture(scope="module")
 def phantom():
     return meshio.read(MESHES / "phantom2d.vtu")
+
+
+@pytest.fixture(scope="module")
+def slender():
+    return meshio.read(MESHES / "slender.vtu")
+
+
+@pytest.fixture(scope="module")
+def stalk():
+    return meshio.read(MESHES / "stalk.vtu")
 
 
 def _cells(m, kind):
@@ -78,6 +92,8 @@ def _in_box(points, box, strict=False):
     ("pelvis", "tetra", {"material", "roi"}, {"bone", "skin"}),
     ("pelvis_fine", "tetra", {"material", "roi"}, {"bone", "skin"}),
     ("phantom", "triangle", {"material", "roi"}, {"bottom", "top"}),
+    ("slender", "tetra", {"material", "roi"}, {"bottom", "top"}),
+    ("stalk", "tetra", {"material", "roi"}, {"bottom", "top"}),
 ])
 def test_documented_arrays(request, name, kind, cell_keys, point_keys):
     m = request.getfixturevalue(name)
@@ -226,6 +242,63 @@ def test_phantom_node_sets(phantom):
     assert np.array_equal(phantom.point_data["bottom"] == 1, p[:, 1] == 0.0)
     assert np.array_equal(phantom.point_data["top"] == 1, p[:, 1] == PHANTOM_EXTENT[1])
     assert (phantom.cell_data["material"][0] == 1).all()
+
+
+def _box(lo, hi):
+    return np.asarray(lo), np.asarray(hi)
+
+
+@pytest.mark.parametrize("name", sorted(BODIES))
+def test_body_parts_are_conforming_boxes_with_their_labels(request, name):
+    m = request.getfixturevalue(name)
+    cells, mat, roi = _cells(m, "tetra"), m.cell_data["material"][0], m.cell_data["roi"][0] == 1
+    vol = _volumes(m.points, cells)
+    assert vol.min() > 1e-3 * vol.mean(), "no inverted or degenerate cell"
+    centroids = m.points[cells].mean(axis=1)
+    owned = np.zeros(len(cells), int)
+    for k, (lo, hi, label, _) in enumerate(BODIES[name]):
+        box = _box(lo, hi)
+        own = _in_box(centroids, box)
+        owned += own
+        assert _in_box(m.points, box)[cells[own]].all(), "the part's cells lie in its box"
+        assert (mat[own] == label).all()
+        assert vol[own].sum() == pytest.approx(np.prod(box[1] - box[0]), rel=1e-9), "the part is filled"
+        if k == 0:                                                        # the ROI
+            assert np.array_equal(own, roi), "ROI = the cells of the ROI box"
+            assert _in_box(m.points, box)[cells].all(axis=1).tolist() == roi.tolist()
+            assert not _in_box(m.points, box, strict=True)[cells[~roi]].any()
+    assert (owned == 1).all(), "every cell in exactly one part"
+    hi = np.max([p[1] for p in BODIES[name]], axis=0)
+    assert np.allclose(m.points.min(axis=0), 0.0) and np.allclose(m.points.max(axis=0), hi)
+
+
+@pytest.mark.parametrize("name", sorted(BODIES))
+def test_body_node_sets_are_the_foot_and_the_top(request, name):
+    m = request.getfixturevalue(name)
+    p, cells = m.points, _cells(m, "tetra")
+    height = p[:, 2].max()
+    assert np.array_equal(m.point_data["bottom"] == 1, p[:, 2] == 0.0)
+    assert np.array_equal(m.point_data["top"] == 1, p[:, 2] == height)
+    faces = _boundary_facets(cells)
+    for key, (lo, hi) in (("bottom", BODIES[name][-1][:2]), ("top", BODIES[name][0][:2])):
+        on = (m.point_data[key] == 1)[faces].all(axis=1)
+        area = 0.5 * np.linalg.norm(np.cross(p[faces[on, 1]] - p[faces[on, 0]], p[faces[on, 2]] - p[faces[on, 0]]),
+                                    axis=1).sum()
+        assert area == pytest.approx((hi[0] - lo[0]) * (hi[1] - lo[1]), rel=1e-9), key
+
+
+@pytest.mark.parametrize("name", sorted(BODIES))
+def test_body_sizes_stay_small(request, name):
+    """About the documented element size per part; a few hundred ROI nodes; at most a few thousand in all."""
+    m = request.getfixturevalue(name)
+    cells = _cells(m, "tetra")
+    centroids = m.points[cells].mean(axis=1)
+    edges = np.linalg.norm(m.points[cells[:, [0, 0, 0, 1, 1, 2]]] - m.points[cells[:, [1, 2, 3, 2, 3, 3]]], axis=2)
+    for lo, hi, _, size in BODIES[name]:
+        median = np.median(edges[_in_box(centroids, _box(lo, hi))])     # gmsh's edges run ~5-20 % long
+        assert 0.8 * size < median < 1.4 * size, (lo, hi, median)
+    roi_nodes = np.unique(cells[m.cell_data["roi"][0] == 1])
+    assert 200 <= len(roi_nodes) <= 600 and len(m.points) <= 4000
 
 
 def test_core_loader_reads_both():

@@ -22,11 +22,15 @@ from cbc_ros.ros.runtime.params import config_file, read_params_file, scene_conf
 
 PAIRS = {"phantom2d": ("phantom2d.yaml", "phantom2d_roi.yaml", "top"),
          "phantom3d": ("phantom3d.yaml", "phantom3d_roi.yaml", "max2"),
-         "pelvis": ("pelvis.yaml", "pelvis_roi.yaml", "skin")}
-# every estimator on the 2D phantom; the paper's and the default one on the pelvis; on the 3D phantom (whose
+         "pelvis": ("pelvis.yaml", "pelvis_roi.yaml", "skin"),
+         "slender": ("slender.yaml", "slender_roi.yaml", "top"),
+         "stalk": ("stalk.yaml", "stalk_roi.yaml", "top")}
+# every estimator on the 2D phantom; the paper's and the default one on the pelvis and the slender bodies
+# (their interfaces are small: about 2 s each); on the 3D phantom (whose
 # padding basis takes the longest to build) the paper's and the output-error fit of the same springs
 ESTIMATORS = {"phantom2d": sorted(registry.ESTIMATORS), "phantom3d": ["paper_diag", "oe_diag"],
-              "pelvis": ["paper_diag", registry.DEFAULT]}
+              "pelvis": ["paper_diag", registry.DEFAULT], "slender": ["paper_diag", registry.DEFAULT],
+              "stalk": ["paper_diag", registry.DEFAULT]}
 
 
 def _values(name):
