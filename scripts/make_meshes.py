@@ -4,7 +4,7 @@ Usage: ``python scripts/make_meshes.py [--out DIR]`` writes ``pelvis.vtu``, ``pe
 anatomy at about 3x the nodes), ``phantom2d.vtu``, the slender bodies ``slender.vtu`` and ``stalk.vtu``
 (:mod:`make_body_meshes`) and the ROI models of the shipped scenes as files of
 their own (``*_roi.vtu``, :mod:`make_roi_meshes`); ``--pelvis-size MM`` writes only a pelvis at that
-largest element size, as ``pelvis_<MM>mm.vtu``.  Development only: needs gmsh (the package reads the
+largest element size, as ``pelvis_<MM>mm.vtu``; ``--bodies`` only the slender bodies and their ROI files.  Development only: needs gmsh (the package reads the
 results with meshio).  gmsh runs single-threaded with a fixed seed, so a rerun writes the same files.
 Prints node/cell counts and quality figures for every mesh.
 """
@@ -31,10 +31,19 @@ def shipped(out: Path) -> None:
     _print("pelvis (synthetic)", make_pelvis_mesh.make(out / "pelvis.vtu"))
     _print("pelvis_fine (synthetic)", make_pelvis_mesh.make(out / "pelvis_fine.vtu", make_pelvis_mesh.FINE_MESH_SIZE))
     _print("phantom2d", make_phantom2d_mesh.make(out / "phantom2d.vtu"))
-    for name in make_body_meshes.BODIES:
-        _print(f"{name} (slender body)", make_body_meshes.make(name, out / f"{name}.vtu"))
+    bodies(out, with_roi=False)
     for name, report in make_roi_meshes.make(out, out).items():
         _print(f"{name} (ROI model alone)", report)
+
+
+def bodies(out: Path, with_roi: bool = True) -> None:
+    """Write the slender bodies (and, with ``with_roi``, their ROI files) into ``out``; print the reports."""
+    for name in make_body_meshes.BODIES:
+        _print(f"{name} (slender body)", make_body_meshes.make(name, out / f"{name}.vtu"))
+    if with_roi:
+        roi_files = [f"{name}_roi.vtu" for name in make_body_meshes.BODIES]
+        for name, report in make_roi_meshes.make(out, out, roi_files).items():
+            _print(f"{name} (ROI model alone)", report)
 
 
 def main(argv=None) -> None:
@@ -44,9 +53,12 @@ def main(argv=None) -> None:
     parser.add_argument("--pelvis-size", type=float, metavar="MM",
                         help=f"only a pelvis with this largest element size (shipped: {make_pelvis_mesh.MESH_SIZE} "
                              f"and {make_pelvis_mesh.FINE_MESH_SIZE} mm)")
+    parser.add_argument("--bodies", action="store_true", help="only the slender bodies and their ROI files")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    if args.pelvis_size:
+    if args.bodies:
+        bodies(args.out)
+    elif args.pelvis_size:
         name = f"pelvis_{args.pelvis_size:g}mm.vtu"
         _print(f"{name} (synthetic)", make_pelvis_mesh.make(args.out / name, args.pelvis_size))
     else:

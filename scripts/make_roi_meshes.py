@@ -57,7 +57,8 @@ def write_roi(path: Path, roi) -> dict:
     return {"nodes": mesh.n_nodes, "cells": len(mesh.cells), **{f"{k} nodes": int(v.size) for k, v in sets.items()}}
 
 
-def make(out: Path, mesh_dir: Path) -> dict:
-    """Write every ROI file into ``out`` from the full meshes in ``mesh_dir``; name -> report."""
-    return {name: write_roi(out / name, roi_in_file_units(config, mesh_file, mesh_dir))
-            for name, (config, mesh_file) in ROI_FILES.items()}
+def make(out: Path, mesh_dir: Path, names=None) -> dict:
+    """Write the ROI files ``names`` (default: every one) into ``out`` from the full meshes in ``mesh_dir``;
+    name -> report."""
+    return {name: write_roi(out / name, roi_in_file_units(*ROI_FILES[name], mesh_dir))
+            for name in (ROI_FILES if names is None else names)}
