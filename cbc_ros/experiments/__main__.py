@@ -176,8 +176,7 @@ def forces_scenes(a) -> list:
     """Factories of every shipped scene (the options' meshes and sizes)."""
     return [lambda: scenes.phantom2d(a.mesh2d, divisions=a.div2d, roi_box=a.roi2d, nu=a.nu, plane=a.plane),
             lambda: scenes.phantom3d(divisions=a.div3d, roi_box=a.roi3d, nu=a.nu),
-            lambda: scenes.pelvis(a.pelvis_mesh, nu=a.nu)] + [getattr(scenes, n) for n in ("slender", "stalk")
-                                                              if hasattr(scenes, n)]
+            lambda: scenes.pelvis(a.pelvis_mesh, nu=a.nu), scenes.slender, scenes.stalk]
 
 
 def main(argv=None) -> int:
