@@ -1,6 +1,9 @@
 """Speed against accuracy: ``python -m cbc_ros.bench tradeoff --out DIR [--queries Q]``.
 
-On the 3D phantom and the synthetic pelvis, in one run, every model answers the same needle load:
+On the 3D phantom, the synthetic pelvis and the slender and stalk bodies, in one run, every model answers the
+same needle load, and force queries at sites no observation touched (:func:`force_queries`: 1 mN along each
+axis at three skin sites and two interior nodes; ``err_skin_force``, ``err_interior_force``: mean nodal error
+over the true field's largest nodal displacement per query, averaged):
 
 - ``full``: the full model (ground truth, :class:`~cbc_ros.core.linalg.solve.LinearSolver` on ``K_full``);
 - ``exact C``: the paper's ROI with the exactly condensed compliance (``exact_compliance_matrix``);
@@ -59,6 +62,7 @@ from cbc_ros.core.linalg.solve import LinearSolver, node_dofs
 from cbc_ros.core.scene.interactions import NEEDLE_TIP_DISPLACEMENT, needle_load
 from cbc_ros.core.scene.model import Scene
 from cbc_ros.experiments.evaluation import fit, observations, phantom_needle  # noqa: F401  (re-exported)
+from cbc_ros.experiments.forces import FORCE_N, interior_sites, spread_sites
 from .tradeoff_report import write
 
 TARGETS = (0.05, 0.10, 0.20)          # accuracy targets on the all-node error (fractions of d0)
@@ -88,6 +92,32 @@ def needle_queries(exp, entry, tip, count: int, pool: int = 8, seed: int = 0):
     scale = loads[0].scale_for(unit, NEEDLE_TIP_DISPLACEMENT)
     return {"load": loads[0], "F": scale * fields[0], "truth": scale * unit, "pool": [scale * F for F in fields],
             "scales": rng.uniform(0.5, 1.5, count), "force_N": scale}
+
+
+def force_queries(exp, observed) -> dict:
+    """Force queries at sites no observation touched (:mod:`cbc_ros.experiments.forces`): ``{kind: (F, U)}``
+    with 1 mN along each axis at three skin sites spread over the probe surface off the ``observed`` probes
+    (``skin``) and at two interior nodes (``interior``): F (q, n_full, d) full numbering, U (q, n_roi, d) truth."""
+    roi, d = exp.roi, exp.dim
+    skin = spread_sites(roi.mesh.points, np.setdiff1d(exp.probe_surface, observed), 3)
+    out = {}
+    for kind, nodes in (("skin", skin), ("interior", interior_sites(roi))):
+        F = np.zeros((len(nodes) * d, exp.scene.full.n_nodes, d))
+        for i, node in enumerate(nodes):
+            F[i * d:(i + 1) * d, exp.scene.sub.node_map[node]] = FORCE_N * np.eye(d)
+        out[kind] = (F, exp.roi_part(exp.load(F)) if len(F) else np.zeros((0, roi.mesh.n_nodes, d)))
+    return out
+
+
+def force_errors(exp, model, queries) -> dict:
+    """``err_<kind>_force``: mean over the queries of the mean nodal error / the true field's max (fractions)."""
+    at = _positions(model.nodes_full, exp.scene.sub.node_map)
+    out = {}
+    for kind, (F, U) in queries.items():
+        rel = [np.linalg.norm(model.solve(f[model.nodes_full])[at] - u, axis=1).mean() / np.linalg.norm(u, axis=1).max()
+               for f, u in zip(F, U)]
+        out[f"err_{kind}_force"] = float(np.mean(rel)) if rel else None
+    return out
 
 
 def factor_memory(A) -> tuple[int, int]:
@@ -282,7 +312,8 @@ def run(scenes, queries: int = 1000, estimators=None, log=print) -> dict:
         t0 = time.perf_counter()
         needle = needle_queries(exp, np.asarray(entry, float), np.asarray(tip, float), queries)
         models = build_models(exp, estimators)
-        rows = [evaluate(exp, m, needle) for m in models]
+        sites = force_queries(exp, [node for node, *_ in observations(exp)])
+        rows = [{**evaluate(exp, m, needle), **force_errors(exp, m, sites)} for m in models]
         roi_free = exp.scene.sub.node_map[np.setdiff1d(np.arange(exp.roi.mesh.n_nodes), exp.roi.fixed)]
         fresh = fresh_pairs(roi_free, queries + 3 * (-(-queries // 100)) + 3)
         for r, lat, rep in zip(rows, latencies(models, needle, fresh), latencies(models, needle)):
@@ -300,10 +331,12 @@ def run(scenes, queries: int = 1000, estimators=None, log=print) -> dict:
 
 
 def default_scenes():
-    """The 3D phantom and the pelvis with their needles."""
-    from cbc_ros.experiments.scenes import pelvis, phantom3d
-    ph, pv = phantom3d(), pelvis()
-    return [(ph, *phantom_needle(ph)), (pv, *(np.asarray(p) for p in pv.meta["needle_m"]))]
+    """The 3D phantom, the pelvis and the slender and stalk bodies with their needles (the phantoms' and
+    the bodies': vertical, from near the ROI's top centre to 60 % of its depth)."""
+    from cbc_ros.experiments.scenes import pelvis, phantom3d, slender, stalk
+    ph, pv, sl, st = phantom3d(), pelvis(), slender(), stalk()
+    return [(ph, *phantom_needle(ph)), (pv, *(np.asarray(p) for p in pv.meta["needle_m"])),
+            (sl, *phantom_needle(sl)), (st, *phantom_needle(st))]
 
 
 def main(argv=None) -> int:

@@ -11,16 +11,22 @@ PLOT_FLOOR = 1e-4        # % : exact models (error at round-off) are drawn at th
 
 def table(rows, pareto=()) -> str:
     """Markdown table of one scene's rows (errors in %, times in ms / s, memory in MiB)."""
-    head = ("| model | DOFs | error all % | error tip % | set-up s (asm + fact + est) | query median ms "
+    head = ("| model | DOFs | error all % | error tip % | force at unobserved skin / interior sites % "
+            "| set-up s (asm + fact + est) | query median ms "
             "| query p99 ms | repeated load median / p99 ms | factor nnz | factor MiB | response MiB | Pareto |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         lines.append(
             f"| {r['model']} | {r['dofs']} | {100 * r['err_all']:.3g} | {100 * r['err_tip']:.3g} "
+            f"| {_pct(r.get('err_skin_force'))} / {_pct(r.get('err_interior_force'))} "
             f"| {r['setup_s']:.3f} ({r['setup_assembly_s']:.3f} + {r['setup_factorisation_s']:.3f} + "
             f"{r['setup_estimation_s']:.3f}) | {1e3 * r['query_median_s']:.3f} | {1e3 * r['query_p99_s']:.3f} "
             f"| {1e3 * r['query_repeat_median_s']:.3f} / {1e3 * r['query_repeat_p99_s']:.3f} | {r['factor_nnz']} | {r['factor_bytes'] / 2 ** 20:.2f} | {r['response_bytes'] / 2 ** 20:.2f} | {'*' if r['model'] in pareto else ''} |")
     return "\n".join(lines)
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.3g}"
 
 
 def summary(name, res) -> str:

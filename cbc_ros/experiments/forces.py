@@ -29,7 +29,9 @@ FORCE_N = 1e-3
 
 def spread_sites(points: np.ndarray, candidates: np.ndarray, k: int) -> list:
     """k ``candidates`` spread by farthest-point sampling, from the one nearest their centroid."""
-    cand = np.asarray(candidates)
+    cand = np.asarray(candidates, np.int64)
+    if cand.size == 0 or k <= 0:
+        return []
     pts = points[cand]
     chosen = [int(np.argmin(np.linalg.norm(pts - pts.mean(axis=0), axis=1)))]
     dist = np.linalg.norm(pts - pts[chosen[0]], axis=1)
