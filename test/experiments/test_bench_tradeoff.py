@@ -36,12 +36,13 @@ def test_every_model_is_present_and_exact_models_match_the_full_one(result, tiny
     # Exact condensation and an ROI grown to the whole mesh reproduce the full model (round-off only).
     assert by["exact C"]["err_all"] < 1e-8 and by[f"grown {GROWTH[-1]:g} fixed"]["err_all"] < 1e-8
     assert by["full"]["err_all"] < 1e-10
-    kinds = ["skin"] + (["interior"] if tiny.roi.classes["interior"].size else [])
+    kinds = [k for k in ("skin", "interior") if by["full"][f"err_{k}_force"] is not None]
+    assert "interior" in kinds                        # (this ROI's probe surface is one node: no skin site)
     for kind in kinds:                                # force queries at unobserved sites: exact models, too
         assert by["exact C"][f"err_{kind}_force"] < 1e-8 and by["full"][f"err_{kind}_force"] < 1e-10
     # A conventional ROI is not exact.
     assert min(by[f"conv {n}"]["err_all"] for n in tiny.baselines) > 1e-3
-    assert min(by[f"conv {n}"]["err_skin_force"] for n in tiny.baselines) > 1e-3
+    assert min(by[f"conv {n}"]["err_interior_force"] for n in tiny.baselines) > 1e-3
     grown = [by[f"grown {s:g} fixed"]["dofs"] for s in GROWTH]
     assert grown == sorted(grown) and grown[-1] == by["full"]["dofs"]
 
