@@ -14,7 +14,9 @@ whole cells: 10, 6.67, 5, 4, 3.33, 2.5 mm), and the synthetic pelvis at its ship
 - *error*: the paper's delta (percent of d0) of the diff1-like evaluation (the same palpations at another
   top-surface probe; phantom only), and for the needle (phantom: the deep vertical needle of ``bench
   tradeoff``, pelvis: the suggested needle) the mean nodal error and the tip error, percent of the
-  largest true displacement; only where the full model was solved (``--full-max-dofs``).
+  largest true displacement, and force queries at unobserved skin and interior sites (``bench tradeoff``'s
+  :func:`~.tradeoff.force_queries`: mean nodal error / the true field's largest nodal displacement);
+  only where the full model was solved (``--full-max-dofs``).
 
 An estimator is skipped at a size where its estimate time, extrapolated from the two smaller sizes, would
 exceed ``--step-limit`` seconds.  Exponents: least-squares slopes of log(cost) on log(ROI DOFs) over the
@@ -36,7 +38,7 @@ from cbc_ros.core.cbc.roi import RoiSolver, delta
 from cbc_ros.experiments import scenes
 from cbc_ros.experiments.evaluation import palpation_rows
 from cbc_ros.resources import resolve_mesh
-from .tradeoff import needle_queries, observations, phantom_needle
+from .tradeoff import force_queries, needle_queries, observations, phantom_needle
 
 SIZES_MM = (10.0, 20.0 / 3.0, 5.0, 4.0)
 BODY_MM, ROI_LO_MM = (140.0, 140.0, 160.0), (40.0, 40.0, 80.0)
@@ -111,6 +113,11 @@ def _errors(exp, solver, truth):
         d0 = float(np.linalg.norm(nd["truth"], axis=1).max())
         out["err_needle_pct"] = 100 * float(np.linalg.norm(u - nd["truth"], axis=1).mean()) / d0
         out["err_tip_pct"] = 100 * float(np.linalg.norm(nd["load"].at_tip(u) - nd["load"].at_tip(nd["truth"]))) / d0
+    for kind, (F, U) in (truth.get("forces") or {}).items():      # force queries at unobserved sites
+        if len(F):
+            V = solver.solve(forces=F[:, exp.scene.sub.node_map])
+            rel = np.linalg.norm(V - U, axis=2).mean(axis=1) / np.linalg.norm(U, axis=2).max(axis=1)
+            out[f"err_{kind}_force_pct"] = 100 * float(np.mean(rel))
     return out
 
 
@@ -150,7 +157,8 @@ def _truth(exp, full_max_dofs):
         obs, ev = (rows["diff1"]["obs"], rows["diff1"]["eval"]) if rows else (None, None)
         entry, tip = phantom_needle(exp)
     needle = needle_queries(exp, entry, tip, 1) if solvable else None
-    return {"obs": obs, "eval": ev, "needle": needle, "full_s": time.perf_counter() - t0}
+    sites = force_queries(exp, [node for node, *_ in obs]) if solvable and obs else None
+    return {"obs": obs, "eval": ev, "needle": needle, "forces": sites, "full_s": time.perf_counter() - t0}
 
 
 def run_scene(exp, label, estimators, args, history):
@@ -249,9 +257,11 @@ def write(rows, expo, out: Path, argv) -> None:
                                                      "rows": rows, "exponents": expo}, indent=1))
     cols = ["scene", "roi_nodes", "interface_nodes", "model", "estimate_s", "refit_s", "peak_mib", "build_s",
             "query_new_s",
-            "query_repeated_s", "err_diff1_pct", "err_needle_pct", "err_tip_pct"]
+            "query_repeated_s", "err_diff1_pct", "err_needle_pct", "err_tip_pct", "err_skin_force_pct",
+            "err_interior_force_pct"]
     fmt = {"estimate_s": "{:.2f}", "refit_s": "{:.2f}", "peak_mib": "{:.0f}", "build_s": "{:.2f}", "query_new_s": "{:.2e}",
-           "query_repeated_s": "{:.2e}", "err_diff1_pct": "{:.2f}", "err_needle_pct": "{:.2f}", "err_tip_pct": "{:.2f}"}
+           "query_repeated_s": "{:.2e}", "err_diff1_pct": "{:.2f}", "err_needle_pct": "{:.2f}", "err_tip_pct": "{:.2f}",
+           "err_skin_force_pct": "{:.2f}", "err_interior_force_pct": "{:.2f}"}
     lines = [f"# Resolution: `python -m cbc_ros.bench resolution {' '.join(argv)}`", "",
              "| " + " | ".join(cols) + " | note |", "|" + "---|" * (len(cols) + 1)]
     for r in rows:
