@@ -5,7 +5,7 @@ need besides: the conventional boundary conditions of the paper (NOTES item 9) a
 :class:`~cbc_ros.core.cbc.roi.RoiSolver` (from :func:`~cbc_ros.core.scene.config.conventional_boundary`, under the
 paper's labels ``BASELINES``), the probe surface, and ground truth from the full model through one
 factorisation of ``K_full`` (palpation: prescribed displacement of a probe node via the solver's extra
-DOFs; needle: nodal forces).
+DOFs, optionally with the probe's reaction force, what a force sensor on it measures; needle: nodal forces).
 """
 from __future__ import annotations
 
@@ -73,14 +73,18 @@ class ExperimentScene:
         """The full model, factorised once with its fixed nodes held."""
         return LinearSolver(self.scene.K_full, node_dofs(self.scene.fixed, self.dim), points=self.scene.full.points)
 
-    def palpate(self, roi_nodes, values) -> np.ndarray:
+    def palpate(self, roi_nodes, values, reactions: bool = False):
         """Full-model ROI displacements (q, n_roi, d) for prescribed displacements ``values`` (q, k, d)
-        of the ROI nodes ``roi_nodes`` (k,)."""
+        of the ROI nodes ``roi_nodes`` (k,).  ``reactions``: also return the probe's reaction force
+        (q, k, d) N, the force the probe applies to the body at each of its nodes (the full model's nodal
+        reaction ``K_full u`` at the prescribed DOFs; what a force sensor on the probe measures), as
+        ``(u, force)``."""
         roi_nodes = np.asarray(roi_nodes, np.int64).ravel()
         values = np.asarray(values, float).reshape(-1, roi_nodes.size * self.dim)
         dofs = node_dofs(self.scene.sub.node_map[roi_nodes], self.dim)
-        u, _ = self.full_solver.solve(extra_dofs=dofs, extra_values=values.T)
-        return self.roi_part(u.T)
+        u, r = self.full_solver.solve(extra_dofs=dofs, extra_values=values.T)
+        u = self.roi_part(u.T)
+        return (u, r[dofs].T.reshape(-1, roi_nodes.size, self.dim)) if reactions else u
 
     def load(self, forces_full) -> np.ndarray:
         """Full-model displacements (q, n_full, d) for full-model nodal forces (q, n_full, d)."""

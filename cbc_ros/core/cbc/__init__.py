@@ -7,6 +7,8 @@
   output-error fits in displacement space
 - :mod:`.padding`, :mod:`.padding_basis`, :mod:`.padding_fit`: the default model class (condensed virtual
   paddings) and its fit
+- :mod:`.probe_force`: the probe's reaction force as the ROI model predicts it, its misfit against a force
+  sensor and the rule that weighs it against the displacements (:func:`~.probe_force.force_factor`)
 - :mod:`.roi`: :class:`~.roi.RoiSolver`, the ROI solve ``(K + C) u = f`` under CBC or conventional
   boundaries
 - :mod:`.responses`: precomputed response columns on a loadable node set; :mod:`.cases`: the load cases of

@@ -103,10 +103,11 @@ class ChangeDetector:
         w = 1.0 if obs.sigma is None else 1.0 / obs.sigma[rows, None] ** 2
         return float(np.sum(w * diff * diff) / max(diff.size, 1))
 
-    def update(self, u, manipulated=(), layout=None, sigma=None) -> dict:
-        """Test the observation against the current model, act on a change, then add it to the estimator.
+    def update(self, u, manipulated=(), layout=None, sigma=None, force=None, sigma_f=None) -> dict:
+        """Test the observation against the current model, act on a change, then add it (with its probe
+        ``force`` and ``sigma_f``, if any; the test itself uses the displacements) to the estimator.
         Returns the decision ``{"observation", "r", "cusum", "change", "action"}`` (r None when not tested)."""
-        obs = as_observation(self.roi, u, manipulated, layout, sigma)
+        obs = as_observation(self.roi, u, manipulated, layout, sigma, force, sigma_f)
         self.estimator.admit(obs)
         decision = {"observation": self.estimator.n_observations + 1, "r": None, "cusum": None, "change": False,
                     "action": None}

@@ -50,8 +50,8 @@ class EquationErrorEstimator:
 
     model: 'diag' or 'block'; psd: keep every block PSD (recommended: the true C is PSD).  K is applied to
     the observed field, so every observation must give every ROI node's displacement (``partial`` false);
-    per-point ``sigma`` weights each node's equations by 1 / sigma^2; forget_half_life: observations after
-    which an observation's weight in M and Q halves (0: never; :func:`~cbc_ros.core.observations.stats.forget_factor`).
+    per-point ``sigma`` weights each node's equations by 1 / sigma^2; probe forces are accepted and ignored
+    (:meth:`update`); forget_half_life: observations after which an observation's weight in M and Q halves (0: never; :func:`~cbc_ros.core.observations.stats.forget_factor`).
     """
 
     partial = False
@@ -88,10 +88,11 @@ class EquationErrorEstimator:
                                    "(oe_padding, oe_diag, oe_block) for partial observations")
         require_information(self.roi, obs, 1, "the equation-error estimator")   # per node: pinv
 
-    def update(self, u, manipulated=(), layout=None, sigma=None) -> None:
+    def update(self, u, manipulated=(), layout=None, sigma=None, force=None, sigma_f=None) -> None:
         """Add one observation (an :class:`Observation`, or its arrays; validated first, all or nothing: a
-        rejected or failed one changes nothing)."""
-        obs = as_observation(self.roi, u, manipulated, layout, sigma)
+        rejected or failed one changes nothing).  A probe ``force`` (and ``sigma_f``) is validated and then
+        ignored: the equation-error fit drops the probe's rows (paper, II-B), the only ones a force enters."""
+        obs = as_observation(self.roi, u, manipulated, layout, sigma, force, sigma_f)
         self.admit(obs)
         b = -(self.roi.K @ obs.u.ravel()).reshape(obs.u.shape)
         keep = (~np.isin(self.nodes, obs.manipulated)).astype(float)

@@ -61,7 +61,7 @@ def _try(est, batch, offset: int, out: Outcome) -> bool:
 
 def apply(est, batch) -> Outcome:
     """Take ``batch`` (a list of ``est.update`` arguments: ``(u, manipulated)``, optionally followed by
-    ``layout`` and ``sigma``) into ``est`` and fit, dropping what makes it fail.
+    ``layout``, ``sigma``, ``force`` and ``sigma_f``) into ``est`` and fit, dropping what makes it fail.
 
     The returned estimate is that of every accepted observation (None when none was); ``est`` then holds
     exactly the statistics of the observations it had plus the accepted ones.

@@ -16,6 +16,13 @@ expanded to all DOFs, X with the identity at the manipulated DOFs).  ``diag`` us
 parametrises ``C_i = L_i L_i^T`` so every iterate is PSD.  A small ridge ``alpha`` pulls theta towards
 ``prior`` (the equation-error estimate of the full-field observations; without any, the best of a few
 uniform spring scales) in directions the data do not determine.
+
+Probe forces (a force/torque sensor on the probe; :mod:`.probe_force`): the model's predicted reaction at the
+probe is ``S g`` with ``S = A_mm + A_mf X_f`` the ROI stiffness condensed onto the probe DOFs, from the same
+factorisation and unit fields as the displacement term.  The objective adds ``lambda sum w_f |f - S g|^2``
+(streamed through ``GF``, ``HF``, ``ff``; ``lambda`` from :func:`~.probe_force.force_factor` with
+``force_weight``: chi^2 when displacements and forces both carry their sigma, else each term normalised by
+its own sum of squares), whose gradient in ``C_i`` is ``lambda X_i sym(M) X_i^T``, ``M = 2 (S GF - HF)``.
 """
 from __future__ import annotations
 
@@ -30,6 +37,7 @@ from ..observations.stats import ObservationStats
 from ..scene.model import RoiModel
 from .compliance import Compliance
 from .estimators import EquationErrorEstimator, basis
+from .probe_force import DEFAULT_FORCE_WEIGHT, force_factor, force_sums, misfit, probe_stiffness
 
 log = logging.getLogger(__name__)
 
@@ -43,14 +51,18 @@ class OutputErrorEstimator:
 
     model: 'diag' or 'block'; alpha: relative ridge weight towards the prior; max_iter: optimiser cap;
     forget_half_life: observations after which an observation's weight halves (0: never;
-    :mod:`cbc_ros.core.observations.stats`).
+    :mod:`cbc_ros.core.observations.stats`); force_weight: the weight of the probe-force misfit
+    (:func:`~cbc_ros.core.cbc.probe_force.force_factor`; 0: forces are stored but not fitted).
     """
 
     partial = True
 
     def __init__(self, roi: RoiModel, model: str = "diag", alpha: float = 0.0, max_iter: int = 60,
-                 forget_half_life: float = 0.0):
+                 forget_half_life: float = 0.0, force_weight: float = DEFAULT_FORCE_WEIGHT):
         self.roi, self.model, self.alpha, self.max_iter = roi, model, alpha, max_iter
+        self.force_weight = float(force_weight)
+        if not (np.isfinite(self.force_weight) and self.force_weight >= 0):
+            raise ValueError(f"force_weight must be a finite number >= 0, got {force_weight!r}")
         self.E = basis(model, roi.dim)
         self.nodes = roi.interface
         self.stats = ObservationStats(roi, forget_half_life)
@@ -86,10 +98,11 @@ class OutputErrorEstimator:
         require_information(self.roi, obs, self.n_unknowns, f"oe_{self.model}")
         self.stats.check_room(obs)
 
-    def update(self, u, manipulated=(), layout=None, sigma=None) -> None:
-        """Add one observation (an :class:`Observation`, or its arrays; validated first: a rejected one
-        changes nothing; all or nothing: a failed one too)."""
-        obs = as_observation(self.roi, u, manipulated, layout, sigma)
+    def update(self, u, manipulated=(), layout=None, sigma=None, force=None, sigma_f=None) -> None:
+        """Add one observation (an :class:`Observation`, or its arrays, with the probe ``force`` (p, d) N and
+        ``sigma_f`` N when measured; validated first: a rejected one changes nothing; all or nothing: a
+        failed one too).  The equation-error prior ignores the force."""
+        obs = as_observation(self.roi, u, manipulated, layout, sigma, force, sigma_f)
         self.admit(obs)
         prior = self._prior
         before = prior.M, prior.Q, prior.n_observations        # its update makes new arrays
@@ -137,6 +150,11 @@ class OutputErrorEstimator:
             X[m] = np.eye(m.size)
             Li, Xi = Lam[idofs].reshape(-1, d, m.size), X[idofs].reshape(-1, d, m.size)
             gradC += -(Li @ np.swapaxes(Xi, 1, 2) + Xi @ np.swapaxes(Li, 1, 2))
+            sums = self._force_sums[key]
+            if sums is not None and self._lam_f:              # the probe reaction: S = A_mm + A_mf X_f
+                loss_f, dS = misfit(probe_stiffness(A, m, free, Xf), sums)
+                loss += self._lam_f * loss_f
+                gradC += self._lam_f * (Xi @ dS @ np.swapaxes(Xi, 1, 2))
         loss, gradC = loss / self._norm, gradC / self._norm
         reg = x - self._x0
         loss += 0.5 * self.alpha * reg @ reg
@@ -162,10 +180,12 @@ class OutputErrorEstimator:
         d = self.roi.dim
         self._tril = np.tril_indices(d)
         self._norm = self.stats.norm()
-        self._sets, self._set_dofs = {}, {}
+        self._lam_f = force_factor(self.stats, self.force_weight)
+        self._sets, self._set_dofs, self._force_sums = {}, {}, {}
         for key, groups in self.stats.by_probe().items():
             m, free = node_dofs(np.asarray(key), d), self.stats.free_dofs(np.asarray(key))
             self._set_dofs[key] = (m, free)
+            self._force_sums[key] = force_sums(groups)
             ops = [(g, g.operator(d)) for g in groups]
             self._sets[key] = [(g, O[:, free], O[:, m].toarray()) for g, O in ops]
         self._x0 = self._params(prior.blocks) if self._prior.n_observations else self._uniform_start()
@@ -174,7 +194,8 @@ class OutputErrorEstimator:
         res = so.minimize(self._loss, x_init, jac=True, method="L-BFGS-B", bounds=bounds,
                           options={"maxiter": self.max_iter, "ftol": 1e-12, "gtol": 1e-10})
         meta = {"estimator": "output_error", "n_observations": self.n_observations, "iterations": int(res.nit),
-                "converged": bool(res.success), "loss": float(res.fun),
+                "converged": bool(res.success), "loss": float(res.fun), "force_factor": self._lam_f,
+                "force_observations": int(sum(g.nf for g in self.stats.groups.values())),
                 "rank_deficient_nodes": prior.meta["rank_deficient_nodes"] if self._prior.n_observations else []}
         return Compliance(self.nodes, self._blocks(res.x), self.model, meta)
 

@@ -118,10 +118,12 @@ class PaddingEstimator:
         require_information(self.roi, obs, 0 if obs.layout.full else self.n_unknowns, "oe_padding")
         self._stats.check_room(obs)
 
-    def update(self, u, manipulated=(), layout=None, sigma=None) -> None:
+    def update(self, u, manipulated=(), layout=None, sigma=None, force=None, sigma_f=None) -> None:
         """Add one observation (an :class:`Observation`, or its arrays; validated first, all or nothing: a
-        rejected or failed one changes nothing)."""
-        obs = as_observation(self.roi, u, manipulated, layout, sigma)
+        rejected or failed one changes nothing).  A probe ``force`` (and ``sigma_f``) is kept in the
+        statistics (``GF``, ``HF``, ``ff``, ``nf`` of :class:`~cbc_ros.core.observations.stats.Group`, saved
+        in :meth:`state`); the padding fit's objective does not use it yet."""
+        obs = as_observation(self.roi, u, manipulated, layout, sigma, force, sigma_f)
         self.admit(obs)
         self._stats.add(obs)
 

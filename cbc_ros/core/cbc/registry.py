@@ -38,6 +38,8 @@ def accepts_partial(name: str) -> bool:
 def make_estimator(name: str, roi, forget_half_life: float = 0.0, **kwargs):
     """A new streaming estimator by name (see ``ESTIMATORS``); raises ValueError for an unknown name.
     forget_half_life: observations after which an observation's weight halves (0: never forget,
-    :func:`~cbc_ros.core.observations.stats.forget_factor`)."""
+    :func:`~cbc_ros.core.observations.stats.forget_factor`).  Every estimator's ``update`` takes a probe
+    ``force`` and ``sigma_f``; ``oe_diag`` and ``oe_block`` fit it (keyword ``force_weight``,
+    :func:`~cbc_ros.core.cbc.probe_force.force_factor`), the others keep (``oe_padding``) or ignore it."""
     cls, fixed = _entry(name)
     return cls(roi, **fixed, forget_half_life=forget_half_life, **kwargs)

@@ -16,6 +16,11 @@ rows) and ``yy = sum y^T w y``: :class:`~cbc_ros.core.observations.stats.Observa
 grouped.  Weights are absolute
 (a point with sigma = 1 mm weighs 10^6 x a point with sigma = 1 m and 10^6 x a point without sigma), so a
 stream should give sigma always or never.
+
+A force/torque sensor on the probe adds ``force`` (p, d) N: the force the probe applies to the tissue at each
+manipulated node (the nodal reaction of the body at the prescribed DOFs, so ``force . g > 0`` for a pushing
+probe), with an optional ``sigma_f`` (N, per component); it pins the exterior's soft modes that
+displacements see poorly (:mod:`cbc_ros.core.cbc.probe_force`).
 """
 from __future__ import annotations
 
@@ -29,7 +34,7 @@ from ..fem.locate import Locator, OutsideMeshError
 from ..fem.mesh import Mesh, signed_volumes
 from ..scene.model import RoiModel
 from ..scene.surface import interface_faces
-from .plausible import check_displacement, check_sigma
+from .plausible import check_displacement, check_probe_force, check_sigma
 
 
 class ObservationError(ValueError):
@@ -160,13 +165,17 @@ def tracker_layout(roi: RoiModel, observe: str, probes, markers: int = 30, rng=N
 @dataclass
 class Observation:
     """A validated observation: displacements ``u`` (k, d) m at the points of ``layout``, the manipulated
-    ROI nodes (sorted) and their displacements ``g`` (p, d), per-point ``sigma`` (k,) m or None."""
+    ROI nodes (sorted) and their displacements ``g`` (p, d), per-point ``sigma`` (k,) m or None, the measured
+    probe ``force`` (p, d) N in the order of ``manipulated`` (the force the probe applies to the tissue) or
+    None, and its ``sigma_f`` (N per component) or None."""
 
     u: np.ndarray
     manipulated: np.ndarray
     layout: Layout
     g: np.ndarray
     sigma: np.ndarray | None = None
+    force: np.ndarray | None = None
+    sigma_f: float | None = None
 
     @property
     def field(self) -> np.ndarray | None:
@@ -174,11 +183,14 @@ class Observation:
         return self.u if self.layout.full else None
 
 
-def check_observation(roi: RoiModel, u, manipulated=(), layout: Layout | None = None, sigma=None) -> Observation:
+def check_observation(roi: RoiModel, u, manipulated=(), layout: Layout | None = None, sigma=None, force=None,
+                      sigma_f=None) -> Observation:
     """Validate and normalise an observation; raises :class:`ObservationError` naming the problem.
 
     layout None: ``u`` (n, d) holds every ROI node.  Otherwise ``u`` (layout.k, d) holds the layout's points,
     and every manipulated node must be one of its node points (that row is the probe's displacement).
+    ``force`` (p, d) N: the probe force at each manipulated node, rows in the order ``manipulated`` is given
+    in (the Observation keeps them in its sorted order); ``sigma_f`` (N) only with a force.
     """
     n, d = roi.mesh.n_nodes, roi.dim
     if layout is None:
@@ -212,7 +224,8 @@ def check_observation(roi: RoiModel, u, manipulated=(), layout: Layout | None = 
         if sigma.shape != (k,):
             raise ObservationError(f"sigma must have one value per observed point ({k}), got {sigma.size}")
         check_sigma(roi, sigma, ObservationError)
-    return Observation(u, uniq, layout, u[row[uniq]], sigma)
+    force, sigma_f = check_probe_force(roi, force, sigma_f, m, ObservationError)
+    return Observation(u, uniq, layout, u[row[uniq]], sigma, force, sigma_f)
 
 
 def missing_nodes(obs: Observation, n: int) -> np.ndarray:
@@ -222,7 +235,8 @@ def missing_nodes(obs: Observation, n: int) -> np.ndarray:
     return np.flatnonzero(~seen)
 
 
-def as_observation(roi: RoiModel, u, manipulated=(), layout: Layout | None = None, sigma=None) -> Observation:
+def as_observation(roi: RoiModel, u, manipulated=(), layout: Layout | None = None, sigma=None, force=None,
+                   sigma_f=None) -> Observation:
     """``u`` itself when it is an :class:`Observation` (of this ROI, its values plausible: an Observation
     built by hand passes the same bounds), else :func:`check_observation`."""
     if isinstance(u, Observation):
@@ -233,8 +247,10 @@ def as_observation(roi: RoiModel, u, manipulated=(), layout: Layout | None = Non
         check_displacement(roi, np.asarray(u.g, float), u.manipulated, ObservationError)
         if u.sigma is not None:
             check_sigma(roi, np.asarray(u.sigma, float), ObservationError)
+        if u.force is not None or u.sigma_f is not None:
+            check_probe_force(roi, u.force, u.sigma_f, np.asarray(u.manipulated, np.int64), ObservationError)
         return u
-    return check_observation(roi, u, manipulated, layout, sigma)
+    return check_observation(roi, u, manipulated, layout, sigma, force, sigma_f)
 
 
 def informative_rows(roi: RoiModel, obs: Observation) -> np.ndarray:

@@ -50,7 +50,9 @@ def group_key(obs: Observation) -> tuple:
 class Group:
     """The statistics of the observations that share a probe set, a layout and weights (``key``, see
     :func:`group_key`): ``G = sum g g^T`` (p d x p d), ``H = sum y g^T`` over the informative rows
-    (r d x p d), ``yy = sum y^T w y``."""
+    (r d x p d), ``yy = sum y^T w y``; over those that carry a probe force f (p d), weighted by
+    ``w_f = 1 / sigma_f^2`` (1 without sigma_f): ``GF = sum w_f g g^T``, ``HF = sum w_f f g^T`` (q x q),
+    ``ff = sum w_f f.f``, ``nf`` of them, ``nf_sigma`` of those with a sigma_f."""
 
     def __init__(self, key, manipulated, layout: Layout, sigma, rows: np.ndarray, d: int):
         self.key, self.manipulated, self.layout, self.sigma, self.rows = key, manipulated, layout, sigma, rows
@@ -58,28 +60,38 @@ class Group:
         self.w = np.repeat(w, d)
         q = manipulated.size * d
         self.G, self.H, self.yy, self.count = np.zeros((q, q)), np.zeros((rows.size * d, q)), 0.0, 0
+        self.GF, self.HF, self.ff, self.nf, self.nf_sigma = np.zeros((q, q)), np.zeros((q, q)), 0.0, 0, 0
 
     @property
     def nbytes(self) -> int:
         """Bytes of the group's arrays, its layout's included."""
         W = self.layout.W
-        return sum(a.nbytes for a in (self.G, self.H, self.w, self.rows, self.layout.node, self.layout.points,
-                                      W.data, W.indices, W.indptr))
+        return sum(a.nbytes for a in (self.G, self.H, self.GF, self.HF, self.w, self.rows, self.layout.node,
+                                      self.layout.points, W.data, W.indices, W.indptr))
 
-    def add(self, y: np.ndarray, g: np.ndarray, factor: float = 1.0) -> None:
-        """Take in one observation's informative values ``y`` and probe displacements ``g``, the stored sums
-        first scaled by ``factor`` (forgetting); all or nothing: ValueError, the group unchanged, if the sums
-        would not be finite."""
+    def add(self, y: np.ndarray, g: np.ndarray, factor: float = 1.0, f: np.ndarray | None = None,
+            sigma_f: float | None = None) -> None:
+        """Take in one observation's informative values ``y``, probe displacements ``g`` and probe force ``f``
+        (q,) or None (with ``sigma_f``), every stored sum first scaled by ``factor`` (forgetting); all or
+        nothing: ValueError, the group unchanged, if the sums would not be finite."""
         G = factor * self.G + np.outer(g, g)
         H, yy = factor * self.H + np.outer(y, g), factor * self.yy + float(y @ (self.w * y))
-        if not (np.isfinite(G).all() and np.isfinite(H).all() and np.isfinite(yy)):
+        GF, HF, ff = factor * self.GF, factor * self.HF, factor * self.ff
+        if f is not None:
+            w_f = 1.0 if sigma_f is None else 1.0 / sigma_f ** 2
+            GF, HF, ff = GF + w_f * np.outer(g, g), HF + w_f * np.outer(f, g), ff + w_f * float(f @ f)
+        if not all(np.isfinite(a).all() for a in (G, H, yy, GF, HF, ff)):
             raise ValueError("the observation would make the statistics non-finite; it is not taken in")
-        self.G, self.H, self.yy = G, H, yy
+        self.G, self.H, self.yy, self.GF, self.HF, self.ff = G, H, yy, GF, HF, ff
         self.count += 1
+        if f is not None:
+            self.nf += 1
+            self.nf_sigma += sigma_f is not None
 
     def scale(self, factor: float) -> None:
-        """Multiply every sum by ``factor`` (the observation count stays a count)."""
+        """Multiply every sum by ``factor`` (the observation counts stay counts)."""
         self.G, self.H, self.yy = self.G * factor, self.H * factor, self.yy * factor   # new arrays, as add
+        self.GF, self.HF, self.ff = self.GF * factor, self.HF * factor, self.ff * factor
 
     def operator(self, d: int) -> sp.csr_matrix:
         """The informative rows of the layout, DOF by DOF: (r d) x (n d), ``O u`` = observed components."""
@@ -106,7 +118,9 @@ class ObservationStats:
         ValueError leaves the statistics as they were, unscaled)."""
         if obs.manipulated.size:                 # no probe: the model predicts zero; nothing to fit
             group = self._group(obs, rows, keep=False)
-            group.add(obs.u[group.rows].ravel(), obs.g.ravel(), self.forget)
+            force = getattr(obs, "force", None)
+            group.add(obs.u[group.rows].ravel(), obs.g.ravel(), self.forget,
+                      None if force is None else np.asarray(force, float).ravel(), getattr(obs, "sigma_f", None))
             if self.forget != 1.0:
                 for other in self.groups.values():
                     if other is not group:
@@ -135,12 +149,12 @@ class ObservationStats:
         return sum(g.nbytes for g in self.groups.values())
 
     def group_bytes_bound(self, k: int, p: int) -> int:
-        """Most bytes one group of a ``k``-point layout with ``p`` probe nodes holds: ``G`` (q x q, q = p d),
-        ``H`` (k d x q), the weights and rows, and the layout (nodes, rest positions, interpolation weights
-        of at most one cell's nodes per point)."""
+        """Most bytes one group of a ``k``-point layout with ``p`` probe nodes holds: ``G``, ``GF``, ``HF``
+        (q x q each, q = p d), ``H`` (k d x q), the weights and rows, and the layout (nodes, rest positions,
+        interpolation weights of at most one cell's nodes per point)."""
         d, per_cell = self.roi.dim, self.roi.mesh.cells.shape[1]
         q = p * d
-        return 8 * (q * q + k * d * q + k * d + k) + 8 * k * (1 + d) + 16 * k * per_cell + 8 * (k + 1)
+        return 8 * (3 * q * q + k * d * q + k * d + k) + 8 * k * (1 + d) + 16 * k * per_cell + 8 * (k + 1)
 
     def discount(self, factor: float) -> None:
         """Scale every group's sums by ``factor`` in [0, 1] (0 keeps the groups' layouts, weightless)."""
@@ -175,6 +189,10 @@ class ObservationStats:
         """The sum of the weighted squared observations: the fit's loss is relative to it."""
         return sum(g.yy for g in self.groups.values()) or 1.0
 
+    def norm_f(self) -> float:
+        """The sum of the weighted squared probe forces ``sum ff`` (0 without force observations)."""
+        return float(sum(g.ff for g in self.groups.values()))
+
     def free_dofs(self, manipulated) -> np.ndarray:
         """DOFs neither manipulated nor fixed: the unknowns of the ROI solve."""
         d = self.roi.dim
@@ -194,6 +212,8 @@ class ObservationStats:
                 entry["layout"] = {"node": lay.node.tolist(), "off_node_points": lay.points[off].tolist()}
             if g.sigma is not None:
                 entry["sigma"] = g.sigma.tolist()
+            if g.nf:
+                entry.update(GF=g.GF.tolist(), HF=g.HF.tolist(), ff=g.ff, nf=g.nf, nf_sigma=g.nf_sigma)
             out.append(entry)
         return out
 
@@ -227,8 +247,24 @@ class ObservationStats:
                         np.isfinite(G).all() and np.isfinite(H).all() and np.isfinite(yy)):
                     raise ValueError(f"bad or non-finite G/H/yy (shapes {G.shape}, {H.shape}; expected "
                                      f"{(q, q)}, {(rows.size * d, q)})")
+                forces = _force_sums(e, q)
             except (KeyError, TypeError, ValueError) as exc:
                 raise ValueError(f"observation statistics: entry {i}: {exc}") from None
             group = fresh._group(obs, rows, cap=False)
             group.G, group.H, group.yy, group.count = G, H, yy, int(e["count"])
+            group.GF, group.HF, group.ff, group.nf, group.nf_sigma = forces
         self.groups, self.n_observations = fresh.groups, int(n_observations)
+
+
+def _force_sums(entry: dict, q: int) -> tuple:
+    """``(GF, HF, ff, nf, nf_sigma)`` of a saved group (zeros for a state written before forces); ValueError
+    naming the bad field."""
+    if "GF" not in entry:
+        return np.zeros((q, q)), np.zeros((q, q)), 0.0, 0, 0
+    GF, HF, ff = np.asarray(entry["GF"], float), np.asarray(entry["HF"], float), float(entry["ff"])
+    nf, nf_sigma = int(entry["nf"]), int(entry.get("nf_sigma", 0))
+    if GF.shape != (q, q) or HF.shape != (q, q) or not (np.isfinite(GF).all() and np.isfinite(HF).all()):
+        raise ValueError(f"bad or non-finite GF/HF (shapes {GF.shape}, {HF.shape}; expected {(q, q)})")
+    if not (np.isfinite(ff) and ff >= 0 and 0 <= nf_sigma <= nf):
+        raise ValueError(f"bad force sums: ff {ff}, nf {nf}, nf_sigma {nf_sigma}")
+    return GF, HF, ff, nf, nf_sigma
