@@ -9,7 +9,9 @@ pole -z (``t = pi``) n times; :func:`distinct_directions` keeps each direction o
 
 Noise (NOTES item 8): every observed displacement component gets independent ``U(-a, a)`` noise with
 ``a = max_i |u_i| / SNR`` (largest nodal displacement magnitude of that observation); the probe's own
-displacement and the fixed nodes are known exactly (``known`` rows are left unchanged).
+displacement and the fixed nodes are known exactly (``known`` rows are left unchanged).  A force sensor on
+the probe (:func:`force_noise`): independent Gaussian noise per component with ``sigma_f = max_i |f_i| /
+SNR`` (largest probe-node force magnitude of that observation), reported with the force.
 
 Needle (paper III-D, issue 4), built by :func:`needle_load` and scaled by the caller:
 
@@ -94,6 +96,18 @@ def add_noise(u: np.ndarray, known, snr: float, rng: np.random.Generator, mode: 
     known = np.asarray(known, np.int64)
     noisy[known] = u[known]
     return noisy
+
+
+def force_noise(f: np.ndarray, snr: float, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    """``(f + N(0, sigma_f^2) per component, sigma_f)`` for probe forces ``f`` (p, d) N, ``sigma_f = max_i
+    |f_i| / snr`` (module docstring); ValueError for a non-positive snr or a zero force (no sigma_f)."""
+    if not np.isfinite(snr) or snr <= 0:
+        raise ValueError(f"snr must be a positive number, got {snr!r}")
+    f = np.asarray(f, float)
+    sigma_f = float(np.linalg.norm(f, axis=1).max(initial=0.0)) / snr
+    if not sigma_f > 0:
+        raise ValueError(f"the probe force is zero: no noise scale (sigma_f = max|f| / snr = {sigma_f})")
+    return f + rng.normal(0.0, sigma_f, f.shape), sigma_f
 
 
 def segment_distance(points: np.ndarray, a, b) -> np.ndarray:

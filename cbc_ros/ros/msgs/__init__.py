@@ -4,7 +4,8 @@
 - :mod:`.rules`: the rules every received cloud obeys (frame, node matching, vectors, errors), which the
   codecs below call
 - :mod:`.observation_cloud`, :mod:`.compliance_cloud`, :mod:`.padding_cloud`, :mod:`.queries`,
-  :mod:`.roi_cloud`, :mod:`.marker`: one cloud layout each (``docs/interfaces.md``)
+  :mod:`.roi_cloud`, :mod:`.marker`: one cloud layout each (``docs/interfaces.md``); :mod:`.probe_force`:
+  the observation cloud's probe-force fields
 
 May import :mod:`cbc_ros.core` and the message packages (sensor_msgs, std_msgs, geometry_msgs,
 visualization_msgs); never :mod:`cbc_ros.ros.runtime` or the nodes.

@@ -10,7 +10,12 @@ inside the ROI mesh (docs/interfaces.md, "observation"):
   mesh and its displacement is the barycentric interpolation of its element's nodal displacements (outside
   the mesh: rejected, naming the point);
 - ``manipulated`` (int 0/1, optional): where the probe acts; such a point must be a node;
-- ``sigma`` (float, m, optional): the point's standard deviation, > 0; the fit weighs it by 1 / sigma^2.
+- ``sigma`` (float, m, optional): the point's standard deviation, > 0; the fit weighs it by 1 / sigma^2;
+- ``fx fy fz`` (float, N, optional, all three or none): the force the probe applies to the tissue, measured
+  by a force sensor on it: finite at every manipulated point (a manipulated point without one is an error,
+  not "no force"); elsewhere NaN (no measurement: what the scanner sends) or 0, any other value is an error
+  (a load where none is assumed); ``sigma_f`` (float, N, optional, only with the force): its standard
+  deviation per component, one value, equal at every manipulated point (read there only); :mod:`.probe_force`.
 
 Each node at most once.  A cloud that gives every ROI node once through node points, in any order, is the
 full field (today's layout; it is put in node order).  Locating points costs a k-d tree query per point, so
@@ -29,6 +34,7 @@ from cbc_ros.core.cbc.estimators import ObservationError, check_observation
 from cbc_ros.core.fem.locate import Locator, OutsideMeshError, check_in_box
 from cbc_ros.core.observations.layout import Layout, full_layout, make_layout
 from .point_cloud import cloud_to_arrays, create_cloud
+from .probe_force import FIELDS as FORCE_FIELDS, force_columns, probe_force
 from .rules import FLOAT, INT, XYZ, MessageError, check_frame, pad3, vectors
 
 U_NAMES = ("ux", "uy", "uz")
@@ -79,15 +85,16 @@ class LayoutCache:
             self._layouts.popitem(last=False)
         return value
 
-    def observation(self, u, manipulated, node, points, sigma=None):
+    def observation(self, u, manipulated, node, points, sigma=None, force=None, sigma_f=None):
         """A validated observation from arrays (a journal record): ``node`` (k,) with -1 for points located
-        from ``points`` (k, d); ObservationError naming the problem."""
+        from ``points`` (k, d), the probe ``force`` (p, d) and ``sigma_f``; ObservationError naming the
+        problem."""
         node = np.asarray(node, np.int64)
         h = hashlib.sha1(b"arrays" + node.tobytes())
         off = node < 0
         h.update(np.ascontiguousarray(np.asarray(points, float)[off]).tobytes())
         layout, _ = self._cached(h.digest(), lambda: (make_layout(self.roi.mesh, node, points, self.locator), None))
-        return check_observation(self.roi, u, manipulated, layout, sigma)
+        return check_observation(self.roi, u, manipulated, layout, sigma, force, sigma_f)
 
     def _build(self, cols, xyz):
         pts = self.roi.mesh.points
@@ -169,25 +176,31 @@ def observation_from_cloud(msg, roi, tree, frame_id: str, tol: float, cache: Lay
     if np.any((flags != 0) & (flags != 1)):
         raise MessageError(f"field 'manipulated' must be 0 or 1, got {sorted(set(flags.tolist()) - {0, 1})[:5]}")
     sigma = cols.get("sigma")
+    extra = cloud_to_arrays(msg, {}, FORCE_FIELDS, check_finite=False)      # NaN off the probe
     if order is not None:
         u, flags, sigma = u[order], flags[order], (None if sigma is None else sigma[order])
+        extra = {k: v[order] for k, v in extra.items()}
     probe = np.flatnonzero(flags == 1)
     off = probe[layout.node[probe] < 0]                  # never in a full field (all node points)
     if off.size:
         i = int(off[0])
         raise MessageError(f"point {i} is flagged manipulated but is not a ROI node (none within {tol} m): the "
                            "probe's displacement must be given at its node(s)")
+    force, sigma_f = probe_force(extra, probe, d)
     try:
-        return check_observation(roi, u, layout.node[probe], layout, sigma)
+        return check_observation(roi, u, layout.node[probe], layout, sigma, force, sigma_f)
     except ObservationError as exc:
         raise MessageError(str(exc)) from exc
 
 
-def observation_to_cloud(header, points, u, manipulated, layout: Layout | None = None, sigma=None) -> object:
+def observation_to_cloud(header, points, u, manipulated, layout: Layout | None = None, sigma=None, force=None,
+                         sigma_f=None) -> object:
     """Observation cloud.  ``layout`` None (or full): every ROI node at rest (``points``, n x d) with its
     displacement ``u`` (n, d), ``node`` 0..n-1, point_step 53; otherwise the layout's points with ``u``
     (k, d), ``node`` of node points and 4294967295 for off-node ones.  ``manipulated`` ROI nodes are flagged;
-    ``sigma`` (k,) m, when given, is sent as a float64 field ``sigma``."""
+    ``sigma`` (k,) m, when given, is sent as a float64 field ``sigma``; the probe ``force`` (p, d) N, rows in
+    the order of ``manipulated``, as float64 fields ``fx fy fz`` (NaN at the other points), and with it
+    ``sigma_f`` (N) as a float64 field of that value at the manipulated points (NaN elsewhere)."""
     if layout is None or layout.full:
         X, node = pad3(points), np.arange(len(points))
     else:
@@ -201,4 +214,7 @@ def observation_to_cloud(header, points, u, manipulated, layout: Layout | None =
               "node": node, "manipulated": flags}
     if sigma is not None:
         fields["sigma"] = np.asarray(sigma, float)
+    if force is not None:
+        fields.update(force_columns(node, manipulated, force, sigma_f))
     return create_cloud(header, fields, dtypes={"node": np.uint32})
+

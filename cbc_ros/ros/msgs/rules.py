@@ -10,7 +10,8 @@ most once where that matters (:func:`unique_nodes`), and every problem raises :c
 Layouts (what the nodes send):
 
 - observation: x y z (rest) ux uy uz float64, node uint32, manipulated uint8 (1 = probe applied here),
-  optional sigma; any subset of the ROI, at nodes or between them: :mod:`.observation_cloud`
+  optional sigma, optional probe force fx fy fz (NaN off the probe) and sigma_f (:mod:`.probe_force`); any
+  subset of the ROI, at nodes or between them: :mod:`.observation_cloud`
 - compliance: x y z float32, node uint32, kxx kyy kzz kxy kxz kyz float64 (N/m), one point per
   interface node; the same fields with zero points: "no estimate" (the estimator was reset):
   :mod:`.compliance_cloud`.  The coupled padding model has its own layout (thickness, group, weight):

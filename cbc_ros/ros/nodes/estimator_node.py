@@ -62,6 +62,9 @@ PARAMS = [
          "a spring block per interface node: 'diag' or 'block'"),
     Spec("alpha", 0.0, "output_error, models diag and block: relative ridge weight towards the equation-error "
          "prior", 0.0, 1e6),
+    Spec("force_weight", 1.0, "output_error, models diag and block: weight of the measured probe forces' misfit "
+         "(1: chi^2 when observations carry sigma and sigma_f, else force and displacement data weigh alike)",
+         0.0, 1e6),
     Spec("persist", True, "keep the estimate and its statistics in state_file and reload them at start-up; "
          "false: nothing is read or written (persist:=false; an empty state_file cannot be given with -p)"),
     Spec("state_file", "$ROS_HOME/cbc_ros/compliance.json",
@@ -111,7 +114,8 @@ class ComplianceEstimator(Node):
         self._path = expand(p["state_file"]) if p["persist"] and p["state_file"] else ""
         if self._path:
             state.make_directory(self._path)
-        self.estimator = state.make_estimator(self._kind, self.roi, model, p["alpha"], p["forget_half_life"])
+        self.estimator = state.make_estimator(self._kind, self.roi, model, p["alpha"], p["forget_half_life"],
+                                              p["force_weight"])
         if choice(p, "change_action", CHANGE_CHOICES) != "off":
             self.estimator = ChangeDetector(self.estimator, p["change_action"], p["change_threshold"],
                                             on_change=self._on_change)
@@ -186,7 +190,7 @@ class ComplianceEstimator(Node):
         try:
             stamp = observation_stamp(msg.header)
             obs = observation_from_cloud(msg, self.roi, self._tree, self._frame, self._tol, self.layouts)
-            self.bounds.check_displacements(obs.u)
+            self.bounds.check_observation(obs)
             check_assumptions(self.roi, obs.u, obs.manipulated, self._load_tol, obs.layout)
             admitted = obs.layout.full or self._ready.is_set()
             if admitted:                         # what this estimator can take (partial, enough information)

@@ -3,7 +3,8 @@
 Service ``~/scan`` (Trigger; ``/phantom_scanner/scan`` by default): apply the next palpation of the
 configured list to the full model and publish the ROI's displacements on ``observations`` (noise per
 NOTES item 8 when ``snr`` > 0, its amplitude from the observed values; the probe node, flagged
-``manipulated``, and the fixed nodes stay exact).  ``observe`` emulates the tracker: ``nodes`` every ROI
+``manipulated``, and the fixed nodes stay exact); with ``observe_force`` also the probe's reaction force
+(a force sensor on the probe; :mod:`cbc_ros.ros.runtime.scan`).  ``observe`` emulates the tracker: ``nodes`` every ROI
 node (the full field), ``surface`` the ROI's boundary nodes that are not interface (what a camera sees),
 ``markers`` that many points inside the ROI, off the nodes (drawn once with ``marker_seed``; their
 displacement interpolated in their element).  The probe nodes are always observed, at their nodes.
@@ -30,7 +31,7 @@ from cbc_ros.core.linalg.solve import LinearSolver, SolveError, node_dofs
 from cbc_ros.core.observations.layout import tracker_layout
 from cbc_ros.core.scene.changes import scaled_exterior
 from cbc_ros.core.scene.config import scene_from_config
-from cbc_ros.core.scene.interactions import add_noise, distinct_directions
+from cbc_ros.core.scene.interactions import distinct_directions
 from ..msgs.observation_cloud import observation_to_cloud
 from ..msgs.point_cloud import CloudError
 from ..msgs.queries import deformation_to_cloud, displacements_from_cloud, forces_from_cloud
@@ -40,6 +41,7 @@ from ..runtime.overload import LossMeter
 from ..runtime.params import (FLOAT_TYPE, OBSERVE, SCENE, SNAP, ParameterError, Spec, choice, declare, float_type,
                               follow, scene_config)
 from ..runtime.plumbing import RELIABLE
+from ..runtime.scan import observed, palpate, sensed_force
 
 PARAMS = [
     Spec("palpation_points", [0.07, 0.07, 0.16], "probe positions x, y, z... (m); each is snapped to the "
@@ -53,6 +55,9 @@ PARAMS = [
          "that are not interface), 'markers' (random points inside the ROI, off the nodes); probe nodes always"),
     Spec("markers", 30, "observe 'markers': number of marker points", 1, 1_000_000),
     Spec("marker_seed", 0, "observe 'markers': seed of the marker positions", 0, 2**31 - 1),
+    Spec("observe_force", False, "emulate a force sensor on the probe: each scan also carries the full model's "
+         "probe reaction (fx fy fz, N), with Gaussian noise sigma_f = max|f| / snr per component when snr > 0 "
+         "(published as sigma_f)", read_only=False),
     Spec("exterior_stiffness", 1.0, "factor on the Young's modulus of every cell outside the ROI: set it to "
          "change the body mid-stream (the next scans and ground truth come from the changed body)", 1e-6, 1e6,
          read_only=False),
@@ -102,7 +107,9 @@ class PhantomScanner(Node):
         self.directions = distinct_directions(d, p["palpation_grid"])        # the grid's repeated pole once
         n_grid = int(np.prod(p["palpation_grid"]))
         self.d0, self.snr, self.snap = p["palpation_magnitude"], p["snr"], p["snap_distance"]
-        follow(self, {"palpation_magnitude": "d0", "snr": "snr", "snap_distance": "snap"})
+        self.observe_force = p["observe_force"]
+        follow(self, {"palpation_magnitude": "d0", "snr": "snr", "snap_distance": "snap",
+                      "observe_force": "observe_force"})
         self.add_post_set_parameters_callback(self._on_parameters)
         self._rng = np.random.default_rng(p["seed"])
         self.n_scans = self.n_received = 0
@@ -141,16 +148,12 @@ class PhantomScanner(Node):
             response.success, response.message = False, "nobody subscribes to observations yet: scan not taken"
             return response
         node, value = self.palpation(self.n_scans)
-        u = self.solver.solve(extra_dofs=node_dofs([node], self.scene.dim), extra_values=value)[0]
-        u_roi = u.reshape(-1, self.scene.dim)[self.scene.sub.node_map]
-        probe = int(self.scene.sub.full_to_sub[node])
-        lay = self.layout
-        u_obs = u_roi if lay.full else lay.W @ u_roi
-        if self.snr > 0:
-            known = np.r_[self._row[probe], self._fixed_rows]
-            u_obs = add_noise(u_obs, known, self.snr, self._rng, "max")
+        u_roi, probe, reaction = palpate(self.solver, self.scene, node, value)
+        u_obs = observed(u_roi, self.layout, np.r_[self._row[probe], self._fixed_rows], self.snr, self._rng)
+        force, sigma_f = sensed_force(reaction, self.snr, self._rng) if self.observe_force else (None, None)
         header = Header(stamp=self.get_clock().now().to_msg(), frame_id=self._frame)
-        self._obs.publish(observation_to_cloud(header, self.scene.roi.mesh.points, u_obs, [probe], lay))
+        self._obs.publish(observation_to_cloud(header, self.scene.roi.mesh.points, u_obs, [probe], self.layout,
+                                               force=force, sigma_f=sigma_f))
         self.n_scans += 1
         response.success = True
         response.message = (f"scan {self.n_scans}: ROI node {probe} (full node {node}) moved by "

@@ -6,7 +6,8 @@
 - :mod:`.state`, :mod:`.persist`, :mod:`.journal`: the estimator's state file and observation journal
 - :mod:`.fit_loop`: the estimator's fits on its worker; :mod:`.bounds`: plausibility bounds of messages;
   :mod:`.overload`: lost-message counting; :mod:`.diagnostics`: ``/diagnostics``
-- :mod:`.publishers`: the latched ``roi`` cloud and the deformation marker
+- :mod:`.publishers`: the latched ``roi`` cloud and the deformation marker; :mod:`.scan`: what one scan of
+  the phantom scanner observes (the full model, the tracker's noise, the probe's force sensor)
 - :mod:`.rebuild`: the server's rebuild rate limit; :mod:`.provenance`: whose compliance it adopts
 
 May import rclpy, :mod:`cbc_ros.ros.msgs` and :mod:`cbc_ros.core`; never the nodes.

@@ -3,7 +3,8 @@ forces (force queries); plain functions, no Node.
 
 A message can be well-formed and finite and still absurd: ``u = 1e300`` m passes every layout check, and
 once in the estimator's statistics it makes every later fit fail.  The bounds follow from the scene unless
-the user sets them (parameters ``max_displacement`` and ``max_force``, 0 = from the scene):
+the user sets them (parameters ``max_displacement`` and ``max_force``, 0 = from the scene; the force bound
+also holds for an observation's measured probe force):
 
 - displacement: the ROI's largest extent.  A node moving by the size of the whole ROI is far outside
   linear elasticity (the model's strains would be of order one), so no real observation comes near it.
@@ -31,8 +32,8 @@ PARAMS = [
     Spec("max_displacement", 0.0, "m: largest displacement (per point, Euclidean) accepted in an observation or "
          "a displacement query; 0: the ROI's largest extent (observations: never more than 1000 times it, the "
          "core's own bound)", 0.0, 1e300),
-    Spec("max_force", 0.0, "N: largest force (per point) accepted in a force query; 0: the ROI's largest "
-         "stiffness diagonal times its largest extent", 0.0, 1e300),
+    Spec("max_force", 0.0, "N: largest force (per point) accepted in a force query or as an observation's "
+         "measured probe force; 0: the ROI's largest stiffness diagonal times its largest extent", 0.0, 1e300),
 ]
 
 
@@ -63,6 +64,12 @@ class Bounds:
     def check_forces(self, f, what: str = "force") -> None:
         """MessageError if a row of ``f`` (q, d) N is longer than the force bound."""
         _check(f, self.force, what, "N", "max_force")
+
+    def check_observation(self, obs) -> None:
+        """MessageError if an observation's displacements, or its probe force (if measured), exceed the bounds."""
+        self.check_displacements(obs.u)
+        if getattr(obs, "force", None) is not None:
+            self.check_forces(obs.force, "probe force")
 
     def as_dict(self) -> dict:
         """For ~/status: the bounds in use."""

@@ -32,8 +32,11 @@ def partial_layout(obs):
 
 
 def update_args(obs) -> tuple:
-    """``estimator.update`` arguments of an observation (the full field without sigma: ``(u, manipulated)``)."""
-    layout = partial_layout(obs)
+    """``estimator.update`` arguments of an observation (the full field without sigma: ``(u, manipulated)``;
+    with a probe force: ``(u, manipulated, layout, sigma, force, sigma_f)``)."""
+    layout, force = partial_layout(obs), getattr(obs, "force", None)
+    if force is not None:
+        return obs.u, obs.manipulated, layout, obs.sigma, force, obs.sigma_f
     if layout is None and obs.sigma is None:
         return obs.u, obs.manipulated
     return obs.u, obs.manipulated, layout, obs.sigma
@@ -79,8 +82,8 @@ class FitLoop:
         if self.journal is None:
             return 0
         try:
-            return self.journal.append([(obs.u, obs.manipulated, stamp, partial_layout(obs), obs.sigma)],
-                                       durable=False)
+            return self.journal.append([(obs.u, obs.manipulated, stamp, partial_layout(obs), obs.sigma,
+                                         getattr(obs, "force", None), getattr(obs, "sigma_f", None))], durable=False)
         except Exception as exc:  # noqa: BLE001  (the fit goes on; the state file still follows it)
             self.persist_error = f"journal: {type(exc).__name__}: {exc}"
             self.n_persist_errors += 1

@@ -13,9 +13,11 @@ Appends (the executor's thread) and drops (the worker's) take the journal's lock
 
 Record (little-endian) of a full-field observation: magic ``CBJ1``, uint64 seq, int32 sec, uint32 nanosec,
 uint32 n nodes, uint32 d, uint32 k manipulated, then n*d float64 displacements and k int64 node indices.  A
-partial observation (or one with ``sigma``): magic ``CBJ2``, the same head plus uint32 q points and uint32
-flags (bit 0: sigma), then q int64 nodes (-1: off-node), q*d float64 rest positions, q*d float64
-displacements, q float64 sigma (bit 0), k int64 manipulated nodes.  Reading stops at the first record that
+partial observation (or one with ``sigma`` or a probe force): magic ``CBJ2``, the same head plus uint32 q
+points and uint32 flags (bit 0: sigma, bit 1: force), then q int64 nodes (-1: off-node), q*d float64 rest
+positions, q*d float64 displacements, q float64 sigma (bit 0), k int64 manipulated nodes, then (bit 1) k*d
+float64 probe forces (N, in the order of the manipulated nodes) and one float64 sigma_f (NaN: none).  Journals
+written before forces (flags 0 or 1) read as they did.  Reading stops at the first record that
 is cut short (a kill during an append) or does not fit the ROI; what follows it is ignored and reported.
 Sequence numbers only grow, so a record whose seq is not above every earlier one's is a copy: it is skipped
 (replayed once, not once per copy) and reported.
@@ -53,8 +55,9 @@ class Journal:
 
     def append(self, batch, durable: bool = True) -> int:
         """Append ``batch``; returns its last seq.  Items: ``(u (n, d), manipulated, stamp)``, or
-        ``(u (q, d), manipulated, stamp, layout, sigma)`` with ``layout`` None for the full field (u (n, d))
-        and ``sigma`` None or (q,) m.  ``durable``: fsynced before it returns; else written (in the OS, so a
+        ``(u (q, d), manipulated, stamp, layout, sigma[, force, sigma_f])`` with ``layout`` None for the full
+        field (u (n, d)), ``sigma`` None or (q,) m, ``force`` None or (k, d) N (rows in the order of
+        ``manipulated``) and ``sigma_f`` None or N.  ``durable``: fsynced before it returns; else written (in the OS, so a
         signal or kill -9 of the process loses nothing) and fsynced by the next :meth:`sync`."""
         with self._lock:
             return self._append(batch, durable)
@@ -75,12 +78,12 @@ class Journal:
         chunks = []
         for item in batch:
             u, manipulated, stamp = item[:3]
-            layout, sigma = (tuple(item[3:5]) + (None, None))[:2]
+            layout, sigma, force, sigma_f = (tuple(item[3:7]) + (None,) * 4)[:4]
             self.seq += 1
             u = np.ascontiguousarray(u, "<f8")
             m = np.ascontiguousarray(manipulated, "<i8").ravel()
             sec, nsec = int(stamp[0]), int(stamp[1])
-            if layout is None and sigma is None:
+            if layout is None and sigma is None and force is None:
                 chunks += [HEAD.pack(MAGIC, self.seq, sec, nsec, u.shape[0], u.shape[1], m.size), u.tobytes(),
                            m.tobytes()]
                 continue
@@ -89,12 +92,16 @@ class Journal:
                 node, points, n = np.arange(q), np.zeros((q, d)), q
             else:
                 node, points, n = layout.node, layout.points, layout.W.shape[1]
-            chunks += [HEAD2.pack(MAGIC2, self.seq, sec, nsec, n, d, m.size, q, int(sigma is not None)),
+            flags = int(sigma is not None) | 2 * int(force is not None)
+            chunks += [HEAD2.pack(MAGIC2, self.seq, sec, nsec, n, d, m.size, q, flags),
                        np.ascontiguousarray(node, "<i8").tobytes(), np.ascontiguousarray(points, "<f8").tobytes(),
                        u.tobytes()]
             if sigma is not None:
                 chunks.append(np.ascontiguousarray(sigma, "<f8").tobytes())
             chunks.append(m.tobytes())
+            if force is not None:
+                f = np.ascontiguousarray(np.reshape(force, (m.size, d)), "<f8")
+                chunks += [f.tobytes(), np.array([np.nan if sigma_f is None else sigma_f], "<f8").tobytes()]
         os.makedirs(os.path.dirname(self.path) or ".", exist_ok=True)     # the first append into a new directory
         with open(self.path, "ab") as fh:
             fh.write(b"".join(chunks))
@@ -133,8 +140,8 @@ class Journal:
 
     def read(self, n: int, d: int, after: int = 0):
         """Records newer than ``after`` for an ROI of ``n`` nodes in ``d`` D: ``(records, problem)``, records as
-        ``(seq, u, manipulated, stamp, where)`` (``where``: None for a full field, else ``(node, points, sigma)``
-        of a partial observation), problem None or why reading stopped early.  ``seq`` becomes the largest of
+        ``(seq, u, manipulated, stamp, where)`` (``where``: None for a full field without sigma or force, else
+        ``(node, points, sigma, force, sigma_f)``), problem None or why reading stopped early.  ``seq`` becomes the largest of
         ``after`` and the records' seqs, also when there is no journal file, so the next append continues
         after the state file's ``journal_seq``."""
         self.seq = max(self.seq, after)           # also without a file: new records come after ``after``
@@ -185,7 +192,7 @@ def _extent(data, at) -> tuple:
         size = HEAD.size + 8 * (rn * rd + k)
     elif magic == MAGIC2 and len(data) - at >= HEAD2.size:
         _, seq, _, _, _, rd, k, q, flags = HEAD2.unpack_from(data, at)
-        size = HEAD2.size + 8 * (q * (1 + 2 * rd + (flags & 1)) + k)
+        size = _size2(rd, k, q, flags)
     else:
         return 0, 0
     return (seq, size) if len(data) - at >= size else (0, 0)
@@ -209,9 +216,8 @@ def _partial(data, at, n, d):
     if len(data) - at < HEAD2.size:
         return None, 0
     _, seq, sec, nsec, rn, rd, k, q, flags = HEAD2.unpack_from(data, at)
-    has_sigma = flags & 1
-    size = HEAD2.size + 8 * (q * (1 + 2 * rd + has_sigma) + k)
-    if rn != n or rd != d or k > n or q > MAX_POINTS or flags > 1 or nsec >= 10**9 or len(data) - at < size:
+    size = _size2(rd, k, q, flags)
+    if rn != n or rd != d or k > n or q > MAX_POINTS or flags > 3 or nsec >= 10**9 or len(data) - at < size:
         return None, 0
     off = at + HEAD2.size
 
@@ -221,25 +227,36 @@ def _partial(data, at, n, d):
         off += 8 * count
         return a
     node, points, u = take("<i8", q), take("<f8", q * rd).reshape(q, rd), take("<f8", q * rd).reshape(q, rd)
-    sigma = take("<f8", q) if has_sigma else None
+    sigma = take("<f8", q) if flags & 1 else None
     m = take("<i8", k)
-    return (seq, u, m, (sec, nsec), (node, points, sigma)), size
+    force = sigma_f = None
+    if flags & 2:
+        force, sigma_f = take("<f8", k * rd).reshape(k, rd), float(take("<f8", 1)[0])
+        sigma_f = None if np.isnan(sigma_f) else sigma_f
+    return (seq, u, m, (sec, nsec), (node, points, sigma, force, sigma_f)), size
+
+
+def _size2(d: int, k: int, q: int, flags: int) -> int:
+    """Bytes of a CBJ2 record (module docstring)."""
+    return HEAD2.size + 8 * (q * (1 + 2 * d + (flags & 1)) + k + (k * d + 1 if flags & 2 else 0))
 
 
 def replay_items(records, bounds=None, n_nodes=None, layouts=None) -> tuple:
     """Worker items ``("obs", observation, stamp, True, seq)`` of journal ``records`` that are finite, within
-    ``bounds``, stamped at or after the epoch and name existing nodes (partial ones: a valid layout, built by
-    ``layouts``, a :class:`~cbc_ros.ros.msgs.observation_cloud.LayoutCache`), and the number of records left out.
-    The items count as admitted (the estimator's ``update`` checks again)."""
+    ``bounds``, stamped at or after the epoch and name existing nodes (the others: a valid layout and probe
+    force, checked by ``layouts``, a :class:`~cbc_ros.ros.msgs.observation_cloud.LayoutCache`), and the number of
+    records left out.  The items count as admitted (the estimator's ``update`` checks again)."""
     items, bad = [], 0
     for seq, u, m, stamp, where in records:
         ok = stamp[0] >= 0 and np.isfinite(u).all() and (n_nodes is None or ((m >= 0) & (m < n_nodes)).all())
         if ok and bounds is not None:
             try:
                 bounds.check_displacements(u)
+                if where is not None and where[3] is not None:
+                    bounds.check_forces(where[3], "probe force")
             except ValueError:
                 ok = False
-        obs = SimpleNamespace(u=u, manipulated=m, layout=None, sigma=None)
+        obs = SimpleNamespace(u=u, manipulated=m, layout=None, sigma=None, force=None, sigma_f=None)
         if ok and where is not None:
             try:
                 obs = layouts.observation(u, m, *where) if layouts is not None else None

@@ -47,10 +47,13 @@ def registry_name(kind: str, model: str) -> str:
                          f"{sorted(REGISTRY_NAMES)}") from None
 
 
-def make_estimator(kind: str, roi, model: str, alpha: float, forget_half_life: float = 0.0):
+def make_estimator(kind: str, roi, model: str, alpha: float, forget_half_life: float = 0.0,
+                   force_weight: float = 1.0):
     """The core estimator ``kind`` ('output_error' or 'equation_error') of ``model`` ('diag', 'block' or
     'padding': output_error only; ``alpha`` is not used by it) for ``roi``, forgetting with
-    ``forget_half_life`` (observations; 0: never)."""
+    ``forget_half_life`` (observations; 0: never); ``force_weight``: the probe-force misfit's weight
+    (output_error with 'diag' / 'block', the estimators that fit forces;
+    :func:`cbc_ros.core.cbc.probe_force.force_factor`)."""
     h = forget_half_life
     if kind not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {kind!r}")
@@ -61,7 +64,7 @@ def make_estimator(kind: str, roi, model: str, alpha: float, forget_half_life: f
             raise ValueError(f"model 'padding' needs estimator 'output_error', got {kind!r}")
         return registry.make_estimator("oe_padding", roi, h)
     if kind == "output_error":
-        return registry.make_estimator(registry_name(kind, model), roi, h, alpha=alpha)
+        return registry.make_estimator(registry_name(kind, model), roi, h, alpha=alpha, force_weight=force_weight)
     return registry.make_estimator(registry_name(kind, model), roi, h)
 
 
