@@ -252,7 +252,7 @@ def replay_items(records, bounds=None, n_nodes=None, layouts=None) -> tuple:
         if ok and bounds is not None:
             try:
                 bounds.check_displacements(u)
-                if where is not None and where[3] is not None:
+                if where is not None and len(where) > 3 and where[3] is not None:
                     bounds.check_forces(where[3], "probe force")
             except ValueError:
                 ok = False
