@@ -88,7 +88,8 @@ def malformed(roi, c, probe_row, other_row):
         "sigma_f must be a positive finite number of newtons, got -0.5": at("sigma_f", probe_row, -0.5),
         "field 'sigma_f' must be one finite value at every manipulated point": at("sigma_f", probe_row, np.inf),
         f"point {other_row} is not manipulated but carries the force": at("fx", other_row, 0.3),
-        "field 'sigma_f' is given without the force fields": {k: v for k, v in c.items() if k not in ("fx", "fy", "fz")},
+        "field 'sigma_f' is given without the force fields":
+            {k: v for k, v in c.items() if k not in ("fx", "fy", "fz")},
         "beyond the plausibility bound": at("fz", probe_row, 2 * force_ceiling(roi)),
     }
 

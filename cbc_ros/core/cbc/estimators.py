@@ -51,7 +51,8 @@ class EquationErrorEstimator:
     model: 'diag' or 'block'; psd: keep every block PSD (recommended: the true C is PSD).  K is applied to
     the observed field, so every observation must give every ROI node's displacement (``partial`` false);
     per-point ``sigma`` weights each node's equations by 1 / sigma^2; probe forces are accepted and ignored
-    (:meth:`update`); forget_half_life: observations after which an observation's weight in M and Q halves (0: never; :func:`~cbc_ros.core.observations.stats.forget_factor`).
+    (:meth:`update`); forget_half_life: observations after which an observation's weight in M and Q halves
+    (0: never; :func:`~cbc_ros.core.observations.stats.forget_factor`).
     """
 
     partial = False

@@ -57,8 +57,8 @@ class Journal:
         """Append ``batch``; returns its last seq.  Items: ``(u (n, d), manipulated, stamp)``, or
         ``(u (q, d), manipulated, stamp, layout, sigma[, force, sigma_f])`` with ``layout`` None for the full
         field (u (n, d)), ``sigma`` None or (q,) m, ``force`` None or (k, d) N (rows in the order of
-        ``manipulated``) and ``sigma_f`` None or N.  ``durable``: fsynced before it returns; else written (in the OS, so a
-        signal or kill -9 of the process loses nothing) and fsynced by the next :meth:`sync`."""
+        ``manipulated``) and ``sigma_f`` None or N.  ``durable``: fsynced before it returns; else written (in
+        the OS, so a signal or kill -9 of the process loses nothing) and fsynced by the next :meth:`sync`."""
         with self._lock:
             return self._append(batch, durable)
 
@@ -141,9 +141,9 @@ class Journal:
     def read(self, n: int, d: int, after: int = 0):
         """Records newer than ``after`` for an ROI of ``n`` nodes in ``d`` D: ``(records, problem)``, records as
         ``(seq, u, manipulated, stamp, where)`` (``where``: None for a full field without sigma or force, else
-        ``(node, points, sigma, force, sigma_f)``), problem None or why reading stopped early.  ``seq`` becomes the largest of
-        ``after`` and the records' seqs, also when there is no journal file, so the next append continues
-        after the state file's ``journal_seq``."""
+        ``(node, points, sigma, force, sigma_f)``), problem None or why reading stopped early.  ``seq`` becomes
+        the largest of ``after`` and the records' seqs, also when there is no journal file, so the next append
+        continues after the state file's ``journal_seq``."""
         self.seq = max(self.seq, after)           # also without a file: new records come after ``after``
         persist.clean_stale(self.path)            # a drop's temporary file, left by a kill
         try:
