@@ -199,6 +199,15 @@ def test_the_scanner_senses_the_full_models_probe_reaction(h):
     assert 0 < err.max() < 6 * obs.sigma_f
 
 
+def test_the_sensor_reading_of_a_probe_that_does_not_move_is_an_exact_zero():
+    from cbc_ros.ros.runtime.scan import sensed_force
+    rng = np.random.default_rng(0)
+    force, sigma_f = sensed_force(np.zeros((1, 3)), 20.0, rng)
+    assert sigma_f is None and not force.any()
+    force, sigma_f = sensed_force(np.array([[0.0, 0.0, 2.0]]), 20.0, rng)
+    assert sigma_f == 0.1 and force.shape == (1, 3)
+
+
 def send(h, pub, est, msg):
     before = est.n_received
     pub.publish(msg)

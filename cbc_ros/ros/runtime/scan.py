@@ -7,8 +7,8 @@ the force sensor on the probe.  Plain functions, no Node (:mod:`cbc_ros.ros.node
 - :func:`observed`: the layout's view of the field with the displacement noise of NOTES item 8 (U(-a, a),
   a = max |u| over the observed points / snr; the probe and fixed nodes exact).
 - :func:`sensed_force`: the force sensor's reading with Gaussian noise per component, ``sigma_f = max|f| /
-  snr`` (:func:`~cbc_ros.core.scene.interactions.force_noise`), reported with it; without noise (snr 0) no
-  sigma_f.
+  snr`` (:func:`~cbc_ros.core.scene.interactions.force_noise`), reported with it; without noise (snr 0, or
+  a zero force) no sigma_f.
 """
 from __future__ import annotations
 
@@ -36,7 +36,7 @@ def observed(u_roi: np.ndarray, layout, known_rows, snr: float, rng) -> np.ndarr
 
 def sensed_force(reaction: np.ndarray, snr: float, rng) -> tuple:
     """``(force (p, d) N, sigma_f N or None)``: the sensor's reading of the probe ``reaction``, noisy when
-    ``snr`` > 0."""
-    if snr > 0:
+    ``snr`` > 0 and the reaction is not zero (a probe that does not move: no noise scale, the zero exact)."""
+    if snr > 0 and np.any(reaction):
         return force_noise(reaction, snr, rng)
     return np.asarray(reaction, float), None
