@@ -20,7 +20,8 @@ once, and its force answers err by tens of percent.  :class:`SeriesPaddingEstima
 Probe reaction forces (``Group.GF``, ``HF``, ``ff``: :mod:`cbc_ros.core.observations.stats`), when observed,
 add rows ``Phi Gh - H_f Gi`` per probe set, ``Phi = F0 - Psi (V0_a - V_a)`` the probe's reaction to unit
 probe fields (``F0 = K_mf X0 + K_mm``, ``Psi = K_mf Z_a S_aa^-1``; probe nodes outside the compliance's
-reach), with Jacobian ``-Psi T``; weighted by :func:`force_scale`.
+reach), with Jacobian ``-Psi T``; weighted by :func:`~.probe_force.force_factor` (the rule every estimator
+that fits forces shares).
 """
 from __future__ import annotations
 
@@ -37,6 +38,7 @@ from .compliance import CoupledCompliance
 from .fit_quality import fit_quality
 from .padding import label_key
 from .padding_fit import _CEIL, _FLOOR, _RTOL, PaddingEstimator
+from .probe_force import DEFAULT_FORCE_WEIGHT, force_factor, force_sums
 from .series import SeriesBase, compliance_map, rigid_basis, series_matrix
 
 log = logging.getLogger(__name__)
@@ -49,20 +51,14 @@ RTOL, ATOL = 1e-5, 1e-10   # the joint run's stopping rule (relative; absolute, 
 BASE_BOUND = 40.0    # |log| of the base's diagonal factors
 
 
-def force_scale(weighted: bool, norm: float, norm_force: float, force_weight: float) -> float:
-    """The factor on the squared force misfit: ``1 / norm`` (the displacements' own scale) when the forces
-    are weighted by their noise (``1 / sigma_f^2``, chi^2 units as sigma-weighted displacements), else the
-    relative ``force_weight / norm_force`` (the force misfit relative to the forces' sum of squares)."""
-    return 1.0 / norm if weighted else force_weight / max(norm_force, 1e-300)
-
-
 class SeriesPaddingEstimator(PaddingEstimator):
     """The package's default estimator (module docstring): :class:`PaddingEstimator` with a series floating
     base where the data need one.  force_weight: relative weight of the probe forces' misfit when the
     observations carry no sigma (0: forces ignored); base: False never tries the base (the paddings alone,
     with the forces and the quality report).  ``meta['selected']`` says which model was kept."""
 
-    def __init__(self, roi, thicknesses=None, force_weight: float = 1.0, base: bool = True, **kwargs):
+    def __init__(self, roi, thicknesses=None, force_weight: float = DEFAULT_FORCE_WEIGHT, base: bool = True,
+                 **kwargs):
         super().__init__(roi, **({} if thicknesses is None else {"thicknesses": thicknesses}), **kwargs)
         self.force_weight, self.base = float(force_weight), bool(base)
         self._with_base = False
@@ -163,7 +159,7 @@ class SeriesPaddingEstimator(PaddingEstimator):
                 self._rows.append(("u", s, 1.0 / np.sqrt(self._norm), B, La, Gh))
                 self._row_info.append((probe, const / self._norm, group.yy / self._norm))
                 self._offset += const / self._norm
-            with_force = [g for g in groups if getattr(g, "nf", 0)]
+            with_force = [g for g in groups if g.nf]
             if with_force:
                 forces.append((probe, s, with_force))
         self._add_force_rows(forces)
@@ -172,18 +168,17 @@ class SeriesPaddingEstimator(PaddingEstimator):
         return basis
 
     def _add_force_rows(self, forces) -> None:
-        if not forces or self.force_weight <= 0 and not all(g.sigma is not None for *_, gs in forces for g in gs):
+        """The probe-force rows (module docstring), weighted by :func:`~.probe_force.force_factor`."""
+        scale2 = force_factor(self._stats, self.force_weight) / self._norm
+        if not forces or scale2 == 0:
             return
-        weighted = all(g.sigma is not None for *_, gs in forces for g in gs)
-        norm_f = sum(g.ff for *_, gs in forces for g in gs)
-        w = force_scale(weighted, self._norm, norm_f, self.force_weight)
         K = self.roi.K
         for probe, s, groups in forces:
             free, m, Za, X0, a, j, Dm, Sinv, q, V0 = self._geometry(probe)
             if np.abs(self._P[:, m]).max() > 0:                         # the compliance acts at the probe
                 self._forces_skipped.append(list(probe))
                 continue
-            G, Hf, ff = (sum(getattr(g, name) for g in groups) for name in ("GF", "HF", "ff"))
+            G, Hf, ff = force_sums(groups)
             Kmf = K[m][:, free]
             Psi = np.asarray(Kmf @ Za) @ Sinv
             F0 = np.asarray(Kmf @ X0) + K[m][:, m].toarray()
@@ -191,9 +186,9 @@ class SeriesPaddingEstimator(PaddingEstimator):
             keep = lam > 1e-12 * max(lam.max(), 1e-300)
             Gh, Gi = U[:, keep] * np.sqrt(lam[keep]), U[:, keep] / np.sqrt(lam[keep])
             HGi = Hf @ Gi
-            const = w * (float(ff) - float(np.sum(HGi * HGi)))
-            self._rows.append(("f", s, np.sqrt(w), Psi, F0, Gh, HGi))
-            self._row_info.append((probe, const, w * float(ff)))
+            const = scale2 * (ff - float(np.sum(HGi * HGi)))
+            self._rows.append(("f", s, np.sqrt(scale2), Psi, F0, Gh, HGi))
+            self._row_info.append((probe, const, scale2 * ff))
             self._offset += const
 
     def _loss(self, x) -> float:
