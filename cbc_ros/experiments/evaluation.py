@@ -16,7 +16,8 @@ import numpy as np
 
 from cbc_ros.core.cbc.registry import make_estimator
 from cbc_ros.core.cbc.roi import RoiSolver, delta
-from cbc_ros.core.scene.interactions import NEEDLE_TIP_DISPLACEMENT, add_noise, needle_load, palpation_directions
+from cbc_ros.core.scene.interactions import (NEEDLE_TIP_DISPLACEMENT, add_noise, force_noise, needle_load,
+                                             palpation_directions)
 from . import probes as ia
 
 log = logging.getLogger(__name__)
@@ -82,15 +83,37 @@ def scaled_needle(exp, entry, tip, n_nodes: int = 8, tip_displacement: float = N
 
 
 def fit(exp, name: str, observations, snr=None, rng=None, noise: str = "max"):
-    """An estimator ``name`` fed every observation ``(node, D, U)``, with noise
-    (:func:`~cbc_ros.core.scene.interactions.add_noise`, ``noise`` its mode) when snr is given.  Returns the
-    estimated Compliance."""
+    """An estimator ``name`` fed every observation ``(node, D, U)`` or ``(node, D, U, R)`` with the probe's
+    reaction forces R (q, 1, d) (a force sensor on the probe), with noise when snr is given
+    (:func:`~cbc_ros.core.scene.interactions.add_noise`, ``noise`` its mode; with forces,
+    :func:`~cbc_ros.core.scene.interactions.force_noise`, and the observations carry both noise levels, as
+    a sensor's would, so that forces and displacements weigh by their noise).  Returns the estimated
+    Compliance."""
     est = make_estimator(name, exp.roi)
-    for node, _, U in observations:
+    for node, _, U, *rest in observations:
         known = np.append(exp.roi.fixed, node)
-        for u in U:
-            est.update(u if snr is None else add_noise(u, known, snr, rng, noise), [node])
+        for k, u in enumerate(U):
+            kw = {}
+            if rest and snr is None:
+                kw["force"] = rest[0][k]
+            elif rest:                      # a force sensor: both noise levels known, chi^2 weighting
+                kw["force"], kw["sigma_f"] = force_noise(rest[0][k], snr, rng)
+                kw["sigma"] = noise_sigma(u, snr, noise)
+            est.update(u if snr is None else add_noise(u, known, snr, rng, noise), [node], **kw)
     return est.estimate()
+
+
+def noise_sigma(u: np.ndarray, snr: float, mode: str = "max") -> np.ndarray:
+    """Per node, the standard deviation of one component of :func:`add_noise`'s noise (U(-a, a): a / sqrt 3);
+    mode 'node' floors it at 1e-6 of the largest (a node at rest has no noise but needs a finite weight)."""
+    norms = np.linalg.norm(u, axis=1)
+    if mode == "max":
+        a = np.full(len(u), norms.max() / snr)
+    elif mode == "rms":
+        a = np.full(len(u), np.sqrt(3.0) * np.sqrt(np.mean(u * u)) / snr)
+    else:
+        a = np.maximum(norms, 1e-6 * norms.max()) / snr
+    return a / np.sqrt(3.0)
 
 
 def palpation_error(solver: RoiSolver, evaluation, d0: float) -> float:

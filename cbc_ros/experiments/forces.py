@@ -3,7 +3,8 @@
 ``python -m cbc_ros.experiments forces --out DIR`` writes ``forces.json/.md/.png``.  Per scene, the same
 protocol: six probe sites spread over the probe surface by farthest-point sampling (from the node nearest
 its centroid); palpations at the first three (3 directions in 2D, 9 in 3D, magnitude d0) are observed, noise-free
-and at SNR 20 (NOTES item 8, ``--trials`` draws); the evaluation is
+and at SNR 20 (NOTES item 8, ``--trials`` draws), by displacements only and, for :data:`FORCE_ESTIMATORS`,
+with the probe's reaction force too (a force sensor on the probe, noise at the same SNR); the evaluation is
 
 - palpation: the paper's delta (% of d0) at the other three sites, the same directions;
 - skin force: a force along each frame axis at each of the other three sites, and
@@ -25,6 +26,7 @@ from . import probes as ia
 from .evaluation import fit, noise_rng
 
 FORCE_N = 1e-3
+FORCE_ESTIMATORS = ("oe_padding", "oe_block")      # estimators also run with force-sensed palpations
 
 
 def spread_sites(points: np.ndarray, candidates: np.ndarray, k: int) -> list:
@@ -60,7 +62,7 @@ def truth(exp) -> dict:
     roi, d = exp.roi, exp.dim
     sites = spread_sites(roi.mesh.points, exp.probe_surface, 6)
     D = exp.d0 * palpation_directions(d, ia.OBS_DIRECTIONS[d])
-    obs = [(n, D, exp.palpate([n], D[:, None, :])) for n in sites[:3]]
+    obs = [(n, D, *exp.palpate([n], D[:, None, :], reactions=True)) for n in sites[:3]]
     held = [(n, D, exp.palpate([n], D[:, None, :])) for n in sites[3:]]
     axes = np.eye(d)
     queries = {}
@@ -89,22 +91,26 @@ def errors(exp, T, solver: RoiSolver) -> dict:
     return out
 
 
-def run(exp, estimators, snr: float = 20.0, trials: int = 3, seed: int = 0) -> dict:
-    """Rows per model: noise-free and SNR ``snr`` (mean over ``trials`` draws) errors."""
+def run(exp, estimators, snr: float = 20.0, trials: int = 3, seed: int = 0, with_force=FORCE_ESTIMATORS) -> dict:
+    """Rows per model: noise-free and SNR ``snr`` (mean over ``trials`` draws) errors; the estimators in
+    ``with_force`` also with force-sensed palpations (the probe's reaction, at the same SNR)."""
     T = truth(exp)
     rows = {"exact C": {"noise-free": errors(exp, T, RoiSolver(exp.roi, exact_compliance_matrix(exp.scene)))}}
     for name, kw in exp.baselines.items():
         rows[name] = {"noise-free": errors(exp, T, RoiSolver(exp.roi, **kw))}
-    for name in estimators:
+    plain = [(node, D, U) for node, D, U, _ in T["obs"]]
+    cases = [(name, name, plain) for name in estimators]
+    cases += [(f"{name} + probe force", name, T["obs"]) for name in estimators if name in with_force]
+    for label, name, obs in cases:
         try:
-            comp = fit(exp, name, T["obs"])
+            comp = fit(exp, name, obs)
             row = {"noise-free": errors(exp, T, RoiSolver(exp.roi, comp)), "selected": comp.meta.get("selected")}
-            draws = [errors(exp, T, RoiSolver(exp.roi, fit(exp, name, T["obs"], snr, noise_rng(seed, exp.name, t))))
+            draws = [errors(exp, T, RoiSolver(exp.roi, fit(exp, name, obs, snr, noise_rng(seed, exp.name, t))))
                      for t in range(trials)]
             row[f"SNR {snr:g}"] = {k: float(np.mean([d[k] for d in draws])) for k in draws[0]}
         except ValueError as exc:                      # an estimator that cannot fit these observations
             row = {"error": f"{type(exc).__name__}: {exc}"}
-        rows[name] = row
+        rows[label] = row
     meta = {"sites": T["sites"], "interior_sites": interior_sites(exp.roi), "d0_m": exp.d0, **exp.meta}
     return {"scene": exp.name, "meta": meta, "rows": rows}
 

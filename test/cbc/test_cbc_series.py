@@ -197,3 +197,59 @@ def test_weak_force_answers_are_flagged_on_a_noisy_slender_fit_and_not_on_a_comp
     _, comp_b, q_b = noisy_fit(block, top_skin(block.roi, [(1 / 3, 1 / 3), (2 / 3, 1 / 6), (1 / 6, 2 / 3)]),
                                3e-4, 20)
     assert comp_b.meta["selected"] == "padding" and not q_b["weak_force"] and not q_b["model_off"]
+
+
+def test_jacobian_with_probe_force_rows_matches_finite_differences(slender):
+    sc, probes, _ = slender
+    est = make_estimator("oe_padding", sc.roi)
+    truth = RoiSolver(sc.roi, exact_compliance_matrix(sc))
+    for node in probes[:2]:
+        U = truth.solve(nodes=[node], values=1e-3 * np.eye(3)[:, None, :])
+        for u in U:
+            est.update(u, [node], force=probe_reaction(sc, truth, node, u))
+    est._prepare()
+    assert sum(r[0] == "f" for r in est._rows) == 2
+    rng = np.random.default_rng(3)
+    est._with_base, est._last = True, None
+    x = np.concatenate([rng.uniform(0.05, 0.3, len(est.basis.labels)), 0.2 * rng.standard_normal(est._base.size)])
+    _, J = est._evaluate(x, True)
+    Jn = np.zeros_like(J)
+    for i in range(x.size):
+        e = np.zeros_like(x)
+        e[i] = 1e-6 * max(abs(x[i]), 1e-2)
+        Jn[:, i] = (est._evaluate(x + e, False)[0] - est._evaluate(x - e, False)[0]) / (2 * e[i])
+    assert np.abs(J - Jn).max() <= 1e-5 * np.abs(Jn).max()
+
+
+def probe_reaction(scene, truth, node, u):
+    """The exact model's reaction (1, d) at probe ``node`` for the field ``u`` it drives: ``((K + C) u)_m``
+    (the condensation is exact, so this is the full body's reaction)."""
+    A = scene.roi.K + exact_compliance_matrix(scene)
+    d = scene.dim
+    return (A @ u.ravel())[node * d:(node + 1) * d][None]
+
+
+def test_the_probe_force_pins_the_soft_global_modes_when_displacements_are_noisy(slender):
+    """At SNR 20 the displacements leave the force answers weakly determined; a measured probe force
+    (SNR 20 too) brings the force error down."""
+    sc, probes, sites = slender
+    truth = RoiSolver(sc.roi, exact_compliance_matrix(sc))
+    rng = np.random.default_rng(7)
+    D = 1e-3 * palpation_directions(3, (3, 3))
+    errs = {}
+    for with_force in (False, True):
+        est = make_estimator("oe_padding", sc.roi)
+        draws = np.random.default_rng(7)
+        for node in probes:
+            for u in truth.solve(nodes=[node], values=D[:, None, :]):
+                s = np.linalg.norm(u, axis=1).max() / 20
+                noisy = u + s * draws.standard_normal(u.shape)
+                noisy[node] = u[node]
+                kw = {}
+                if with_force:
+                    f = probe_reaction(sc, truth, node, u)
+                    sf = np.abs(f).max() / 20
+                    kw = {"force": f + sf * draws.standard_normal(f.shape), "sigma_f": sf}
+                est.update(noisy, [node], sigma=np.full(len(u), s), **kw)
+        errs[with_force] = force_error(sc, truth, est.estimate(), sites)
+    assert rng is not None and errs[True] < errs[False]

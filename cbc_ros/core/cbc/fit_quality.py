@@ -85,7 +85,7 @@ def _leave_one_probe_out(est, x) -> list:
     """Per probe: refit without its rows, predict them (module docstring)."""
     rows, infos, offset = est._rows, est._row_info, est._offset
     k = len(est._mats)
-    lower, upper = est._bounds(k, max(1e6, 100.0 * float(x[:k].max())))
+    lower, upper = est._bounds(k, est.ceiling())
     preds = []
     try:
         for probe in sorted({info[0] for info in infos}):

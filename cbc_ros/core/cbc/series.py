@@ -28,7 +28,8 @@ from ..fem.mesh import rigid_modes
 from ..linalg.solve import node_dofs
 from .compliance import CoupledCompliance
 
-EPS = 1e-9          # K_b = kappa (L L^T + EPS I): the base is never entirely free
+EPS = 1e-6          # K_b = kappa (L L^T + EPS I): the base is never free (a held ROI: RoiSolver needs its rigid
+                    # modes resisted), 1e-6 of the padding's mean rigid-mode stiffness at least
 
 
 def n_rigid(dim: int) -> int:

@@ -49,6 +49,8 @@ SELECT = 0.3         # keep the base only if its loss is at most this times the 
 GIVE_UP = 5.0        # end the joint run when the gap to SELECT x the padding's loss exceeds this many last decreases
 RTOL, ATOL = 1e-5, 1e-10   # the joint run's stopping rule (relative; absolute, in units of the normalised loss)
 BASE_BOUND = 40.0    # |log| of the base's diagonal factors
+SERIES_CEIL = 1e2    # largest modulus with the base, in units of the ROI's mean E: a base makes bone-stiff paddings
+                     # unnecessary, and the padding's ceiling (1e6) holds a local minimum with moduli at it
 
 
 class SeriesPaddingEstimator(PaddingEstimator):
@@ -203,6 +205,10 @@ class SeriesPaddingEstimator(PaddingEstimator):
         upper = np.concatenate([np.full(k, ceil), np.where(diag, BASE_BOUND, np.inf)])
         return lower, upper
 
+    def ceiling(self) -> float:
+        """The largest modulus (units of the ROI's mean E) of the model last fitted."""
+        return SERIES_CEIL if self._with_base else _CEIL
+
     def _fit_padding(self):
         """Today's padding fit through these rows: ``(theta, loss, iterations, converged)``."""
         self._with_base, self._last = False, None
@@ -220,11 +226,39 @@ class SeriesPaddingEstimator(PaddingEstimator):
         out = []
         for s in SCAN:
             try:
-                x = np.concatenate([s * theta, self._base.params_of(A * s / (s - 1.0))])
+                x = np.concatenate([np.minimum(s * theta, SERIES_CEIL), self._base.params_of(A * s / (s - 1.0))])
             except np.linalg.LinAlgError:
                 return []
             out.append((self._loss(x), s, x))
         return sorted(out, key=lambda c: c[0])
+
+    def _series_starts(self, theta, loss_pad):
+        """Starts of the joint fit and whether the gate closed: the best scan point when it passes the gate
+        (module docstring, step 3); with probe-force rows also the series fit of the displacements alone
+        (the scan from a padding fitted to forces too can be flat: its moduli go stiff to match the probe),
+        when that passes the gate on the displacements."""
+        self._extra_iterations = 0
+        scan = self._scan(theta)
+        starts = [scan[0][2]] if scan and scan[0][0] <= SCAN_GATE * loss_pad else []
+        if any(r[0] == "f" for r in self._rows):
+            rows, info, offset = self._rows, self._row_info, self._offset
+            keep = [i for i, r in enumerate(rows) if r[0] == "u"]
+            self._rows, self._row_info = [rows[i] for i in keep], [info[i] for i in keep]
+            self._offset = sum(info[i][1] for i in keep)
+            try:
+                th_u, loss_u, it, _ = self._fit_padding()
+                scan_u = self._scan(th_u)
+                if scan_u and scan_u[0][0] <= SCAN_GATE * loss_u:
+                    lower, upper = self._bounds(self._k(), SERIES_CEIL)
+                    xu, it_u, _ = geodesic_gauss_newton(self._evaluate, scan_u[0][2], lower, upper, RTOL,
+                                                        self.max_iter, self._offset, ATOL,
+                                                        geodesic_below=SELECT * loss_u)
+                    starts.append(xu)
+                    it += it_u
+                self._extra_iterations = it
+            finally:
+                self._rows, self._row_info, self._offset, self._last = rows, info, offset, None
+        return starts, not starts
 
     def estimate(self) -> CoupledCompliance:
         """Fit (module docstring); raises ValueError with no probe observation."""
@@ -234,16 +268,18 @@ class SeriesPaddingEstimator(PaddingEstimator):
         basis = self._prepare()
         k = self._k()
         theta, loss_pad, iterations, converged = self._fit_padding()
-        scan = self._scan(theta) if self.base else []
-        x, loss, selected, gate_closed = theta, loss_pad, "padding", not scan or scan[0][0] > SCAN_GATE * loss_pad
-        if not gate_closed:
+        starts, gate_closed = self._series_starts(theta, loss_pad) if self.base else ([], True)
+        x, loss, selected = theta, loss_pad, "padding"
+        if starts:
             target = SELECT * loss_pad
-            lower, upper = self._bounds(k, max(_CEIL, SCAN[-1] * float(theta.max())))
+            self._with_base, self._last = True, None
+            start = min(starts, key=self._loss)
+            lower, upper = self._bounds(k, SERIES_CEIL)
             xs, it, ok = geodesic_gauss_newton(
-                self._evaluate, scan[0][2], lower, upper, RTOL, self.max_iter, self._offset, ATOL,
+                self._evaluate, start, lower, upper, RTOL, self.max_iter, self._offset, ATOL,
                 give_up=lambda i, f, fp: i >= 3 and f > target and f - target > GIVE_UP * (fp - f),
                 geodesic_below=target)
-            iterations += it
+            iterations += it + self._extra_iterations
             loss_s = self._loss(xs)
             if loss_s <= target:
                 x, loss, selected, converged = xs, loss_s, "series", ok
