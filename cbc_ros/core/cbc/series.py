@@ -97,8 +97,9 @@ class SeriesBase:
         return out
 
     def params_of(self, Kb: np.ndarray) -> np.ndarray:
-        """The parameters whose ``K_b`` is ``Kb`` (the inverse of :meth:`stiffness`, eps ignored)."""
-        L = np.linalg.cholesky(0.5 * (Kb + Kb.T) / self.kappa)
+        """The parameters whose ``K_b`` is ``Kb`` (the inverse of :meth:`stiffness`; LinAlgError unless
+        ``Kb / kappa - EPS I`` is positive definite)."""
+        L = np.linalg.cholesky(0.5 * (Kb + Kb.T) / self.kappa - EPS * np.eye(self.nr))
         dg = np.diag(L).copy()
         L = L / dg[:, None]
         L[np.diag_indices(self.nr)] = np.log(dg)
