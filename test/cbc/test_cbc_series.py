@@ -84,6 +84,17 @@ def test_series_law_limits_and_psd():
     assert np.allclose(base.params_of(base.stiffness(l)[1]), l, atol=1e-6)
 
 
+def check_jacobian(est, x):
+    """The fit's analytic Jacobian at x against central differences."""
+    _, J = est._evaluate(x, True)
+    Jn = np.zeros_like(J)
+    for i in range(x.size):
+        e = np.zeros_like(x)
+        e[i] = 1e-6 * max(abs(x[i]), 1e-2)
+        Jn[:, i] = (est._evaluate(x + e, False)[0] - est._evaluate(x - e, False)[0]) / (2 * e[i])
+    assert np.abs(J - Jn).max() <= 1e-5 * np.abs(Jn).max()
+
+
 def test_jacobian_matches_finite_differences(slender):
     sc, probes, _ = slender
     est = make_estimator("oe_padding", sc.roi)
@@ -96,13 +107,7 @@ def test_jacobian_matches_finite_differences(slender):
         x = rng.uniform(0.05, 0.3, k)
         if with_base:
             x = np.concatenate([x, 0.2 * rng.standard_normal(est._base.size)])
-        _, J = est._evaluate(x, True)
-        Jn = np.zeros_like(J)
-        for i in range(x.size):
-            e = np.zeros_like(x)
-            e[i] = 1e-6 * max(abs(x[i]), 1e-2)
-            Jn[:, i] = (est._evaluate(x + e, False)[0] - est._evaluate(x - e, False)[0]) / (2 * e[i])
-        assert np.abs(J - Jn).max() <= 1e-5 * np.abs(Jn).max()
+        check_jacobian(est, x)
 
 
 def test_slender_body_gets_the_base_and_its_force_answers(slender):
@@ -212,13 +217,7 @@ def test_jacobian_with_probe_force_rows_matches_finite_differences(slender):
     rng = np.random.default_rng(3)
     est._with_base, est._last = True, None
     x = np.concatenate([rng.uniform(0.05, 0.3, len(est.basis.labels)), 0.2 * rng.standard_normal(est._base.size)])
-    _, J = est._evaluate(x, True)
-    Jn = np.zeros_like(J)
-    for i in range(x.size):
-        e = np.zeros_like(x)
-        e[i] = 1e-6 * max(abs(x[i]), 1e-2)
-        Jn[:, i] = (est._evaluate(x + e, False)[0] - est._evaluate(x - e, False)[0]) / (2 * e[i])
-    assert np.abs(J - Jn).max() <= 1e-5 * np.abs(Jn).max()
+    check_jacobian(est, x)
 
 
 def probe_reaction(scene, truth, node, u):

@@ -25,12 +25,8 @@ def bounded_gauss_newton(evaluate, x, lower, upper, rtol: float, max_iter: int, 
     r, J = evaluate(x, True)
     f, mu = float(r @ r), 1e-3
     for it in range(1, max_iter + 1):
-        D = np.sqrt(np.maximum(np.einsum("ij,ij->j", J, J), 1e-300))
         while True:
-            A = np.vstack([J, np.sqrt(mu) * np.diag(D)])
-            b = np.concatenate([-r, np.zeros(len(x))])
-            step = so.lsq_linear(A, b, bounds=(lower - x, upper - x), method="bvls").x
-            trial = np.clip(x + step, lower, upper)
+            _, trial = damped_step(J, r, x, lower, upper, mu)
             r_new, _ = evaluate(trial, False)
             f_new = float(r_new @ r_new)
             if f_new <= f or mu > 1e12:
@@ -49,6 +45,15 @@ def bounded_gauss_newton(evaluate, x, lower, upper, rtol: float, max_iter: int, 
     return x, max_iter, False
 
 
+def damped_step(J, r, x, lower, upper, mu: float):
+    """``(A, x + s)``: the bounded Levenberg-Marquardt step ``min |J s + r|^2 + mu |D s|^2`` within the bounds
+    (D the Jacobian's column norms), by bounded-variable least squares on the stacked system A."""
+    D = np.sqrt(np.maximum(np.einsum("ij,ij->j", J, J), 1e-300))
+    A = np.vstack([J, np.sqrt(mu) * np.diag(D)])
+    b = np.concatenate([-r, np.zeros(len(x))])
+    return A, np.clip(x + so.lsq_linear(A, b, bounds=(lower - x, upper - x), method="bvls").x, lower, upper)
+
+
 def geodesic_gauss_newton(evaluate, x, lower, upper, rtol: float, max_iter: int, offset: float = 0.0,
                           atol: float = 0.0, give_up=None, geodesic_below: float = np.inf):
     """:func:`bounded_gauss_newton` for curved valleys: once ``|r|^2 + offset <= geodesic_below`` each step
@@ -63,11 +68,8 @@ def geodesic_gauss_newton(evaluate, x, lower, upper, rtol: float, max_iter: int,
     r, J = evaluate(x, True)
     f, mu = float(r @ r), 1e-3
     for it in range(1, max_iter + 1):
-        D = np.sqrt(np.maximum(np.einsum("ij,ij->j", J, J), 1e-300))
         while True:
-            A = np.vstack([J, np.sqrt(mu) * np.diag(D)])
-            b = np.concatenate([-r, np.zeros(len(x))])
-            trial = np.clip(x + so.lsq_linear(A, b, bounds=(lower - x, upper - x), method="bvls").x, lower, upper)
+            A, trial = damped_step(J, r, x, lower, upper, mu)
             f_new = float(np.sum(evaluate(trial, False)[0] ** 2))
             if f + offset <= geodesic_below:
                 trial, f_new = _accelerated(evaluate, x, r, J, A, trial, f_new, lower, upper)
