@@ -8,7 +8,7 @@ once, and its force answers err by tens of percent.  :class:`SeriesPaddingEstima
    iterations: on compact bodies the answer is the padding's);
 2. scans one factor s (:data:`SCAN`): moduli ``s theta_pad`` on the base ``K_b = A s / (s - 1)``, ``A = R^T
    C_pad R``, which keeps the padding's rigid-mode stiffness and makes the local response s times stiffer
-   (one residual each);
+   (one residual each; the scan stops when the loss rises before any point passes the gate);
 3. keeps the padding when every scan point's loss exceeds :data:`SCAN_GATE` times the padding's (a stiffer
    local response at the same global one only makes a compact body's fit worse);
 4. else fits moduli and base jointly from the best scan point (Gauss-Newton with geodesic acceleration once
@@ -218,9 +218,10 @@ class SeriesPaddingEstimator(PaddingEstimator):
                                              self._offset)
         return theta, self._loss(theta), it, ok
 
-    def _scan(self, theta):
+    def _scan(self, theta, gate: float):
         """``[(loss, s, x)]`` of the scan points, best first (empty when the padding's rigid-mode stiffness is
-        singular: nothing to scan from)."""
+        singular: nothing to scan from).  The scan stops once the loss rises while no point is below ``gate``
+        (a compact body: the loss grows with the local stiffening; one residual each spared)."""
         A = self._base.R.T @ self._model(theta)[0] @ self._base.R
         self._with_base, self._last = True, None
         out = []
@@ -230,6 +231,8 @@ class SeriesPaddingEstimator(PaddingEstimator):
             except np.linalg.LinAlgError:
                 return []
             out.append((self._loss(x), s, x))
+            if len(out) > 1 and out[-1][0] > out[-2][0] and min(c[0] for c in out) > gate:
+                break
         return sorted(out, key=lambda c: c[0])
 
     def _series_starts(self, theta, loss_pad):
@@ -238,7 +241,7 @@ class SeriesPaddingEstimator(PaddingEstimator):
         (the scan from a padding fitted to forces too can be flat: its moduli go stiff to match the probe),
         when that passes the gate on the displacements."""
         self._extra_iterations = 0
-        scan = self._scan(theta)
+        scan = self._scan(theta, SCAN_GATE * loss_pad)
         starts = [scan[0][2]] if scan and scan[0][0] <= SCAN_GATE * loss_pad else []
         if any(r[0] == "f" for r in self._rows):
             rows, info, offset = self._rows, self._row_info, self._offset
@@ -247,7 +250,7 @@ class SeriesPaddingEstimator(PaddingEstimator):
             self._offset = sum(info[i][1] for i in keep)
             try:
                 th_u, loss_u, it, _ = self._fit_padding()
-                scan_u = self._scan(th_u)
+                scan_u = self._scan(th_u, SCAN_GATE * loss_u)
                 if scan_u and scan_u[0][0] <= SCAN_GATE * loss_u:
                     lower, upper = self._bounds(self._k(), SERIES_CEIL)
                     xu, it_u, _ = geodesic_gauss_newton(self._evaluate, scan_u[0][2], lower, upper, RTOL,
