@@ -11,8 +11,11 @@
   unseen palpations do.
 - ``force_spread``: unit forces along the frame axes at each observed probe node; the 1-sigma spread of the
   predicted field (RMS nodal standard deviation / largest nodal displacement) under the parameter
-  covariance ``s^2 (J^T J + s^2 P^-1)^-1`` (J the fit's Jacobian at the optimum, ``s^2 = loss / n`` the
-  residual variance per informative component, P a weak prior: moduli +-100 %, base log-parameters +-1).
+  covariance ``s^2 (J^T J + s^2 P^-1)^-1`` (J the fit's Jacobian at the optimum, ``s^2 = max(loss,
+  RESOLUTION^2) / n`` the residual variance per informative component, floored so that models explaining
+  the data to within :data:`RESOLUTION` (1 %) count as indistinguishable: a perfect noise-free fit whose
+  force answers the palpations do not determine is flagged too; P a weak prior: moduli +-100 %, base
+  log-parameters +-1).
   ``weak_force``: the largest spread above :data:`WEAK_FORCE` (the data do not determine force answers).
 
 Cost: one Jacobian, one ROI factorisation and one batched solve (3 d columns per probe), plus one warm-started
@@ -29,6 +32,7 @@ from .roi import RoiSolver
 
 MODEL_OFF = 0.1      # excess relative residual above which the model is said not to explain the data
 WEAK_FORCE = 0.05    # relative 1-sigma spread of force answers above which they are said weakly determined
+RESOLUTION = 0.01    # relative residual below which two models are not told apart (the covariance's floor)
 
 
 def fit_quality(est, comp, lopo: bool = True) -> dict:
@@ -43,7 +47,7 @@ def fit_quality(est, comp, lopo: bool = True) -> dict:
     noise = (n_inf - x.size) / est._norm if groups and all(g.sigma is not None for g in groups) else 0.0
     out = {"rel_residual": float(np.sqrt(max(loss, 0.0))), "rel_residual_excess": float(np.sqrt(max(loss - noise, 0.0)))}
     out["model_off"] = bool(out["rel_residual_excess"] > MODEL_OFF)
-    spread = _force_spread(est, comp, x, J, max(loss, 1e-300) / max(n_inf, 1))
+    spread = _force_spread(est, comp, x, J, max(loss, RESOLUTION ** 2) / max(n_inf, 1))
     out.update(force_spread=spread.tolist(), force_spread_max=float(spread.max(initial=0.0)),
                weak_force=bool(spread.max(initial=0.0) > WEAK_FORCE))
     if lopo:
