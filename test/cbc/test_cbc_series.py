@@ -252,3 +252,25 @@ def test_the_probe_force_pins_the_soft_global_modes_when_displacements_are_noisy
                 est.update(noisy, [node], sigma=np.full(len(u), s), **kw)
         errs[with_force] = force_error(sc, truth, est.estimate(), sites)
     assert rng is not None and errs[True] < errs[False]
+
+
+def test_weak_force_answers_are_flagged_noise_free_where_clustered_probes_leave_them_open():
+    """The shipped stalk observed at Table I's three clustered top probes: the series fit explains the
+    palpations to round-off, yet its force answers err by tens of percent there (the probes do not pin the
+    stalk's bending); the report flags them.  Spread probes on the same body pin them and are not flagged."""
+    from cbc_ros.experiments import forces, scenes
+    from cbc_ros.experiments.evaluation import observations
+    exp = scenes.stalk()
+    T = forces.truth(exp)
+    spread = [(n, D, U) for n, D, U, _ in T["obs"]]
+    reports, errors = [], []
+    for obs in (observations(exp), spread):
+        est = make_estimator("oe_padding", exp.roi)
+        for node, _, U in obs:
+            for u in U:
+                est.update(u, [node])
+        comp = est.estimate()
+        reports.append(est.quality(comp, lopo=False))
+        errors.append(forces.errors(exp, T, RoiSolver(exp.roi, comp))["skin_force_pct"])
+    assert reports[0]["weak_force"] and errors[0] > 5 and not reports[0]["model_off"]
+    assert not reports[1]["weak_force"] and errors[1] < 5
