@@ -391,7 +391,7 @@ def test_single_observation(name):
     check_estimate(c)
     err = delta(checked_solve(sc.roi, c, probe, G), u, D0)
     free = delta(checked_solve(sc.roi, None, probe, G), u, D0)
-    assert err < FIT_BAR[name == "oe_padding"] * free, "one observation already beats a free interface on it"
+    assert err < FIT_BAR[name.startswith("oe_padding")] * free, "one observation already beats a free interface on it"
     record(f"{name}: a single observation", "PSD, solves",
            f"delta {100 * err:.2f} % on it (free interface {100 * free:.1f} %); "
            f"{len(c.meta['rank_deficient_nodes'])} rank-deficient nodes reported")
@@ -494,7 +494,7 @@ def test_noise_down_to_snr_1(name):
         check_estimate(c)
         errs.append(delta(checked_solve(sc.roi, c, *query), truth, np.linalg.norm(query[1])))
     free = delta(checked_solve(sc.roi, None, *query), truth, np.linalg.norm(query[1]))
-    assert errs[0] < HELD_OUT_BAR[name == "oe_padding"] * free, \
+    assert errs[0] < HELD_OUT_BAR[name.startswith("oe_padding")] * free, \
         "noise-free: the estimate beats a free interface on a held-out probe"
     record(f"{name}: noise, SNR inf / 100 / 10 / 1", "PSD, solves",
            "held-out delta " + " / ".join(f"{100 * e:.1f}" for e in errs) + f" % (free interface {100 * free:.1f} %)")

@@ -26,7 +26,6 @@ that fits forces shares).
 from __future__ import annotations
 
 import logging
-import time
 
 import numpy as np
 import scipy.linalg as sla
@@ -267,7 +266,6 @@ class SeriesPaddingEstimator(PaddingEstimator):
         """Fit (module docstring); raises ValueError with no probe observation."""
         if not self._stats.groups:
             raise ValueError("the padding estimator needs at least one observation with manipulated nodes")
-        t0 = time.perf_counter()
         basis = self._prepare()
         k = self._k()
         theta, loss_pad, iterations, converged = self._fit_padding()
@@ -291,7 +289,7 @@ class SeriesPaddingEstimator(PaddingEstimator):
         weights = self._E * x[:k]
         meta = {"estimator": "padding", "selected": selected, "n_observations": self.n_observations,
                 "iterations": iterations, "converged": converged, "loss": loss, "loss_padding": loss_pad,
-                "scan_gate_closed": gate_closed, "fit_s": time.perf_counter() - t0,
+                "scan_gate_closed": gate_closed,
                 "weights_Pa": {label_key(lb): float(w) for lb, w in zip(basis.labels, weights)},
                 "force_rows": sum(1 for r in self._rows if r[0] == "f"), "rank_deficient_nodes": []}
         if self._forces_skipped:
