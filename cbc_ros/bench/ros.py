@@ -18,6 +18,7 @@ with the scene's parameter file, and a bare rclpy echo node (a small python subp
   s; per topic sent / received / answered / rejected / lost (as the nodes count it) / unaccounted.
 Writes ``ros.json`` to --out and prints a markdown table.  Every process is stopped with SIGINT.
 ``--scenario queries``: contact-only queries at 1 kHz per server executor instead (:mod:`.ros_queries`).
+``--scenario budget``: the largest rates each node sustains with nothing lost, searched (:mod:`.ros_budget`).
 """
 from __future__ import annotations
 
@@ -30,26 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .ros_rig import ECHO, ROOT, Procs, Prober, ros_env, round_trip, sequential, spin_until, stats_ms, sustained
-
-
-def load_scene(params_file: Path):
-    """The scene, the parameters and the scanner's palpation fields (ROI displacements, probe node)."""
-    from cbc_ros.core.scene.interactions import distinct_directions
-    from cbc_ros.core.scene.config import scene_from_config
-    from cbc_ros.core.linalg.solve import LinearSolver, node_dofs
-    from cbc_ros.ros.runtime.params import read_params_file, scene_config
-    from cbc_ros.ros.nodes.scanner_node import probe_nodes
-    p = read_params_file(params_file)
-    scene = scene_from_config(scene_config(p))
-    solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, scene.dim), points=scene.full.points)
-    fields = []
-    for probe in probe_nodes(scene, p["palpation_points"]):
-        for direction in distinct_directions(scene.dim, p["palpation_grid"]):     # as the scanner scans
-            value = p["palpation_magnitude"] * direction
-            u = solver.solve(extra_dofs=node_dofs([probe], scene.dim), extra_values=value)[0]
-            fields.append((u.reshape(-1, scene.dim)[scene.sub.node_map], int(scene.sub.full_to_sub[probe])))
-    return scene, p, fields
+from .ros_rig import (ECHO, ROOT, Procs, Prober, load_scene, ros_env, round_trip, sequential, spin_until, stats_ms,
+                      sustained)
 
 
 def estimator_in_process(scene, p, fields, count=200, fits=5) -> dict:
@@ -253,7 +236,8 @@ def main(argv=None) -> int:
     """Command-line entry: run the benchmark, print the table, write ros.json to --out."""
     parser = argparse.ArgumentParser(prog="python -m cbc_ros.bench ros", description=__doc__.split("\n")[0])
     parser.add_argument("--out", required=True, type=Path, help="directory for ros.json and the node logs")
-    parser.add_argument("--config", default="pelvis", help="parameter file in share/cbc_ros/config (no .yaml)")
+    parser.add_argument("--config", help="parameter file in share/cbc_ros/config (no .yaml; default pelvis, "
+                        "scenario budget phantom3d)")
     parser.add_argument("--params-file", type=Path, help="a parameter file of one scene instead of --config")
     parser.add_argument("--queries", type=int, default=1000, help="sequential round trips each (server, echo)")
     parser.add_argument("--warmup", type=int, default=100, help="round trips first, not counted")
@@ -262,20 +246,26 @@ def main(argv=None) -> int:
     parser.add_argument("--fits", type=int, default=5, help="in-process estimator fits timed")
     parser.add_argument("--combined-seconds", type=float, default=30.0,
                         help="seconds of 200/s observations with 1 kHz queries together (0: skip)")
-    parser.add_argument("--scenario", choices=("all", "queries"), default="all",
-                        help="all: the figures above; queries: contact-only queries per executor (.ros_queries)")
+    parser.add_argument("--scenario", choices=("all", "queries", "budget"), default="all",
+                        help="all: the figures above; queries: contact-only queries per executor (.ros_queries); "
+                        "budget: the rates a node sustains with nothing lost (.ros_budget)")
     parser.add_argument("--executors", nargs="+", default=["single", "events"], choices=("single", "events"),
                         help="scenario queries: the server's executors measured, one after the other")
     parser.add_argument("--batch-queries", type=int, default=50,
                         help="scenario queries: sequential round trips of a batch of 100 cases, each kind")
     parser.add_argument("--bench-executor", default="events", choices=("single", "events"),
                         help="scenario queries: the executor of the bench's own node")
+    from . import ros_budget
+    ros_budget.add_arguments(parser)
     args = parser.parse_args(argv)
+    args.config = args.config or ("phantom3d" if args.scenario == "budget" else "pelvis")
+    if args.scenario == "budget":
+        return ros_budget.main(args, argv)
     if args.scenario == "queries":
         from . import ros_queries
         args.duration = 15.0 if args.duration is None else args.duration
         res = ros_queries.run(args)
-        res["command"] = "python -m cbc_ros.bench ros " + " ".join(argv if argv is not None else sys.argv[1:])
+        res["command"] = ros_budget.command(argv)      # --out as DIR: no absolute path in a committed result
         (args.out / "ros_queries.json").write_text(json.dumps(res, indent=2) + "\n")
         print(ros_queries.table(res))
         return 0

@@ -1,5 +1,6 @@
-"""The rig of the ROS benchmarks (:mod:`.ros`, :mod:`.ros_queries`): loopback environment, child processes, the
-bare echo node, the query prober and the round-trip and sustained-rate measurements."""
+"""The rig of the ROS benchmarks (:mod:`.ros`, :mod:`.ros_queries`, :mod:`.ros_budget`): loopback environment, the
+scene's palpation fields, child processes, the bare echo node, the query prober and the round-trip and
+sustained-rate measurements."""
 from __future__ import annotations
 
 import os
@@ -85,6 +86,25 @@ class Procs:
                 p.kill()
                 codes[name] = p.wait()
         return codes
+
+
+def load_scene(params_file: Path):
+    """The scene, the parameters and the scanner's palpation fields (ROI displacements, probe node)."""
+    from cbc_ros.core.scene.interactions import distinct_directions
+    from cbc_ros.core.scene.config import scene_from_config
+    from cbc_ros.core.linalg.solve import LinearSolver, node_dofs
+    from cbc_ros.ros.runtime.params import read_params_file, scene_config
+    from cbc_ros.ros.nodes.scanner_node import probe_nodes
+    p = read_params_file(params_file)
+    scene = scene_from_config(scene_config(p))
+    solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, scene.dim), points=scene.full.points)
+    fields = []
+    for probe in probe_nodes(scene, p["palpation_points"]):
+        for direction in distinct_directions(scene.dim, p["palpation_grid"]):     # as the scanner scans
+            value = p["palpation_magnitude"] * direction
+            u = solver.solve(extra_dofs=node_dofs([probe], scene.dim), extra_values=value)[0]
+            fields.append((u.reshape(-1, scene.dim)[scene.sub.node_map], int(scene.sub.full_to_sub[probe])))
+    return scene, p, fields
 
 
 def vmrss_kib(pid: int) -> int:
