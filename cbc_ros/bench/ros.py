@@ -19,6 +19,7 @@ with the scene's parameter file, and a bare rclpy echo node (a small python subp
 Writes ``ros.json`` to --out and prints a markdown table.  Every process is stopped with SIGINT.
 ``--scenario queries``: contact-only queries at 1 kHz per server executor instead (:mod:`.ros_queries`).
 ``--scenario budget``: the largest rates each node sustains with nothing lost, searched (:mod:`.ros_budget`).
+``--scenario callback``: the server's contact-query callback in process, without DDS (:mod:`.ros_callback`).
 """
 from __future__ import annotations
 
@@ -246,21 +247,27 @@ def main(argv=None) -> int:
     parser.add_argument("--fits", type=int, default=5, help="in-process estimator fits timed")
     parser.add_argument("--combined-seconds", type=float, default=30.0,
                         help="seconds of 200/s observations with 1 kHz queries together (0: skip)")
-    parser.add_argument("--scenario", choices=("all", "queries", "budget"), default="all",
+    parser.add_argument("--scenario", choices=("all", "queries", "budget", "callback"), default="all",
                         help="all: the figures above; queries: contact-only queries per executor (.ros_queries); "
-                        "budget: the rates a node sustains with nothing lost (.ros_budget)")
+                        "budget: the rates a node sustains with nothing lost (.ros_budget); callback: the server's "
+                        "contact-query callback in process (.ros_callback)")
     parser.add_argument("--executors", nargs="+", default=["single", "events"], choices=("single", "events"),
                         help="scenario queries: the server's executors measured, one after the other")
     parser.add_argument("--batch-queries", type=int, default=50,
                         help="scenario queries: sequential round trips of a batch of 100 cases, each kind")
     parser.add_argument("--bench-executor", default="events", choices=("single", "events"),
                         help="scenario queries: the executor of the bench's own node")
+    parser.add_argument("--calls", type=int, default=5000, help="scenario callback: calls timed per figure")
+    parser.add_argument("--profile", action="store_true", help="scenario callback: a cProfile table too")
     from . import ros_budget
     ros_budget.add_arguments(parser)
     args = parser.parse_args(argv)
-    args.config = args.config or ("phantom3d" if args.scenario == "budget" else "pelvis")
+    args.config = args.config or {"budget": "phantom3d", "callback": "phantom3d_fine"}.get(args.scenario, "pelvis")
     if args.scenario == "budget":
         return ros_budget.main(args, argv)
+    if args.scenario == "callback":
+        from . import ros_callback
+        return ros_callback.main(args, argv)
     if args.scenario == "queries":
         from . import ros_queries
         args.duration = 15.0 if args.duration is None else args.duration

@@ -6,8 +6,8 @@ on a log scale: from a start rate, doubled after a soak that lost nothing or hal
 something until both are known, then geometric bisection (``sqrt(lo * hi)``) until ``hi / lo <= --resolution``
 or ``--steps`` soaks are done.  The installed nodes (``deformation_server``, events executor, ``boundary: cbc``
 serving an estimate of the scene's palpations; ``compliance_estimator``, single executor, ``persist`` on as
-shipped, its state in a temporary directory) with the scene's parameter file; the bench's own node sends on one
-schedule and counts in the EventsExecutor.
+shipped (``--persist off``: nothing written), its state in a temporary directory) with the scene's parameter
+file; the bench's own node sends on one schedule and counts in the EventsExecutor.
 
 Searches (:data:`SEARCHES`):
 
@@ -179,7 +179,8 @@ class Rig:
         argv = [str(self.lib / name), "--ros-args", "--params-file", str(self.params)]
         if name == "compliance_estimator":
             state = Path(self.state_dir.name) / f"state_{self.starts}.json"
-            argv += ["-p", f"state_file:={state}", "-p", f"observe:={observe}"]
+            argv += ["-p", f"state_file:={state}", "-p", f"observe:={observe}", "-p",
+                     f"persist:={'true' if self.args.persist == 'on' else 'false'}"]
         else:
             argv += ["-p", "marker:=false"]
         procs = Procs(self.args.out)
@@ -324,16 +325,24 @@ def soak(rig: Rig, query, q_rate, obs, o_rate, duration: float) -> dict:
 
 # -- the search -----------------------------------------------------------------------------------------------
 
-def search(step, start: float, steps: int, resolution: float, lo_bound=MIN_RATE, hi_bound=MAX_RATE) -> dict:
+def search(step, start: float, steps: int, resolution: float, lo_bound=MIN_RATE, hi_bound=MAX_RATE,
+           hopeless=None) -> dict:
     """Largest rate ``r`` with ``step(r)['ok']``: doubled from ``start`` after each pass, halved after each failure,
     until a pass and a failure bracket it, then geometric bisection; at most ``steps`` calls.  Every later rate
     lies between the largest pass and the smallest failure, so a soak that lost something at a rate below what
-    the node sustains (the shared machine's load moved) lowers the answer, never raises it."""
+    the node sustains (the shared machine's load moved) lowers the answer, never raises it.  ``hopeless(res)``
+    true for two failures in a row, before any pass, ends the search (``gave_up``): e.g. a fixed stream beside
+    the searched one that loses whatever the searched rate."""
     history, rate, lo, hi = [], float(start), None, None
+    gave_up = False
     for _ in range(steps):
         res = step(rate)
         res["rate_hz"] = rate
         history.append(res)
+        if (hopeless is not None and lo is None and len(history) >= 2
+                and all(not h["ok"] and hopeless(h) for h in history[-2:])):
+            gave_up = True
+            break
         if res["ok"]:
             lo = rate if lo is None else max(lo, rate)
         else:
@@ -352,7 +361,7 @@ def search(step, start: float, steps: int, resolution: float, lo_bound=MIN_RATE,
             rate = max(rate / 2, lo_bound)
         rate = float(f"{rate:.3g}")
     best = next((h for h in history if h["ok"] and h["rate_hz"] == lo), None)
-    return {"sustained_hz": lo, "first_failure_hz": hi, "at_sustained": best, "steps": history}
+    return {"sustained_hz": lo, "first_failure_hz": hi, "at_sustained": best, "steps": history, "gave_up": gave_up}
 
 
 def run_search(rig: Rig, name: str) -> dict:
@@ -367,7 +376,10 @@ def run_search(rig: Rig, name: str) -> dict:
     else:
         step = lambda r: soak(rig, None, None, obs, r, a.soak)     # noqa: E731
     t0 = time.monotonic()
-    res = search(step, a.start.get(name, start), a.steps, a.resolution)
+    # combined: when the queries lose nothing and the fixed observation stream loses anyway, fewer queries
+    # will not save it (two such soaks in a row end the search)
+    hopeless = (lambda h: h["query"]["ok"] and not h["observations"]["ok"]) if query is not None and obs else None
+    res = search(step, a.start.get(name, start), a.steps, a.resolution, hopeless=hopeless)
     res.update({"search": name, "fixed_observation_rate_hz": o_rate, "wall_s": time.monotonic() - t0})
     print(f"{name}: {res['sustained_hz']} /s sustained, first failure {res['first_failure_hz']} /s "
           f"({len(res['steps'])} soaks, {res['wall_s']:.0f} s)", flush=True)
@@ -387,7 +399,8 @@ def run(args) -> dict:
     rig = Rig(args)
     res = {"params_file": f"config/{rig.params.name}" if rig.shipped else rig.params.name,
            "roi_nodes": rig.scene.roi.mesh.n_nodes, "probe_node": rig.probe, "contact_node": rig.skin_node,
-           "markers": args.markers, "soak_s": args.soak, "steps": args.steps, "resolution": args.resolution,
+           "markers": args.markers, "persist": args.persist, "soak_s": args.soak, "steps": args.steps,
+           "resolution": args.resolution,
            "domain_id": os.environ["ROS_DOMAIN_ID"], "bench_executor": "events", "cpus": os.cpu_count(),
            "loadavg_start": os.getloadavg(), "searches": {}, "seeds": {}, "exit_codes": {}}
     try:
@@ -436,17 +449,19 @@ def _cpu(step) -> str:
 
 def table(res: dict) -> str:
     """Markdown: the sustained rates, then every soak."""
-    lines = [f"ROI of {res['roi_nodes']} nodes ({res['params_file']}); soaks of {res['soak_s']:g} s, at most "
+    lines = [f"ROI of {res['roi_nodes']} nodes ({res['params_file']}); estimator persist {res.get('persist', 'on')}; "
+             f"soaks of {res['soak_s']:g} s, at most "
              f"{res['steps']} per search, bisection to a ratio of {res['resolution']:g}; {res['cpus']} cores; load "
              f"average {' / '.join(f'{x:.2f}' for x in res['loadavg_start'])} at the start, "
              f"{' / '.join(f'{x:.2f}' for x in res['loadavg_end'])} at the end", "",
-             "| search | sustained: nothing lost (/s) | first rate that lost (/s) | at the sustained rate: CPU server / "
-             "estimator / bench (cores) | CPU per message (ms) | latency median / p99 (ms) or last observation's "
+             "| search | sustained: nothing lost (/s) | first rate that lost (/s) | at the sustained rate: CPU server "
+             "/ estimator / bench (cores) | CPU per message (ms) | latency median / p99 (ms) or last observation's "
              "lag (s) | load average (1 min) |", "|---|---|---|---|---|---|---|"]
     for name, s in res["searches"].items():
         b = s["at_sustained"]
         if b is None:
-            lines.append(f"| {LABELS.get(name, name)} | none from {s['steps'][-1]['rate_hz']:g} | "
+            why = " (the observations lost, the queries not)" if s.get("gave_up") else ""
+            lines.append(f"| {LABELS.get(name, name)} | none down to {s['steps'][-1]['rate_hz']:g}{why} | "
                          f"{_f(s['first_failure_hz'])} | - | - | - | - |")
             continue
         per, lat = [], []
@@ -460,13 +475,15 @@ def table(res: dict) -> str:
                      f"{'; '.join(per)} | {'; '.join(lat)} | {b['loadavg_start'][0]:.2f} |")
     lines += ["", "Every soak (rate; sent / lost per stream; lost: not answered with points, or not taken in):", "",
               "| search | rate (/s) | queries: sent / server took in / answered / lost | observations: sent / taken in "
-              "/ lost (counted by the estimator) | CPU server / estimator / bench | load average (1 min) | "
-              "nothing lost |", "|---|---|---|---|---|---|---|"]
+              "/ lost (counted by the estimator); last one's lag to its estimate | CPU server / estimator / bench | "
+              "load average (1 min) | nothing lost |", "|---|---|---|---|---|---|---|"]
     for name, s in res["searches"].items():
         for h in s["steps"]:
             q, o = h.get("query"), h.get("observations")
             qc = f"{q['sent']} / {q['server_delivered']} / {q['answered']} / {q['lost']}" if q else "-"
-            oc = f"{o['sent']} / {o['taken_in']} / {o['lost']} ({o['lost_counted']})" if o else "-"
+            lag = h.get("last_observation_lag_s")
+            oc = (f"{o['sent']} / {o['taken_in']} / {o['lost']} ({o['lost_counted']}); "
+                  f"{'over 30 s' if lag is None else f'{lag:.1f} s'}") if o else "-"
             flag = "yes" if h["ok"] else ("no (bench behind)" if h["bench_behind"] else "no")
             lines.append(f"| {name} | {h['rate_hz']:g} | {qc} | {oc} | {_cpu(h)} | {h['loadavg_start'][0]:.2f} | "
                          f"{flag} |")
@@ -488,6 +505,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--markers", type=int, default=30, help="scenario budget: marker points of "
                         "estimator_markers (the scanner's default)")
     parser.add_argument("--settle", type=float, default=2.0, help="scenario budget: seconds idle after each soak")
+    parser.add_argument("--persist", choices=("on", "off"), default="on", help="scenario budget: the estimator's "
+                        "persist (on, as shipped: a journal append per observation, a save per fit; state in a "
+                        "temporary directory)")
 
 
 def main(args, argv) -> int:

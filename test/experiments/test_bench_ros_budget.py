@@ -39,6 +39,14 @@ def test_the_search_stops_after_its_steps_and_at_its_bounds():
     assert everything["sustained_hz"] == 1000.0 and everything["first_failure_hz"] is None
 
 
+def test_a_search_whose_other_stream_always_loses_gives_up():
+    res = search(lambda r: {"ok": False, "other": True}, 400.0, steps=20, resolution=1.2, hopeless=lambda h: h["other"])
+    assert res["gave_up"] and len(res["steps"]) == 2 and res["sustained_hz"] is None
+    res = search(lambda r: {"ok": r <= 100.0, "other": True}, 400.0, steps=20, resolution=1.2,
+                 hopeless=lambda h: False)
+    assert not res["gave_up"] and res["sustained_hz"] is not None
+
+
 def test_a_failure_below_the_limit_lowers_the_answer_and_is_kept():
     res = search(lambda r: {"ok": r <= 1000.0 and r != 800.0}, 400.0, steps=20, resolution=1.2)
     assert res["first_failure_hz"] == 800.0 and 400.0 <= res["sustained_hz"] < 800.0
@@ -61,7 +69,8 @@ def test_a_tiny_budget_run_reports_every_soak_and_stops_its_nodes(tmp_path):
         for h in s["steps"]:
             q = h["query"]
             assert q["sent"] == round(0.3 * h["rate_hz"])
-            assert q["answered"] + q["rejected"] + q["no_answer"] == q["sent"] and q["lost"] == q["sent"] - q["answered"]
+            assert q["answered"] + q["rejected"] + q["no_answer"] == q["sent"]
+            assert q["lost"] == q["sent"] - q["answered"]
             assert q["server_delivered"] + q["server_queue_lost"] == q["sent"]
             assert h["ok"] == (q["ok"] and h.get("observations", {"ok": True})["ok"] and not h["bench_behind"])
             assert h["cpu_cores"]["server"] >= 0 and len(h["loadavg_start"]) == 3

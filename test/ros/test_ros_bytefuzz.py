@@ -4,10 +4,15 @@ the running estimator, server and scanner.
 
 For each message: it is processed within a bounded time, the process' memory stays bounded, the nodes stay
 alive (a callback that raised would end the spin), and the estimate and the model are unchanged unless the
-node's own parser accepts the message (then it was taken in, as any valid one)."""
+node's own parser accepts the message (then it was taken in, as any valid one).
+
+``CBC_BYTEFUZZ_N`` sets the number of messages (docs/robustness.md gives the larger runs); the figures of a run
+(messages per topic, undecodable ones, rejections, the slowest round per message, RSS growth) are printed
+(``pytest -s``) and, with ``CBC_BYTEFUZZ_REPORT=FILE``, written to FILE as JSON."""
 from __future__ import annotations
 
 import array
+import json
 import os
 import time
 
@@ -264,7 +269,7 @@ def test_bytefuzz_every_subscribed_topic(rig):
     base = bases(rig.srv.roi.mesh.points, rig.srv.roi)
     sizes = {"observations": 25, "compliance": COMPLIANCE_BURST, "force_query": 25,
                         "displacement_query": 25}
-    rss0, worst, sent, k = rss(), 0.0, dict.fromkeys(base, 0), 0
+    rss0, worst, sent, k, t_start = rss(), 0.0, dict.fromkeys(base, 0), 0, time.monotonic()
     while k < N_MESSAGES:
         t0, n_obs, latest, srv_received = (time.monotonic(), rig.est.estimator.n_observations, rig.est.latest,
                                            rig.srv.n_received)
@@ -286,3 +291,21 @@ def test_bytefuzz_every_subscribed_topic(rig):
     queries = sum(sent[t] - UNDECODABLE.get(t, 0) for t in ("force_query", "displacement_query"))
     assert rig.h.spin_until(lambda: rig.scanner.n_received >= queries, 60)
     assert sum(sent.values()) >= N_MESSAGES and worst < PER_MESSAGE_S
+    report(rig, sent, worst, rss() - rss0, time.monotonic() - t_start)
+
+
+def report(rig, sent, worst, growth, wall):
+    """The run's figures: printed, and written to ``$CBC_BYTEFUZZ_REPORT`` when set."""
+    figures = {"messages": sum(sent.values()), "per_topic": sent, "undecodable": dict(UNDECODABLE),
+               "estimator": {"received": rig.est.n_received, "rejected": rig.est.n_rejected,
+                             "observations_taken_in": rig.est.estimator.n_observations,
+                             "lost_counted": dict(rig.est.meter.lost)},
+               "server": {"received": rig.srv.n_received, "rejected": rig.srv.n_rejected,
+                          "model_version": rig.srv.model.version if rig.srv.model else 0,
+                          "lost_counted": dict(rig.srv.meter.lost)},
+               "scanner_received": rig.scanner.n_received, "slowest_round_s_per_message": worst,
+               "rss_growth_mib": growth / 2**20, "wall_s": wall}
+    print("byte fuzz:", json.dumps(figures))
+    if os.environ.get("CBC_BYTEFUZZ_REPORT"):
+        with open(os.environ["CBC_BYTEFUZZ_REPORT"], "w") as fh:
+            json.dump(figures, fh, indent=2)
