@@ -255,6 +255,8 @@ def main(argv=None) -> int:
                         help="scenario queries: the server's executors measured, one after the other")
     parser.add_argument("--batch-queries", type=int, default=50,
                         help="scenario queries: sequential round trips of a batch of 100 cases, each kind")
+    parser.add_argument("--no-echo-soak", dest="echo_soak", action="store_false",
+                        help="scenario queries: skip the echo's own 1 kHz soak (its CPU per answer)")
     parser.add_argument("--bench-executor", default="events", choices=("single", "events"),
                         help="scenario queries: the executor of the bench's own node")
     parser.add_argument("--calls", type=int, default=5000, help="scenario callback: calls timed per figure")

@@ -11,6 +11,8 @@ skin node nearest the palpation point on ``contact_query``, answered from the re
   median / p99, and the server's median over the echo's (target <= 1.5);
 - sustained: contact queries at 1 kHz for ``--duration`` s: sent, received, lost, latency, the server's CPU
   (user + system from /proc over the soak, as a fraction of one core; target: nothing lost on <= 0.5 core);
+- the echo's soak: the same 1 kHz for ``--duration`` s to the echo, its CPU per answer: the floor of a bare rclpy
+  node taking the query and publishing an answer of the same size in the same executor (``--no-echo-soak``: skip);
 - batches: ``--batch-queries`` sequential round trips of 100 cases in one message, contact-only and full fields.
 
 Writes ``ros_queries.json`` to --out and prints a markdown table.  Loopback only (:func:`.ros.ros_env`).
@@ -83,7 +85,7 @@ def one_executor(executor, node, kind, args, params, probe, frame_id, log_dir) -
         server = procs.start(f"deformation_server_{kind}", [str(lib / "deformation_server"), "--ros-args",
                              "--params-file", str(params), "-p", "boundary:=bottom", "-p", f"executor:={kind}",
                              "-p", "marker:=false"])
-        procs.start(f"echo_{kind}", [sys.executable, "-c", ECHO, "1", "contact", kind])
+        echo_proc = procs.start(f"echo_{kind}", [sys.executable, "-c", ECHO, "1", "contact", kind])
         query = contact_query(frame_id, probe)
         srv = Prober(node, "contact_query", "contact", frame_id, probe, 11, query=query)
         echo = Prober(node, "echo_query", "echo_answer", frame_id, probe, 12, query=contact_query(frame_id, probe))
@@ -108,6 +110,10 @@ def one_executor(executor, node, kind, args, params, probe, frame_id, log_dir) -
         b["server_lost_counted"] = info.get("lost", {}).get("contact_query")        # single only
         b["server_cpu_ms_per_query"] = 1e3 * b["server_cpu_total_s"] / max(1, b["server_delivered"])
         res["sustained"]["met_cpu"] = bool(res["sustained"]["server_cpu_fraction"] <= TARGET_CPU)
+        if getattr(args, "echo_soak", True):
+            e = res["echo_sustained"] = sustained(executor, echo, echo_proc.pid, args.duration)
+            e["echo_cpu_fraction"] = e.pop("server_cpu_fraction")
+            e["echo_cpu_ms_per_message"] = 1e3 * e["echo_cpu_fraction"] * e["elapsed_s"] / max(1, e["received"])
         res["batch"] = batches(executor, node, frame_id, probe, args.batch_queries)
         for p in (srv, echo):
             node.destroy_publisher(p.pub)
@@ -156,7 +162,8 @@ def table(res: dict) -> str:
              f"{res['loadavg_start'][0]:.1f} at the start", "",
              "| executor | round trip server / echo median (p99), ms | ratio | 1 kHz: sent / taken in by the server / "
              "answers received / lost | soak latency median / p99, ms | server CPU (cores; ms per query taken in) | "
-             "batch of 100: contact-only / full fields, median (p99), ms | targets |", "|---|---|---|---|---|---|---|---|"]
+             "echo at 1 kHz: answers / CPU (cores; ms per answer) | "
+             "batch of 100: contact-only / full fields, median (p99), ms | targets |", "|---|---|---|---|---|---|---|---|---|"]
     for r in res["runs"]:
         a, b = r["round_trip"], r["sustained"]
         met = a["met"] and b["met"] and b["met_cpu"]
@@ -164,9 +171,16 @@ def table(res: dict) -> str:
                      f"({f(a['server']['p99_ms'])} / {f(a['echo']['p99_ms'])}) | {a['ratio_median']:.2f} | "
                      f"{b['sent']} / {b['server_delivered']} / {b['received']} / {b['lost']} | "
                      f"{f(b['latency']['median_ms'])} / {f(b['latency']['p99_ms'])} | {b['server_cpu_fraction']:.2f}; "
-                     f"{b['server_cpu_ms_per_query']:.3f} | {_batch_cell(r.get('batch'), f)} | "
+                     f"{b['server_cpu_ms_per_query']:.3f} | {_echo_cell(r.get('echo_sustained'))} | "
+                     f"{_batch_cell(r.get('batch'), f)} | "
                      f"{'met' if met else 'NOT met'} |")
     return "\n".join(lines)
+
+
+def _echo_cell(e) -> str:
+    if not e:
+        return "-"
+    return f"{e['received']} of {e['sent']} / {e['echo_cpu_fraction']:.2f}; {e['echo_cpu_ms_per_message']:.3f}"
 
 
 def _batch_cell(batch, f) -> str:

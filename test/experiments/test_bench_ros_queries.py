@@ -33,6 +33,9 @@ def test_both_executors_are_measured_and_every_answer_is_accounted_for(tmp_path)
         s = r["sustained"]
         assert s["sent"] == 500 and s["received"] + s["lost"] == s["sent"] and s["rejected"] == 0
         assert s["server_delivered"] >= s["received"] and s["server_cpu_fraction"] > 0
+        e = r["echo_sustained"]                       # the echo's own soak: the floor of a bare rclpy node
+        assert e["sent"] == 500 and e["received"] + e["lost"] == e["sent"] and e["echo_cpu_fraction"] > 0
+        assert e["echo_cpu_ms_per_message"] > 0
         assert r["batch"]["contact"]["n"] == 3 and r["batch"]["full"]["n"] == 3
         assert r["batch"]["contact"]["rejected"] == 0 and r["batch"]["full"]["rejected"] == 0
         assert r["exit_codes"] and all(c == 0 for c in r["exit_codes"].values()), r["exit_codes"]
