@@ -7,7 +7,8 @@ with a prebuilt query, as rclpy hands it over (a PointCloud2 after a CDR round t
 under the palpation point).  Times per call, CPU (process time) and wall:
 
 - ``callback``: the whole callback, its ``publish`` of the answer included (rclpy's conversion of the answer to
-  C, its serialization and the RMW's write, to no subscriber);
+  C and its serialization, or the bytes as they are, and the RMW's write, to no subscriber); the callback gets
+  what its subscription takes: the CDR bytes (a raw subscription, the server's ``contact_query``) or the message;
 - ``ours``: the same with ``publish`` a no-op: what the package's Python costs (parse, checks, answer, pack);
 - ``publish``: rclpy's publish of the answer alone;
 - ``take``: rclpy's share on the receiving side that a callback never sees, approximated by
@@ -61,25 +62,28 @@ def run(args) -> dict:
         probe, frame, n = probe_node(params)
         raw = serialize_message(contact_query(frame, probe))
         msg = deserialize_message(raw, PointCloud2)
-        callback = next(s.callback for s in srv.subscriptions if s.topic_name.endswith("contact_query"))
+        sub = next(s for s in srv.subscriptions if s.topic_name.endswith("contact_query"))
+        callback, given = sub.callback, raw if sub.raw else msg       # what rclpy hands the callback
+        res["raw_subscription"] = bool(sub.raw)
         pub, sent = srv._contact_pub, []
         publish = pub.publish
         res.update({"roi_nodes": n, "probe_node": probe, "received_before": srv.n_received})
-        res["callback"] = _timed(lambda: callback(msg), args.calls)
+        res["callback"] = _timed(lambda: callback(given), args.calls)
         pub.publish = sent.append
-        callback(msg)
+        callback(given)
         answer = sent[-1]
         pub.publish = lambda m: None
-        res["ours"] = _timed(lambda: callback(msg), args.calls)
+        res["ours"] = _timed(lambda: callback(given), args.calls)
         res["publish"] = _timed(lambda: publish(answer), args.calls)
         res["take"] = _timed(lambda: deserialize_message(raw, PointCloud2), args.calls)
         res["rejected"] = srv.n_rejected
-        res["answer_points"] = answer.width
+        res["answer_points"] = (deserialize_message(answer, PointCloud2) if isinstance(answer, bytes) else answer).width
+        res["answer_as_bytes"] = isinstance(answer, bytes)
         if args.profile:
             prof = cProfile.Profile()
             prof.enable()
             for _ in range(args.calls):
-                callback(msg)
+                callback(given)
             prof.disable()
             out = io.StringIO()
             pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(20)
@@ -98,7 +102,9 @@ def table(res: dict) -> str:
             ("rclpy publish of the answer alone", res["publish"]),
             ("rclpy deserialization of the query (a typed take's conversion)", res["take"])]
     lines = [f"ROI of {res['roi_nodes']} nodes ({res['params_file']}), contact-only 0.5 N at node {res['probe_node']}; "
-             f"load average {res['loadavg_start'][0]:.2f} at the start, {res['loadavg_end'][0]:.2f} at the end", "",
+             f"the callback takes {'CDR bytes' if res.get('raw_subscription') else 'the message'} and publishes "
+             f"{'bytes' if res.get('answer_as_bytes') else 'a message'}; load average {res['loadavg_start'][0]:.2f} "
+             f"at the start, {res['loadavg_end'][0]:.2f} at the end", "",
              "| per call | CPU (ms) | wall (ms) |", "|---|---|---|"]
     lines += [f"| {name} | {r['cpu_ms']:.4f} | {r['wall_ms']:.4f} |" for name, r in rows]
     if res.get("profile"):

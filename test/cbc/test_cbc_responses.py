@@ -148,6 +148,24 @@ def test_the_budget_is_checked_and_named():
         Responses(fast, dtype="float16")
 
 
+@pytest.mark.parametrize("case", CASES)
+def test_one_point_contact_in_plain_python_equals_the_contact_query(case):
+    fast, ref = solvers(case, None)
+    roi, rng = fast.roi, np.random.default_rng(7)
+    R = Responses(fast)
+    skin = loadable_nodes(roi, "skin")[:8]
+    for node in skin:
+        f = rng.standard_normal(roi.dim)
+        u = R.contact_one(int(node), tuple(f.tolist()))
+        assert isinstance(u, tuple) and len(u) == roi.dim
+        assert rel_err(np.array(u), ref.solve(forces=dense(roi, [node], [f]))[node]) <= EXACT
+        np.testing.assert_allclose(u, R.contact([node], [f])[0], rtol=1e-13, atol=1e-13 * np.abs(u).max())
+    assert R.counts == {"columns": 2 * skin.size, "solve": 0}
+    inner = int(roi.classes["interior"][0])
+    assert R.contact_one(inner, (1.0,) * roi.dim) is None and R.contact_one(-1, (1.0,) * roi.dim) is None
+    assert R.contact_one(roi.mesh.n_nodes, (1.0,) * roi.dim) is None and R.counts["columns"] == 2 * skin.size
+
+
 def test_loads_off_the_set_fall_back_to_the_solve_and_are_counted():
     fast, ref = solvers("node-wise", 0)
     roi, rng = fast.roi, np.random.default_rng(4)

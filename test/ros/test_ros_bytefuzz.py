@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import array
 import json
+import math
 import os
 import time
 
@@ -25,6 +26,7 @@ from std_msgs.msg import Header
 from cbc_ros.core.cbc.compliance import Compliance
 from cbc_ros.core.cbc.estimators import ObservationError
 from cbc_ros.core.observations.layout import make_layout, random_markers
+from cbc_ros.ros.msgs.cases import cases_from_cloud, cases_to_cloud
 from cbc_ros.ros.msgs.compliance_cloud import compliance_from_cloud, compliance_to_cloud
 from cbc_ros.ros.msgs.observation_cloud import observation_from_cloud, observation_to_cloud
 from cbc_ros.ros.msgs.point_cloud import CloudError
@@ -63,7 +65,11 @@ def bases(points, roi):
             "force_query": [query_to_cloud(h, "force", [[0, 0, -0.01]], nodes=[60]),
                             query_to_cloud(h, "force", [[0, 0, -0.01], [0.001, 0, 0]], points=points[[60, 61]])],
             "displacement_query": [query_to_cloud(h, "displacement", [[0, 0, -1e-4]], nodes=[60]),
-                                   query_to_cloud(h, "displacement", [[0, 0, -1e-4]], points=points[[60]])]}
+                                   query_to_cloud(h, "displacement", [[0, 0, -1e-4]], points=points[[60]])],
+            # the server takes these as bytes: a one-point force (its fast path, contact_wire) and the general path's
+            "contact_query": [cases_to_cloud(h, "force", [[0, 0, -0.01]], [60]),
+                              cases_to_cloud(h, "force", [[0, 0, -0.01], [0.001, 0, 0]], [60, 61], case=[0, 1]),
+                              cases_to_cloud(h, "displacement", [[0, 0, -1e-4]], [60])]}
 
 
 def _int(rng, current):
@@ -189,9 +195,9 @@ def rig(tmp_path_factory):
     r.scanner = h.add(PhantomScanner, SMALL)
     node = h.plain_node("bytefuzzer")
     r.pubs = {t: node.create_publisher(PointCloud2, t, LATCHED if t == "compliance" else RELIABLE)
-              for t in ("observations", "compliance", "force_query", "displacement_query")}
+              for t in ("observations", "compliance", "force_query", "displacement_query", "contact_query")}
     r.truth_pubs = {t: node.create_publisher(PointCloud2, f"ground_truth/{t}", RELIABLE)   # the scanner's own
-                    for t in r.pubs if t.endswith("query")}
+                    for t in ("force_query", "displacement_query")}
     for p in [*r.pubs.values(), *r.truth_pubs.values()]:
         h.wait_matched(p)
     yield r
@@ -213,6 +219,18 @@ def _accepted(rig, topic, msg) -> bool:
         return False
 
 
+def _fast_agrees(rig, raw: bytes) -> None:
+    """What the server's fast path reads from contact query bytes (and would answer: a ROI node, finite values),
+    the general parser reads too."""
+    got = rig.srv._wire.query(raw)
+    if got is None or got[1] >= rig.srv.roi.mesh.n_nodes or not all(math.isfinite(v) for v in got[2]):
+        return                                    # left to the general path by the server itself
+    cases = cases_from_cloud(deserialize_message(raw, PointCloud2), rig.srv.roi, rig.srv.locator, "roi", 1e-6,
+                             rig.srv.snap, "force")
+    assert cases.node.tolist() == [got[1]] and cases.values[0].tolist() == list(got[2]), (got, cases)
+    FAST_TAKEN[0] += 1
+
+
 def _settle(rig, latest, srv_received):
     """After accepted observations: spin until the server has handled the estimate they brought (taken, or
     refused if its model cannot be built), unless their fit was dropped."""
@@ -230,6 +248,8 @@ def _publish(rig, topic, payload):
 
 
 UNDECODABLE = {}                         # topic -> raw messages sent that DDS cannot deserialize
+FAST_TAKEN = [0]                         # contact query bytes the server's fast path reads (and the general path)
+RAW_TOPICS = {"contact_query"}           # subscribed as bytes: undecodable ones reach the callback (and are rejected)
 
 
 def _send(rig, rng, base, topic, n, k0, taken):
@@ -247,9 +267,12 @@ def _send(rig, rng, base, topic, n, k0, taken):
         if msg is None:                          # DDS drops it before any callback: nothing to wait for
             _publish(rig, topic, payload)
             UNDECODABLE[topic] = UNDECODABLE.get(topic, 0) + 1
+            expected += topic in RAW_TOPICS      # unless the node takes the bytes: then it rejects them
             continue
         expected += 1
         taken = taken or (not topic.endswith("query") and _accepted(rig, topic, msg))
+        if topic in RAW_TOPICS:
+            _fast_agrees(rig, payload if isinstance(payload, bytes) else serialize_message(payload))
         before = node.n_received
         _publish(rig, topic, payload)
         if topic == "compliance":               # a depth-1 topic: the newest sample replaces an unread one
@@ -268,7 +291,7 @@ def test_bytefuzz_every_subscribed_topic(rig):
     rng = np.random.default_rng(12)
     base = bases(rig.srv.roi.mesh.points, rig.srv.roi)
     sizes = {"observations": 25, "compliance": COMPLIANCE_BURST, "force_query": 25,
-                        "displacement_query": 25}
+             "displacement_query": 25, "contact_query": 25}
     rss0, worst, sent, k, t_start = rss(), 0.0, dict.fromkeys(base, 0), 0, time.monotonic()
     while k < N_MESSAGES:
         t0, n_obs, latest, srv_received = (time.monotonic(), rig.est.estimator.n_observations, rig.est.latest,
@@ -279,7 +302,7 @@ def test_bytefuzz_every_subscribed_topic(rig):
             assert rig.est.estimator.n_observations == n_obs, f"round from message {k} changed the estimate"
         k += sizes["observations"]
         model, taken = rig.srv.model, False
-        for topic in ("compliance", "force_query", "displacement_query"):
+        for topic in ("compliance", "force_query", "displacement_query", "contact_query"):
             taken = _send(rig, rng, base, topic, sizes[topic], k, taken)
             k += sizes[topic]
         if not taken:
@@ -303,7 +326,7 @@ def report(rig, sent, worst, growth, wall):
                "server": {"received": rig.srv.n_received, "rejected": rig.srv.n_rejected,
                           "model_version": rig.srv.model.version if rig.srv.model else 0,
                           "lost_counted": dict(rig.srv.meter.lost)},
-               "scanner_received": rig.scanner.n_received, "slowest_round_s_per_message": worst,
+               "contact_fast_path": FAST_TAKEN[0], "scanner_received": rig.scanner.n_received, "slowest_round_s_per_message": worst,
                "rss_growth_mib": growth / 2**20, "wall_s": wall}
     print("byte fuzz:", json.dumps(figures))
     if os.environ.get("CBC_BYTEFUZZ_REPORT"):

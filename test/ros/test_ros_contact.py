@@ -167,3 +167,79 @@ def test_a_contact_query_before_any_model_gets_an_empty_contact_cloud(h):
         future.result()
     assert got and got[0].width == 0 and [f.name for f in got[0].fields][:2] == ["node", "case"]
     assert server.n_rejected == 1
+
+
+def _published(server):
+    """Capture what the server publishes on ``contact`` (the bytes of the fast path, or clouds)."""
+    out = []
+    server._contact_pub.publish = out.append
+    return out
+
+
+def _cloud(answer):
+    from rclpy.serialization import deserialize_message
+    return deserialize_message(answer, PointCloud2) if isinstance(answer, bytes) else answer
+
+
+def test_one_point_contact_queries_answer_from_their_bytes_as_the_general_path_does(h):
+    """The fast path (contact_wire) and the general path (deserialized, cases.py) give the same answer cloud."""
+    from rclpy.serialization import serialize_message
+    server, client, core = serve(h)
+    assert server._wire.enabled
+    skin, out = server.roi.classes["surface"], _published(server)
+    for k, (node, f) in enumerate([(skin[0], [0.0, 0.0, -0.05]), (skin[7], [0.01, -0.02, 0.03]),
+                                   (skin[-1], [1e-6, 0.0, 0.0])]):
+        header = Header(frame_id="roi")
+        header.stamp.sec, header.stamp.nanosec = 40 + k, 7 * k
+        msg = cases_to_cloud(header, "force", [f], [node])
+        server._on_contact(serialize_message(msg))
+        server._on_cases(msg, None, True)
+        fast, general = out[-2:]
+        assert isinstance(fast, bytes) and not isinstance(general, bytes)
+        fast = _cloud(fast)
+        assert fast.header == general.header and fast.fields == general.fields
+        assert (fast.width, fast.point_step, fast.row_step, fast.is_dense) == \
+            (general.width, general.point_step, general.row_step, general.is_dense)
+        a, b = contact_from_cloud(fast), contact_from_cloud(general)
+        assert a["node"].tolist() == [node] and a["case"].tolist() == [0]
+        F = np.zeros((server.roi.mesh.n_nodes, 3))
+        F[node] = f
+        close(a["u"], b["u"])
+        close(a["u"], core.solve(forces=F)[[node]])
+    assert server.paths["columns"] == 6 and server.paths["solve"] == 0 and server.n_rejected == 0
+
+
+def test_one_point_queries_the_fast_path_leaves_are_answered_or_rejected_by_the_general_path(h):
+    from rclpy.serialization import serialize_message
+    server, client, core = serve(h)
+    warnings, out = [], _published(server)
+    server.get_logger().warning = lambda text, **kw: warnings.append(text)
+    interior = np.setdiff1d(np.arange(server.roi.mesh.n_nodes), server.model.responses.nodes)
+    interior = int(interior[~np.isin(interior, server.roi.fixed)][0])      # no columns: solved
+    header = Header(frame_id="roi")
+    server._on_contact(serialize_message(cases_to_cloud(header, "force", [[0.0, 0.0, 0.01]], [interior])))
+    F = np.zeros((server.roi.mesh.n_nodes, 3))
+    F[interior] = [0.0, 0.0, 0.01]
+    assert not isinstance(out[-1], bytes)
+    close(contact_from_cloud(out[-1])["u"], core.solve(forces=F)[[interior]])
+    assert server.paths == {"columns": 0, "solve": 1}
+    too_big = 10 * server.bounds.force
+    server._on_contact(serialize_message(cases_to_cloud(header, "force", [[0.0, 0.0, too_big]], [3])))
+    assert out[-1].width == 0 and "beyond the plausibility bound" in warnings[-1], warnings
+    server._on_contact(serialize_message(cases_to_cloud(Header(frame_id="elsewhere"), "force", [[0, 0, 0.01]], [3])))
+    assert out[-1].width == 0 and "frame_id 'elsewhere'" in warnings[-1], warnings
+    assert server.n_rejected == 2 and len(warnings) == 2
+
+
+def test_contact_query_bytes_that_do_not_deserialize_are_rejected_naming_why(h):
+    from rclpy.serialization import serialize_message
+    server, client, core = serve(h)
+    warnings = []
+    server.get_logger().warning = lambda text, **kw: warnings.append(text)
+    node = int(server.roi.classes["surface"][0])
+    raw = serialize_message(cases_to_cloud(Header(frame_id="roi"), "force", [[0.0, 0.0, 0.01]], [node]))
+    client._contact.publish(raw[:len(raw) // 2])                 # cut short: not a PointCloud2
+    assert h.spin_until(lambda: server.n_rejected == 1)
+    assert len(warnings) == 1 and "do not deserialize as a PointCloud2" in warnings[0], warnings
+    a = result(h, client.query_contact("force", [[0.0, 0.0, 0.01]], [node]))     # and it still answers
+    assert a.nodes.tolist() == [node] and server.n_received == 2

@@ -111,6 +111,7 @@ class Responses:
             self.block[s:s + step] = R[:, dofs]
             self.columns[s:s + step] = R
         self.block = 0.5 * (self.block + self.block.T)
+        self._own = None                         # contact_one's per-node blocks, made on first use
         self.counts = {"columns": 0, "solve": 0} if counts is None else counts
         for key in ("columns", "solve"):
             self.counts.setdefault(key, 0)
@@ -173,6 +174,31 @@ class Responses:
             u = np.einsum("qij,qj->qi", self.block[cols[:, :, None], cols[:, None, :]], f.reshape(f.shape[0], -1))
             self._count("columns", f.shape[0])
         return u.reshape(-1, nodes.shape[-1], d) if q else u.reshape(-1, d)
+
+    def contact_one(self, node: int, force) -> tuple | None:
+        """The displacement (a tuple of d floats) at ``node`` for the single force ``force`` (d floats) there, from
+        the node's own d x d block of ``R_LL`` in plain Python: the haptic path, no array made per call.  None
+        when ``node`` is not a loadable node (the caller then takes the general path).  Equals
+        ``contact([node], [force])[0]`` to round-off (the block is symmetric); counted as one ``columns`` case."""
+        own = self._own
+        if own is None:                           # once per model: each loadable node's block, as Python floats
+            d = self._d
+            b = self.block.reshape(self.nodes.size, d, self.nodes.size, d)
+            own = self._own = (self.position.tolist(),
+                               [b[i, :, i, :].ravel().tolist() for i in range(self.nodes.size)])
+        position, blocks = own
+        i = position[node] if 0 <= node < self._n else -1
+        if i < 0:
+            return None
+        b, d = blocks[i], self._d
+        if d == 3:
+            f0, f1, f2 = force
+            u = (b[0] * f0 + b[1] * f1 + b[2] * f2, b[3] * f0 + b[4] * f1 + b[5] * f2,
+                 b[6] * f0 + b[7] * f1 + b[8] * f2)
+        else:
+            u = tuple(sum(b[r * d + c] * force[c] for c in range(d)) for r in range(d))
+        self._count("columns", 1)
+        return u
 
     def displace(self, nodes, values, field: bool = True):
         """Prescribed displacements (k, d) or (q, k, d) at ``nodes`` (k,) or (q, k): ``(u, reactions)`` with u

@@ -24,6 +24,12 @@ response columns (:mod:`cbc_ros.core.cbc.responses`) are built with each model, 
 force queries loaded there and displacement queries prescribed there are products (the capacitance
 matrix for displacements); any other query is the solve, as without columns.
 
+``contact_query`` is taken as serialized bytes: a one-point force in the layout of
+:func:`~cbc_ros.ros.msgs.cases.cases_to_cloud` is answered from them and the answer published as bytes
+(:mod:`cbc_ros.ros.msgs.contact_wire`: no conversion to Python objects either way); every other message is
+deserialized and answered by the general path, with every check; bytes that do not deserialize are rejected
+with one warning (no answer: there is no stamp to give it).
+
 Parameter ``executor`` ('events', default, or 'single') is the executor :func:`cbc_ros.ros.runtime.plumbing.run`
 spins the node in; with 'events' the subscriptions take no MessageInfo (rclpy 7.1.6's EventsExecutor fails on
 it), so ``lost`` is not counted.
@@ -39,10 +45,12 @@ reference assignment, so every query is answered by one whole model, old or new.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass
 
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
@@ -56,6 +64,7 @@ from cbc_ros.core.scene.config import CONVENTIONAL, conventional_boundary, roi_f
 from ..msgs.cases import (ContactPacker, batch_deformation_to_cloud, cases_from_cloud, contact_kind, empty_contact,
                           has_case)
 from ..msgs.compliance_cloud import compliance_from_cloud
+from ..msgs.contact_wire import ContactWire
 from ..msgs.padding_cloud import MessageError, PaddingEntries, padding_from_cloud, warm_up
 from ..msgs.point_cloud import CloudError
 from ..msgs.queries import DeformationPacker, deformation_to_cloud, displacements_from_cloud, forces_from_cloud
@@ -138,6 +147,8 @@ class DeformationServer(Node):
         self._dtype = float_type(p)
         self._packer = DeformationPacker(self.roi.mesh.points, self._dtype)
         self._contact_packer = ContactPacker()
+        self._wire = ContactWire(self._frame, self.roi.mesh.n_nodes, self.roi.dim, serialize_message,
+                                 deserialize_message)                # contact_query's fast path
         self._marker = MarkerPublisher(self, self.roi.mesh, p["marker_period"]) if p["marker"] else None
         self.model = None                        # replaced whole, never mutated
         self.n_received = self.n_rejected = self.n_foreign = 0
@@ -158,8 +169,9 @@ class DeformationServer(Node):
             solver = RoiSolver(self.roi, **kw, precompute_bytes=self._precompute)
             self.model = Model(solver, 1, self.boundary, None, self._responses(solver))
         for topic, callback in (("force_query", self._on_force), ("displacement_query", self._on_displacement),
-                                ("contact_query", lambda m: self._on_cases(m, None, True))):
-            self.create_subscription(PointCloud2, topic, self.meter.wrap(topic, callback, info=info), RELIABLE)
+                                ("contact_query", self._on_contact)):
+            self.create_subscription(PointCloud2, topic, self.meter.wrap(topic, callback, info=info), RELIABLE,
+                                     raw=topic == "contact_query")     # serialized bytes: _on_contact
         self.create_service(Trigger, "~/status", self._on_status)
         self._roi_pub = publish_roi(self, self.roi, self._frame, self._dtype)          # latched, once
         diagnostics.attach(self, p["diagnostics_period"], diagnostics.server_status)
@@ -278,6 +290,43 @@ class DeformationServer(Node):
         self._pub.publish(answer)
         if self._marker is not None and u is not None:
             self._marker.publish(header, u)
+
+    def _on_contact(self, raw: bytes):
+        """A ``contact_query`` as serialized bytes: a one-point force query in the client's layout is answered from
+        the bytes (:mod:`..msgs.contact_wire`), any other message is deserialized and read by :meth:`_on_cases`
+        with every check; bytes that do not deserialize are rejected with the reason (no stamp to answer with)."""
+        answer = self._contact_fast(raw)
+        if answer is not None:
+            self.n_received += 1
+            self._contact_pub.publish(answer)
+            return
+        try:
+            msg = deserialize_message(raw, PointCloud2)
+        except Exception as exc:  # noqa: BLE001  (whatever the bytes are, the server stays up)
+            self.n_received += 1
+            self.n_rejected += 1
+            self.get_logger().warning(f"contact query not answered: its {len(raw)} bytes do not deserialize as a "
+                                      f"PointCloud2 ({type(exc).__name__}: {exc})")
+            return
+        self._on_cases(msg, None, True)
+
+    def _contact_fast(self, raw: bytes):
+        """The answer's bytes of a one-point contact force query the fast path takes, else None: the layout of
+        ``cases_to_cloud``, a ROI node with response columns, finite components within ``max_force`` (anything
+        else is left to the general path, which answers it or says why not)."""
+        model, wire = self.model, self._wire
+        if model is None or model.responses is None or not wire.enabled:
+            return None
+        got = wire.query(raw)
+        if got is None:
+            return None
+        stamp, node, f = got
+        fx, fy, fz = f
+        if (node >= wire.n or not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz))
+                or (wire.dim == 2 and fz != 0.0) or not math.hypot(fx, fy, fz) <= self.bounds.force):
+            return None
+        u = model.responses.contact_one(node, f if wire.dim == 3 else (fx, fy))
+        return None if u is None else wire.answer(stamp, node, u)
 
     def _on_cases(self, msg, kind, contact):
         """A batch (``case`` field) or contact-only query: every case answered in one cloud."""
