@@ -207,6 +207,17 @@ def test_one_point_contact_queries_answer_from_their_bytes_as_the_general_path_d
         close(a["u"], b["u"])
         close(a["u"], core.solve(forces=F)[[node]])
     assert server.paths["columns"] == 6 and server.paths["solve"] == 0 and server.n_rejected == 0
+    # through DDS (the sender's bytes are padded to a multiple of 4): answered from the bytes, as bytes
+    del server._contact_pub.publish
+    sent, publish = [], server._contact_pub.publish
+    server._contact_pub.publish = lambda m: (sent.append(type(m)), publish(m))
+    for node in skin[:3]:
+        a = result(h, client.query_contact("force", [[0.0, 0.02, -0.04]], [node]))
+        F = np.zeros((server.roi.mesh.n_nodes, 3))
+        F[node] = [0.0, 0.02, -0.04]
+        assert a.nodes.tolist() == [node] and a.f is None
+        close(a.u, core.solve(forces=F)[[node]])
+    assert sent == [bytes] * 3 and server.paths["columns"] == 9
 
 
 def test_one_point_queries_the_fast_path_leaves_are_answered_or_rejected_by_the_general_path(h):

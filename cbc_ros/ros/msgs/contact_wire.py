@@ -6,8 +6,9 @@ that the commonest haptic query, a force at one node in the layout :func:`~.case
 message to Python objects nor that of the answer back.  :meth:`ContactWire.query` recognises exactly that
 layout: the bytes must be little-endian CDR of a PointCloud2 whose every field equals the template's
 (``frame_id``, height 1, width 1, the four PointFields, not big-endian, point_step 28, row_step 28, 28 bytes
-of data) except the stamp, the 28 data bytes, ``is_dense`` and the padding CDR leaves between fields (whose
-bytes are undefined: senders do not zero them).  Anything else, and any value the fast path does not take
+of data) except the stamp, the 28 data bytes, ``is_dense`` and the padding CDR leaves between fields and
+after the last one (whose bytes are undefined: senders do not zero them, and DDS pads a sample to a multiple
+of 4 bytes).  Anything else, and any value the fast path does not take
 (a node outside the ROI, a non-finite component, a force beyond the bound, a node without response
 columns), goes to the general path: the bytes are deserialized by rclpy and read by :mod:`.cases`, with every
 check and its message (docs/robustness.md).  :meth:`ContactWire.answer` writes the answer's bytes, equal
@@ -115,6 +116,7 @@ class ContactWire:
                 clean[s:e] = answer[s:e]
             self._head = bytes(clean[:a["stamp"]])
             self._middle = bytes(clean[a["stamp"] + 8:a["data"][0]])
+            self._tail = bytes(-len(answer) % 4)           # zeros to a multiple of 4, as DDS sends a serialized message
             self.enabled = self._self_check(frame_id)
         except Exception:  # noqa: BLE001  (templates the fast path cannot use: it stays off, the general path answers)
             self.enabled = False
@@ -138,8 +140,8 @@ class ContactWire:
         """``(stamp bytes, node, (fx, fy, fz))`` of a one-point contact force query in the template's layout, or
         None for any other message (the general path then reads it).  The node and the values are not checked
         here (the caller does: node < n, finite, within the bound)."""
-        if len(raw) != self._length or raw[:4] != self._query[:4]:
-            return None
+        if not self._length <= len(raw) <= self._length + 3 or raw[:2] != _ENCAPSULATION:
+            return None                         # (a sender's DDS pads the bytes to a multiple of 4)
         for at, value in self._checks:
             if raw[at:at + len(value)] != value:
                 return None
@@ -151,4 +153,4 @@ class ContactWire:
         ``stamp`` bytes: the cloud of :func:`~.cases.contact_to_cloud`."""
         ux, uy, uz = (u[0], u[1], u[2]) if len(u) == 3 else (u[0], u[1], 0.0)
         dense = b"\x01" if math.isfinite(ux) and math.isfinite(uy) and math.isfinite(uz) else b"\x00"
-        return b"".join((self._head, stamp, self._middle, _ANSWER.pack(node, 0, ux, uy, uz), dense))
+        return b"".join((self._head, stamp, self._middle, _ANSWER.pack(node, 0, ux, uy, uz), dense, self._tail))
