@@ -80,6 +80,14 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def write_outputs(out: Path, name: str, text: str, doc, plot) -> None:
+    """Print ``text`` and write ``name``.md (it), .json (``doc``) and .png (``plot(doc, path)``) into ``out``."""
+    print(text, flush=True)
+    (out / f"{name}.md").write_text(text, encoding="utf-8")
+    report.write_json(out / f"{name}.json", doc)
+    plot(doc, out / f"{name}.png")
+
+
 def run_table1(a, est) -> dict:
     """Table I(A) on the chosen phantoms and Table I(B) on the pelvis; returns the JSON document."""
     tables, pelvis = {}, None
@@ -115,10 +123,7 @@ def run_fig3(a, est) -> dict:
     exp = scenes.phantom2d(a.mesh2d, divisions=a.div2d, roi_box=a.roi2d, nu=a.nu, plane=a.plane)
     res = fig3(exp, a.fig3_M, est, a.snr, a.trials, a.seed, a.jobs, (a.eval2d,), noise=a.noise)
     text = "### Fig. 3: 2D error delta (%) against the number of observations M\n\n" + report.fig3_markdown(res)
-    print(text, flush=True)
-    (a.out / "fig3.md").write_text(text, encoding="utf-8")
-    report.write_json(a.out / "fig3.json", res)
-    plot_fig3(res, a.out / "fig3.png")
+    write_outputs(a.out, "fig3", text, res, plot_fig3)
     return res
 
 
@@ -131,10 +136,7 @@ def run_coverage(a, est) -> dict:
     doc = coverage.coverage(coverage.cases(p2, p3, pv), est, a.layouts, a.snr, a.trials, a.seed, a.jobs)
     text = ("### Coverage: error (% of d0, noise-free / SNR mean) against the observed layout\n\n"
             + coverage.markdown(doc))
-    print(text, flush=True)
-    (a.out / "coverage.md").write_text(text, encoding="utf-8")
-    report.write_json(a.out / "coverage.json", doc)
-    coverage.plot(doc, a.out / "coverage.png")
+    write_outputs(a.out, "coverage", text, doc, coverage.plot)
     return doc
 
 
@@ -149,10 +151,7 @@ def run_tracking(a, est) -> dict:
     if a.calibration and "3D" in sc:
         doc["calibration"] = tracking.calibrate(sc["3D"], a.calibration, a.refit_every, a.snr, a.seed)
     text = "### Tracking: recovery after a change of the body, SNR %g\n\n" % a.snr + tracking.markdown(doc)
-    print(text, flush=True)
-    (a.out / "tracking.md").write_text(text, encoding="utf-8")
-    report.write_json(a.out / "tracking.json", doc)
-    tracking.plot(doc, a.out / "tracking.png")
+    write_outputs(a.out, "tracking", text, doc, tracking.plot)
     return doc
 
 
@@ -165,10 +164,7 @@ def run_forces(a, est) -> dict:
         print(f"forces: {exp.name} ...", file=sys.stderr, flush=True)
         results.append(forces.run(exp, names, a.snr, min(a.trials, 3), a.seed))
     text = forces.markdown(results)
-    print(text, flush=True)
-    (a.out / "forces.md").write_text(text, encoding="utf-8")
-    report.write_json(a.out / "forces.json", results)
-    forces.plot(results, a.out / "forces.png")
+    write_outputs(a.out, "forces", text, results, forces.plot)
     return results
 
 
