@@ -179,8 +179,9 @@ def _roi_model(name, kind, scene, compliance, bc, assembly_s, estimation_s=0.0, 
                   {"dofs": int(solver.T.shape[1])})
 
 
-def build_models(exp, estimators) -> list:
-    """Every model of the module docstring for one experiment scene."""
+def build_models(exp, estimators, obs=None) -> list:
+    """Every model of the module docstring for one experiment scene (``obs``: its observation palpations,
+    :func:`observations` when None)."""
     sc, roi = exp.scene, exp.roi
     _, asm_full = _timed(lambda: stiffness(sc.full, sc.materials, sc.plane, sc.thickness))
     sc.K_full  # noqa: B018  (cached; its assembly is timed above)
@@ -194,7 +195,7 @@ def build_models(exp, estimators) -> list:
     roi.K  # noqa: B018
     C, est = _timed(lambda: exact_compliance_matrix(sc))
     models.append(_roi_model("exact C", "exact", sc, C, {}, asm, est))
-    obs = observations(exp)
+    obs = observations(exp) if obs is None else obs
     for name in estimators:
         C, est = _timed(lambda: fit(exp, name, obs))
         models.append(_roi_model(f"cbc {name}", "cbc", sc, C, {}, asm, est))
@@ -311,8 +312,9 @@ def run(scenes, queries: int = 1000, estimators=None, log=print) -> dict:
     for exp, entry, tip in scenes:
         t0 = time.perf_counter()
         needle = needle_queries(exp, np.asarray(entry, float), np.asarray(tip, float), queries)
-        models = build_models(exp, estimators)
-        sites = force_queries(exp, [node for node, *_ in observations(exp)])
+        obs = observations(exp)
+        models = build_models(exp, estimators, obs)
+        sites = force_queries(exp, [node for node, *_ in obs])
         rows = [{**evaluate(exp, m, needle), **force_errors(exp, m, sites)} for m in models]
         roi_free = exp.scene.sub.node_map[np.setdiff1d(np.arange(exp.roi.mesh.n_nodes), exp.roi.fixed)]
         fresh = fresh_pairs(roi_free, queries + 3 * (-(-queries // 100)) + 3)
