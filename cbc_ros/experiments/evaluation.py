@@ -82,13 +82,13 @@ def scaled_needle(exp, entry, tip, n_nodes: int = 8, tip_displacement: float = N
     return load.field(roi.mesh.n_nodes, scale), truth, load, float(np.linalg.norm(truth, axis=1).max()), scale
 
 
-def fit(exp, name: str, observations, snr=None, rng=None, noise: str = "max"):
+def fed(exp, name: str, observations, snr=None, rng=None, noise: str = "max"):
     """An estimator ``name`` fed every observation ``(node, D, U)`` or ``(node, D, U, R)`` with the probe's
     reaction forces R (q, 1, d) (a force sensor on the probe), with noise when snr is given
     (:func:`~cbc_ros.core.scene.interactions.add_noise`, ``noise`` its mode; with forces,
     :func:`~cbc_ros.core.scene.interactions.force_noise`, and the observations carry both noise levels, as
-    a sensor's would, so that forces and displacements weigh by their noise).  Returns the estimated
-    Compliance."""
+    a sensor's would, so that forces and displacements weigh by their noise).  Returns the estimator, not yet
+    estimated."""
     est = make_estimator(name, exp.roi)
     for node, _, U, *rest in observations:
         known = np.append(exp.roi.fixed, node)
@@ -100,7 +100,12 @@ def fit(exp, name: str, observations, snr=None, rng=None, noise: str = "max"):
                 kw["force"], kw["sigma_f"] = force_noise(rest[0][k], snr, rng)
                 kw["sigma"] = noise_sigma(u, snr, noise)
             est.update(u if snr is None else add_noise(u, known, snr, rng, noise), [node], **kw)
-    return est.estimate()
+    return est
+
+
+def fit(exp, name: str, observations, snr=None, rng=None, noise: str = "max"):
+    """The Compliance :func:`fed`'s estimator estimates."""
+    return fed(exp, name, observations, snr, rng, noise).estimate()
 
 
 def noise_sigma(u: np.ndarray, snr: float, mode: str = "max") -> np.ndarray:

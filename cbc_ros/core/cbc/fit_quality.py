@@ -28,69 +28,139 @@ import time
 import numpy as np
 
 from ..linalg.gauss_newton import bounded_gauss_newton
+from .compliance import CoupledCompliance
 from .roi import RoiSolver
+from .uncertainty import PredictiveStd, SeriesSensitivity, covariance_of, physical_jacobian, prior_variances
 
 MODEL_OFF = 0.1      # excess relative residual above which the model is said not to explain the data
 WEAK_FORCE = 0.05    # relative 1-sigma spread of force answers above which they are said weakly determined
+COVERAGE = 0.683     # the fraction of held components within one predicted standard deviation gamma calibrates
 RESOLUTION = 0.01    # relative residual below which two models are not told apart (the covariance's floor)
 
 
 def fit_quality(est, comp, lopo: bool = True) -> dict:
-    """The report of the module docstring for ``comp``, the last estimate of ``est``."""
+    """The report of the module docstring for ``comp``, the last estimate of ``est``; also the predictive
+    uncertainty's parameter covariance (:mod:`.uncertainty`) in ``comp.meta['uncertainty']``."""
     t0 = time.perf_counter()
     est._with_base, est._last = comp.meta.get("selected") == "series", None
     x = est.x
     r, J = est._evaluate(x, True)
     loss = float(r @ r) + est._offset
+    n_inf = sum(info[3] for info in est._row_info)
     groups = list(est._stats.groups.values())
-    n_inf = sum(g.count * g.rows.size * est.roi.dim for g in groups)
     noise = (n_inf - x.size) / est._norm if groups and all(g.sigma is not None for g in groups) else 0.0
     out = {"rel_residual": float(np.sqrt(max(loss, 0.0))), "rel_residual_excess": float(np.sqrt(max(loss - noise, 0.0)))}
     out["model_off"] = bool(out["rel_residual_excess"] > MODEL_OFF)
-    spread = _force_spread(est, comp, x, J, max(loss, RESOLUTION ** 2) / max(n_inf, 1))
+    prior = prior_variances(est, x)
+    s2 = max(loss, RESOLUTION ** 2) / max(n_inf, 1)
+    cov = covariance_of(J, s2, prior)
+    sens, P = _sensitivity(est, comp, x), est._P
+    spread = _force_spread(est, comp, sens, P, physical_jacobian(est, x), cov)
     out.update(force_spread=spread.tolist(), force_spread_max=float(spread.max(initial=0.0)),
                weak_force=bool(spread.max(initial=0.0) > WEAK_FORCE))
+    gamma, folds = 1.0, []
     if lopo:
-        preds = _leave_one_probe_out(est, x)
+        folds = _leave_one_probe_out(est, x, prior, max(loss, 0.0) / max(n_inf - x.size, 1))
+        preds = [f["error"] for f in folds]
         out.update(lopo=preds, lopo_mean=float(np.mean(preds)) if preds else None)
+        gamma = inflation(folds)
+    T = physical_jacobian(est, x)
+    s2_u = max(loss, RESOLUTION ** 2) / max(n_inf - x.size, 1)
+    rho = float(np.mean([n_inf / f["n_keep"] for f in folds])) if folds else 1.0
+    scale = 1.0 + (gamma ** 2 - 1.0) * rho          # model error does not average out with the data: at fold size
+    comp.meta["uncertainty"] = {"covariance": (scale * T @ covariance_of(J, s2_u, prior) @ T.T).tolist(),
+                                "inflation": float(np.sqrt(scale)), "lopo_inflation": gamma,
+                                "residual_variance": s2_u, "lopo_folds": len(folds)}
+    out["inflation"] = comp.meta["uncertainty"]["inflation"]
     est._last = None
     out["quality_s"] = time.perf_counter() - t0
     return out
 
 
-def _force_spread(est, comp, x, J, s2: float) -> np.ndarray:
-    """Per unit force at an observed probe node: the 1-sigma spread of the predicted field (module docstring)."""
+def inflation(folds: list) -> float:
+    """``gamma`` of :mod:`.uncertainty`: the smallest factor >= 1 on the folds' predicted spread for which
+    :data:`COVERAGE` of the held palpations' weighted components lie within one predicted standard
+    deviation, ``|e| <= sqrt(gamma^2 sigma_pred^2 + sigma_noise^2)``."""
+    parts = [f["calibration"] for f in folds if f.get("calibration") is not None]
+    if not parts:
+        return 1.0
+    e, sp, sn = (np.concatenate([p[i] for p in parts]) for i in range(3))
+    if e.size == 0:
+        return 1.0
+
+    def covered(g):
+        return np.mean(e <= np.sqrt((g * sp) ** 2 + sn ** 2))
+    if covered(1.0) >= COVERAGE:
+        return 1.0
+    lo, hi = 0.0, 1.0
+    while covered(10.0 ** hi) < COVERAGE and hi < 8:
+        lo, hi = hi, hi + 1
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if covered(10.0 ** mid) >= COVERAGE else (mid, hi)
+    return float(10.0 ** hi)
+
+
+def _fold_calibration(est, xp, cov, probe, s0: float):
+    """The held probe's palpations under the fold's model ``xp``: per weighted observed component, the
+    prediction error of the mean observed response ``|w^1/2 (O U G^1/2 - H G^-1/2)|``, its predicted spread
+    under the fold's covariance ``cov`` and its noise ``sqrt(s0 norm)`` (module :mod:`.uncertainty`)."""
+    roi, d = est.roi, est.roi.dim
+    C, _, _ = est._model(xp)
+    basis = est.basis
+    solver = RoiSolver(roi, CoupledCompliance(basis.nodes, C, d, {}, basis.restriction))
+    held = np.asarray(probe, np.int64)
+    unit = np.eye(held.size * d).reshape(-1, held.size, d)
+    U = solver.solve(nodes=held, values=unit)                           # (p d, n, d) per unit probe component
+    comp = CoupledCompliance(basis.nodes, C, d, {}, basis.restriction)
+    dU = PredictiveStd(solver, _sensitivity(est, comp, xp), physical_jacobian(est, xp) @ cov @
+                       physical_jacobian(est, xp).T, est._P).sensitivities(U, held)   # (r, p d, n, d)
+    n = roi.mesh.n_nodes
+    out = ([], [], [])
+    for g in est._stats.by_probe()[tuple(probe)]:
+        lam, V = np.linalg.eigh(g.G)
+        keep = lam > 1e-12 * max(lam.max(), 1e-300)
+        Gh, Gi = V[:, keep] * np.sqrt(lam[keep]), V[:, keep] / np.sqrt(lam[keep])
+        O = g.operator(d)
+        wh = np.sqrt(g.w)
+        pred = np.asarray(O @ U.reshape(len(U), n * d).T) @ Gh          # (r d, g)
+        e = wh[:, None] * (pred - g.H @ Gi)
+        S = np.stack([np.asarray(O @ D.reshape(len(D), n * d).T) @ Gh for D in dU]) if len(dU) else \
+            np.zeros((0,) + e.shape)
+        out[0].append(np.abs(e).ravel())
+        out[1].append((wh[:, None] * np.sqrt(np.sum(S * S, axis=0))).ravel())
+        out[2].append(np.full(e.size, np.sqrt(s0 * est._norm)))
+    return tuple(np.concatenate(o) for o in out)
+
+
+def _sensitivity(est, comp, x) -> SeriesSensitivity:
+    """dC along the estimate's physical parameters (:class:`~.uncertainty.SeriesSensitivity`)."""
     k = len(est._mats)
-    theta = x[:k]
-    prior = np.concatenate([(theta + 0.01 * theta.mean()) ** 2, np.ones(x.size - k)])
-    H = J.T @ J + np.diag(s2 / prior)
-    w, V = np.linalg.eigh(0.5 * (H + H.T))
-    Lc = V * np.sqrt(s2 / np.maximum(w, 1e-300))                     # covariance = Lc Lc^T
+    Kb = est._base.stiffness(x[k:])[1] if x.size > k else None
+    return SeriesSensitivity(est._mats, est._E * x[:k], est._base.R if Kb is not None else None, Kb)
+
+
+def _force_spread(est, comp, sens, P, T, cov) -> np.ndarray:
+    """Per unit force at an observed probe node: the 1-sigma spread of the predicted field (module docstring)."""
     roi, d = est.roi, est.roi.dim
     nodes = sorted({int(n) for key in est._stats.by_probe() for n in key})
     n = roi.mesh.n_nodes
     F = np.zeros((len(nodes) * d, n, d))
-    frame = est._frame
     for i, node in enumerate(nodes):
-        F[i * d:(i + 1) * d, node] = frame.T
+        F[i * d:(i + 1) * d, node] = est._frame.T
     solver = RoiSolver(roi, comp)
     U = solver.solve(forces=F)                                         # (q, n, d)
-    P = est._P
-    _, N, L = est._model(x)
-    dCY = est._dC_times(np.asarray(P @ U.reshape(len(F), -1).T), N, L)  # (p, c, q)
-    G = np.einsum("pcq,pj->jcq", dCY, Lc)                              # dC along each covariance column
-    loads = -(P.T @ G.transpose(1, 0, 2).reshape(G.shape[1], -1))     # (n d, p q)
-    dU = solver.solve(forces=np.asarray(loads).T.reshape(-1, n, d)).reshape(x.size, len(F), n, d)
-    var = np.sum(dU ** 2, axis=0)
-    return np.sqrt(var.sum(axis=2).mean(axis=1)) / np.linalg.norm(U, axis=2).max(axis=1)
+    sd = PredictiveStd(solver, sens, T @ cov @ T.T, P).std(U)
+    return np.sqrt((sd ** 2).sum(axis=2).mean(axis=1)) / np.linalg.norm(U, axis=2).max(axis=1)
 
 
-def _leave_one_probe_out(est, x) -> list:
-    """Per probe: refit without its rows, predict them (module docstring)."""
+def _leave_one_probe_out(est, x, prior, s0: float, calibrate: bool = True) -> list:
+    """Per probe: refit without its rows, predict them (module docstring): ``{"error": relative prediction
+    error, "calibration": :func:`_fold_calibration` (with ``calibrate``)}``."""
     rows, infos, offset = est._rows, est._row_info, est._offset
     k = len(est._mats)
     lower, upper = est._bounds(k, est.ceiling())
-    preds = []
+    folds = []
     try:
         for probe in sorted({info[0] for info in infos}):
             keep = [i for i, info in enumerate(infos) if info[0] != probe]
@@ -99,10 +169,16 @@ def _leave_one_probe_out(est, x) -> list:
                 continue
             est._rows, est._offset, est._last = [rows[i] for i in keep], sum(infos[i][1] for i in keep), None
             xp, _, _ = bounded_gauss_newton(est._evaluate, x.copy(), lower, upper, 1e-5, est.max_iter, est._offset)
+            fold = {"n_keep": sum(infos[i][3] for i in keep)}
+            if calibrate:
+                rk, Jk = est._evaluate(xp, True)
+                s2p = max(float(rk @ rk) + est._offset, RESOLUTION ** 2) / max(fold["n_keep"] - xp.size, 1)
+                fold["calibration"] = _fold_calibration(est, xp, covariance_of(Jk, s2p, prior), probe, s0)
             est._rows, est._last = [rows[i] for i in held], None
             rp, _ = est._evaluate(xp, False)
             held_loss = float(rp @ rp) + sum(infos[i][1] for i in held)
-            preds.append(float(np.sqrt(max(held_loss, 0.0) / max(sum(infos[i][2] for i in held), 1e-300))))
+            fold["error"] = float(np.sqrt(max(held_loss, 0.0) / max(sum(infos[i][2] for i in held), 1e-300)))
+            folds.append(fold)
     finally:
         est._rows, est._offset, est._last = rows, offset, None
-    return preds
+    return folds

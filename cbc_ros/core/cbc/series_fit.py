@@ -140,7 +140,8 @@ class SeriesPaddingEstimator(PaddingEstimator):
     # -- the rows of the fit -------------------------------------------------------------------------
     def _prepare(self):
         """The per-probe-set systems, the residual rows (displacements, then forces) and their constants;
-        ``_row_info`` holds ``(probe, constant, weighted yy)`` per row (the leave-one-probe-out split)."""
+        ``_row_info`` holds ``(probe, constant, weighted yy, informative components)`` per row (the
+        leave-one-probe-out split)."""
         basis = self.basis
         P = compliance_map(basis, self.roi.mesh.n_dofs, self.roi.dim)
         self._frame = interface_surface(self.roi)[0].frame
@@ -158,7 +159,8 @@ class SeriesPaddingEstimator(PaddingEstimator):
             for group in groups:
                 *_, B, La, _, _, Gh, const = self._reduce(group)
                 self._rows.append(("u", s, 1.0 / np.sqrt(self._norm), B, La, Gh))
-                self._row_info.append((probe, const / self._norm, group.yy / self._norm))
+                self._row_info.append((probe, const / self._norm, group.yy / self._norm,
+                                       group.count * group.rows.size * self.roi.dim))
                 self._offset += const / self._norm
             with_force = [g for g in groups if g.nf]
             if with_force:
@@ -189,7 +191,7 @@ class SeriesPaddingEstimator(PaddingEstimator):
             HGi = Hf @ Gi
             const = scale2 * (ff - float(np.sum(HGi * HGi)))
             self._rows.append(("f", s, np.sqrt(scale2), Psi, F0, Gh, HGi))
-            self._row_info.append((probe, const, scale2 * ff))
+            self._row_info.append((probe, const, scale2 * ff, sum(g.nf for g in groups) * Gh.shape[0]))
             self._offset += const
 
     def _loss(self, x) -> float:
