@@ -274,3 +274,14 @@ def test_weak_force_answers_are_flagged_noise_free_where_clustered_probes_leave_
         errors.append(forces.errors(exp, T, RoiSolver(exp.roi, comp))["skin_force_pct"])
     assert reports[0]["weak_force"] and errors[0] > 5 and not reports[0]["model_off"]
     assert not reports[1]["weak_force"] and errors[1] < 5
+
+
+def test_a_refit_after_the_base_was_kept(slender):
+    """The estimator keeps streaming after a fit that kept the base: the next fit starts from the padding."""
+    sc, probes, _ = slender
+    est = make_estimator("oe_padding", sc.roi)
+    truth = observe(sc, est, probes[:2], 1e-3)
+    assert est.estimate().meta["selected"] == "series"
+    u = truth.solve(nodes=[probes[2]], values=1e-3 * np.array([[0.0, 0.0, -1.0]]))
+    est.update(u, [probes[2]])
+    assert est.estimate().meta["selected"] == "series" and est.n_observations == 19

@@ -166,7 +166,7 @@ class SeriesPaddingEstimator(PaddingEstimator):
             if with_force:
                 forces.append((probe, s, with_force))
         self._add_force_rows(forces)
-        self._last, self._n_res = None, None
+        self._last, self._n_res, self._with_base = None, None, False      # a refit starts from the padding
         self._n_res = self._evaluate(np.full(self._k(), 1.0 / self._k()), False)[0].size
         return basis
 

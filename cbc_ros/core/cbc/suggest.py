@@ -1,0 +1,167 @@
+"""Where to palpate next: candidate probe sites and directions ranked by how much one more palpation there is
+expected to reduce the predicted uncertainty of the answers over a target node set.
+
+From the current default estimate and its parameter covariance ``S = L L^T`` (:mod:`.uncertainty`; the
+inflation for model error included), linearised:
+
+- **the objective**: reference force queries, a unit force along each frame axis at up to ``max_targets``
+  target nodes spread by farthest-point sampling; ``V = sum_queries sum_target_nodes |sigma_i|^2 / max |u|^2``
+  (the predicted variance of their answers over every target node, each query relative to its largest
+  displacement).  With ``B`` the answers' sensitivities along L's columns at the target nodes, ``V =
+  tr(B^T B)``;
+- **one more palpation** at candidate node c in direction g, of the observations' RMS magnitude ``a``,
+  observed over the whole ROI with the current noise level ``sigma`` (the fit's residual variance: a
+  noise-free fit gives the 1 % resolution floor of :mod:`.fit_quality`): ``A`` its observed field's
+  sensitivities along L's columns, ``M = A^T A / sigma^2``, and the expected objective after it ``V' =
+  tr(B^T B (I + M)^-1)``; the ranking is by ``reduction = 1 - V' / V``;
+- **with the probe force measured**: ``M`` gains the reaction's sensitivities ``A_f^T A_f / sigma_f^2``,
+  ``sigma_f = |f| sigma / a`` (the force sensor at the displacement's relative noise);
+  ``reduction_with_force``.  ``force_helps`` when it adds more than 10 % of the reduction.
+
+The observed field of a palpation is linear in its direction, so each candidate node costs one palpation
+solve and one batched sensitivity solve (d and ``r d`` right-hand sides, r the covariance's rank, at most
+the number of parameters); every direction at that node is then a small r x r problem.  Candidates
+default to the ROI's skin nodes off the interface and not held, subsampled to ``max_candidates`` by
+farthest-point sampling.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..scene.interactions import distinct_directions
+from .roi import RoiSolver
+from .uncertainty import PredictiveStd
+
+FORCE_HELPS = 0.1      # the probe force "helps" when it adds this fraction of the displacement-only reduction
+DIRECTIONS = {2: [3], 3: [3, 3]}   # the default candidate directions' grid (distinct_directions)
+
+
+def spread(points: np.ndarray, nodes: np.ndarray, k: int) -> np.ndarray:
+    """Up to k of ``nodes`` spread by farthest-point sampling, from the one nearest their centroid."""
+    nodes = np.asarray(nodes, np.int64)
+    if nodes.size <= k:
+        return nodes
+    pts = points[nodes]
+    chosen = [int(np.argmin(np.linalg.norm(pts - pts.mean(axis=0), axis=1)))]
+    dist = np.linalg.norm(pts - pts[chosen[0]], axis=1)
+    while len(chosen) < k:
+        chosen.append(int(np.argmax(dist)))
+        dist = np.minimum(dist, np.linalg.norm(pts - pts[chosen[-1]], axis=1))
+    return nodes[chosen]
+
+
+def default_candidates(roi, P, skin: bool = True) -> np.ndarray:
+    """The ROI's skin nodes (every node: ``skin`` False) that are neither held nor reached by the compliance
+    (``P`` its map from the ROI's DOFs): a probe presses the free skin."""
+    nodes = np.asarray(roi.classes["surface"] if skin else np.arange(roi.mesh.n_nodes), np.int64)
+    reached = np.unique(np.flatnonzero(np.asarray(abs(P).sum(axis=0)).ravel()) // roi.dim)
+    return np.setdiff1d(nodes, np.union1d(roi.fixed, reached))
+
+
+def probe_scale(est, comp) -> tuple:
+    """``(a, sigma)``: the observations' RMS probe displacement (m) and the noise of one observed component
+    (m) the fit's residual variance implies (weighted observations: scaled by their median sigma)."""
+    groups = list(est._stats.groups.values())
+    count = sum(g.count for g in groups)
+    a = float(np.sqrt(sum(np.trace(g.G) for g in groups) / max(count, 1)))
+    s2 = comp.meta["uncertainty"]["residual_variance"] * est._stats.norm()
+    sig = [np.median(g.sigma[g.rows]) for g in groups if g.sigma is not None]
+    return a, float(np.sqrt(s2) * (np.median(sig) if sig else 1.0))
+
+
+def suggest(est, comp, candidates=None, targets=None, directions=None, max_candidates: int = 48,
+            max_targets: int = 16, solver: RoiSolver | None = None) -> dict:
+    """The ranking of the module docstring for ``comp``, the last estimate of ``est`` (a
+    :class:`~.series_fit.SeriesPaddingEstimator` after :meth:`quality`, so that ``comp.meta['uncertainty']``
+    holds the covariance).  candidates / targets: ROI node indices (None: the defaults); directions: (k, d)
+    unit vectors (None: the distinct directions of a 3 / 3 x 3 grid).  Returns ``{"objective": sqrt(V / terms)
+    (the RMS relative sigma over the targets), "ranking": [{"node", "point" (m), "direction", "reduction",
+    "reduction_with_force", "force_helps"}, ...] best first, "targets", "queries", "cost_s"}``; ValueError
+    naming a node outside the ROI or a held one."""
+    t0 = time.perf_counter()
+    roi, d = est.roi, est.roi.dim
+    n = roi.mesh.n_nodes
+    solver = solver or RoiSolver(roi, comp)
+    pred = PredictiveStd.of(solver, est.basis, comp)
+    allowed = default_candidates(roi, pred.P, skin=False)
+    cand = np.intersect1d(allowed, roi.classes["surface"]) if candidates is None else _nodes(candidates, n, "candidate")
+    bad = np.setdiff1d(cand, allowed)
+    if bad.size:
+        raise ValueError(f"candidate node(s) {bad[:5].tolist()} are held or on the compliance (the ROI's border "
+                         f"inside the body): a probe cannot press them")
+    cand = spread(roi.mesh.points, cand, max_candidates)
+    free = np.setdiff1d(np.arange(n), roi.fixed)
+    tgt = free if targets is None else _nodes(targets, n, "target")
+    D = distinct_directions(d, DIRECTIONS[d]) if directions is None else np.asarray(directions, float)
+    if D.ndim != 2 or D.shape[1] != d or not np.isfinite(D).all() or (np.linalg.norm(D, axis=1) == 0).any():
+        raise ValueError(f"directions must be nonzero finite (k, {d}) vectors, got shape {D.shape}")
+    D = D / np.linalg.norm(D, axis=1, keepdims=True)
+    tgt = np.intersect1d(tgt, free)
+    B, n_queries = _objective_rows(pred, solver, roi, tgt, max_targets)
+    W = B.T @ B
+    V0 = float(np.trace(W))
+    a, sigma = probe_scale(est, comp)
+    ranking = []
+    r = pred.L.shape[1]
+    for c in cand:
+        unit = np.eye(d).reshape(d, 1, d)
+        U = solver.solve(nodes=[int(c)], values=unit)                     # (d, n, d) per unit probe component
+        S = pred.sensitivities(U, held=[int(c)])                          # (r, d, n, d)
+        A = S.transpose(1, 2, 3, 0).reshape(d, -1, r)                     # per probe component: (n d, r)
+        Q = np.einsum("kmi,lmj->klij", A, A)                              # (d, d, r, r)
+        R = _probe_rows(solver, S.reshape(-1, n, d), int(c)).reshape(r, d, d).transpose(1, 2, 0)  # (k, f, r)
+        F = _probe_rows(solver, U, int(c))                                # (d, d): unit component k -> force
+        for g in D:
+            M = a * a * np.einsum("k,l,klij->ij", g, g, Q) / sigma ** 2
+            red = 1.0 - _after(W, M) / V0 if V0 > 0 else 0.0
+            f = a * g @ F
+            Af = a * np.einsum("k,kfr->fr", g, R)
+            sf = max(np.linalg.norm(f) * sigma / a, 1e-300)
+            red_f = 1.0 - _after(W, M + Af.T @ Af / sf ** 2) / V0 if V0 > 0 else 0.0
+            ranking.append({"node": int(c), "point": roi.mesh.points[c].tolist(), "direction": g.tolist(),
+                            "reduction": float(red), "reduction_with_force": float(red_f),
+                            "force_helps": bool(red_f - red > FORCE_HELPS * max(red, 1e-300))})
+    ranking.sort(key=lambda e: -e["reduction"])
+    terms = max(n_queries * tgt.size, 1)
+    return {"objective": float(np.sqrt(V0 / terms)), "ranking": ranking, "targets": int(tgt.size),
+            "queries": n_queries, "candidates": int(cand.size), "probe_m": a, "noise_m": sigma, "rank": r,
+            "cost_s": time.perf_counter() - t0}
+
+
+def _after(W: np.ndarray, M: np.ndarray) -> float:
+    """``tr(W (I + M)^-1)`` for PSD W, M (r x r)."""
+    r = len(W)
+    return float(np.trace(np.linalg.solve(np.eye(r) + 0.5 * (M + M.T), W)))
+
+
+def _objective_rows(pred, solver, roi, targets, max_targets: int) -> np.ndarray:
+    """``B``: the reference queries' sensitivities at the target nodes (rows) along L's columns, each query
+    scaled by 1 / its largest displacement."""
+    d, n = roi.dim, roi.mesh.n_nodes
+    sites = spread(roi.mesh.points, targets, max_targets)
+    F = np.zeros((sites.size * d, n, d))
+    for i, node in enumerate(sites):
+        F[i * d:(i + 1) * d, node] = np.eye(d)
+    U = solver.solve(forces=F)
+    S = pred.sensitivities(U)                                             # (r, q, n, d)
+    scale = 1.0 / np.maximum(np.linalg.norm(U, axis=2).max(axis=1), 1e-300)
+    S = S[:, :, targets] * scale[None, :, None, None]
+    return S.reshape(S.shape[0], -1).T, len(F)
+
+
+def _probe_rows(solver, U: np.ndarray, node: int) -> np.ndarray:
+    """``(q, d)``: the probe node's rows of ``(K + C) u`` for every field u of U (q, n, d): its reaction to a
+    palpation, and a sensitivity's change of it (the load term ``dC u`` vanishes off the compliance)."""
+    d = U.shape[2]
+    AU = np.asarray(solver.A @ U.reshape(len(U), -1).T)                   # (n d, q)
+    return AU[node * d:(node + 1) * d].T
+
+
+def _nodes(nodes, n: int, name: str) -> np.ndarray:
+    a = np.unique(np.asarray(nodes, np.int64).ravel())
+    bad = a[(a < 0) | (a >= n)]
+    if bad.size:
+        raise ValueError(f"{name} node(s) {bad[:5].tolist()} outside the ROI's {n} nodes")
+    return a
