@@ -59,22 +59,35 @@ def fit_quality(est, comp, lopo: bool = True) -> dict:
     out.update(force_spread=spread.tolist(), force_spread_max=float(spread.max(initial=0.0)),
                weak_force=bool(spread.max(initial=0.0) > WEAK_FORCE))
     gamma, folds = 1.0, []
+    T = physical_jacobian(est, x)
+    s2_u = max(loss, RESOLUTION ** 2) / max(n_inf - x.size, 1)
+    cov_u = covariance_of(J, s2_u, prior)
     if lopo:
-        folds = _leave_one_probe_out(est, x, prior, max(loss, 0.0) / max(n_inf - x.size, 1))
+        folds = _leave_one_probe_out(est, x, prior, noise_variance(est))
         preds = [f["error"] for f in folds]
         out.update(lopo=preds, lopo_mean=float(np.mean(preds)) if preds else None)
         gamma = inflation(folds)
-    T = physical_jacobian(est, x)
-    s2_u = max(loss, RESOLUTION ** 2) / max(n_inf - x.size, 1)
     rho = float(np.mean([n_inf / f["n_keep"] for f in folds])) if folds else 1.0
     scale = 1.0 + (gamma ** 2 - 1.0) * rho          # model error does not average out with the data: at fold size
-    comp.meta["uncertainty"] = {"covariance": (scale * T @ covariance_of(J, s2_u, prior) @ T.T).tolist(),
+    comp.meta["uncertainty"] = {"covariance": (scale * T @ cov_u @ T.T).tolist(),
                                 "inflation": float(np.sqrt(scale)), "lopo_inflation": gamma,
                                 "residual_variance": s2_u, "lopo_folds": len(folds)}
     out["inflation"] = comp.meta["uncertainty"]["inflation"]
     est._last = None
     out["quality_s"] = time.perf_counter() - t0
     return out
+
+
+def noise_variance(est) -> float:
+    """The observations' noise per weighted component (units of the normalised loss) from what no compliance
+    can explain: the displacement rows' constant part (the observed field outside the range of the ROI's
+    responses to interface loads) over its components.  A full-field observation of a linear body leaves
+    only noise there; a noise-free one leaves nothing, so that a misfit counts as model error."""
+    const = dims = 0.0
+    for row, info in zip(est._rows, est._row_info):
+        if row[0] == "u":
+            const, dims = const + info[1], dims + info[3] - row[4].size
+    return max(const, 0.0) / dims if dims > 0 else 0.0
 
 
 def inflation(folds: list) -> float:
