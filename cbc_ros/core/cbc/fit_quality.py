@@ -18,8 +18,18 @@
   log-parameters +-1).
   ``weak_force``: the largest spread above :data:`WEAK_FORCE` (the data do not determine force answers).
 
-Cost: one Jacobian, one ROI factorisation and one batched solve (3 d columns per probe), plus one warm-started
-refit per probe for LOPO; it is not part of :meth:`estimate` (the nodes run it after publishing the estimate).
+The report also makes the predictive uncertainty's parameter covariance (:mod:`.uncertainty`), kept in
+``comp.meta['uncertainty']``: ``s^2 (J^T J + s^2 P^-1)^-1`` with ``s^2`` per degree of freedom, scaled for
+model error by ``1 + (gamma^2 - 1) rho`` (``inflation`` its square root).  ``gamma`` (:func:`inflation`) is
+calibrated on the LOPO folds: the held probe's mean observed response against the fold's prediction, per
+weighted component, within ``sqrt(gamma^2 sigma_pred^2 + sigma_noise^2)`` for :data:`COVERAGE` of them
+(``sigma_noise`` from :func:`noise_variance`, what no compliance can explain); ``rho`` the mean ratio of all
+informative components to a fold's (model error does not average out as noise does: it is measured at the
+folds' size).  Without LOPO (``lopo`` False, or one probe) ``gamma`` is 1.
+
+Cost: one Jacobian, one ROI factorisation and one batched solve (3 d columns per probe), plus per probe for
+LOPO one warm-started refit, one Jacobian and one ROI factorisation with a batched solve; it is not part of
+:meth:`estimate` (the nodes run it after publishing the estimate).
 """
 from __future__ import annotations
 
