@@ -5,7 +5,8 @@ Topics: ``observations`` (sub, PointCloud2), ``compliance`` (pub, transient loca
 (:func:`cbc_ros.ros.msgs.compliance_cloud.compliance_to_cloud`), padding moduli for the default 'padding'
 (:mod:`cbc_ros.ros.msgs.padding_cloud`)).  Services (std_srvs/Trigger), node-private: ``~/reset`` (forget
 every observation and delete the state file; ``/compliance_estimator/reset`` by default), ``~/status`` (JSON:
-observation count, rejected messages, estimator).  An observation without a manipulated node, or with a
+observation count, rejected messages, estimator, ``uncertainty``: whether the last estimate published carries
+the parameter covariance; ``publish_uncertainty`` puts it there, :mod:`cbc_ros.ros.runtime.quality`).  An observation without a manipulated node, or with a
 fixed one, is rejected (:mod:`cbc_ros.core.cbc.assumptions`), as is one the estimator cannot take (a partial
 one for the equation-error fit, one whose points cannot constrain the estimate: the estimator's ``admit``).
 Observation clouds may hold any subset of the ROI, at nodes or between them
@@ -47,14 +48,15 @@ from ..msgs.observation_cloud import LayoutCache, observation_from_cloud
 from ..msgs.padding_cloud import padding_to_cloud, warm_up
 from ..msgs.point_cloud import CloudError
 from ..msgs.rules import observation_stamp
-from ..runtime import diagnostics, persist, quality, state
+from ..runtime import diagnostics, quality, state
 from ..runtime.bounds import PARAMS as BOUNDS, Bounds
 from ..runtime.fit_loop import FitLoop
-from ..runtime.journal import Journal, replay_items
+from ..runtime.journal import Journal
 from ..runtime.overload import LossMeter
-from ..runtime.params import (MODELS, OBSERVE, SCENE, ParameterError, Spec, check_estimator_model,
-                              check_estimator_observe, choice, declare, expand, scene_config)
+from ..runtime.params import (MODELS, OBSERVE, SCENE, Spec, check_estimator_model, choice, declare, expand,
+                              scene_config)
 from ..runtime.plumbing import LATCHED, RELIABLE, BatchWorker
+from ..runtime.restore import restore
 
 PARAMS = [
     Spec("estimator", "output_error", "'output_error' (noise-robust) or 'equation_error' (the paper's)"),
@@ -84,18 +86,9 @@ PARAMS = [
          "change_threshold): 'drop' the old observations, 'downweight' them, 'warn' only, or 'off' (no test)"),
     Spec("change_threshold", DEFAULT_THRESHOLD, "normalised prediction residual above which an observation "
          "signals a change (r is about 1 without one; docs/results.md, Tracking)", 1.01, 1e9),
-    diagnostics.DIAGNOSTICS,
+    quality.PUBLISH_UNCERTAINTY, diagnostics.DIAGNOSTICS,
 ]
 CHANGE_CHOICES = ("off",) + CHANGE_ACTIONS
-
-
-def check_observe(kind: str, model: str, observe: str, load_tolerance: float) -> None:
-    """ParameterError when the estimator cannot take the declared ``observe`` layout (module docstring)."""
-    partial = [f"{k} (model {m})" for (k, m), name in state.REGISTRY_NAMES.items() if registry.accepts_partial(name)]
-    check_estimator_observe(kind, model, observe, state.registry_name(kind, model), registry.accepts_partial, partial)
-    if observe != "nodes" and load_tolerance > 0:
-        raise ParameterError(f"parameter 'load_tolerance' {load_tolerance}: the load check needs every ROI node's "
-                             f"displacement, and 'observe' is {observe!r}; set load_tolerance 0")
 
 
 class ComplianceEstimator(Node):
@@ -110,8 +103,10 @@ class ComplianceEstimator(Node):
         self._kind, model = choice(p, "estimator", state.ESTIMATORS), choice(p, "model", MODELS)
         check_estimator_model(self._kind, model)
         self._observe = choice(p, "observe", OBSERVE)
-        check_observe(self._kind, model, self._observe, p["load_tolerance"])
+        state.check_observe(self._kind, model, self._observe, p["load_tolerance"])
         self._padding = model == "padding"
+        self._uncertainty = quality.check_uncertainty(p["publish_uncertainty"], model, p["fit_quality"])
+        self.uncertainty = quality.published(None, self._uncertainty)   # of the last estimate published
         self.roi = roi_from_config(scene_config(p), need_interface=True)
         self._frame, self._tol, self._load_tol = p["frame_id"], p["position_tolerance"], p["load_tolerance"]
         self._path = expand(p["state_file"]) if p["persist"] and p["state_file"] else ""
@@ -138,7 +133,8 @@ class ComplianceEstimator(Node):
             self._ready.set()
         self._loop = FitLoop(self.estimator, self._path, self._publish, self.get_logger(), self._warm, self._journal,
                              self._reject, self.latest[1] if self.latest else None, self._after,
-                             choice(p, "fit_quality", quality.MODES), lambda: not self._worker.waiting())
+                             choice(p, "fit_quality", quality.MODES), lambda: not self._worker.waiting(),
+                             self._uncertainty)
         self._worker = BatchWorker(self._loop.handle, self._on_error, "compliance-fit")
         if self._padding:
             self._worker.put(("warm",))           # the padding basis (seconds in 3D) before the first fit
@@ -154,40 +150,14 @@ class ComplianceEstimator(Node):
 
     def _restore(self) -> list:
         """Load the state file, publish its estimate; the journal's newer observations to replay."""
-        if not self._path:
-            return []
-        if persist.clean_stale(self._path):
-            self.get_logger().warning(f"removed {persist.tmp_path(self._path)}, left by an interrupted save")
-        try:
-            comp = state.load(self._path, self.estimator)
-            msg = comp is not None and self._cloud(comp, comp.meta["stamp"])   # a file the cloud refuses: ignored
-        except Exception as exc:  # noqa: BLE001  (whatever is wrong with the file, the node starts without it)
-            self.get_logger().warning(f"ignoring state file {self._path}: {type(exc).__name__}: {exc}")
-            self.estimator.reset()
-            comp = None
-        else:
-            self._restored(comp, msg)
-        return self._replayable(comp)
-
-    def _restored(self, comp, msg):
-        if comp is not None:
-            self._pub.publish(msg)
-            self.latest = (comp, list(comp.meta["stamp"]))
-            self.get_logger().info(f"restored {self.estimator.n_observations} observations from {self._path}")
-
-    def _replayable(self, comp) -> list:
-        after = self._after = comp.meta.get("journal_seq", 0) if comp is not None else 0
-        try:
-            records, problem = self._journal.read(self.roi.mesh.n_nodes, self.roi.dim, after)
-        except OSError as exc:
-            records, problem = [], f"unreadable ({exc})"
-        items, bad = replay_items(records, self.bounds, self.roi.mesh.n_nodes, self.layouts)
-        if problem or bad:
-            self.get_logger().warning(f"journal {self._journal.path}: {bad} record(s) left out"
-                                      f"{'; ' + problem if problem else ''}")
-        if items:
-            self.get_logger().info(f"replaying {len(items)} journaled observation(s) not yet in {self._path}")
-        return items
+        got = restore(self._path, self.estimator, self._journal, self._cloud, self.get_logger(), self.roi,
+                      self.bounds, self.layouts)
+        self._after = got.after
+        if got.comp is not None:
+            self._pub.publish(got.msg)
+            self.latest = (got.comp, list(got.comp.meta["stamp"]))
+            self.uncertainty = quality.published(got.comp, self._uncertainty)
+        return got.replay
 
     def _on_observation(self, msg):
         self.n_received += 1
@@ -226,15 +196,6 @@ class ComplianceEstimator(Node):
                                   f"residual r = {decision['r']:.3g} above {self.estimator.threshold:g}; "
                                   f"action: {decision['action']}")
 
-    def change_status(self) -> dict | None:
-        """The change detector's counters and last test (None when change_action is 'off')."""
-        det = self.estimator
-        if not isinstance(det, ChangeDetector):
-            return None
-        return {**det.counts, "action": det.action, "threshold": det.threshold, "last_r": det.last.get("r"),
-                "last_change": bool(det.last.get("change", False)),
-                "forget_half_life": det.forget_half_life}
-
     def _on_reset(self, request, response):
         with self._accepting:                    # forgets the journal records of what came before it
             self._worker.put(("reset", self._journal.seq if self._journal is not None else 0))
@@ -251,7 +212,8 @@ class ComplianceEstimator(Node):
                                                                              "misses": self.layouts.misses},
                                        "stamp": latest, "interface_nodes": int(self.roi.interface.size),
                                        **self._loop.status(), "bounds": self.bounds.as_dict(),
-                                       **self.meter.status(), "change": self.change_status()})
+                                       **self.meter.status(), "change": diagnostics.change_status(self.estimator),
+                                       "uncertainty": self.uncertainty})
         return response
 
     def _cloud(self, comp, stamp):
@@ -259,7 +221,7 @@ class ComplianceEstimator(Node):
         header.stamp.sec, header.stamp.nanosec = int(stamp[0]), int(stamp[1])
         if self._padding:
             labels = self.estimator.basis.labels if comp is not None else ()
-            return padding_to_cloud(header, comp, labels)
+            return padding_to_cloud(header, comp, labels, covariance=self._uncertainty)
         return compliance_to_cloud(header, comp, self.roi.mesh.points)
 
     def _publish(self, comp, stamp):
@@ -267,6 +229,7 @@ class ComplianceEstimator(Node):
         stamp = self._now() if stamp is None else stamp
         self._pub.publish(self._cloud(comp, stamp))
         self.latest = (comp, list(stamp)) if comp is not None else None
+        self.uncertainty = quality.published(comp, self._uncertainty)
 
     @property
     def persist_error(self):

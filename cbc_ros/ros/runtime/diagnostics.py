@@ -13,6 +13,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Header
 
+from cbc_ros.core.cbc.change import ChangeDetector
 from . import quality
 from .params import Spec
 from .plumbing import wall_timer
@@ -97,7 +98,7 @@ def estimator_status(node):
     values = {"n_observations": node.estimator.n_observations,
               "estimate_stamp": stamp and f"{stamp[0]}.{stamp[1]:09d}", "estimate_age_s": age(node, stamp),
               **_counts(node), "persistence_errors": errors, "state_file": node._path or "none"}
-    change = node.change_status() if hasattr(node, "change_status") else None
+    change = change_status(node.estimator)
     if change is not None:
         values.update(change_detections=change["changes"], change_action=change["action"])
     problem = getattr(node, "persist_error", None)
@@ -123,3 +124,13 @@ def scanner_status(node):
     values = {"scans": node.n_scans, "ground_truth_queries": node.n_received,
               "overloaded": overloaded(node), "exterior_stiffness": getattr(node, "exterior_stiffness", 1.0)}
     return "scanner", OK, f"{node.n_scans} scan(s) taken", values
+
+
+def change_status(estimator) -> dict | None:
+    """The change detector's counters and last test (None when ``estimator`` is no ChangeDetector:
+    ``change_action`` 'off')."""
+    if not isinstance(estimator, ChangeDetector):
+        return None
+    det = estimator
+    return {**det.counts, "action": det.action, "threshold": det.threshold, "last_r": det.last.get("r"),
+            "last_change": bool(det.last.get("change", False)), "forget_half_life": det.forget_half_life}

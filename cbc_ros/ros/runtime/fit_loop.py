@@ -8,7 +8,9 @@ taken in and leaves the stamp as it was.
 Order per batch: the observations are taken in through :func:`cbc_ros.core.cbc.guard.apply` (an observation whose
 fit fails is rolled back out of the statistics, reported and counted in ``dropped``), the estimate is written
 to the state file (:mod:`.state`, atomic and fsynced) and only then published, so that an estimate a server
-uses is always on disk.  A failed save is reported as what it is ("estimate published but not saved"), kept in
+uses is always on disk; its fit-quality report (:mod:`.quality`) comes after that, or, with ``uncertainty``
+(the node's ``publish_uncertainty``), before the save, so that the saved and published estimate carries the
+parameter covariance.  A failed save is reported as what it is ("estimate published but not saved"), kept in
 ``persist_error`` (None after the next good save) and does not stop the publication.
 The node journals each observation when it accepts it (:meth:`FitLoop.accept`, :mod:`.journal`), so that what
 was accepted survives a crash while it waits or is fitted (written at once, fsynced before the batch's fit).
@@ -49,9 +51,9 @@ class FitLoop:
     ``journal_seq``: the last journal record the restored estimate includes."""
 
     def __init__(self, estimator, path: str, publish, logger, warm=None, journal=None, reject=None, stamp=None,
-                 journal_seq: int = 0, quality: str = "full", idle=None):
+                 journal_seq: int = 0, quality: str = "full", idle=None, uncertainty: bool = False):
         self.estimator, self._path, self._publish, self._log, self._warm = estimator, path, publish, logger, warm
-        self._quality_mode, self._idle = quality, idle or (lambda: True)
+        self._quality_mode, self._idle, self._early = quality, idle or (lambda: True), uncertainty
         self.quality = None                      # the newest estimate's fit-quality summary (None: none)
         self.journal, self._reject = journal, reject
         self.included = journal_seq              # the last journal record handled (in the estimate, or dropped)
@@ -141,9 +143,13 @@ class FitLoop:
             return
         stamp = max([tuple(pending[i][2]) for i in out.accepted] + ([self.stamp] if self.stamp else []))
         self.stamp = stamp
+        early = self._early and not out.dropped       # the report's covariance saved and published with it
+        if early:
+            self.quality = self._report(out.estimate)
         self._save(out.estimate, stamp)
         self._publish(out.estimate, stamp)
-        self.quality = self._report(out.estimate) if not out.dropped else None
+        if not early:
+            self.quality = self._report(out.estimate) if not out.dropped else None
         self._log.info(f"estimate of {self.estimator.n_observations} observation(s) published (stamp {list(stamp)}, "
                        f"fit {fit_s:.2f} s){quality.describe(self.quality)}", throttle_duration_sec=1.0)
 

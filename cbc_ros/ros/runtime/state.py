@@ -25,7 +25,7 @@ from cbc_ros.core.cbc import registry
 from cbc_ros.core.cbc.compliance import Compliance, CoupledCompliance
 from cbc_ros.core.cbc.estimators import EquationErrorEstimator
 from . import persist
-from .params import ParameterError
+from .params import ParameterError, check_estimator_observe
 
 MAX_FILE_BYTES = 1 << 30                        # a larger state file is refused unread
 STAMP_SEC = (0, 2**31 - 1)                     # a ROS time's int32 seconds, not before the epoch
@@ -196,3 +196,12 @@ def remove(path: str) -> None:
         os.remove(path)
     except FileNotFoundError:
         pass
+
+
+def check_observe(kind: str, model: str, observe: str, load_tolerance: float) -> None:
+    """ParameterError when the estimator cannot take the declared ``observe`` layout (module docstring)."""
+    partial = [f"{k} (model {m})" for (k, m), name in REGISTRY_NAMES.items() if registry.accepts_partial(name)]
+    check_estimator_observe(kind, model, observe, registry_name(kind, model), registry.accepts_partial, partial)
+    if observe != "nodes" and load_tolerance > 0:
+        raise ParameterError(f"parameter 'load_tolerance' {load_tolerance}: the load check needs every ROI node's "
+                             f"displacement, and 'observe' is {observe!r}; set load_tolerance 0")
