@@ -11,6 +11,11 @@ with the same number of points at a time (one product or one stacked solve per g
   (``reactions``, (p, d): the force the probe applies).  The field is never formed on the columns' path.
 
 Force cases may load a node more than once (the loads add up); a displacement case names each node once.
+
+:func:`answer_std` gives every case's predictive standard deviation (:class:`~.uncertainty.PredictiveStd`):
+force cases together, displacement cases one group per distinct set of prescribed nodes (held there), in
+chunks of at most ``max_bytes`` of sensitivities; :func:`answer_with_std` answers and gives it, also for
+contact-only answers (their field is formed then: the spread needs it).
 """
 from __future__ import annotations
 
@@ -116,3 +121,47 @@ def _displace(solver, responses, nodes, g, contact):
     u = np.stack([solver.solve(nodes=row, values=gi) for row, gi in zip(nodes, g)])
     lam = np.stack([solver.reactions(ui)[row] for row, ui in zip(nodes, u)])
     return u, lam
+
+
+STD_BYTES = 64 * 2**20      # sensitivities answer_std holds at once (about three (p, chunk, n, d) float64 arrays)
+
+
+def answer_std(spread, cases: LoadCases, u: np.ndarray, max_bytes: int = STD_BYTES) -> np.ndarray:
+    """``(q, n, d)``: ``spread.std`` (a :class:`~.uncertainty.PredictiveStd`) of every case's field ``u``
+    (q, n, d), the prescribed nodes of a displacement case held."""
+    u = np.asarray(u, float)
+    q, n, d = u.shape
+    out = np.empty_like(u)
+    chunk = max(1, int(max_bytes // (24 * max(spread.sens.size, 1) * n * d)))
+    if cases.kind == "force":
+        sets = [(np.arange(q), None)]
+    else:
+        order = np.argsort(cases.case, kind="stable")
+        per_case = np.split(cases.node[order], np.cumsum(np.bincount(cases.case, minlength=q))[:-1])
+        keys = {}
+        for c, nodes in enumerate(per_case):
+            keys.setdefault(tuple(np.unique(nodes).tolist()), []).append(c)
+        sets = [(np.array(cs), np.array(key, np.int64)) for key, cs in keys.items()]
+    for sel, held in sets:
+        for at in range(0, sel.size, chunk):
+            part = sel[at:at + chunk]
+            out[part] = spread.std(u[part], held)
+    return out
+
+
+def answer_with_std(solver: RoiSolver, responses: Responses | None, spread, cases: LoadCases, contact: bool,
+                    counts: dict | None = None) -> tuple:
+    """``(Answer, sigma)``: :func:`answer` and the standard deviation of its displacements by ``spread``, (q, n, d)
+    per case or (``contact``) (p, d) at the query's points (0 at a displacement query's prescribed nodes)."""
+    a = answer(solver, responses, cases, False, counts)
+    sigma = answer_std(spread, cases, a.u)
+    if not contact:
+        return a, sigma
+    lam = None
+    if cases.kind == "displacement":
+        lam = np.empty((cases.node.size, solver.roi.dim))
+        for c in range(cases.q):
+            at = np.flatnonzero(cases.case == c)
+            lam[at] = solver.reactions(a.u[c])[cases.node[at]]
+        return Answer(None, cases.values.copy(), lam), sigma[cases.case, cases.node]
+    return Answer(None, a.u[cases.case, cases.node], None), sigma[cases.case, cases.node]

@@ -17,7 +17,7 @@ from std_msgs.msg import Header
 
 from cbc_ros.core.cbc.cases import LoadCases
 from .point_cloud import cloud_to_arrays, create_cloud
-from .queries import U_NAMES, displacement_nodes
+from .queries import SIGMA_NAMES, U_NAMES, displacement_nodes
 from .rules import FLOAT, INT, XYZ, MessageError, check_frame, match_nodes, pad3, vectors
 
 CASE = "case"
@@ -120,21 +120,21 @@ def _unique_per_case(node, case):
 
 
 class ContactPacker:
-    """``contact`` answers packed fast: one layout per (points, reactions or not), built once and reused; each
-    answer fills a new buffer.  Byte for byte the clouds of :func:`contact_to_cloud`."""
+    """``contact`` answers packed fast: one layout per (points, reactions or not, sigma or not), built once and
+    reused; each answer fills a new buffer.  Byte for byte the clouds of :func:`contact_to_cloud`."""
 
     def __init__(self):
         self._templates = {}
 
-    def pack(self, header, cases: LoadCases, contact, reactions=None) -> object:
+    def pack(self, header, cases: LoadCases, contact, reactions=None, sigma=None) -> object:
         """The answer cloud (see :func:`contact_to_cloud`)."""
-        p, with_f = cases.node.size, reactions is not None
-        entry = self._templates.get((p, with_f))
+        p, with_f, with_s = cases.node.size, reactions is not None, sigma is not None
+        entry = self._templates.get((p, with_f, with_s))
         if entry is None:
             if len(self._templates) >= 64:         # queries of many sizes: start again
                 self._templates.clear()
-            t = _contact_cloud(Header(), cases, contact, reactions)
-            entry = self._templates[(p, with_f)] = (t, _contact_dtype(t))
+            t = _contact_cloud(Header(), cases, contact, reactions, sigma)
+            entry = self._templates[(p, with_f, with_s)] = (t, _contact_dtype(t))
         t, dtype = entry
         out = np.zeros(p, dtype)
         out["node"], out[CASE] = cases.node, cases.case
@@ -142,9 +142,11 @@ class ContactPacker:
         out["u"][:, :d] = contact
         if with_f:
             out["f"][:, :d] = reactions
+        if with_s:
+            out["s"] = sigma
+        dense = all(np.isfinite(out[k]).all() for k in dtype.names if k not in ("node", CASE))
         cloud = PointCloud2(header=header, height=1, width=p, fields=list(t.fields), is_bigendian=False,
-                            point_step=t.point_step, row_step=t.row_step,
-                            is_dense=bool(np.isfinite(out["u"]).all() and (not with_f or np.isfinite(out["f"]).all())))
+                            point_step=t.point_step, row_step=t.row_step, is_dense=bool(dense))
         data = array.array("B")
         data.frombytes(out.view(np.uint8))
         cloud.data = data
@@ -156,16 +158,20 @@ def _contact_dtype(t):
     names, formats, offs = ["node", CASE, "u"], ["<u4", "<u4", ("<f8", 3)], [0, 4, offsets["ux"]]
     if "fx" in offsets:
         names, formats, offs = names + ["f"], formats + [("<f8", 3)], offs + [offsets["fx"]]
+    sigma = [k for k in SIGMA_NAMES if k in offsets]
+    if sigma:
+        names, formats, offs = names + ["s"], formats + [("<f8", len(sigma))], offs + [offsets[sigma[0]]]
     return np.dtype({"names": names, "formats": formats, "offsets": offs, "itemsize": t.point_step})
 
 
-def contact_to_cloud(header, cases: LoadCases, contact, reactions=None) -> object:
+def contact_to_cloud(header, cases: LoadCases, contact, reactions=None, sigma=None) -> object:
     """The ``contact`` answer: per query point (query order) node uint32, case uint32, ux uy uz float64,
-    and for displacement queries fx fy fz float64 (the reactions)."""
-    return _contact_cloud(header, cases, contact, reactions)
+    for displacement queries fx fy fz float64 (the reactions), and with ``sigma`` (p, d) the displacement's
+    standard deviation ``sigma_x sigma_y [sigma_z]`` float64 (m)."""
+    return _contact_cloud(header, cases, contact, reactions, sigma)
 
 
-def _contact_cloud(header, cases, contact, reactions):
+def _contact_cloud(header, cases, contact, reactions, sigma=None):
     fields = {"node": cases.node, CASE: cases.case}
     types = {"node": np.uint32, CASE: np.uint32}
     U = pad3(contact)
@@ -173,6 +179,9 @@ def _contact_cloud(header, cases, contact, reactions):
     if reactions is not None:
         R = pad3(reactions)
         fields.update({k: R[:, a] for a, k in enumerate(F_NAMES)})
+    if sigma is not None:
+        S = np.asarray(sigma, float)
+        fields.update({k: S[:, a] for a, k in enumerate(SIGMA_NAMES[:S.shape[1]])})
     return create_cloud(header, fields, dtypes=types)
 
 
@@ -192,9 +201,10 @@ def contact_from_cloud(msg) -> dict:
             "f": np.stack([cols[k] for k in F_NAMES], axis=1) if "fx" in cols else None}
 
 
-def batch_deformation_to_cloud(header, points, u, dtype=np.float32) -> object:
+def batch_deformation_to_cloud(header, points, u, dtype=np.float32, sigma=None) -> object:
     """A batch's ``deformation`` answer: the deformation layout of :mod:`.queries` per case, case after case,
-    with ``case`` uint32 after ``node``; ``u`` (q, n, d)."""
+    with ``case`` uint32 after ``node``; ``u`` (q, n, d); with ``sigma`` (q, n, d) the fields ``sigma_x
+    sigma_y [sigma_z]`` of ``dtype`` after ``case``."""
     u = np.asarray(u, float)
     q, n, d = u.shape
     rest = np.tile(pad3(points), (q, 1))
@@ -203,7 +213,11 @@ def batch_deformation_to_cloud(header, points, u, dtype=np.float32) -> object:
     fields.update({k: U[:, a] for a, k in enumerate(U_NAMES)})
     fields["node"] = np.tile(np.arange(n), q)
     fields[CASE] = np.repeat(np.arange(q), n)
-    types = {**dict.fromkeys(XYZ + U_NAMES, np.dtype(dtype)), "node": np.uint32, CASE: np.uint32}
+    names = SIGMA_NAMES[:d] if sigma is not None else ()
+    if sigma is not None:
+        S = np.asarray(sigma, float).reshape(q * n, d)
+        fields.update({k: S[:, a] for a, k in enumerate(names)})
+    types = {**dict.fromkeys(XYZ + U_NAMES + names, np.dtype(dtype)), "node": np.uint32, CASE: np.uint32}
     return create_cloud(header, fields, dtypes=types)
 
 

@@ -15,6 +15,8 @@ from .point_cloud import CloudError, cloud_to_arrays, create_cloud
 from .rules import FLOAT, INT, XYZ, MessageError, check_frame, match_nodes, pad3, unique_nodes, vectors
 
 U_NAMES = ("ux", "uy", "uz")
+#: The predictive standard deviation per component (m) of an answer with uncertainty: d of them (2D: two).
+SIGMA_NAMES = ("sigma_x", "sigma_y", "sigma_z")
 
 
 class DeformationPacker:
@@ -23,11 +25,13 @@ class DeformationPacker:
 
     Layout: x y z (deformed position, m), ux uy uz (m), all of ``dtype`` (float32 or float64), then node
     uint32; x first, so that ``read_points_numpy`` of sensor_msgs_py (which compares every requested field
-    with the first one) decodes ``['x', 'y', 'z']`` and ``['ux', 'uy', 'uz']``.
+    with the first one) decodes ``['x', 'y', 'z']`` and ``['ux', 'uy', 'uz']``.  With ``sigma``: then
+    ``sigma_x sigma_y [sigma_z]`` (d fields, m, of ``dtype``), the answer's standard deviation per node and
+    component (:class:`~cbc_ros.core.cbc.uncertainty.PredictiveStd`).
     Byte for byte the cloud of :func:`deformation_to_cloud`; every answer gets its own message and data.
     """
 
-    def __init__(self, points, dtype=np.float32):
+    def __init__(self, points, dtype=np.float32, sigma: bool = False):
         self._rest = pad3(points)
         n, self._shape = len(self._rest), np.shape(np.atleast_2d(points))
         self._dtype = np.dtype(dtype)
@@ -35,32 +39,45 @@ class DeformationPacker:
         fields = {k: self._rest[:, a] for a, k in enumerate(XYZ)}
         fields.update({k: zero for k in U_NAMES})
         fields["node"] = np.arange(n)
-        types = {**dict.fromkeys(XYZ + U_NAMES, self._dtype), "node": np.uint32}
+        names = SIGMA_NAMES[:self._shape[1]] if sigma else ()
+        fields.update({k: zero for k in names})
+        types = {**dict.fromkeys(XYZ + U_NAMES + names, self._dtype), "node": np.uint32}
         self._template = create_cloud(Header(), fields, dtypes=types)
         self._buf = np.frombuffer(self._template.data, np.uint8).copy()
         offsets = {f.name: f.offset for f in self._template.fields}
         fmt = self._dtype.newbyteorder("<").str
-        view = self._buf.view(np.dtype({"names": ["xyz", "u"], "formats": [(fmt, 3), (fmt, 3)],
-                                        "offsets": [offsets["x"], offsets["ux"]],
+        parts = [("xyz", "x", 3), ("u", "ux", 3)] + ([("s", names[0], len(names))] if sigma else [])
+        view = self._buf.view(np.dtype({"names": [a for a, _, _ in parts], "formats": [(fmt, k) for _, _, k in parts],
+                                        "offsets": [offsets[f] for _, f, _ in parts],
                                         "itemsize": self._template.point_step}))
         self._xyz, self._u = view["xyz"], view["u"]
+        self._s = view["s"] if sigma else None
 
-    def pack(self, header, u) -> object:
-        """The cloud of every node at ``points + u`` with its displacement ``u`` (n, d) in m.
+    def pack(self, header, u, sigma=None) -> object:
+        """The cloud of every node at ``points + u`` with its displacement ``u`` (n, d) in m (and, for a
+        packer with sigma, ``sigma`` (n, d) in m).
 
-        Raises CloudError when a deformed position or a displacement overflows the float type.
+        Raises CloudError when a deformed position, a displacement or a sigma overflows the float type.
         """
         u = np.asarray(u, float)
         if u.shape != self._shape:
             raise ValueError(f"displacements must have shape {self._shape}, got {u.shape}")
+        if (sigma is None) != (self._s is None):
+            raise ValueError("sigma is given exactly when the packer has the sigma fields")
         d = u.shape[1]
         with np.errstate(over="ignore", invalid="ignore"):
             self._u[:, :d] = u
             np.add(self._rest[:, :d], u, out=self._xyz[:, :d], casting="same_kind")
-        finite = bool(np.isfinite(self._xyz).all() and np.isfinite(self._u).all())
+            if sigma is not None:
+                sigma = np.asarray(sigma, float).reshape(self._shape)
+                self._s[:] = sigma
+        finite = bool(np.isfinite(self._xyz).all() and np.isfinite(self._u).all()
+                      and (sigma is None or np.isfinite(self._s).all()))
         if not finite:
             _check_overflow(self._xyz, self._rest[:, :d] + u, XYZ, self._dtype)
             _check_overflow(self._u, u, U_NAMES, self._dtype)
+            if sigma is not None:
+                _check_overflow(self._s, sigma, SIGMA_NAMES, self._dtype)
         t = self._template
         cloud = PointCloud2(header=header, height=1, width=t.width, fields=list(t.fields), is_bigendian=False,
                             point_step=t.point_step, row_step=t.row_step, is_dense=finite)
@@ -79,9 +96,19 @@ def _check_overflow(packed, values, names, dtype):
         raise CloudError(f"field {names[a]!r}: value {values[i, a]} at point {i} overflows {np.dtype(dtype)}")
 
 
-def deformation_to_cloud(header, points, u, dtype=np.float32) -> object:
-    """Deformation cloud: every ROI node at its deformed position, with its displacement."""
-    return DeformationPacker(np.asarray(points, float), dtype).pack(header, u)
+def deformation_to_cloud(header, points, u, dtype=np.float32, sigma=None) -> object:
+    """Deformation cloud: every ROI node at its deformed position, with its displacement (and its ``sigma``)."""
+    return DeformationPacker(np.asarray(points, float), dtype, sigma is not None).pack(header, u, sigma)
+
+
+def sigma_from_cloud(msg) -> np.ndarray | None:
+    """``(p, d)`` the sigma fields of an answer (``deformation`` or ``contact``), in point order; None without."""
+    names = [f.name for f in msg.fields if f.name in SIGMA_NAMES]
+    if not names:
+        return None
+    names = [k for k in SIGMA_NAMES if k in names]
+    cols = cloud_to_arrays(msg, dict.fromkeys(names, FLOAT), allow_empty=True)
+    return np.stack([cols[k] for k in names], axis=1)
 
 
 def deformation_from_cloud(msg):

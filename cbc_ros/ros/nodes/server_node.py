@@ -17,7 +17,8 @@ once, at start-up) or node-wise springs 'diag' / 'block'
 (:func:`cbc_ros.ros.msgs.compliance_cloud.compliance_from_cloud`).
 Service ``~/status`` (Trigger, JSON): boundary, model version, ``stamp`` of the compliance in use
 ([sec, nanosec]; null when there is none: no estimate yet, or a conventional boundary), ``estimate_reset``,
-``paths`` (queries answered from the response columns, ``columns``, and by a sparse solve, ``solve``).
+``paths`` (queries answered from the response columns, ``columns``, and by a sparse solve, ``solve``),
+``uncertainty``.
 
 Parameter ``loadable`` ('skin', 'all', a node set of the ROI mesh, '' for none) names the nodes whose
 response columns (:mod:`cbc_ros.core.cbc.responses`) are built with each model, within ``loadable_mib``:
@@ -29,6 +30,12 @@ matrix for displacements); any other query is the solve, as without columns.
 (:mod:`cbc_ros.ros.msgs.contact_wire`: no conversion to Python objects either way); every other message is
 deserialized and answered by the general path, with every check; bytes that do not deserialize are rejected
 with one warning (no answer: there is no stamp to give it).
+
+Parameter ``uncertainty`` (default false): answers of a model whose estimate carries the parameter covariance
+also carry the standard deviation of each node's displacement (``sigma_x sigma_y [sigma_z]``), its
+:class:`~cbc_ros.core.cbc.uncertainty.PredictiveStd` built with the model on the worker; contact queries then
+take the general path; ``~/status`` ``uncertainty`` says whether answers carry sigma, and why not
+(:mod:`cbc_ros.ros.runtime.model`).
 
 Parameter ``executor`` ('events', default, or 'single') is the executor :func:`cbc_ros.ros.runtime.plumbing.run`
 spins the node in; with 'events' the subscriptions take no MessageInfo (rclpy 7.1.6's EventsExecutor fails on
@@ -47,7 +54,6 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass
 
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message, serialize_message
@@ -55,7 +61,6 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
-from cbc_ros.core.cbc.cases import answer
 from cbc_ros.core.cbc.responses import RESPONSE_BUDGET, BudgetError, Responses
 from cbc_ros.core.cbc.roi import PRECOMPUTE_BYTES, RoiSolver
 from cbc_ros.core.fem.locate import Locator
@@ -75,6 +80,7 @@ from ..runtime.params import (FLOAT_TYPE, MODELS, SCENE, SNAP, ParameterError, S
                               follow, scene_config)
 from ..runtime.plumbing import EXECUTORS, LATCHED, RELIABLE, BatchWorker, wall_timer
 from ..runtime.provenance import foreign_publishers
+from ..runtime.model import UNCERTAINTY, Model, loadable, spread_of, status
 from ..runtime.rebuild import RebuildGate
 from ..runtime.publishers import MARKER, MARKER_PERIOD, MarkerPublisher, publish_roi
 
@@ -97,31 +103,11 @@ PARAMS = [
     Spec("executor", "events", "executor the node spins in: 'events' (rclpy.experimental.EventsExecutor: about "
          "half the CPU per query; ~/status 'lost' is not counted) or 'single' (rclpy's SingleThreadedExecutor); "
          "measured in docs/speed_accuracy.md"),
-    SNAP, FLOAT_TYPE, MARKER, MARKER_PERIOD, diagnostics.DIAGNOSTICS,
+    UNCERTAINTY, SNAP, FLOAT_TYPE, MARKER, MARKER_PERIOD, diagnostics.DIAGNOSTICS,
 ]
 
 
 _WARM = object()                               # model-build item: build the padding basis now
-
-
-@dataclass(frozen=True)
-class Model:
-    """A factorised ROI model and where it came from."""
-
-    solver: RoiSolver
-    version: int
-    source: str
-    stamp: tuple | None = None                 # of the compliance; None: a conventional boundary
-    responses: Responses | None = None         # columns on the loadable nodes; None: every query solves
-
-    def forces(self, forces):
-        """Displacements for nodal forces (n, d): a product on loadable nodes, else the solve."""
-        return self.responses.solve(forces) if self.responses else self.solver.solve(forces=forces)
-
-    def displace(self, nodes, values):
-        """Displacements for prescribed ``values`` (k, d) at ``nodes`` (k,): capacitance or the solve."""
-        return self.responses.displace(nodes, values)[0] if self.responses else \
-            self.solver.solve(nodes=nodes, values=values)
 
 
 class DeformationServer(Node):
@@ -139,13 +125,14 @@ class DeformationServer(Node):
         self.roi = roi_from_config(scene_config(p), need_interface=self.boundary == "cbc")
         self._frame, self._tol, self.snap = p["frame_id"], p["position_tolerance"], p["snap_distance"]
         self._precompute = int(p["precompute_mib"] * 2**20)
-        self._loadable, self._loadable_bytes = _loadable(self.roi, p["loadable"]), int(p["loadable_mib"] * 2**20)
+        self._loadable, self._loadable_bytes = loadable(self.roi, p["loadable"]), int(p["loadable_mib"] * 2**20)
         self.paths = {"columns": 0, "solve": 0}  # load cases per path, over every model
         follow(self, {"snap_distance": "snap"})
         self.locator = Locator(self.roi.mesh)
         self.bounds = Bounds.from_params(self.roi, p)
         self._dtype = float_type(p)
-        self._packer = DeformationPacker(self.roi.mesh.points, self._dtype)
+        self.uncertainty = p["uncertainty"]
+        self._packers = {s: DeformationPacker(self.roi.mesh.points, self._dtype, s) for s in {False, self.uncertainty}}
         self._contact_packer = ContactPacker()
         self._wire = ContactWire(self._frame, self.roi.mesh.n_nodes, self.roi.dim, serialize_message,
                                  deserialize_message)                # contact_query's fast path
@@ -167,7 +154,8 @@ class DeformationServer(Node):
         else:
             kw = conventional_boundary(self.roi, self.boundary, p["free_set"])
             solver = RoiSolver(self.roi, **kw, precompute_bytes=self._precompute)
-            self.model = Model(solver, 1, self.boundary, None, self._responses(solver))
+            self.model = Model(solver, 1, self.boundary, None, self._responses(solver),
+                               *spread_of(self.uncertainty, self.roi, None, solver))
         for topic, callback in (("force_query", self._on_force), ("displacement_query", self._on_displacement),
                                 ("contact_query", self._on_contact)):
             self.create_subscription(PointCloud2, topic, self.meter.wrap(topic, callback, info=info), RELIABLE,
@@ -213,7 +201,7 @@ class DeformationServer(Node):
                 return
         comps = [c for c in items if c is not None]
         if comps:
-            comp = comps[-1]                      # older estimates in the batch are superseded
+            comp = entries = comps[-1]            # older estimates in the batch are superseded
             if isinstance(comp, PaddingEntries):
                 try:
                     comp = comp.compliance(self.roi)  # basis built (cached) here, never in the query path
@@ -222,9 +210,10 @@ class DeformationServer(Node):
                     raise
             t0 = time.monotonic()
             solver = RoiSolver(self.roi, comp, precompute_bytes=self._precompute)
+            spread = spread_of(self.uncertainty, self.roi, comp, solver, getattr(entries, "fractions", None))
             first, version = self.model is None, self.model.version + 1 if self.model else 1
             self.estimate_reset = items[-1] is None   # before the swap: no one sees the new model with a stale flag
-            self.model = Model(solver, version, "cbc", tuple(comp.meta["stamp"]), self._responses(solver))
+            self.model = Model(solver, version, "cbc", tuple(comp.meta["stamp"]), self._responses(solver), *spread)
             text = f"model version {version} in use (estimate stamp {list(comp.meta['stamp'])}, built in " \
                    f"{time.monotonic() - t0:.2f} s)"
             self.get_logger().info(text + ": ready") if first else self.get_logger().info(text, throttle_duration_sec=1)
@@ -257,7 +246,7 @@ class DeformationServer(Node):
         def solve(model):
             forces = forces_from_cloud(msg, self.roi, self.locator, self._frame, self._tol)
             self.bounds.check_forces(forces, "nodal force")
-            return self._count(model, model.forces(forces))
+            return self._count(model, model.forces(forces)), None
         self._answer(msg, solve)
 
     def _on_displacement(self, msg):
@@ -267,7 +256,7 @@ class DeformationServer(Node):
         def solve(model):
             nodes, values = displacements_from_cloud(msg, self.roi, self.locator, self._frame, self._tol, self.snap)
             self.bounds.check_displacements(values)
-            return self._count(model, model.displace(nodes, values))
+            return self._count(model, model.displace(nodes, values)), nodes
         self._answer(msg, solve)
 
     def _count(self, model, u):
@@ -282,8 +271,9 @@ class DeformationServer(Node):
         try:
             if model is None:
                 raise CloudError("no compliance estimate received yet")
-            u = solve(model)
-            answer = self._packer.pack(header, u)                          # packing can fail too (float32)
+            u, held = solve(model)
+            sigma = model.sigma(u, held)
+            answer = self._packers[sigma is not None].pack(header, u, sigma)    # packing can fail too (float32)
         except Exception as exc:  # noqa: BLE001  (whatever a query raises: one warning, an empty answer)
             self._reject(msg, exc)
             answer, u = self._empty_deformation(header), None
@@ -315,8 +305,8 @@ class DeformationServer(Node):
         ``cases_to_cloud``, a ROI node with response columns, finite components within ``max_force`` (anything
         else is left to the general path, which answers it or says why not)."""
         model, wire = self.model, self._wire
-        if model is None or model.responses is None or not wire.enabled:
-            return None
+        if model is None or model.responses is None or not wire.enabled or model.spread is not None:
+            return None                            # (an answer with sigma needs the field: the general path)
         got = wire.query(raw)
         if got is None:
             return None
@@ -340,9 +330,9 @@ class DeformationServer(Node):
             cases = cases_from_cloud(msg, self.roi, self.locator, self._frame, self._tol, self.snap, kind)
             check = self.bounds.check_forces if kind == "force" else self.bounds.check_displacements
             check(cases.values, kind)
-            a = answer(model.solver, model.responses, cases, contact, self.paths)
-            out = self._contact_packer.pack(header, cases, a.contact, a.reactions) if contact else \
-                batch_deformation_to_cloud(header, self.roi.mesh.points, a.u, self._dtype)
+            a, sigma = model.cases(cases, contact, self.paths)
+            out = self._contact_packer.pack(header, cases, a.contact, a.reactions, sigma) if contact else \
+                batch_deformation_to_cloud(header, self.roi.mesh.points, a.u, self._dtype, sigma)
         except Exception as exc:  # noqa: BLE001  (as in _answer)
             self._reject(msg, exc)
             out = empty_contact(header) if contact else self._empty_deformation(header)
@@ -366,7 +356,7 @@ class DeformationServer(Node):
                                        "stamp": stamp, "estimate_reset": self.estimate_reset,
                                        "received": self.n_received, "rejected": self.n_rejected,
                                        "foreign": self.n_foreign, **self._gate.status(),
-                                       "paths": dict(self.paths),
+                                       "paths": dict(self.paths), "uncertainty": status(model, self.uncertainty),
                                        **self.meter.status()})
         return response
 
@@ -386,14 +376,3 @@ class DeformationServer(Node):
         self._worker.stop()
         return super().destroy_node()
 
-
-def _loadable(roi, name: str):
-    """The ``loadable`` parameter as ``Responses`` takes it: 'skin', 'all', a node set's nodes, or None."""
-    if name in ("skin", "all"):
-        return name
-    if name == "":
-        return None
-    if name not in roi.mesh.node_sets:
-        raise ParameterError(f"parameter 'loadable' must be 'skin', 'all', '' or a node set of the ROI mesh "
-                             f"{sorted(roi.mesh.node_sets)}, got {name!r}")
-    return roi.mesh.node_sets[name]
