@@ -29,7 +29,7 @@ from std_msgs.msg import Header
 
 from .msgs.cases import batch_from_cloud, cases_to_cloud, contact_from_cloud
 from .msgs.point_cloud import CloudError
-from .msgs.queries import deformation_from_cloud, query_to_cloud
+from .msgs.queries import deformation_from_cloud, query_to_cloud, sigma_from_cloud
 from .runtime.plumbing import RELIABLE
 
 
@@ -55,32 +55,38 @@ class QueryRejected(RuntimeError):
 
 @dataclass
 class Deformation:
-    """An answer: ROI nodes, their displacements (q, 3) in m, and the query's stamp (sec, nanosec)."""
+    """An answer: ROI nodes, their displacements (q, 3) in m, the query's stamp (sec, nanosec), and the
+    displacements' standard deviation (q, d) in m when the server sends it (``uncertainty``; else None)."""
 
     nodes: np.ndarray
     u: np.ndarray
     stamp: tuple
+    sigma: np.ndarray | None = None
 
 
 @dataclass
 class Contact:
     """A contact-only answer, per query point in query order: ROI node, load case, displacement (p, 3) m,
-    and for a displacement query the reaction force (p, 3) N (None for a force query)."""
+    and for a displacement query the reaction force (p, 3) N (None for a force query); ``sigma`` (p, d) m as
+    for :class:`Deformation`."""
 
     nodes: np.ndarray
     case: np.ndarray
     u: np.ndarray
     f: np.ndarray | None
     stamp: tuple
+    sigma: np.ndarray | None = None
 
 
 @dataclass
 class Batch:
-    """A batch's full fields: ROI nodes (n,), displacements (q, n, 3) m per load case, the query's stamp."""
+    """A batch's full fields: ROI nodes (n,), displacements (q, n, 3) m per load case, the query's stamp;
+    ``sigma`` (q, n, d) m as for :class:`Deformation`."""
 
     nodes: np.ndarray
     u: np.ndarray
     stamp: tuple
+    sigma: np.ndarray | None = None
 
 
 class DeformationClient:
@@ -203,19 +209,21 @@ def _flatten(vectors, nodes, batch=False):
 
 def _deformation(msg, stamp) -> Deformation:
     nodes, u = deformation_from_cloud(msg)
-    return Deformation(nodes, u, stamp)
+    return Deformation(nodes, u, stamp, sigma_from_cloud(msg))
 
 
 def _contact(msg, stamp) -> Contact:
     a = contact_from_cloud(msg)
-    return Contact(a["node"], a["case"], a["u"], a["f"], stamp)
+    return Contact(a["node"], a["case"], a["u"], a["f"], stamp, sigma_from_cloud(msg))
 
 
 def _batch(msg, stamp) -> Batch:
     case, node, u = batch_from_cloud(msg)
     order = np.lexsort((node, case))
     q = int(case.max()) + 1
-    return Batch(node[order][: len(node) // q], u[order].reshape(q, -1, 3), stamp)
+    sigma = sigma_from_cloud(msg)
+    sigma = None if sigma is None else sigma[order].reshape(q, -1, sigma.shape[1])
+    return Batch(node[order][: len(node) // q], u[order].reshape(q, -1, 3), stamp, sigma)
 
 
 _LAST = [0]                                   # newest stamp handed out (ns), per process

@@ -137,7 +137,9 @@ MALFORMED = {
     "NaN weight": (_set("weight", 2, np.nan), "point 2: field 'weight' = nan"),
     "infinite weight": (_set("weight", 0, np.inf), "point 0: field 'weight' = inf"),
     "group code 0": (_set("group", 1, 0), "point 1: field 'group' = 0: unknown group code"),
-    "group code 22": (_set("group", 4, 22), "point 4: field 'group' = 22: unknown group code"),
+    "group code 23": (_set("group", 4, 23), "point 4: field 'group' = 23: unknown group code"),
+    "covariance point without entry field": (_set("group", 4, 22), "point 4: group 22 .covariance. needs the "
+                                                                   "field 'entry'"),
     "base point without entry field": (_set("group", 4, 21), "point 4: group 21 .base. needs the field 'entry'"),
     "zero thickness": (_set("thickness", 5, 0.0), "point 5: field 'thickness' = 0.0"),
     "thickness of 100 extents": (_set("thickness", 5, 2.0), "point 5: field 'thickness' = 2.0"),

@@ -272,7 +272,7 @@ def _covariance(cols, on_cov, p: int) -> np.ndarray:
     if (d < 0).any():
         i = int(np.flatnonzero(d < 0)[0])
         at = points[np.flatnonzero((r == i) & (c == i))[0]]
-        raise MessageError(f"point {at}: field 'weight' = {d[i]!r}: a variance (entry = column = {i}) must be >= 0")
+        raise MessageError(f"point {at}: field 'weight' = {float(d[i])!r}: a variance (entry = column = {i}) must be >= 0")
     s = 1.0 / np.sqrt(np.where(d > 0, d, 1.0))
     low = float(np.linalg.eigvalsh(s[:, None] * S * s[None, :]).min())
     if low < -PSD_TOL:
