@@ -174,13 +174,18 @@ def test_sigma_fields_follow_the_answers_layouts():
     two = deformation_to_cloud(Header(), pts2, 1e-4 * pts2, np.float64, sigma=2e-6 * pts2)
     assert [f.name for f in two.fields][-2:] == ["sigma_x", "sigma_y"] and sigma_from_cloud(two).shape == (4, 2)
     assert sigma_from_cloud(deformation_to_cloud(Header(), pts3, u3)) is None
-    batch = batch_deformation_to_cloud(Header(), pts3, np.stack([u3, 2 * u3]), np.float32, np.stack([s3, 2 * s3]))
-    assert [f.name for f in batch.fields][-4:] == ["case", "sigma_x", "sigma_y", "sigma_z"]
-    cases = LoadCases("force", np.array([1, 3]), np.zeros((2, 3)), np.zeros(2, np.int64), 1)
-    contact = contact_to_cloud(Header(), cases, u3[[1, 3]], sigma=s3[[1, 3]])
-    assert [(f.name, f.datatype) for f in contact.fields][-3:] == [(k, PointField.FLOAT64) for k in
-                                                                   ("sigma_x", "sigma_y", "sigma_z")]
-    np.testing.assert_array_equal(sigma_from_cloud(contact), s3[[1, 3]])
+    for dtype, offset, step in ((np.float32, 32, 44), (np.float64, 56, 80)):
+        batch = batch_deformation_to_cloud(Header(), pts3, np.stack([u3, 2 * u3]), dtype, np.stack([s3, 2 * s3]))
+        assert [f.name for f in batch.fields][-4:] == ["case", "sigma_x", "sigma_y", "sigma_z"]
+        assert (batch.fields[-3].offset, batch.point_step) == (offset, step)
+    for kind, offset, step in (("force", 32, 56), ("displacement", 56, 80)):
+        cases = LoadCases(kind, np.array([1, 3]), np.zeros((2, 3)), np.zeros(2, np.int64), 1)
+        contact = contact_to_cloud(Header(), cases, u3[[1, 3]], u3[[1, 3]] if kind == "displacement" else None,
+                                   sigma=s3[[1, 3]])
+        assert [(f.name, f.datatype) for f in contact.fields][-3:] == [(k, PointField.FLOAT64) for k in
+                                                                       ("sigma_x", "sigma_y", "sigma_z")]
+        assert (contact.fields[-3].offset, contact.point_step) == (offset, step)
+        np.testing.assert_array_equal(sigma_from_cloud(contact), s3[[1, 3]])
 
 
 # -- the nodes ---------------------------------------------------------------------------------------------
