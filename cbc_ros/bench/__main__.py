@@ -25,7 +25,7 @@ SUBCOMMANDS = {
     "ros": ("cbc_ros.bench.ros", "through ROS: server round trip vs a bare echo, 1 kHz sustained load, estimator rate"),
     "queries": ("cbc_ros.bench.queries", "query paths on precomputed responses: force, contact-only, displacement, batch"),
     "observations": ("cbc_ros.bench.observations", "observation clouds of markers: first parse (located) vs repeated (cached)"),
-    "uncertainty": ("cbc_ros.bench.uncertainty", "the predictive uncertainty's cost: report before publishing, sigma per query"),
+    "uncertainty": ("cbc_ros.bench.uncertainty", "the predictive uncertainty's cost: report, sigma per query"),
 }
 
 

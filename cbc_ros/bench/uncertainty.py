@@ -86,13 +86,16 @@ def run_scene(name: str, n_queries: int, seed: int = 0) -> dict:
     def contact(i):
         return LoadCases("force", nodes[[i]], f[[i]], np.zeros(1, np.int64), 1)
 
+    def palpate(i):
+        return responses.displace(nodes[[i]], g[[i]])[0]
+
     idx = list(range(n_queries))
     paths = {
         "force, 1 skin node": (_ms(force, idx), _ms(lambda i: spread.std(force(i)), idx)),
-        "palpation, 1 skin node": (_ms(lambda i: responses.displace(nodes[[i]], g[[i]])[0], idx),
-                                   _ms(lambda i: spread.std(responses.displace(nodes[[i]], g[[i]])[0], nodes[[i]]), idx)),
-        f"batch, {BATCH} force cases": (_ms(lambda i: answer(solver, responses, batch(i), False), idx),
-                                        _ms(lambda i: answer_with_std(solver, responses, spread, batch(i), False), idx)),
+        "palpation, 1 skin node": (_ms(palpate, idx), _ms(lambda i: spread.std(palpate(i), nodes[[i]]), idx)),
+        f"batch, {BATCH} force cases": (
+            _ms(lambda i: answer(solver, responses, batch(i), False), idx),
+            _ms(lambda i: answer_with_std(solver, responses, spread, batch(i), False), idx)),
         "contact, 1 skin node": (_ms(lambda i: responses.contact_one(int(nodes[i]), tuple(f[i])), idx),
                                  _ms(lambda i: answer_with_std(solver, responses, spread, contact(i), True), idx)),
     }

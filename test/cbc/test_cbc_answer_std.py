@@ -13,7 +13,8 @@ from cbc_ros.core.linalg.solve import LinearSolver, node_dofs
 from cbc_ros.core.scene.config import scene_from_config
 
 # 40 mm cube at 10 mm; ROI a 20 mm cube at the top centre (27 nodes), palpated at its top centre
-CONFIG = {"box_lengths": [0.04, 0.04, 0.04], "box_divisions": [4, 4, 4], "roi_box": [0.01, 0.01, 0.02, 0.03, 0.03, 0.04]}
+CONFIG = {"box_lengths": [0.04, 0.04, 0.04], "box_divisions": [4, 4, 4],
+          "roi_box": [0.01, 0.01, 0.02, 0.03, 0.03, 0.04]}
 
 
 @pytest.fixture(scope="module")

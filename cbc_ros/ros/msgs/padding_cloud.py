@@ -176,9 +176,10 @@ def padding_from_cloud(msg, roi, frame_id: str, allow_empty: bool = False) -> Pa
     """Checked :class:`PaddingEntries` of a padding compliance cloud (no basis is built: cheap).
 
     A cloud with the padding fields and no points means "no estimate": None if ``allow_empty``, else
-    MessageError.  A malformed base or covariance (module docstring), a non-finite or negative weight, a thickness outside ``FRACTIONS`` of the ROI's median
-    extent, an unknown group code, a repeated (thickness, group) pair or more than ``MAX_THICKNESSES``
-    distinct thicknesses raise MessageError naming the point and the value.
+    MessageError.  A malformed base or covariance (module docstring), a non-finite or negative weight, a
+    thickness outside ``FRACTIONS`` of the ROI's median extent, an unknown group code, a repeated (thickness,
+    group) pair or more than ``MAX_THICKNESSES`` distinct thicknesses raise MessageError naming the point and
+    the value.
     """
     check_frame(msg, frame_id)
     cols = cloud_to_arrays(msg, {"thickness": FLOAT, "group": INT, "weight": FLOAT}, {"entry": INT, "column": INT},
@@ -272,7 +273,8 @@ def _covariance(cols, on_cov, p: int) -> np.ndarray:
     if (d < 0).any():
         i = int(np.flatnonzero(d < 0)[0])
         at = points[np.flatnonzero((r == i) & (c == i))[0]]
-        raise MessageError(f"point {at}: field 'weight' = {float(d[i])!r}: a variance (entry = column = {i}) must be >= 0")
+        raise MessageError(f"point {at}: field 'weight' = {float(d[i])!r}: a variance (entry = column = {i}) "
+                           "must be >= 0")
     s = 1.0 / np.sqrt(np.where(d > 0, d, 1.0))
     low = float(np.linalg.eigvalsh(s[:, None] * S * s[None, :]).min())
     if low < -PSD_TOL:

@@ -6,9 +6,10 @@ Topics: ``observations`` (sub, PointCloud2), ``compliance`` (pub, transient loca
 (:mod:`cbc_ros.ros.msgs.padding_cloud`)).  Services (std_srvs/Trigger), node-private: ``~/reset`` (forget
 every observation and delete the state file; ``/compliance_estimator/reset`` by default), ``~/status`` (JSON:
 observation count, rejected messages, estimator, ``uncertainty``: whether the last estimate published carries
-the parameter covariance; ``publish_uncertainty`` puts it there, :mod:`cbc_ros.ros.runtime.quality`).  An observation without a manipulated node, or with a
-fixed one, is rejected (:mod:`cbc_ros.core.cbc.assumptions`), as is one the estimator cannot take (a partial
-one for the equation-error fit, one whose points cannot constrain the estimate: the estimator's ``admit``).
+the parameter covariance; ``publish_uncertainty`` puts it there, :mod:`cbc_ros.ros.runtime.quality`).
+An observation without a manipulated node, or with a fixed one, is rejected (:mod:`cbc_ros.core.cbc.assumptions`),
+as is one the estimator cannot take (a partial one for the equation-error fit, one whose points cannot
+constrain the estimate: the estimator's ``admit``).
 Observation clouds may hold any subset of the ROI, at nodes or between them
 (:mod:`cbc_ros.ros.msgs.observation_cloud`);
 ``observe`` declares what the node will be fed and is checked against the estimator at start-up.  Health on
@@ -45,7 +46,7 @@ from cbc_ros.core.cbc.estimators import ObservationError
 from cbc_ros.core.scene.config import roi_from_config
 from ..msgs.compliance_cloud import compliance_to_cloud
 from ..msgs.observation_cloud import LayoutCache, observation_from_cloud
-from ..msgs.padding_cloud import padding_to_cloud, warm_up
+from ..msgs.padding_cloud import warm_up
 from ..msgs.point_cloud import CloudError
 from ..msgs.rules import observation_stamp
 from ..runtime import diagnostics, quality, state
@@ -156,7 +157,6 @@ class ComplianceEstimator(Node):
         if got.comp is not None:
             self._pub.publish(got.msg)
             self.latest = (got.comp, list(got.comp.meta["stamp"]))
-            self.uncertainty = quality.published(got.comp, self._uncertainty)
         return got.replay
 
     def _on_observation(self, msg):
@@ -221,7 +221,8 @@ class ComplianceEstimator(Node):
         header.stamp.sec, header.stamp.nanosec = int(stamp[0]), int(stamp[1])
         if self._padding:
             labels = self.estimator.basis.labels if comp is not None else ()
-            return padding_to_cloud(header, comp, labels, covariance=self._uncertainty)
+            msg, self.uncertainty = quality.padding_cloud(header, comp, labels, self._uncertainty, self.get_logger())
+            return msg
         return compliance_to_cloud(header, comp, self.roi.mesh.points)
 
     def _publish(self, comp, stamp):
@@ -229,7 +230,6 @@ class ComplianceEstimator(Node):
         stamp = self._now() if stamp is None else stamp
         self._pub.publish(self._cloud(comp, stamp))
         self.latest = (comp, list(stamp)) if comp is not None else None
-        self.uncertainty = quality.published(comp, self._uncertainty)
 
     @property
     def persist_error(self):

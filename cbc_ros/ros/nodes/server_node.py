@@ -132,7 +132,8 @@ class DeformationServer(Node):
         self.bounds = Bounds.from_params(self.roi, p)
         self._dtype = float_type(p)
         self.uncertainty = p["uncertainty"]
-        self._packers = {s: DeformationPacker(self.roi.mesh.points, self._dtype, s) for s in {False, self.uncertainty}}
+        self._packers = {s: DeformationPacker(self.roi.mesh.points, self._dtype, s)
+                         for s in {False, self.uncertainty}}
         self._contact_packer = ContactPacker()
         self._wire = ContactWire(self._frame, self.roi.mesh.n_nodes, self.roi.dim, serialize_message,
                                  deserialize_message)                # contact_query's fast path

@@ -73,7 +73,10 @@ def spread_of(enabled: bool, roi, comp, solver, fractions=None) -> tuple:
     if (comp.meta.get("uncertainty") or {}).get("covariance") is None:
         return None, ("the estimate in use carries no parameter covariance (the estimator publishes one with "
                       "publish_uncertainty: true)")
-    return PredictiveStd.of(solver, cached_basis(roi, fractions), comp), None
+    try:
+        return PredictiveStd.of(solver, cached_basis(roi, fractions), comp), None
+    except Exception as exc:  # noqa: BLE001  (the model is served without sigma, never dropped for it)
+        return None, f"the spread could not be built: {type(exc).__name__}: {exc}"
 
 
 def loadable(roi, name: str):

@@ -16,6 +16,7 @@ says in ``~/status`` whether the last published estimate carries one, and why no
 from __future__ import annotations
 
 from cbc_ros.core.cbc.fit_quality import MODEL_OFF, WEAK_FORCE
+from ..msgs.padding_cloud import padding_to_cloud
 from .params import ParameterError, Spec
 
 MODES = ("full", "quick", "off")
@@ -68,6 +69,18 @@ def check_uncertainty(publish: bool, model: str, mode: str) -> bool:
                              f"or 'quick' (the covariance comes from the fit-quality report), got model {model!r}, "
                              f"fit_quality {mode!r}")
     return bool(publish)
+
+
+def padding_cloud(header, comp, labels, enabled: bool, log) -> tuple:
+    """``(padding compliance cloud, ~/status uncertainty)`` of ``comp`` (None: "no estimate"), with its covariance
+    when ``enabled`` and it has one; a covariance the cloud refuses is left out (a warning), never the estimate."""
+    try:
+        return padding_to_cloud(header, comp, labels, covariance=enabled), published(comp, enabled)
+    except ValueError as exc:
+        if not enabled:
+            raise
+        log.warning(f"estimate published without its covariance: {exc}")
+        return padding_to_cloud(header, comp, labels, covariance=False), {"covariance": False, "reason": str(exc)}
 
 
 def published(comp, enabled: bool) -> dict:
