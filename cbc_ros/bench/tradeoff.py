@@ -9,7 +9,9 @@ over the true field's largest nodal displacement per query, averaged):
 - ``exact C``: the paper's ROI with the exactly condensed compliance (``exact_compliance_matrix``);
 - ``cbc <name>``: the ROI with each registered CBC estimator, fitted from the experiments' observation
   palpations (phantom: Table I row ``diff2``; pelvis: the three skin palpations of Table I(B)), and
-  ``cbc <default> sparse``: the default estimator's model without the precomputed response matrix;
+  ``cbc <default> sparse``: the default estimator's model without the precomputed response matrix, and
+  ``cbc <default> + probe force``: the default fitted from the same palpations with the probe's reaction
+  force measured too (a force sensor on the probe, noise-free);
 - ``conv <name>``: the ROI with each of the paper's conventional boundary conditions;
 - ``grown s <bc>``: the paper's ROI grown towards the full model's bounding box by a fraction s (its
   bounding box moves s of the way to the full one; s = 1 is the whole mesh), with a conventional
@@ -201,6 +203,9 @@ def build_models(exp, estimators, obs=None) -> list:
         models.append(_roi_model(f"cbc {name}", "cbc", sc, C, {}, asm, est))
         if name == DEFAULT:
             models.append(_roi_model(f"cbc {name} sparse", "cbc", sc, C, {}, asm, est, precompute_bytes=0))
+            sensed = [(node, D, *exp.palpate([node], D[:, None, :], reactions=True)) for node, D, *_ in obs]
+            C, est = _timed(lambda: fit(exp, name, sensed))
+            models.append(_roi_model(f"cbc {name} + probe force", "cbc", sc, C, {}, asm, est))
     for name, bc in exp.baselines.items():
         models.append(_roi_model(f"conv {name}", "conv", sc, None, bc, asm))
     for s in GROWTH:

@@ -100,7 +100,7 @@ def test_report_files(result, tiny, tmp_path):
     assert (tmp_path / "tradeoff.png").stat().st_size > 1000
     assert json.loads((tmp_path / "tradeoff.json").read_text())[tiny.name]["pareto"] == result["pareto"]
     assert md == (tmp_path / "tradeoff.md").read_text()
-    assert md.count("| cbc ") == len(ESTIMATORS) + 1 and "tradeoff.png" in md      # + the default, sparse
+    assert md.count("| cbc ") == len(ESTIMATORS) + 2 and "tradeoff.png" in md      # + the default: sparse, + probe force
 
 
 def test_dispatcher_lists_tradeoff(capsys):
