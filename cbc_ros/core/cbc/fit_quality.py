@@ -23,9 +23,10 @@ The report also makes the predictive uncertainty's parameter covariance (:mod:`.
 model error by ``1 + (gamma^2 - 1) rho`` (``inflation`` its square root).  ``gamma`` (:func:`inflation`) is
 calibrated on the LOPO folds: the held probe's mean observed response against the fold's prediction, per
 weighted component, within ``sqrt(gamma^2 sigma_pred^2 + sigma_noise^2)`` for :data:`COVERAGE` of them
-(``sigma_noise`` from :func:`noise_variance`, what no compliance can explain); ``rho`` the mean ratio of all
-informative components to a fold's (model error does not average out as noise does: it is measured at the
-folds' size).  Without LOPO (``lopo`` False, or one probe) ``gamma`` is 1.
+(``sigma_noise`` from :func:`noise_variance`, what no compliance can explain).  ``rho``: the folds' spread on
+the held responses over the final estimate's spread on the same responses (squared, summed): a model error
+does not shrink as the data grow, the covariance does, so the error measured against a fold's spread is
+carried over at that spread.  Without LOPO (``lopo`` False, or one probe) ``gamma`` is 1.
 
 Cost: one Jacobian, one ROI factorisation and one batched solve (3 d columns per probe), plus per probe for
 LOPO one warm-started refit, one Jacobian and one ROI factorisation with a batched solve; it is not part of
@@ -77,9 +78,16 @@ def fit_quality(est, comp, lopo: bool = True) -> dict:
         preds = [f["error"] for f in folds]
         out.update(lopo=preds, lopo_mean=float(np.mean(preds)) if preds else None)
         gamma = inflation(folds)
-    rho = float(np.mean([n_inf / f["n_keep"] for f in folds])) if folds else 1.0
-    scale = 1.0 + (gamma ** 2 - 1.0) * rho          # model error does not average out with the data: at fold size
-    comp.meta["uncertainty"] = {"covariance": (scale * T @ cov_u @ T.T).tolist(),
+    cov_phys = T @ cov_u @ T.T
+    rho = 1.0
+    if gamma > 1.0:                                 # the model error, measured at the folds' spread, kept there
+        solver = RoiSolver(est.roi, comp)
+        sp = np.concatenate([f["calibration"][1] for f in folds])
+        sf = np.concatenate([_fold_calibration(est, x, cov_phys, f["probe"], 0.0, solver)[1] for f in folds])
+        rho = float(np.sum(sp ** 2) / max(np.sum(sf ** 2), 1e-300))
+    scale = 1.0 + (gamma ** 2 - 1.0) * rho
+    cov_phys = scale * cov_phys
+    comp.meta["uncertainty"] = {"covariance": cov_phys.tolist(),
                                 "inflation": float(np.sqrt(scale)), "lopo_inflation": gamma,
                                 "residual_variance": s2_u, "lopo_folds": len(folds)}
     out["inflation"] = comp.meta["uncertainty"]["inflation"]
@@ -124,20 +132,21 @@ def inflation(folds: list) -> float:
     return float(10.0 ** hi)
 
 
-def _fold_calibration(est, xp, cov, probe, s0: float):
-    """The held probe's palpations under the fold's model ``xp``: per weighted observed component, the
-    prediction error of the mean observed response ``|w^1/2 (O U G^1/2 - H G^-1/2)|``, its predicted spread
-    under the fold's covariance ``cov`` and its noise ``sqrt(s0 norm)`` (module :mod:`.uncertainty`)."""
+def _fold_calibration(est, xp, cov_phys, probe, s0: float, solver=None):
+    """The held probe's palpations under the model ``xp`` (a fold's; ``solver`` its RoiSolver, or None: made
+    here): per weighted observed component, the prediction error of the mean observed response ``|w^1/2 (O U
+    G^1/2 - H G^-1/2)|``, its predicted spread under the physical covariance ``cov_phys`` and its noise
+    ``sqrt(s0 norm)`` (module docstring)."""
     roi, d = est.roi, est.roi.dim
     C, _, _ = est._model(xp)
     basis = est.basis
-    solver = RoiSolver(roi, CoupledCompliance(basis.nodes, C, d, {}, basis.restriction))
+    if solver is None:
+        solver = RoiSolver(roi, CoupledCompliance(basis.nodes, C, d, {}, basis.restriction))
     held = np.asarray(probe, np.int64)
     unit = np.eye(held.size * d).reshape(-1, held.size, d)
     U = solver.solve(nodes=held, values=unit)                           # (p d, n, d) per unit probe component
     comp = CoupledCompliance(basis.nodes, C, d, {}, basis.restriction)
-    dU = PredictiveStd(solver, _sensitivity(est, comp, xp), physical_jacobian(est, xp) @ cov @
-                       physical_jacobian(est, xp).T, est._P).sensitivities(U, held)   # (r, p d, n, d)
+    dU = PredictiveStd(solver, _sensitivity(est, comp, xp), cov_phys, est._P).sensitivities(U, held)  # (r, p d, n, d)
     n = roi.mesh.n_nodes
     out = ([], [], [])
     for g in est._stats.by_probe()[tuple(probe)]:
@@ -196,7 +205,10 @@ def _leave_one_probe_out(est, x, prior, s0: float, calibrate: bool = True) -> li
             if calibrate:
                 rk, Jk = est._evaluate(xp, True)
                 s2p = max(float(rk @ rk) + est._offset, RESOLUTION ** 2) / max(fold["n_keep"] - xp.size, 1)
-                fold["calibration"] = _fold_calibration(est, xp, covariance_of(Jk, s2p, prior), probe, s0)
+                Sp = covariance_of(Jk, s2p, prior)
+                Tp = physical_jacobian(est, xp)
+                fold["calibration"] = _fold_calibration(est, xp, Tp @ Sp @ Tp.T, probe, s0)
+                fold["probe"] = probe
             est._rows, est._last = [rows[i] for i in held], None
             rp, _ = est._evaluate(xp, False)
             held_loss = float(rp @ rp) + sum(infos[i][1] for i in held)
