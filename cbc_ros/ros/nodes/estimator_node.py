@@ -24,6 +24,8 @@ Persistence (``persist``, default true): the estimate and the statistics are wri
 after every fit, before the estimate is published (:mod:`cbc_ros.ros.runtime.fit_loop`; observations are journaled
 when accepted, before they are queued, :mod:`cbc_ros.ros.runtime.journal`), and reloaded at start-up; ``-p persist:=false`` keeps nothing
 (rcl cannot parse an empty ``-p state_file:=``; in a parameter file ``state_file: ''`` also turns it off).
+Where to palpate next (``suggest*`` parameters): the service ``~/suggest`` and the latched topic ``~/suggestions``
+(std_msgs/String JSON), computed on the worker after a fit (:mod:`cbc_ros.ros.runtime.suggestions`).
 """
 from __future__ import annotations
 
@@ -34,7 +36,7 @@ import threading
 from rclpy.node import Node
 from scipy.spatial import cKDTree
 from sensor_msgs.msg import PointCloud2
-from std_msgs.msg import Header
+from std_msgs.msg import Header, String
 from std_srvs.srv import Trigger
 
 from cbc_ros.core.cbc import registry
@@ -55,6 +57,7 @@ from ..runtime.overload import LossMeter
 from ..runtime.params import (MODELS, OBSERVE, SCENE, ParameterError, Spec, check_estimator_model,
                               check_estimator_observe, choice, declare, expand, scene_config)
 from ..runtime.plumbing import LATCHED, RELIABLE, BatchWorker
+from ..runtime.suggestions import PARAMS as SUGGEST, Suggester, suggest_config
 
 PARAMS = [
     Spec("estimator", "output_error", "'output_error' (noise-robust) or 'equation_error' (the paper's)"),
@@ -106,7 +109,7 @@ class ComplianceEstimator(Node):
     def __init__(self, **kwargs):
         super().__init__(self.NAME, **kwargs)
         os.environ.setdefault("ROS_HOME", os.path.expanduser("~/.ros"))
-        p = declare(self, SCENE + PARAMS + BOUNDS)
+        p = declare(self, SCENE + PARAMS + SUGGEST + BOUNDS)
         self._kind, model = choice(p, "estimator", state.ESTIMATORS), choice(p, "model", MODELS)
         check_estimator_model(self._kind, model)
         self._observe = choice(p, "observe", OBSERVE)
@@ -129,6 +132,11 @@ class ComplianceEstimator(Node):
         self.latest = None                      # (Compliance, stamp) last published
         self._pub = self.create_publisher(PointCloud2, "compliance", LATCHED)
         self.meter = LossMeter(self.get_logger())
+        ranked = self.create_publisher(String, "~/suggestions", LATCHED)
+        self._suggest = Suggester(suggest_config(p, self.roi, model, p["fit_quality"]), self.estimator,
+                                  lambda text: ranked.publish(String(data=text)), self.get_logger(),
+                                  lambda: self.latest, lambda: not self._worker.waiting(),
+                                  lambda item: self._worker.put(item), self._frame, self._padding)
         self._journal = Journal(self._path) if self._path else None
         self._after = 0                         # the last journal record the restored estimate includes
         replay = self._restore()
@@ -139,7 +147,7 @@ class ComplianceEstimator(Node):
         self._loop = FitLoop(self.estimator, self._path, self._publish, self.get_logger(), self._warm, self._journal,
                              self._reject, self.latest[1] if self.latest else None, self._after,
                              choice(p, "fit_quality", quality.MODES), lambda: not self._worker.waiting())
-        self._worker = BatchWorker(self._loop.handle, self._on_error, "compliance-fit")
+        self._worker = BatchWorker(self._suggest.wrap(self._loop.handle), self._on_error, "compliance-fit")
         if self._padding:
             self._worker.put(("warm",))           # the padding basis (seconds in 3D) before the first fit
         if replay:
@@ -148,6 +156,7 @@ class ComplianceEstimator(Node):
                                  RELIABLE)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_service(Trigger, "~/status", self._on_status)
+        self.create_service(Trigger, "~/suggest", self._suggest.on_request)
         diagnostics.attach(self, p["diagnostics_period"], diagnostics.estimator_status)
         self.get_logger().info(f"estimating {p['model']} compliance ({self._kind}) on {self.roi.interface.size} "
                                f"interface nodes of a {self.roi.mesh.n_nodes}-node ROI")

@@ -17,13 +17,16 @@ cost a full-model solve each: send a query to both to compare.
 The body can change mid-stream (issue 23): the writable ``exterior_stiffness`` scales the Young's modulus
 of every cell outside the ROI (:func:`~cbc_ros.core.scene.changes.scaled_exterior`; 1: the configured
 body); the next scan and every later ground-truth answer come from the changed body.
+Where it palpates (``probe_policy``): the grid (scan k: probe ``k mod P``, direction ``k mod D``), or
+``suggested``: the top entry of the estimator's newest ranking (topic ``compliance_estimator/suggestions``) while
+it is at least as new as the last scan, else the grid's next site (:mod:`cbc_ros.ros.runtime.probe_policy`).
 """
 from __future__ import annotations
 
 import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
-from std_msgs.msg import Header
+from std_msgs.msg import Header, String
 from std_srvs.srv import Trigger
 
 from cbc_ros.core.fem.locate import Locator
@@ -40,8 +43,9 @@ from ..runtime.bounds import PARAMS as BOUNDS, Bounds
 from ..runtime.overload import LossMeter
 from ..runtime.params import (FLOAT_TYPE, OBSERVE, SCENE, SNAP, ParameterError, Spec, choice, declare, float_type,
                               follow, scene_config)
-from ..runtime.plumbing import RELIABLE
-from ..runtime.scan import observed, palpate, sensed_force
+from ..runtime.plumbing import LATCHED, RELIABLE
+from ..runtime.probe_policy import POLICIES, PROBE_POLICY, SUGGESTIONS, SuggestionFollower
+from ..runtime.scan import observed, palpate, probe_nodes, sensed_force
 
 PARAMS = [
     Spec("palpation_points", [0.07, 0.07, 0.16], "probe positions x, y, z... (m); each is snapped to the "
@@ -61,16 +65,8 @@ PARAMS = [
     Spec("exterior_stiffness", 1.0, "factor on the Young's modulus of every cell outside the ROI: set it to "
          "change the body mid-stream (the next scans and ground truth come from the changed body)", 1e-6, 1e6,
          read_only=False),
-    SNAP, FLOAT_TYPE, diagnostics.DIAGNOSTICS,
+    PROBE_POLICY, SNAP, FLOAT_TYPE, diagnostics.DIAGNOSTICS,
 ]
-
-
-def probe_nodes(scene, points) -> np.ndarray:
-    """Full-mesh node nearest to each point among the ROI nodes that are not fixed."""
-    roi_nodes = np.setdiff1d(scene.sub.node_map, scene.fixed)
-    pts = np.asarray(points, float).reshape(-1, scene.dim)
-    dist = np.linalg.norm(scene.full.points[roi_nodes][None] - pts[:, None], axis=2)
-    return roi_nodes[dist.argmin(axis=1)]
 
 
 def scanner_layout(roi, observe: str, probes, markers: int = 30, seed: int = 0):
@@ -112,7 +108,12 @@ class PhantomScanner(Node):
                       "observe_force": "observe_force"})
         self.add_post_set_parameters_callback(self._on_parameters)
         self._rng = np.random.default_rng(p["seed"])
-        self.n_scans = self.n_received = 0
+        self.n_scans = self.n_received = self.n_grid = 0      # n_grid: scans of the grid (probe_policy)
+        self.last_stamp = None                   # (sec, nanosec) of the newest scan
+        self.follower = None
+        if choice(p, "probe_policy", POLICIES) == "suggested":
+            self.follower = SuggestionFollower(d, self._frame, self.get_logger())
+            self.create_subscription(String, SUGGESTIONS, self.follower.receive, LATCHED)
         self._obs = self.create_publisher(PointCloud2, "observations", RELIABLE)
         self.meter = LossMeter(self.get_logger())
         self._truth = self.create_publisher(PointCloud2, "ground_truth/deformation", RELIABLE)
@@ -147,7 +148,7 @@ class PhantomScanner(Node):
         if listeners == 0:
             response.success, response.message = False, "nobody subscribes to observations yet: scan not taken"
             return response
-        node, value = self.palpation(self.n_scans)
+        node, value, policy = self._next_site()
         u_roi, probe, reaction = palpate(self.solver, self.scene, node, value)
         u_obs = observed(u_roi, self.layout, np.r_[self._row[probe], self._fixed_rows], self.snr, self._rng)
         force, sigma_f = sensed_force(reaction, self.snr, self._rng) if self.observe_force else (None, None)
@@ -155,12 +156,31 @@ class PhantomScanner(Node):
         self._obs.publish(observation_to_cloud(header, self.scene.roi.mesh.points, u_obs, [probe], self.layout,
                                                force=force, sigma_f=sigma_f))
         self.n_scans += 1
+        self.last_stamp = (header.stamp.sec, header.stamp.nanosec)
         response.success = True
         response.message = (f"scan {self.n_scans}: ROI node {probe} (full node {node}) moved by "
                             f"{np.round(value, 9).tolist()} m; stamp {header.stamp.sec}.{header.stamp.nanosec:09d}; "
-                            f"{listeners} subscriber(s)")
+                            f"{listeners} subscriber(s); {policy}")
         self.get_logger().info(response.message, throttle_duration_sec=1.0)
         return response
+
+    def _next_site(self):
+        """Full-mesh node, displacement (m) and the policy in words of the next scan
+        (:mod:`cbc_ros.ros.runtime.probe_policy`)."""
+        why = ""
+        if self.follower is not None:
+            s, why = self.follower.choose(self.last_stamp)
+            if s is not None:
+                node = int(probe_nodes(self.scene, s.point)[0])
+                off = float(np.linalg.norm(self.scene.full.points[node] - s.point))
+                if off <= self.snap:
+                    return node, self.d0 * s.direction, f"suggested: {s.describe()}"
+                why = (f"the suggested point {s.point.tolist()} m is {off:.3g} m from the nearest free ROI node, "
+                       f"more than snap_distance {self.snap:g} m: another ROI?")
+            self.get_logger().info(f"scan {self.n_scans + 1} palpates the grid: {why}")
+        node, value = self.palpation(self.n_grid)
+        self.n_grid += 1
+        return node, value, "grid" + (f" ({why})" if why else "")
 
     def _on_force(self, msg):
         def solve():

@@ -1,6 +1,7 @@
 """What one scan of the phantom scanner observes: the full model palpated, the tracker's (noisy) view of it, and
 the force sensor on the probe.  Plain functions, no Node (:mod:`cbc_ros.ros.nodes.scanner_node` calls them).
 
+- :func:`probe_nodes`: where a probe position presses: the nearest full-mesh node of the ROI not held.
 - :func:`palpate`: the full model with the probe's displacement prescribed (one Schur complement on the
   scanner's factorisation): the ROI's displacements and the probe's reaction, the force the probe applies
   to the body at its node (``K_full u`` at the prescribed DOFs, so ``f . g > 0``).
@@ -16,6 +17,14 @@ import numpy as np
 
 from cbc_ros.core.linalg.solve import node_dofs
 from cbc_ros.core.scene.interactions import add_noise, force_noise
+
+
+def probe_nodes(scene, points) -> np.ndarray:
+    """Full-mesh node nearest to each point among the ROI nodes that are not fixed."""
+    roi_nodes = np.setdiff1d(scene.sub.node_map, scene.fixed)
+    pts = np.asarray(points, float).reshape(-1, scene.dim)
+    dist = np.linalg.norm(scene.full.points[roi_nodes][None] - pts[:, None], axis=2)
+    return roi_nodes[dist.argmin(axis=1)]
 
 
 def palpate(solver, scene, node: int, value) -> tuple:
