@@ -18,8 +18,12 @@ With ``--observe surface`` or ``--observe markers`` the scanner observes as a tr
 surface nodes; ``--markers`` points inside the ROI, off the nodes) and the output-error estimator fits what it
 sees; the paper's equation-error estimator needs every ROI node, so it and its server are left out then.
 
+With ``--policy suggested`` the palpations are the loop of :mod:`cbc_ros.demo_loop` instead of three grid scans:
+the scanner palpates where the default estimator's ranking says (``--palpations`` of them) and the demo prints,
+per palpation, the site, the predicted objective and the needle query's error; the rest of the run is the same.
+
     python -m cbc_ros.demo [--scene pelvis|phantom3d] [--snr 20] [--observe nodes|surface|markers]
-                           [--markers 100] [--out build/demo]
+                           [--markers 100] [--policy grid|suggested] [--palpations 4] [--out build/demo]
 """
 from __future__ import annotations
 
@@ -38,15 +42,17 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from cbc_ros.core.cbc.roi import delta
 from cbc_ros.core.scene.config import roi_from_config, scene_from_config
 from cbc_ros.core.scene.interactions import NEEDLE_TIP_DISPLACEMENT as TARGET, needle_load
+from cbc_ros.demo_loop import palpation_loop
 from cbc_ros.demo_plot import plot
 from cbc_ros.ros.client import GROUND_TRUTH, DeformationClient, scan_until_observed, topics, wait
 from cbc_ros.ros.runtime.params import config_file, read_params_file, scene_config
-from cbc_ros.ros.runtime.plumbing import RELIABLE
+from cbc_ros.ros.runtime.plumbing import LATCHED, RELIABLE
 
 # config: the full model (the scanner's); roi_config: the ROI model alone (the estimators' and servers').
 SCENES = {
@@ -104,14 +110,19 @@ def _settle(condition, timeout: float) -> None:
         time.sleep(0.1)
 
 
-def start(scene: dict, full: Path, params: Path, tmp: Path, logs: Path, args) -> list:
+def start(scene: dict, full: Path, params: Path, tmp: Path, logs: Path, args, targets=()) -> list:
     """The node processes: the scanner on the full model ``full``, the others on the ROI model ``params``;
-    returns them (scanner first).  The paper's estimator and its server only when every node is observed."""
+    returns them (scanner first).  The paper's estimator and its server only when every node is observed.
+    ``--policy suggested``: the scanner follows the default estimator's ranking over the ROI nodes ``targets``."""
     observe = ["-p", f"observe:={args.observe}"]
+    loop = ([], [])
+    if args.policy == "suggested":
+        loop = (["-p", "probe_policy:=suggested"],
+                ["-p", "suggest:=true", "-p", f"suggest_targets:={[int(n) for n in targets]}".replace(" ", "")])
     procs = [Proc("phantom_scanner", "phantom_scanner", full, logs, "-p", f"snr:={args.snr}", *observe,
-                  "-p", f"markers:={args.markers}"),
+                  "-p", f"markers:={args.markers}", *loop[0]),
              Proc("estimator_oe", "compliance_estimator", params, logs, "-p", f"state_file:={tmp / 'oe.json'}",
-                  *observe),
+                  *observe, *loop[1]),
              Proc("server_cbc", "deformation_server", params, logs)]
     if args.observe == "nodes":
         procs += [Proc("estimator_paper", "compliance_estimator", params, logs, "-r", "__ns:=/paper", "-r",
@@ -152,10 +163,12 @@ class Demo:
         self.estimator_ns = list(estimators)
         self.estimators = [self.node.create_client(Trigger, f"{ns}/compliance_estimator/status".lstrip("/"))
                            for ns in estimators]
-        self.stamps = []
+        self.stamps, self.rankings, self.scan_log = [], [], []
         self.node.create_subscription(PointCloud2, "observations",
                                       lambda m: self.stamps.append([m.header.stamp.sec, m.header.stamp.nanosec]),
                                       RELIABLE)
+        self.node.create_subscription(String, "compliance_estimator/suggestions",
+                                      lambda m: self.rankings.append(json.loads(m.data)), LATCHED)
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
         threading.Thread(target=self.executor.spin, daemon=True).start()
@@ -177,15 +190,18 @@ class Demo:
         """How many observations each estimator has taken in."""
         return [json.loads(self.call(c).message)["received"] for c in self.estimators]
 
-    def scan(self, wanted: int = 3, max_scans: int = 6) -> int:
+    def scan(self, wanted: int = 3, max_scans: int = 6, show: bool = True) -> int:
         """Scan until every estimator has taken ``wanted`` observations, the last one included (a scan an
-        estimator missed is repeated: :func:`cbc_ros.ros.client.scan_until_observed`).  Returns the number of scans.
+        estimator missed is repeated: :func:`cbc_ros.ros.client.scan_until_observed`).  Returns the number of scans;
+        each response goes to ``scan_log`` (and is printed with ``show``).
         """
         def one_scan():
             result = self.call(self.scan_client)
             if not result.success:
                 raise RuntimeError(f"scan failed: {result.message}")
-            print("  " + result.message)
+            self.scan_log.append(result.message)
+            if show:
+                print("  " + result.message)
         return scan_until_observed(one_scan, self.received, _settle, wanted, max_scans)
 
     def served_stamp(self, label):
@@ -194,11 +210,15 @@ class Demo:
 
     def query_all(self, forces: np.ndarray, timeout=5.0) -> dict:
         """One force query to every server and to the scanner, same stamp; label -> u (n, 3)."""
+        return self.query(self.clients, forces, timeout)
+
+    def query(self, labels, forces: np.ndarray, timeout=5.0) -> dict:
+        """One force query to the servers ``labels`` and to the scanner, same stamp; label -> u (n, 3)."""
         nodes = np.flatnonzero(np.abs(forces).sum(axis=1))
         stamp = self.truth.new_stamp()
         futures = {"truth": self.truth.query_force(forces[nodes], nodes=nodes, timeout=timeout, stamp=stamp)}
-        for label, client in self.clients.items():
-            futures[label] = client.query_force(forces[nodes], nodes=nodes, timeout=timeout, stamp=stamp)
+        for label in labels:
+            futures[label] = self.clients[label].query_force(forces[nodes], nodes=nodes, timeout=timeout, stamp=stamp)
         return {label: _dense(wait(f, timeout + 1)) for label, f in futures.items()}
 
     def latency(self, label, forces, n=200) -> np.ndarray:
@@ -243,7 +263,7 @@ def run(args) -> int:
         print(f"observing {args.observe}: the paper's equation-error estimator needs every ROI node's displacement, "
               "so it and its server are left out")
     with tempfile.TemporaryDirectory(prefix="cbc_demo_") as tmp:
-        procs = start(scene_def, full, params, Path(tmp), out / "logs", args)
+        procs = start(scene_def, full, params, Path(tmp), out / "logs", args, needle(roi, scene_def).nodes)
         demo = Demo(frame_id, setups, ("", "/paper") if paper else ("",))
         try:
             return report(demo, scene_def, roi, procs, out, args, t_start)
@@ -253,16 +273,26 @@ def run(args) -> int:
                 p.stop()
 
 
+def needle(roi, scene_def, depth: float = 1.0):
+    """The needle load of the scene (:func:`~cbc_ros.core.scene.interactions.needle_load`) at ``depth``."""
+    entry, tip = np.array(scene_def["entry"]), np.array(scene_def["tip"])
+    free = np.setdiff1d(np.arange(roi.mesh.n_nodes), roi.fixed)
+    return needle_load(roi.mesh, free, entry, entry + depth * (tip - entry))
+
+
 def report(demo, scene_def, roi, procs, out, args, t_start) -> int:
     """Scan, estimate, query, print; returns the exit code."""
     demo.wait_ready()
     name = "synthetic pelvis (not patient data: meshes/README.md)" if args.scene == "pelvis" else args.scene
     print(f"{len(procs)} nodes up after {time.monotonic() - t_start:.1f} s ({name}: ROI {roi.mesh.n_nodes} "
           f"nodes, {roi.interface.size} on the interface; SNR {args.snr or 'none'}; observing {args.observe})")
-    scans = demo.scan()
+    if args.policy == "suggested":
+        scans = palpation_loop(demo, roi, needle(roi, scene_def), args.palpations, poll)
+    else:
+        scans = demo.scan()
     poll(lambda: len(demo.stamps) == scans, 10, "the observations")
     for label in [k for k in demo.clients if k.startswith("CBC")]:
-        poll(lambda: demo.served_stamp(label) == demo.stamps[-1], 180, f"{label} to take in all three", 0.2)
+        poll(lambda: demo.served_stamp(label) == demo.stamps[-1], 180, f"{label} to take in every scan", 0.2)
     print(f"estimates in use after {time.monotonic() - t_start:.1f} s")
     entry, tip = np.array(scene_def["entry"]), np.array(scene_def["tip"])
     free = np.setdiff1d(np.arange(roi.mesh.n_nodes), roi.fixed)
@@ -311,9 +341,15 @@ def main(argv=None) -> int:
     ap.add_argument("--observe", choices=("nodes", "surface", "markers"), default="nodes",
                     help="what the scanner observes: every ROI node, the visible surface nodes, or marker points")
     ap.add_argument("--markers", type=int, default=100, help="--observe markers: number of marker points")
+    ap.add_argument("--policy", choices=("grid", "suggested"), default="grid",
+                    help="where the scanner palpates: its grid (3 scans), or the estimator's ranking (the loop)")
+    ap.add_argument("--palpations", type=int, default=4, help="--policy suggested: palpations of the loop")
     ap.add_argument("--out", default="build/demo", help="directory for the PNG and the node logs")
+    args = ap.parse_args(argv)
+    if args.palpations < 1:
+        ap.error(f"--palpations must be at least 1, got {args.palpations}")
     try:
-        return run(ap.parse_args(argv))
+        return run(args)
     except KeyboardInterrupt:
         return 130
 

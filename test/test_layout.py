@@ -18,7 +18,7 @@ CORE_LAYERS = ["cbc_ros.core.fem", "cbc_ros.core.linalg", "cbc_ros.core.scene", 
                "cbc_ros.core.cbc"]
 ROS_LAYERS = ["cbc_ros.ros.msgs", "cbc_ros.ros.runtime", "cbc_ros.ros.nodes", "cbc_ros.ros.client"]
 PACKAGE_LAYERS = ["cbc_ros.core", "cbc_ros.resources", "cbc_ros.roi", "cbc_ros.ros", "cbc_ros.experiments", "cbc_ros.bench",
-                  "cbc_ros.demo_plot", "cbc_ros.demo"]
+                  "cbc_ros.demo_plot", "cbc_ros.demo_loop", "cbc_ros.demo"]
 ROS_PACKAGES = ("rclpy", "rcl_interfaces", "sensor_msgs", "std_msgs", "std_srvs", "geometry_msgs",
                 "visualization_msgs", "diagnostic_msgs", "builtin_interfaces")
 

@@ -105,7 +105,7 @@ def check_ranking(msg: dict, roi, top: int) -> None:
 
 def test_the_scanner_follows_the_ranking_and_the_service_answers_it(h):
     loop = Loop(h, scanner={"probe_policy": "suggested", "observe_force": True},
-                estimator={"suggest": "on", "fit_quality": "quick", "suggest_top": 4})
+                estimator={"suggest": True, "fit_quality": "quick", "suggest_top": 4})
     refused = loop.suggest()
     assert not refused.success and "no estimate yet" in refused.message
 
@@ -141,7 +141,7 @@ def test_the_scanner_follows_the_ranking_and_the_service_answers_it(h):
     assert loop.estimator.n_rejected == 0
 
 
-def test_suggest_off_ranks_on_request_and_a_reset_empties_the_topic(h):
+def test_without_suggest_a_request_ranks_and_a_reset_empties_the_topic(h):
     loop = Loop(h, estimator={"fit_quality": "quick"})
     assert "grid" in loop.scan() and loop.scanner.follower is None          # probe_policy grid: no subscription
     loop.estimated()
@@ -164,9 +164,9 @@ def test_bad_parameters_are_refused_at_start_up_naming_them(h):
     roi = scene_from_config({k[len("scene."):]: v for k, v in TINY.items() if k.startswith("scene.")}).roi
     iface = int(roi.interface[0])
     cases = [
-        ({"suggest": "on", "fit_quality": "off"}, r"'suggest' 'on' needs fit_quality 'quick' or 'full'"),
-        ({"suggest": "on", "estimator": "equation_error", "model": "diag"}, r"'suggest' 'on' needs model 'padding'"),
-        ({"suggest": "maybe"}, r"'suggest' must be one of \['off', 'on'\], got 'maybe'"),
+        ({"suggest": True, "fit_quality": "off"}, r"'suggest' true needs fit_quality 'quick' or 'full'"),
+        ({"suggest": True, "estimator": "equation_error", "model": "diag"}, r"'suggest' true needs model 'padding'"),
+        ({"suggest": "maybe"}, r"parameter 'suggest' rejected: .*'maybe'"),
         ({"suggest_targets": [0, 10 ** 6]}, r"'suggest_targets' entry 1 \(value 1000000\) is not a node of the "
                                             r"ROI's 27 nodes"),
         ({"suggest_candidates": [-1]}, r"'suggest_candidates' entry 0 \(value -1\) is not a node"),

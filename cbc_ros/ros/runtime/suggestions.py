@@ -6,9 +6,9 @@ When it is computed: on the node's fit worker (the estimator's statistics are on
 of the worker, for the newest published estimate that has no ranking yet, while no observation waits (a waiting
 observation brings a newer estimate, which gets the ranking instead), when
 
-- parameter ``suggest`` is ``on``: after each fit and its fit-quality report (the report writes the parameter
-  covariance the ranking needs, so ``suggest: on`` needs ``fit_quality`` ``quick`` or ``full``), or
-- ``~/suggest`` was called for an estimate without a ranking (with ``suggest: off`` too).
+- parameter ``suggest`` is true: after each fit and its fit-quality report (the report writes the parameter
+  covariance the ranking needs, so ``suggest: true`` needs ``fit_quality`` ``quick`` or ``full``), or
+- ``~/suggest`` was called for an estimate without a ranking (with ``suggest: false`` too).
 
 ``~/suggest`` (std_srvs/Trigger) never blocks the executor: it answers the newest ranking when it is the one of
 the newest estimate (``success`` true, ``message`` the JSON of :func:`ranking_json`); otherwise ``success`` is
@@ -32,12 +32,11 @@ import numpy as np
 from rclpy.parameter import Parameter
 
 from cbc_ros.core.cbc.suggest import suggest
-from .params import ParameterError, Spec, choice
+from .params import ParameterError, Spec
 
-MODES = ("off", "on")
 PARAMS = [
-    Spec("suggest", "off", "model padding: 'on' ranks where to palpate next after each fit's quality report and "
-         "publishes it on ~/suggestions (needs fit_quality 'quick' or 'full'); 'off': only when ~/suggest asks"),
+    Spec("suggest", False, "model padding: true ranks where to palpate next after each fit's quality report and "
+         "publishes it on ~/suggestions (needs fit_quality 'quick' or 'full'); false: only when ~/suggest asks"),
     Spec("suggest_targets", Parameter.Type.INTEGER_ARRAY, "ROI node indices whose predicted uncertainty one more "
          "palpation should reduce (e.g. a needle path); empty: every ROI node that is not held"),
     Spec("suggest_candidates", Parameter.Type.INTEGER_ARRAY, "ROI node indices a probe may press (not held, not on "
@@ -82,12 +81,12 @@ def _node_list(values: dict, name: str, roi, probe: bool) -> np.ndarray | None:
 
 def suggest_config(values: dict, roi, model: str, fit_quality: str) -> SuggestConfig:
     """The checked ``suggest*`` parameters of a node on ``roi``; ParameterError naming the parameter and value."""
-    on = choice(values, "suggest", MODES) == "on"
+    on = bool(values["suggest"])
     if on and model != "padding":
-        raise ParameterError(f"parameter 'suggest' 'on' needs model 'padding' (only its estimate has a predictive "
+        raise ParameterError(f"parameter 'suggest' true needs model 'padding' (only its estimate has a predictive "
                              f"uncertainty), got model {model!r}")
     if on and fit_quality == "off":
-        raise ParameterError("parameter 'suggest' 'on' needs fit_quality 'quick' or 'full' (the ranking uses the "
+        raise ParameterError("parameter 'suggest' true needs fit_quality 'quick' or 'full' (the ranking uses the "
                              "parameter covariance of the fit-quality report), got fit_quality 'off'")
     return SuggestConfig(on, _node_list(values, "suggest_targets", roi, False),
                          _node_list(values, "suggest_candidates", roi, True), int(values["suggest_max_candidates"]),
@@ -181,7 +180,8 @@ class Suggester:
         if (comp.meta.get("uncertainty") or {}).get("covariance") is None:
             return self._failed(comp, f"the estimate of stamp {list(stamp)} carries no parameter covariance (no "
                                       "fit-quality report: fit_quality 'off', the report failed, or the estimate "
-                                      "was restored from the state file); the next fit with a report brings one")
+                                      "was restored from the state file); the next fit with a report brings one",
+                                self._log.info)
         c = self.cfg
         try:
             out = suggest(self._inner, comp, candidates=c.candidates, targets=c.targets,
@@ -198,10 +198,10 @@ class Suggester:
         self._log.info(f"where to palpate next (estimate of stamp {list(stamp)}): {describe(msg)}")
         return msg
 
-    def _failed(self, comp, reason: str) -> None:
+    def _failed(self, comp, reason: str, log=None) -> None:
         with self._lock:
             self.failure = (comp, reason)
-        self._log.warning(reason)
+        (log or self._log.warning)(reason)
         return None
 
     def answer(self) -> tuple:
