@@ -16,6 +16,7 @@ from std_srvs.srv import Trigger
 
 from cbc_ros.core.cbc.compliance import CoupledCompliance
 from cbc_ros.core.scene.config import scene_from_config
+from cbc_ros.demo_loop import site
 from cbc_ros.ros.msgs.observation_cloud import observation_from_cloud
 from cbc_ros.ros.nodes.estimator_node import ComplianceEstimator
 from cbc_ros.ros.nodes.scanner_node import PhantomScanner
@@ -111,6 +112,7 @@ def test_the_scanner_follows_the_ranking_and_the_service_answers_it(h):
 
     first = loop.scan()                                              # no ranking yet: the grid
     assert "grid (no suggestion yet)" in first
+    assert site(first, loop.estimator.roi)[2] == "grid (no suggestion yet)"       # as the demo reads it
     loop.estimated()
     msg = loop.ranking_of_last_scan()
     roi = loop.estimator.roi
@@ -125,6 +127,9 @@ def test_the_scanner_follows_the_ranking_and_the_service_answers_it(h):
         text = loop.scan()
         best = msg["ranking"][0]
         assert f"suggested: ROI node {best['node']}" in text
+        node, direction, policy = site(text, roi)
+        assert (node, policy) == (best["node"], "suggested")
+        np.testing.assert_allclose(direction, best["direction"], atol=1e-6)
         obs = observation_from_cloud(loop.observed[-1], roi, cKDTree(roi.mesh.points), "roi", 1e-6)
         assert list(obs.manipulated) == [best["node"]]                                      # the suggested node
         np.testing.assert_allclose(obs.u[best["node"]], P2D["palpation_magnitude"] * np.asarray(best["direction"]),
