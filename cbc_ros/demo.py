@@ -295,13 +295,12 @@ def report(demo, scene_def, roi, procs, out, args, t_start) -> int:
         poll(lambda: demo.served_stamp(label) == demo.stamps[-1], 180, f"{label} to take in every scan", 0.2)
     print(f"estimates in use after {time.monotonic() - t_start:.1f} s")
     entry, tip = np.array(scene_def["entry"]), np.array(scene_def["tip"])
-    free = np.setdiff1d(np.arange(roi.mesh.n_nodes), roi.fixed)
-    load = needle_load(roi.mesh, free, entry, tip)
+    load = needle(roi, scene_def)
     unit = load.field(roi.mesh.n_nodes)
     scale = load.scale_for(demo.query_all(unit)["truth"], TARGET)
     rows, depths = {}, (0.25, 0.5, 0.75, 1.0)
     for depth in depths:
-        at_depth = needle_load(roi.mesh, free, entry, entry + depth * (tip - entry))
+        at_depth = needle(roi, scene_def, depth)
         answers = demo.query_all(at_depth.field(roi.mesh.n_nodes, scale))
         truth = answers.pop("truth")
         for label, u in answers.items():
