@@ -1,11 +1,13 @@
-"""``python -m cbc_ros.experiments {table1,fig3,all,coverage,tracking,forces} --out DIR [options]``: the experiments.
+"""``python -m cbc_ros.experiments {table1,fig3,all,coverage,tracking,forces,uncertainty} --out DIR [options]``: the experiments.
 
 Prints markdown tables (the paper's figures in brackets), writes ``table1.json/.md/.png`` and
 ``fig3.json/.md/.png`` into DIR (``all``: both), and shows progress on stderr.  ``coverage`` (not part of
 ``all``) writes ``coverage.json/.md/.png``: the estimators with partial observations (:mod:`.coverage`);
 ``tracking`` (not part of ``all``) writes ``tracking.json/.md/.png``: change detection when the body
 changes mid-stream (:mod:`.tracking`); ``forces`` (not part of ``all``) writes ``forces.json/.md/.png``: force
-queries at unobserved sites on every shipped scene (:mod:`.forces`).
+queries at unobserved sites on every shipped scene (:mod:`.forces`); ``uncertainty`` (not part of ``all``) writes
+``uncertainty.json/.md/.png`` (calibration of the predictive uncertainty) and ``uncertainty_policy.json/.md/.png``
+(error against the number of palpations for the grid, random and suggested probe policies) (:mod:`.uncertainty`).
 """
 from __future__ import annotations
 
@@ -23,7 +25,7 @@ from pathlib import Path  # noqa: E402
 
 from cbc_ros.core.cbc.registry import DEFAULT, ESTIMATORS  # noqa: E402
 from cbc_ros.core.scene.interactions import NOISE_MODES  # noqa: E402
-from . import coverage, forces, report, scenes, tracking  # noqa: E402
+from . import coverage, forces, report, scenes, tracking, uncertainty  # noqa: E402
 from .fig3 import DEFAULT_MS, fig3  # noqa: E402
 from .plots import plot_fig3, plot_table1  # noqa: E402
 from .table1 import pelvis_table, phantom_table  # noqa: E402
@@ -47,17 +49,23 @@ def _box(text: str):
 def parser() -> argparse.ArgumentParser:
     """The command-line options (lengths in m)."""
     p = argparse.ArgumentParser(prog="python -m cbc_ros.experiments", description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=("table1", "fig3", "all", "coverage", "tracking", "forces"))
+    p.add_argument("what", choices=("table1", "fig3", "all", "coverage", "tracking", "forces", "uncertainty"))
     p.add_argument("--out", type=Path, default=Path("results"), help="output directory")
     p.add_argument("--estimators", type=lambda s: s.split(","), default=None,
                    help=f"comma-separated subset of {','.join(ESTIMATORS)} (default: all registered)")
-    p.add_argument("--scenes", type=lambda s: s.split(","), default=["2D", "3D", "pelvis"],
-                   help="Table I scenes: 2D,3D,pelvis")
+    p.add_argument("--scenes", type=lambda s: s.split(","), default=None,
+                   help="scenes: 2D,3D,pelvis (Table I, coverage, tracking; the default), and slender,stalk "
+                        "(uncertainty; default all five)")
     p.add_argument("--snr", type=float, default=20.0)
     p.add_argument("--noise", choices=NOISE_MODES, default="max",
                    help="noise amplitude: max (a = max|u|/SNR, NOTES item 8), rms or node "
                         "(see core.scene.interactions)")
-    p.add_argument("--trials", type=int, default=10, help="noise draws per noisy figure")
+    p.add_argument("--trials", type=int, default=None, help="noise draws per noisy figure (default 10; uncertainty: 20)")
+    p.add_argument("--snrs", type=_floats, default=(10.0, 20.0, 50.0), help="uncertainty calibration: SNRs")
+    p.add_argument("--part", choices=("calibration", "policy", "all"), default="all", help="uncertainty: which part")
+    p.add_argument("--palpations", type=int, default=12, help="uncertainty policy: palpations per sequence")
+    p.add_argument("--policy-draws", type=int, default=3,
+                   help="uncertainty policy: noise draws at SNR 20 (and random site draws)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     p.add_argument("--nu", type=float, default=0.49, help="Poisson's ratio (all scenes)")
@@ -168,6 +176,35 @@ def run_forces(a, est) -> dict:
     return results
 
 
+def run_uncertainty(a, est) -> dict:
+    """Calibration of the predictive uncertainty and the probe policies on the chosen scenes
+    (:mod:`.uncertainty`); the JSON documents (written after every scene)."""
+    factories = dict(zip(SHIPPED, forces_scenes(a)))
+    unknown = sorted(set(a.scenes) - set(factories))
+    if unknown:
+        raise SystemExit(f"unknown scene(s) {unknown}; choose from {list(factories)}")
+    cal = {"k_grid": uncertainty.K_GRID, "snr_keys": ["noise-free"] + [f"SNR {v:g}" for v in a.snrs],
+           "trials": a.trials, "seed": a.seed, "scenes": []}
+    pol = {"count": a.palpations, "draws": a.policy_draws, "seed": a.seed, "scenes": [], "checks": []}
+    for name in a.scenes:
+        exp = factories[name]()
+        if a.part in ("calibration", "all"):
+            uncertainty.log(f"uncertainty calibration: {exp.name} ...")
+            cal["scenes"].append(uncertainty.calibration(exp, a.snrs, a.trials, a.seed, jobs=a.jobs))
+            write_outputs(a.out, "uncertainty", uncertainty.calibration_markdown(cal), cal,
+                          uncertainty.calibration_plot)
+        if a.part in ("policy", "all"):
+            uncertainty.log(f"uncertainty policy: {exp.name} ...")
+            pol["scenes"].append(uncertainty.policy(exp, a.palpations, (None, 20.0), a.policy_draws,
+                                                    a.policy_draws, a.seed, a.jobs))
+            pol["checks"] = uncertainty.policy_checks(pol)
+            write_outputs(a.out, "uncertainty_policy", uncertainty.policy_markdown(pol), pol, uncertainty.policy_plot)
+    return {"calibration": cal, "policy": pol}
+
+
+SHIPPED = ("2D", "3D", "pelvis", "slender", "stalk")             # the order of forces_scenes
+
+
 def forces_scenes(a) -> list:
     """Factories of every shipped scene (the options' meshes and sizes)."""
     return [lambda: scenes.phantom2d(a.mesh2d, divisions=a.div2d, roi_box=a.roi2d, nu=a.nu, plane=a.plane),
@@ -184,11 +221,15 @@ def main(argv=None) -> int:
         if unknown:
             print(f"unknown estimator(s) {unknown}; choose from {sorted(ESTIMATORS)}", file=sys.stderr)
             return 2
+    if a.scenes is None:
+        a.scenes = list(SHIPPED) if a.what == "uncertainty" else ["2D", "3D", "pelvis"]
+    if a.trials is None:
+        a.trials = 20 if a.what == "uncertainty" else 10
     a.out.mkdir(parents=True, exist_ok=True)
     timings = {}
     for name, fn in (("table1", run_table1), ("fig3", run_fig3), ("coverage", run_coverage),
-                     ("tracking", run_tracking), ("forces", run_forces)):
-        if a.what == name or (a.what == "all" and name not in ("coverage", "tracking", "forces")):
+                     ("tracking", run_tracking), ("forces", run_forces), ("uncertainty", run_uncertainty)):
+        if a.what == name or (a.what == "all" and name not in ("coverage", "tracking", "forces", "uncertainty")):
             start = time.perf_counter()
             print(f"{name}: running ...", file=sys.stderr, flush=True)
             fn(a, est)

@@ -1,0 +1,454 @@
+"""How sure the default model's answers are, and where to palpate next (issue 22).
+
+``python -m cbc_ros.experiments uncertainty --out DIR [--part calibration|policy|all]`` writes
+``uncertainty.json/.md/.png`` (calibration) and ``uncertainty_policy.json/.md/.png`` (policy).
+
+**Calibration.** Per scene the protocol of :func:`.forces.truth`: palpations observed at three probe sites,
+by displacements only (``displacement``) and with the probe's reaction force (``force``); the default
+estimator (:data:`~cbc_ros.core.cbc.registry.DEFAULT`) is fitted, its fit quality (leave-one-probe-out)
+computed, and :class:`~cbc_ros.core.cbc.uncertainty.PredictiveStd` gives per node and Cartesian component
+the standard deviation ``sigma`` of each answer:
+
+- ``palpation``: the palpations at the three held-out sites (the palpated node held: its sigma is 0);
+- ``skin``: a force along each frame axis at each held-out site; ``interior``: the same at the two
+  interior nodes of :func:`.forces.interior_sites`.
+
+Noise: SNR ``--snrs`` (NOTES item 8; the probe force at the same SNR) over ``--trials`` draws
+(``noise_rng(seed, scene, trial)``: at SNR 20 the draws of the ``forces`` experiment), and noise-free (one
+fit).  Figures per scene, setting, SNR and query kind, pooled over the draws:
+
+- ``within_k``: the fraction of node components with ``|u_pred - u_true| <= k sigma`` (components with
+  ``sigma > 0`` only: fixed and palpated nodes are known exactly and are left out); ``cover1`` and
+  ``cover2`` at k = 1 and 2 (a Gaussian: 68.3 % and 95.4 %); ``k68`` the k at which 68.3 % is reached
+  (1: calibrated, > 1: sigma too small);
+- ``spearman_answers`` (**the target's figure**): Spearman's rank correlation, over the answers (one
+  held-out palpation direction at one site, or one force axis at one site; every draw), of the RMS over
+  nodes and components of ``sigma`` against the RMS of the true error: does the uncertainty rank the query
+  sites by their error;
+- ``spearman_nodes``: the same over every node of every answer, ``|sigma_i|`` (the norm over components)
+  against ``|e_i|``: does it rank the nodes within and across answers;
+- the inflation ``comp.meta['uncertainty']['inflation']`` (mean, min, max over draws) and the cost of
+  ``PredictiveStd.std`` per answer (ms).
+
+**Policy.** Error against the number of palpations 1..``--palpations`` (one palpation: one probe node,
+one direction, magnitude d0, the full field observed) for
+
+- ``grid``: the scanner's (``k % n_probes``, ``k % n_directions``) over the first three sites of
+  :func:`.forces.truth` and ``distinct_directions`` of the experiments' observation grid;
+- ``random``: a random probe-surface node and a random direction of that set (mean of a few draws);
+- ``suggested``: the first palpation as the grid's, then fit, quality, ``suggest`` and its top entry.
+
+The random and suggested candidates are the probe surface without the held-out sites (which the errors
+are measured at).  Error: :func:`.forces.errors` (palpation at the held-out sites, % of d0; skin and
+interior force queries, %), noise-free and at SNR 20 (mean over draws).
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import numpy as np
+
+from cbc_ros.core.cbc.registry import DEFAULT
+from cbc_ros.core.cbc.roi import RoiSolver
+from cbc_ros.core.cbc.uncertainty import PredictiveStd
+from cbc_ros.core.scene.interactions import distinct_directions
+from . import forces
+from . import probes as ia
+from .evaluation import fed, map_tasks, noise_rng
+
+KINDS = ("palpation", "skin", "interior")
+SETTINGS = ("displacement", "force")
+K_GRID = np.round(np.arange(0.05, 5.0001, 0.05), 2)          # k sigma of the reliability curves
+NOMINAL = {1: 0.6827, 2: 0.9545}
+TARGETS = {"cover1": (0.60, 0.76), "cover2": (0.90, 0.98), "spearman": 0.6}
+
+
+def snr_key(snr) -> str:
+    """``noise-free`` or ``SNR 20``."""
+    return "noise-free" if snr is None else f"SNR {snr:g}"
+
+
+def nominal(k) -> np.ndarray:
+    """The Gaussian coverage of +-k sigma."""
+    return np.vectorize(lambda v: math.erf(v / math.sqrt(2.0)))(np.asarray(k, float))
+
+
+# -- calibration ---------------------------------------------------------------------------------------
+def answers(exp, T, solver, pred):
+    """``{kind: [(error (q, n, d), sigma (q, n, d))]}`` of every query of ``T`` and the seconds .std took
+    per answer."""
+    out, t_std, n_ans = {k: [] for k in KINDS}, 0.0, 0
+    for node, D, U in T["held"]:
+        u = solver.solve(nodes=[node], values=D[:, None, :])
+        t0 = time.perf_counter()
+        s = pred.std(u, held=[node])
+        t_std += time.perf_counter() - t0
+        n_ans += len(u)
+        out["palpation"].append((u - U, s))
+    for kind, (F, U) in T["queries"].items():
+        if len(F):
+            u = solver.solve(forces=F)
+            t0 = time.perf_counter()
+            s = pred.std(u)
+            t_std += time.perf_counter() - t0
+            n_ans += len(u)
+            out[kind].append((u - U, s))
+    return out, t_std / max(n_ans, 1)
+
+
+def summarise(pairs) -> dict:
+    """Counts and rank data of one kind's ``[(error, sigma)]`` (the pieces :func:`pool` adds up)."""
+    within = np.zeros(K_GRID.size, np.int64)
+    n, ans_s, ans_e, node_s, node_e = 0, [], [], [], []
+    for e, s in pairs:
+        m = s > 0
+        r = np.abs(e[m]) / s[m]
+        within += np.searchsorted(np.sort(r), K_GRID, side="right")
+        n += int(m.sum())
+        for ek, sk in zip(e, s):
+            mk = sk > 0
+            ans_s.append(float(np.sqrt(np.mean(sk[mk] ** 2))))
+            ans_e.append(float(np.sqrt(np.mean(ek[mk] ** 2))))
+            live = np.linalg.norm(sk, axis=1) > 0
+            node_s.append(np.linalg.norm(sk[live], axis=1).astype(np.float32))
+            node_e.append(np.linalg.norm(ek[live], axis=1).astype(np.float32))
+    return {"within": within, "n": n, "ans_s": ans_s, "ans_e": ans_e,
+            "node_s": np.concatenate(node_s) if node_s else np.zeros(0, np.float32),
+            "node_e": np.concatenate(node_e) if node_e else np.zeros(0, np.float32)}
+
+
+def _calibration_task(state, task):
+    setting, snr, trial = task
+    exp, T = state["exp"], state["T"]
+    obs = T["obs"] if setting == "force" else [(n, D, U) for n, D, U, _ in T["obs"]]
+    rng = None if snr is None else noise_rng(state["seed"], exp.name, trial)
+    t0 = time.perf_counter()
+    est = fed(exp, DEFAULT, obs, snr, rng)
+    comp = est.estimate()
+    t1 = time.perf_counter()
+    est.quality(comp)
+    t2 = time.perf_counter()
+    solver = RoiSolver(exp.roi, comp)
+    pred = PredictiveStd.of(solver, est.basis, comp)
+    out, per_answer = answers(exp, T, solver, pred)
+    return {"task": task, "kinds": {k: summarise(v) for k, v in out.items() if v},
+            "inflation": float(comp.meta["uncertainty"]["inflation"]), "selected": comp.meta.get("selected"),
+            "fit_s": t1 - t0, "quality_s": t2 - t1, "std_ms_per_answer": 1e3 * per_answer}
+
+
+def spearman(a, b) -> float | None:
+    """Spearman's rank correlation (None below three points or for a constant input)."""
+    from scipy.stats import spearmanr
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if a.size < 3 or np.ptp(a) == 0 or np.ptp(b) == 0:
+        return None
+    return float(spearmanr(a, b).statistic)
+
+
+def pool(results: list) -> dict:
+    """The figures of the module docstring from the task results of one (scene, setting, SNR)."""
+    out = {}
+    for kind in KINDS:
+        parts = [r["kinds"][kind] for r in results if kind in r["kinds"]]
+        if not parts:
+            continue
+        n = sum(p["n"] for p in parts)
+        frac = sum(p["within"] for p in parts) / max(n, 1)
+        k68 = float(np.interp(NOMINAL[1], frac, K_GRID)) if frac[-1] >= NOMINAL[1] else float("inf")
+        out[kind] = {"cover1": float(frac[K_GRID == 1.0][0]), "cover2": float(frac[K_GRID == 2.0][0]),
+                     "k68": k68, "within_k": frac.tolist(), "components": n,
+                     "answers": sum(len(p["ans_s"]) for p in parts),
+                     "spearman_answers": spearman(sum((p["ans_s"] for p in parts), []),
+                                                  sum((p["ans_e"] for p in parts), [])),
+                     "spearman_nodes": spearman(np.concatenate([p["node_s"] for p in parts]),
+                                                np.concatenate([p["node_e"] for p in parts])),
+                     "rms_sigma": float(np.sqrt(np.mean(np.square(sum((p["ans_s"] for p in parts), []))))),
+                     "rms_error": float(np.sqrt(np.mean(np.square(sum((p["ans_e"] for p in parts), [])))))}
+    infl = [r["inflation"] for r in results]
+    sel = sorted({str(r["selected"]) for r in results})
+    return {"kinds": out, "draws": len(results), "selected": sel,
+            "inflation": {"mean": float(np.mean(infl)), "min": float(np.min(infl)), "max": float(np.max(infl))},
+            "fit_s": float(np.mean([r["fit_s"] for r in results])),
+            "quality_s": float(np.mean([r["quality_s"] for r in results])),
+            "std_ms_per_answer": float(np.mean([r["std_ms_per_answer"] for r in results]))}
+
+
+def calibration(exp, snrs=(10.0, 20.0, 50.0), trials: int = 20, seed: int = 0, settings=SETTINGS,
+                jobs: int = 1) -> dict:
+    """``{setting: {snr_key: pool(...)}}`` of one scene, with its meta."""
+    T = forces.truth(exp)
+    tasks = [(s, None, 0) for s in settings] + [(s, float(v), t) for s in settings for v in snrs
+                                                 for t in range(trials)]
+    res = map_tasks(_calibration_task, tasks, {"exp": exp, "T": T, "seed": seed}, jobs, f"uncertainty {exp.name}")
+    out = {}
+    for s in settings:
+        out[s] = {snr_key(v): pool([r for r in res if r["task"][0] == s and r["task"][1] == v])
+                  for v in (None, *map(float, snrs))}
+    return {"scene": exp.name, "sites": T["sites"], "interior_sites": forces.interior_sites(exp.roi),
+            "roi_nodes": exp.roi.mesh.n_nodes, "d0_m": exp.d0, "settings": out}
+
+
+def _fmt(v, digits=2, pct=False):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-" if v is None else "inf"
+    return f"{100 * v:.0f}" if pct else f"{v:.{digits}f}"
+
+
+def calibration_markdown(doc: dict) -> str:
+    """The SNR-20 table with the targets, then every SNR, inflation and cost."""
+    res = doc["scenes"]
+    lines = ["# Calibration of the predictive uncertainty", "",
+             "`python -m cbc_ros.experiments uncertainty --part calibration` (:mod:`cbc_ros.experiments.uncertainty`, "
+             f"default estimator {DEFAULT}, {doc['trials']} noise draws, seed {doc['seed']}).  1 sigma / 2 sigma: % of "
+             "node components whose true error is within k predicted standard deviations (Gaussian: 68 / 95); k68: the "
+             "k that covers 68.3 %; Spearman: answers = RMS sigma against RMS true error over the query answers "
+             "(the target's figure), nodes = |sigma_i| against |e_i| over all nodes.  Targets at SNR 20: 1 sigma "
+             "60-76 %, 2 sigma 90-98 %, Spearman (answers) >= 0.6.", ""]
+    snr20 = "SNR 20"
+    for key in [k for k in doc["snr_keys"] if k == snr20] + [k for k in doc["snr_keys"] if k != snr20]:
+        lines += [f"## {key}", "", "| scene | palpations | query | 1 sigma % | 2 sigma % | k68 | Spearman answers "
+                  "| Spearman nodes | RMS sigma / RMS error | inflation | pass |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in res:
+            for setting, per in r["settings"].items():
+                p = per.get(key)
+                if p is None:
+                    continue
+                for kind, f in p["kinds"].items():
+                    ok = (TARGETS["cover1"][0] <= f["cover1"] <= TARGETS["cover1"][1]
+                          and TARGETS["cover2"][0] <= f["cover2"] <= TARGETS["cover2"][1]
+                          and (f["spearman_answers"] or -1) >= TARGETS["spearman"])
+                    ratio = f["rms_sigma"] / f["rms_error"] if f["rms_error"] > 0 else float("nan")
+                    lines.append(f"| {r['scene']} | {setting} | {kind} | {_fmt(f['cover1'], pct=True)} | "
+                                 f"{_fmt(f['cover2'], pct=True)} | {_fmt(f['k68'])} | {_fmt(f['spearman_answers'])} | "
+                                 f"{_fmt(f['spearman_nodes'])} | {_fmt(ratio)} | {p['inflation']['mean']:.2f} | "
+                                 f"{'yes' if ok else 'no'} |")
+        lines.append("")
+    lines += ["## Cost", "", "| scene | palpations | fit s | quality s | std ms per answer | selected |",
+              "|---|---|---|---|---|---|"]
+    for r in res:
+        for setting, per in r["settings"].items():
+            p = per.get(snr20) or next(iter(per.values()))
+            lines.append(f"| {r['scene']} | {setting} | {p['fit_s']:.2f} | {p['quality_s']:.2f} | "
+                         f"{p['std_ms_per_answer']:.2f} | {', '.join(p['selected'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def calibration_plot(doc: dict, path) -> None:
+    """Reliability at SNR 20 (observed against nominal coverage, one curve per scene and setting, a panel
+    per query kind), and 1-sigma coverage against SNR."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    k = np.asarray(doc["k_grid"])
+    fig, axes = plt.subplots(2, len(KINDS), figsize=(4.3 * len(KINDS), 8.4), squeeze=False)
+    cmap = plt.get_cmap("tab10")
+    for j, kind in enumerate(KINDS):
+        ax = axes[0][j]
+        ax.plot([0, 1], [0, 1], color="0.6", lw=0.8)
+        for i, r in enumerate(doc["scenes"]):
+            for setting, per in r["settings"].items():
+                f = per.get("SNR 20", {}).get("kinds", {}).get(kind)
+                if f:
+                    ax.plot(nominal(k), f["within_k"], color=cmap(i), ls="-" if setting == "displacement" else "--",
+                            lw=1.2, label=f"{r['scene']} {setting}")
+        for c in (1, 2):
+            ax.axvline(NOMINAL[c], color="0.85", lw=0.8)
+        ax.set_xlim(0, 1), ax.set_ylim(0, 1)
+        ax.set_xlabel("nominal coverage (Gaussian, k sigma)")
+        ax.set_ylabel("observed coverage")
+        ax.set_title(f"{kind}, SNR 20")
+        ax = axes[1][j]
+        keys = [key for key in doc["snr_keys"] if key != "noise-free"]
+        x = np.arange(len(keys) + 1)
+        for i, r in enumerate(doc["scenes"]):
+            for setting, per in r["settings"].items():
+                ys = [per.get(key, {}).get("kinds", {}).get(kind, {}).get("cover1", np.nan)
+                      for key in keys + ["noise-free"]]
+                ax.plot(x, ys, marker="o", color=cmap(i), ls="-" if setting == "displacement" else "--", lw=1.0)
+        ax.axhspan(*TARGETS["cover1"], color="g", alpha=0.12)
+        ax.set_xticks(x, keys + ["noise-free"])
+        ax.set_ylim(0, 1)
+        ax.set_ylabel("1 sigma coverage")
+        ax.set_title(f"{kind}: 1 sigma coverage (band: target at SNR 20)")
+    axes[0][0].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# -- policy ----------------------------------------------------------------------------------------------
+def grid_palpations(exp, T, count: int) -> list:
+    """The scanner's first ``count`` palpations (node, unit direction) over the three observed sites."""
+    sites = [n for n, *_ in T["obs"]]
+    dirs = distinct_directions(exp.dim, ia.OBS_DIRECTIONS[exp.dim])
+    return [(sites[k % len(sites)], dirs[k % len(dirs)]) for k in range(count)]
+
+
+def candidates(exp, T) -> np.ndarray:
+    """The probe surface without the held-out sites."""
+    held = [n for n, *_ in T["held"]]
+    return np.setdiff1d(np.asarray(exp.probe_surface, np.int64), held)
+
+
+class Sequence:
+    """Palpations with their full-model answers, fitted from their first m (noise: one generator per
+    sequence, fresh for every fit, so palpation j carries the same noise at every m)."""
+
+    def __init__(self, exp, snr, rng_keys):
+        self.exp, self.snr, self.keys, self.obs = exp, snr, rng_keys, []
+
+    def add(self, node: int, direction) -> None:
+        D = self.exp.d0 * np.asarray(direction, float).reshape(1, -1)
+        self.obs.append((int(node), D, self.exp.palpate([int(node)], D[:, None, :])))
+
+    def fed(self, seed: int):
+        rng = None if self.snr is None else noise_rng(seed, *self.keys)
+        return fed(self.exp, DEFAULT, self.obs, self.snr, rng)
+
+
+def _policy_task(state, task):
+    policy, snr, draw = task
+    exp, T, count, seed = state["exp"], state["T"], state["count"], state["seed"]
+    seq = Sequence(exp, snr, ("policy", exp.name, policy, draw))
+    dirs = distinct_directions(exp.dim, ia.OBS_DIRECTIONS[exp.dim])
+    cand = candidates(exp, T)
+    rng = noise_rng(seed, "policy-sites", exp.name, draw)
+    curve, picks, t_suggest = [], [], []
+    first = grid_palpations(exp, T, count)
+    for m in range(count):
+        if policy == "grid" or (policy == "suggested" and m == 0):
+            node, direction = first[m]
+        elif policy == "random":
+            node, direction = int(rng.choice(cand)), dirs[rng.integers(len(dirs))]
+        else:
+            node, direction, dt = state["suggest_next"](exp, seq, seed, cand, dirs)
+            t_suggest.append(dt)
+        seq.add(node, direction)
+        picks.append((int(node), [float(v) for v in direction]))
+        comp = seq.fed(seed).estimate()
+        curve.append(forces.errors(exp, T, RoiSolver(exp.roi, comp)))
+    return {"task": task, "curve": curve, "picks": picks, "suggest_s": t_suggest}
+
+
+def suggest_next(exp, seq, seed, cand, dirs):
+    """The top entry of ``suggest`` after a fit and its quality on the sequence so far: (node, unit
+    direction, seconds of fit + quality + suggest)."""
+    from cbc_ros.core.cbc.suggest import suggest
+    t0 = time.perf_counter()
+    est = seq.fed(seed)
+    comp = est.estimate()
+    est.quality(comp)
+    top = suggest(est, comp, candidates=cand, directions=dirs)["ranking"][0]
+    return int(top["node"]), np.asarray(top["direction"], float), time.perf_counter() - t0
+
+
+POLICIES = ("grid", "random", "suggested")
+ERROR_KEYS = ("palpation_pct", "skin_force_pct", "interior_force_pct")
+
+
+def policy(exp, count: int = 12, snrs=(None, 20.0), draws: int = 3, random_draws: int = 3, seed: int = 0,
+           jobs: int = 1, policies=POLICIES) -> dict:
+    """``{snr_key: {policy: {error key: [mean over draws per palpation count]}}}`` of one scene."""
+    T = forces.truth(exp)
+    tasks = []
+    for snr in snrs:
+        for pol in policies:
+            n = random_draws if pol == "random" else (1 if snr is None else draws)
+            tasks += [(pol, snr, d) for d in range(n)]
+    state = {"exp": exp, "T": T, "count": count, "seed": seed, "suggest_next": suggest_next}
+    res = map_tasks(_policy_task, tasks, state, jobs, f"policy {exp.name}")
+    out = {}
+    for snr in snrs:
+        per = {}
+        for pol in policies:
+            rs = [r for r in res if r["task"][0] == pol and r["task"][1] == snr]
+            if not rs:
+                continue
+            keys = [k for k in ERROR_KEYS if k in rs[0]["curve"][0]]
+            per[pol] = {k: [float(np.mean([r["curve"][m][k] for r in rs])) for m in range(count)] for k in keys}
+            per[pol]["draws"] = len(rs)
+            per[pol]["picks"] = [r["picks"] for r in rs]
+            if pol == "suggested":
+                ts = [t for r in rs for t in r["suggest_s"]]
+                per[pol]["suggest_s"] = float(np.mean(ts)) if ts else None
+        out[snr_key(snr)] = per
+    return {"scene": exp.name, "sites": T["sites"], "count": count, "results": out}
+
+
+def policy_checks(doc: dict) -> list:
+    """Per scene, SNR and error kind: the fewest suggested palpations reaching the grid's last error, and
+    the worst ratio suggested / grid at equal count."""
+    rows = []
+    for r in doc["scenes"]:
+        for key, per in r["results"].items():
+            if "grid" not in per or "suggested" not in per:
+                continue
+            for k in ERROR_KEYS:
+                if k not in per["grid"]:
+                    continue
+                g, s = np.asarray(per["grid"][k]), np.asarray(per["suggested"][k])
+                reach = next((m + 1 for m in range(len(s)) if s[m] <= g[-1]), None)
+                ratio = s / np.maximum(g, 1e-12)
+                rows.append({"scene": r["scene"], "noise": key, "error": k, "grid_last": float(g[-1]),
+                             "suggested_reaches_at": reach, "worst_ratio": float(ratio.max()),
+                             "worst_at": int(np.argmax(ratio)) + 1})
+    return rows
+
+
+def policy_markdown(doc: dict) -> str:
+    """Per scene and noise: the three policies' errors at every count, then the targets' figures."""
+    lines = ["# Where to palpate next: error against the number of palpations", "",
+             "`python -m cbc_ros.experiments uncertainty --part policy` (:mod:`cbc_ros.experiments.uncertainty`; "
+             f"default estimator {DEFAULT}).  Errors as in `forces` (palpation at the held-out sites, % of d0; skin / "
+             "interior force queries, %); SNR rows: mean over draws (random: also over site draws).", ""]
+    for r in doc["scenes"]:
+        for key, per in r["results"].items():
+            pols = list(per)
+            lines += [f"## {r['scene']}, {key}", "", "| palpations | " + " | ".join(
+                f"{p} pal / skin / int" for p in pols) + " |", "|---|" + "---|" * len(pols)]
+            for m in range(r["count"]):
+                cells = [" / ".join(f"{per[p][k][m]:.2f}" for k in ERROR_KEYS if k in per[p]) for p in pols]
+                lines.append(f"| {m + 1} | " + " | ".join(cells) + " |")
+            lines.append("")
+    lines += ["## Targets", "", "Suggested reaches the grid's 12-palpation error with <= 4 palpations (on >= 2 scenes); "
+              "suggested / grid at equal count <= 1.10 everywhere.", "",
+              "| scene | noise | error | grid at 12 | suggested reaches it at | worst suggested / grid (count) |",
+              "|---|---|---|---|---|---|"]
+    for c in doc["checks"]:
+        lines.append(f"| {c['scene']} | {c['noise']} | {c['error']} | {c['grid_last']:.2f} | "
+                     f"{c['suggested_reaches_at'] or '-'} | {c['worst_ratio']:.2f} ({c['worst_at']}) |")
+    return "\n".join(lines) + "\n"
+
+
+def policy_plot(doc: dict, path) -> None:
+    """Error against the palpation count, a row per scene, a column per error kind (noise-free solid,
+    SNR 20 dashed)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    res = doc["scenes"]
+    fig, axes = plt.subplots(len(res), 3, figsize=(12, 3.0 * len(res)), squeeze=False)
+    colors = {"grid": "C0", "random": "C1", "suggested": "C2"}
+    for i, r in enumerate(res):
+        for j, k in enumerate(ERROR_KEYS):
+            ax = axes[i][j]
+            for key, per in r["results"].items():
+                for pol, curves in per.items():
+                    if k in curves:
+                        x = np.arange(1, len(curves[k]) + 1)
+                        ax.plot(x, curves[k], color=colors.get(pol, "k"), ls="-" if key == "noise-free" else "--",
+                                marker=".", lw=1.1, label=f"{pol} {key}")
+            ax.set_yscale("log")
+            ax.set_title(f"{r['scene']}: {k.replace('_pct', '').replace('_', ' ')}", fontsize=9)
+            ax.set_xlabel("palpations")
+            ax.set_ylabel("error (%)")
+    axes[0][0].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
