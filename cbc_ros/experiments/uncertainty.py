@@ -271,7 +271,7 @@ def calibration_plot(doc: dict, path) -> None:
         ax.set_xticks(x, keys + ["noise-free"])
         ax.set_ylim(0, 1)
         ax.set_ylabel("1 sigma coverage")
-        ax.set_title(f"{kind}: 1 sigma coverage (band: target at SNR 20)")
+        ax.set_title(f"{kind}: 1 sigma coverage (band: target)", fontsize=9)
     axes[0][0].legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -349,15 +349,16 @@ ERROR_KEYS = ("palpation_pct", "skin_force_pct", "interior_force_pct")
 
 
 def policy(exp, count: int = 12, snrs=(None, 20.0), draws: int = 3, random_draws: int = 3, seed: int = 0,
-           jobs: int = 1, policies=POLICIES) -> dict:
-    """``{snr_key: {policy: {error key: [mean over draws per palpation count]}}}`` of one scene."""
+           jobs: int = 1, policies=POLICIES, next_site=None) -> dict:
+    """``{snr_key: {policy: {error key: [mean over draws per palpation count]}}}`` of one scene;
+    ``next_site`` replaces :func:`suggest_next` (same signature)."""
     T = forces.truth(exp)
     tasks = []
     for snr in snrs:
         for pol in policies:
             n = random_draws if pol == "random" else (1 if snr is None else draws)
             tasks += [(pol, snr, d) for d in range(n)]
-    state = {"exp": exp, "T": T, "count": count, "seed": seed, "suggest_next": suggest_next}
+    state = {"exp": exp, "T": T, "count": count, "seed": seed, "suggest_next": next_site or suggest_next}
     res = map_tasks(_policy_task, tasks, state, jobs, f"policy {exp.name}")
     out = {}
     for snr in snrs:

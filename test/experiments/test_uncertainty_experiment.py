@@ -1,0 +1,99 @@
+"""The uncertainty experiment on a tiny configuration (the 2D phantom, 2 noise draws, 3 palpations): the
+structure of its documents and their invariants, not its numbers (those: ``python -m cbc_ros.experiments
+uncertainty``, docs/results/uncertainty.md)."""
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+
+from cbc_ros.experiments import forces, scenes, uncertainty
+from cbc_ros.experiments.__main__ import main
+
+HAVE_SUGGEST = importlib.util.find_spec("cbc_ros.core.cbc.suggest") is not None
+
+
+@pytest.fixture(scope="module")
+def phantom2d():
+    return scenes.phantom2d()
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("uncertainty")
+    part = "all" if HAVE_SUGGEST else "calibration"
+    assert main(["uncertainty", "--out", str(out), "--scenes", "2D", "--trials", "2", "--snrs", "20",
+                 "--palpations", "3", "--policy-draws", "1", "--jobs", "1", "--part", part]) == 0
+    return out, part
+
+
+def test_calibration_documents(run):
+    out, _ = run
+    for ext in ("md", "json", "png"):
+        assert (out / f"uncertainty.{ext}").stat().st_size > 0
+    text = (out / "uncertainty.md").read_text() + (out / "uncertainty.json").read_text()
+    assert str(out) not in text                                   # no machine paths
+    doc = json.loads((out / "uncertainty.json").read_text())
+    k = np.asarray(doc["k_grid"])
+    assert doc["snr_keys"] == ["noise-free", "SNR 20"]
+    (res,) = doc["scenes"]
+    assert res["scene"] == "2D" and set(res["settings"]) == set(uncertainty.SETTINGS)
+    for setting, per in res["settings"].items():
+        assert set(per) == {"noise-free", "SNR 20"}
+        assert per["noise-free"]["draws"] == 1 and per["SNR 20"]["draws"] == 2
+        for key, p in per.items():
+            assert set(p["kinds"]) == set(uncertainty.KINDS)
+            assert p["inflation"]["min"] >= 1.0 - 1e-9
+            assert p["std_ms_per_answer"] > 0
+            for kind, f in p["kinds"].items():
+                w = np.asarray(f["within_k"])
+                assert w.shape == k.shape and np.all((w >= 0) & (w <= 1))
+                assert np.all(np.diff(w) >= 0)                     # monotone in k
+                assert f["cover1"] == pytest.approx(w[np.isclose(k, 1)][0])
+                assert 0 <= f["cover1"] <= f["cover2"] <= 1
+                assert f["components"] > 0 and f["answers"] > 0
+                assert f["rms_sigma"] > 0 and f["rms_error"] > 0    # noise-free too: the coverage is defined
+                for s in ("spearman_answers", "spearman_nodes"):
+                    assert f[s] is None or -1 <= f[s] <= 1
+    assert "## SNR 20" in (out / "uncertainty.md").read_text()
+
+
+def test_policy_curves_without_suggest(phantom2d):
+    """Grid and random, and the suggested loop with a stand-in for ``suggest`` (its first palpation is
+    the grid's; every later one what the stand-in returns)."""
+    calls = []
+
+    def fake(exp, seq, seed, cand, dirs):
+        calls.append(len(seq.obs))
+        return int(cand[len(calls) % len(cand)]), dirs[-1], 0.0
+
+    doc = uncertainty.policy(phantom2d, count=3, snrs=(None, 20.0), draws=1, random_draws=2, next_site=fake)
+    assert calls == [1, 2, 1, 2]                                  # after 1 and 2 palpations, per noise setting
+    for key, per in doc["results"].items():
+        assert set(per) == set(uncertainty.POLICIES)
+        grid, sug = per["grid"]["picks"][0], per["suggested"]["picks"][0]
+        assert grid[0] == sug[0]
+        sites = [n for n, *_ in forces.truth(phantom2d)["obs"]]
+        assert [p[0] for p in grid] == sites[:3]                  # the scanner's k % n_probes
+        held = set(doc["sites"][3:])
+        assert not held & {p[0] for p in per["random"]["picks"][0]}
+        for pol in uncertainty.POLICIES:
+            for e in uncertainty.ERROR_KEYS:
+                v = np.asarray(per[pol][e])
+                assert v.shape == (3,) and np.all(np.isfinite(v)) and np.all(v > 0)
+    pol = {"scenes": [doc], "checks": uncertainty.policy_checks({"scenes": [doc]})}
+    assert len(pol["checks"]) == 2 * len(uncertainty.ERROR_KEYS)
+    assert "## Targets" in uncertainty.policy_markdown(pol)
+
+
+@pytest.mark.skipif(not HAVE_SUGGEST, reason="cbc_ros.core.cbc.suggest not merged yet")
+def test_policy_documents(run):
+    out, _ = run
+    for ext in ("md", "json", "png"):
+        assert (out / f"uncertainty_policy.{ext}").stat().st_size > 0
+    doc = json.loads((out / "uncertainty_policy.json").read_text())
+    (res,) = doc["scenes"]
+    assert set(res["results"]) == {"noise-free", "SNR 20"}
+    for per in res["results"].values():
+        assert set(per) == set(uncertainty.POLICIES)
+        assert all(len(per[p]["palpation_pct"]) == 3 for p in per)
