@@ -328,7 +328,7 @@ def _policy_task(state, task):
         seq.add(node, direction)
         picks.append((int(node), [float(v) for v in direction]))
         comp = seq.fed(seed).estimate()
-        curve.append(forces.errors(exp, T, RoiSolver(exp.roi, comp)))
+        curve.append({**forces.errors(exp, T, RoiSolver(exp.roi, comp)), "selected": comp.meta.get("selected")})
     return {"task": task, "curve": curve, "picks": picks, "suggest_s": t_suggest}
 
 
@@ -345,6 +345,7 @@ def suggest_next(exp, seq, seed, cand, dirs):
 
 
 POLICIES = ("grid", "random", "suggested")
+REACH = 1.05           # "reaches the grid's 12-palpation error": within 5 % of it (noise-free errors plateau)
 ERROR_KEYS = ("palpation_pct", "skin_force_pct", "interior_force_pct")
 
 
@@ -371,6 +372,7 @@ def policy(exp, count: int = 12, snrs=(None, 20.0), draws: int = 3, random_draws
             per[pol] = {k: [float(np.mean([r["curve"][m][k] for r in rs])) for m in range(count)] for k in keys}
             per[pol]["draws"] = len(rs)
             per[pol]["picks"] = [r["picks"] for r in rs]
+            per[pol]["selected"] = [[c["selected"] for c in r["curve"]] for r in rs]
             if pol == "suggested":
                 ts = [t for r in rs for t in r["suggest_s"]]
                 per[pol]["suggest_s"] = float(np.mean(ts)) if ts else None
@@ -390,10 +392,12 @@ def policy_checks(doc: dict) -> list:
                 if k not in per["grid"]:
                     continue
                 g, s = np.asarray(per["grid"][k]), np.asarray(per["suggested"][k])
-                reach = next((m + 1 for m in range(len(s)) if s[m] <= g[-1]), None)
+                reach = next((m + 1 for m in range(len(s)) if s[m] <= REACH * g[-1]), None)
+                strict = next((m + 1 for m in range(len(s)) if s[m] <= g[-1]), None)
                 ratio = s / np.maximum(g, 1e-12)
                 rows.append({"scene": r["scene"], "noise": key, "error": k, "grid_last": float(g[-1]),
-                             "suggested_reaches_at": reach, "worst_ratio": float(ratio.max()),
+                             "suggested_reaches_at": reach, "suggested_reaches_strictly_at": strict,
+                             "worst_ratio": float(ratio.max()),
                              "worst_at": int(np.argmax(ratio)) + 1})
     return rows
 
@@ -413,13 +417,14 @@ def policy_markdown(doc: dict) -> str:
                 cells = [" / ".join(f"{per[p][k][m]:.2f}" for k in ERROR_KEYS if k in per[p]) for p in pols]
                 lines.append(f"| {m + 1} | " + " | ".join(cells) + " |")
             lines.append("")
-    lines += ["## Targets", "", "Suggested reaches the grid's 12-palpation error with <= 4 palpations (on >= 2 scenes); "
-              "suggested / grid at equal count <= 1.10 everywhere.", "",
-              "| scene | noise | error | grid at 12 | suggested reaches it at | worst suggested / grid (count) |",
+    lines += ["## Targets", "", "Suggested reaches the grid's 12-palpation error (within 5 %; strictly) with <= 4 "
+              "palpations on >= 2 scenes; suggested / grid at equal count <= 1.10 everywhere.", "",
+              "| scene | noise | error | grid at 12 | suggested reaches it at (strictly) | worst suggested / grid (count) |",
               "|---|---|---|---|---|---|"]
     for c in doc["checks"]:
         lines.append(f"| {c['scene']} | {c['noise']} | {c['error']} | {c['grid_last']:.2f} | "
-                     f"{c['suggested_reaches_at'] or '-'} | {c['worst_ratio']:.2f} ({c['worst_at']}) |")
+                     f"{c['suggested_reaches_at'] or '-'} ({c['suggested_reaches_strictly_at'] or '-'}) | "
+                     f"{c['worst_ratio']:.2f} ({c['worst_at']}) |")
     return "\n".join(lines) + "\n"
 
 
