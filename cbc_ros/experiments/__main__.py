@@ -65,7 +65,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--part", choices=("calibration", "policy", "all"), default="all", help="uncertainty: which part")
     p.add_argument("--palpations", type=int, default=12, help="uncertainty policy: palpations per sequence")
     p.add_argument("--policy-draws", type=int, default=3,
-                   help="uncertainty policy: noise draws at SNR 20 (and random site draws)")
+                   help="uncertainty policy: noise draws at SNR 20")
+    p.add_argument("--random-draws", type=int, default=3, help="uncertainty policy: site draws of the random policy")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     p.add_argument("--nu", type=float, default=0.49, help="Poisson's ratio (all scenes)")
@@ -185,7 +186,8 @@ def run_uncertainty(a, est) -> dict:
         raise SystemExit(f"unknown scene(s) {unknown}; choose from {list(factories)}")
     cal = {"k_grid": uncertainty.K_GRID, "snr_keys": ["noise-free"] + [f"SNR {v:g}" for v in a.snrs],
            "trials": a.trials, "seed": a.seed, "scenes": []}
-    pol = {"count": a.palpations, "draws": a.policy_draws, "seed": a.seed, "scenes": [], "checks": []}
+    pol = {"count": a.palpations, "draws": a.policy_draws, "random_draws": a.random_draws, "seed": a.seed,
+           "scenes": [], "checks": []}
     for name in a.scenes:
         exp = factories[name]()
         if a.part in ("calibration", "all"):
@@ -196,7 +198,7 @@ def run_uncertainty(a, est) -> dict:
         if a.part in ("policy", "all"):
             uncertainty.log(f"uncertainty policy: {exp.name} ...")
             pol["scenes"].append(uncertainty.policy(exp, a.palpations, (None, 20.0), a.policy_draws,
-                                                    a.policy_draws, a.seed, a.jobs))
+                                                    a.random_draws, a.seed, a.jobs))
             pol["checks"] = uncertainty.policy_checks(pol)
             write_outputs(a.out, "uncertainty_policy", uncertainty.policy_markdown(pol), pol, uncertainty.policy_plot)
     return {"calibration": cal, "policy": pol}

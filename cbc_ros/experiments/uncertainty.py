@@ -53,6 +53,7 @@ import numpy as np
 from cbc_ros.core.cbc.registry import DEFAULT
 from cbc_ros.core.cbc.roi import RoiSolver
 from cbc_ros.core.cbc.uncertainty import PredictiveStd
+from cbc_ros.core.linalg.solve import SolveError
 from cbc_ros.core.scene.interactions import distinct_directions
 from . import forces
 from . import probes as ia
@@ -191,8 +192,10 @@ def calibration(exp, snrs=(10.0, 20.0, 50.0), trials: int = 20, seed: int = 0, s
 
 
 def _fmt(v, digits=2, pct=False):
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "-" if v is None else "inf"
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    if isinstance(v, float) and math.isinf(v):
+        return "inf"
     return f"{100 * v:.0f}" if pct else f"{v:.{digits}f}"
 
 
@@ -315,21 +318,41 @@ def _policy_task(state, task):
     dirs = distinct_directions(exp.dim, ia.OBS_DIRECTIONS[exp.dim])
     cand = candidates(exp, T)
     rng = noise_rng(seed, "policy-sites", exp.name, draw)
-    curve, picks, t_suggest = [], [], []
+    curve, picks, t_suggest, fallback = [], [], [], []
     first = grid_palpations(exp, T, count)
+    answerable = False
     for m in range(count):
-        if policy == "grid" or (policy == "suggested" and m == 0):
+        if policy == "grid" or (policy == "suggested" and (m == 0 or not answerable)):
             node, direction = first[m]
+            if policy == "suggested" and m:
+                fallback.append(m + 1)              # no model to suggest from yet: the grid's palpation
         elif policy == "random":
             node, direction = int(rng.choice(cand)), dirs[rng.integers(len(dirs))]
         else:
-            node, direction, dt = state["suggest_next"](exp, seq, seed, cand, dirs)
-            t_suggest.append(dt)
+            try:
+                node, direction, dt = state["suggest_next"](exp, seq, seed, cand, dirs)
+                t_suggest.append(dt)
+            except (SolveError, ValueError):         # no ranking from this model: the grid's palpation
+                node, direction = first[m]
+                fallback.append(m + 1)
         seq.add(node, direction)
         picks.append((int(node), [float(v) for v in direction]))
-        comp = seq.fed(seed).estimate()
-        curve.append({**forces.errors(exp, T, RoiSolver(exp.roi, comp)), "selected": comp.meta.get("selected")})
-    return {"task": task, "curve": curve, "picks": picks, "suggest_s": t_suggest}
+        try:
+            comp = seq.fed(seed).estimate()
+            curve.append({**forces.errors(exp, T, RoiSolver(exp.roi, comp)), "selected": comp.meta.get("selected")})
+            answerable = True
+        except (SolveError, ValueError) as exc:     # e.g. a floating body that few palpations do not hold
+            curve.append({k: float("nan") for k in ERROR_KEYS} | {"selected": None,
+                                                                 "error": f"{type(exc).__name__}: {exc}"})
+            answerable = False
+    return {"task": task, "curve": curve, "picks": picks, "suggest_s": t_suggest, "fallback": fallback}
+
+
+def _finite_mean(values) -> float:
+    """The mean of the finite values (NaN when none is)."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else float("nan")
 
 
 def suggest_next(exp, seq, seed, cand, dirs):
@@ -368,9 +391,12 @@ def policy(exp, count: int = 12, snrs=(None, 20.0), draws: int = 3, random_draws
             rs = [r for r in res if r["task"][0] == pol and r["task"][1] == snr]
             if not rs:
                 continue
-            keys = [k for k in ERROR_KEYS if k in rs[0]["curve"][0]]
-            per[pol] = {k: [float(np.mean([r["curve"][m][k] for r in rs])) for m in range(count)] for k in keys}
+            keys = [k for k in ERROR_KEYS if any(k in c for r in rs for c in r["curve"])]
+            per[pol] = {k: [_finite_mean([r["curve"][m].get(k, np.nan) for r in rs]) for m in range(count)]
+                        for k in keys}
             per[pol]["draws"] = len(rs)
+            per[pol]["unanswerable"] = [int(sum("error" in r["curve"][m] for r in rs)) for m in range(count)]
+            per[pol]["fallback"] = [r["fallback"] for r in rs]
             per[pol]["picks"] = [r["picks"] for r in rs]
             per[pol]["selected"] = [[c["selected"] for c in r["curve"]] for r in rs]
             if pol == "suggested":
@@ -391,14 +417,16 @@ def policy_checks(doc: dict) -> list:
             for k in ERROR_KEYS:
                 if k not in per["grid"]:
                     continue
-                g, s = np.asarray(per["grid"][k]), np.asarray(per["suggested"][k])
+                g, s = np.asarray(per["grid"][k], float), np.asarray(per["suggested"][k], float)
                 reach = next((m + 1 for m in range(len(s)) if s[m] <= REACH * g[-1]), None)
                 strict = next((m + 1 for m in range(len(s)) if s[m] <= g[-1]), None)
-                ratio = s / np.maximum(g, 1e-12)
+                ratio = np.where(np.isfinite(g) & np.isfinite(s), s / np.maximum(g, 1e-12), np.nan)
+                if not np.isfinite(ratio).any():
+                    ratio = np.array([np.nan])
                 rows.append({"scene": r["scene"], "noise": key, "error": k, "grid_last": float(g[-1]),
                              "suggested_reaches_at": reach, "suggested_reaches_strictly_at": strict,
-                             "worst_ratio": float(ratio.max()),
-                             "worst_at": int(np.argmax(ratio)) + 1})
+                             "worst_ratio": float(np.nanmax(ratio)) if np.isfinite(ratio).any() else None,
+                             "worst_at": int(np.nanargmax(ratio)) + 1 if np.isfinite(ratio).any() else None})
     return rows
 
 
@@ -414,7 +442,9 @@ def policy_markdown(doc: dict) -> str:
             lines += [f"## {r['scene']}, {key}", "", "| palpations | " + " | ".join(
                 f"{p} pal / skin / int" for p in pols) + " |", "|---|" + "---|" * len(pols)]
             for m in range(r["count"]):
-                cells = [" / ".join(f"{per[p][k][m]:.2f}" for k in ERROR_KEYS if k in per[p]) for p in pols]
+                cells = [" / ".join(_fmt(per[p][k][m]) for k in ERROR_KEYS if k in per[p])
+                         + (f" ({per[p]['unanswerable'][m]} unanswerable)" if per[p]["unanswerable"][m] else "")
+                         for p in pols]
                 lines.append(f"| {m + 1} | " + " | ".join(cells) + " |")
             lines.append("")
     lines += ["## Targets", "", "Suggested reaches the grid's 12-palpation error (within 5 %; strictly) with <= 4 "
@@ -424,7 +454,7 @@ def policy_markdown(doc: dict) -> str:
     for c in doc["checks"]:
         lines.append(f"| {c['scene']} | {c['noise']} | {c['error']} | {c['grid_last']:.2f} | "
                      f"{c['suggested_reaches_at'] or '-'} ({c['suggested_reaches_strictly_at'] or '-'}) | "
-                     f"{c['worst_ratio']:.2f} ({c['worst_at']}) |")
+                     f"{_fmt(c['worst_ratio'])} ({c['worst_at']}) |")
     return "\n".join(lines) + "\n"
 
 
