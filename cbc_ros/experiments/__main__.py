@@ -192,9 +192,13 @@ def run_uncertainty(a, est) -> dict:
         exp = factories[name]()
         if a.part in ("calibration", "all"):
             uncertainty.log(f"uncertainty calibration: {exp.name} ...")
-            cal["scenes"].append(uncertainty.calibration(exp, a.snrs, a.trials, a.seed, jobs=a.jobs))
-            write_outputs(a.out, "uncertainty", uncertainty.calibration_markdown(cal), cal,
-                          uncertainty.calibration_plot)
+            done = list(cal["scenes"])
+
+            def partial(res, done=done):
+                cal["scenes"] = done + [res]
+                write_outputs(a.out, "uncertainty", uncertainty.calibration_markdown(cal), cal,
+                              uncertainty.calibration_plot)
+            partial(uncertainty.calibration(exp, a.snrs, a.trials, a.seed, jobs=a.jobs, partial=partial))
         if a.part in ("policy", "all"):
             uncertainty.log(f"uncertainty policy: {exp.name} ...")
             pol["scenes"].append(uncertainty.policy(exp, a.palpations, (None, 20.0), a.policy_draws,

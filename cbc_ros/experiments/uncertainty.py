@@ -21,10 +21,14 @@ fit).  Figures per scene, setting, SNR and query kind, pooled over the draws:
   ``sigma > 0`` only: fixed and palpated nodes are known exactly and are left out); ``cover1`` and
   ``cover2`` at k = 1 and 2 (a Gaussian: 68.3 % and 95.4 %); ``k68`` the k at which 68.3 % is reached
   (1: calibrated, > 1: sigma too small);
-- ``spearman_answers`` (**the target's figure**): Spearman's rank correlation, over the answers (one
-  held-out palpation direction at one site, or one force axis at one site; every draw), of the RMS over
-  nodes and components of ``sigma`` against the RMS of the true error: does the uncertainty rank the query
-  sites by their error;
+- ``spearman_sites`` (**the target's figure**): Spearman's rank correlation, over the queries (one
+  held-out palpation direction at one site, or one force axis at one site), of the RMS of ``sigma`` over
+  the nodes, components and draws against the RMS of the true error over the same: does the uncertainty
+  rank the query sites by their (expected) error.  Few points: 9 / 6 / 4 queries per kind in 2D, 27 / 9 /
+  6 in 3D;
+- ``spearman_answers``: the same over every answer of every draw (RMS over nodes and components only):
+  each draw's realised error against its sigma, so it also asks sigma to follow the noise of one draw,
+  which a standard deviation cannot (it is lower than the sites' figure even when sigma is exact);
 - ``spearman_nodes``: the same over every node of every answer, ``|sigma_i|`` (the norm over components)
   against ``|e_i|``: does it rank the nodes within and across answers;
 - the inflation ``comp.meta['uncertainty']['inflation']`` (mean, min, max over draws) and the cost of
@@ -155,6 +159,8 @@ def pool(results: list) -> dict:
         parts = [r["kinds"][kind] for r in results if kind in r["kinds"]]
         if not parts:
             continue
+        S = np.array([p["ans_s"] for p in parts])                      # (draws, answers): RMS over nodes
+        E = np.array([p["ans_e"] for p in parts])
         n = sum(p["n"] for p in parts)
         frac = sum(p["within"] for p in parts) / max(n, 1)
         k68 = float(np.interp(NOMINAL[1], frac, K_GRID)) if frac[-1] >= NOMINAL[1] else float("inf")
@@ -163,6 +169,8 @@ def pool(results: list) -> dict:
                      "answers": sum(len(p["ans_s"]) for p in parts),
                      "spearman_answers": spearman(sum((p["ans_s"] for p in parts), []),
                                                   sum((p["ans_e"] for p in parts), [])),
+                     "spearman_sites": spearman(np.sqrt(np.mean(S ** 2, axis=0)), np.sqrt(np.mean(E ** 2, axis=0))),
+                     "answer_rms_sigma": S.tolist(), "answer_rms_error": E.tolist(),
                      "spearman_nodes": spearman(np.concatenate([p["node_s"] for p in parts]),
                                                 np.concatenate([p["node_e"] for p in parts])),
                      "rms_sigma": float(np.sqrt(np.mean(np.square(sum((p["ans_s"] for p in parts), []))))),
@@ -177,18 +185,28 @@ def pool(results: list) -> dict:
 
 
 def calibration(exp, snrs=(10.0, 20.0, 50.0), trials: int = 20, seed: int = 0, settings=SETTINGS,
-                jobs: int = 1) -> dict:
-    """``{setting: {snr_key: pool(...)}}`` of one scene, with its meta."""
+                jobs: int = 1, partial=None) -> dict:
+    """``{setting: {snr_key: pool(...)}}`` of one scene, with its meta; ``partial(doc)`` is called after the
+    noise-free fits and after every (SNR, setting) group (SNR 20 first) with the figures so far."""
     T = forces.truth(exp)
-    tasks = [(s, None, 0) for s in settings] + [(s, float(v), t) for s in settings for v in snrs
-                                                 for t in range(trials)]
-    res = map_tasks(_calibration_task, tasks, {"exp": exp, "T": T, "seed": seed}, jobs, f"uncertainty {exp.name}")
-    out = {}
-    for s in settings:
-        out[s] = {snr_key(v): pool([r for r in res if r["task"][0] == s and r["task"][1] == v])
-                  for v in (None, *map(float, snrs))}
-    return {"scene": exp.name, "sites": T["sites"], "interior_sites": forces.interior_sites(exp.roi),
-            "roi_nodes": exp.roi.mesh.n_nodes, "d0_m": exp.d0, "settings": out}
+    doc = {"scene": exp.name, "sites": T["sites"], "interior_sites": forces.interior_sites(exp.roi),
+           "roi_nodes": exp.roi.mesh.n_nodes, "d0_m": exp.d0, "settings": {s: {} for s in settings}}
+    state = {"exp": exp, "T": T, "seed": seed}
+    order = sorted(map(float, snrs), key=lambda v: (v != 20.0, v))
+    groups = [[(s, None, 0) for s in settings]] + [[(s, v, t) for t in range(trials)] for v in order for s in settings]
+    for tasks in groups:
+        res = map_tasks(_calibration_task, tasks, state, jobs, f"uncertainty {exp.name} {tasks[0][0]} "
+                        f"{snr_key(tasks[0][1])}")
+        for s in settings:
+            rs = [r for r in res if r["task"][0] == s]
+            if rs:
+                doc["settings"][s][snr_key(rs[0]["task"][1])] = pool(rs)
+        if partial is not None:
+            partial(doc)
+    for s in settings:                                   # the table's order: noise-free, then the SNRs as given
+        per = doc["settings"][s]
+        doc["settings"][s] = {k: per[k] for k in [snr_key(None)] + [snr_key(float(v)) for v in snrs] if k in per}
+    return doc
 
 
 def _fmt(v, digits=2, pct=False):
@@ -206,13 +224,15 @@ def calibration_markdown(doc: dict) -> str:
              "`python -m cbc_ros.experiments uncertainty --part calibration` (:mod:`cbc_ros.experiments.uncertainty`, "
              f"default estimator {DEFAULT}, {doc['trials']} noise draws, seed {doc['seed']}).  1 sigma / 2 sigma: % of "
              "node components whose true error is within k predicted standard deviations (Gaussian: 68 / 95); k68: the "
-             "k that covers 68.3 %; Spearman: answers = RMS sigma against RMS true error over the query answers "
-             "(the target's figure), nodes = |sigma_i| against |e_i| over all nodes.  Targets at SNR 20: 1 sigma "
-             "60-76 %, 2 sigma 90-98 %, Spearman (answers) >= 0.6.", ""]
+             "k that covers 68.3 %; Spearman: sites = RMS sigma against RMS true error per query (site and direction "
+             "or force axis; RMS over nodes and draws; the target's figure), answers = the same per answer of every "
+             "draw, nodes = |sigma_i| against |e_i| over all nodes of all answers.  Targets at SNR 20: 1 sigma "
+             "60-76 %, 2 sigma 90-98 %, Spearman (sites) >= 0.6.", ""]
     snr20 = "SNR 20"
     for key in [k for k in doc["snr_keys"] if k == snr20] + [k for k in doc["snr_keys"] if k != snr20]:
-        lines += [f"## {key}", "", "| scene | palpations | query | 1 sigma % | 2 sigma % | k68 | Spearman answers "
-                  "| Spearman nodes | RMS sigma / RMS error | inflation | pass |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [f"## {key}", "", "| scene | palpations | query | 1 sigma % | 2 sigma % | k68 | Spearman sites | Spearman "
+                  "answers | Spearman nodes | RMS sigma / RMS error | inflation | pass |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in res:
             for setting, per in r["settings"].items():
                 p = per.get(key)
@@ -221,10 +241,11 @@ def calibration_markdown(doc: dict) -> str:
                 for kind, f in p["kinds"].items():
                     ok = (TARGETS["cover1"][0] <= f["cover1"] <= TARGETS["cover1"][1]
                           and TARGETS["cover2"][0] <= f["cover2"] <= TARGETS["cover2"][1]
-                          and (f["spearman_answers"] or -1) >= TARGETS["spearman"])
+                          and (f["spearman_sites"] or -1) >= TARGETS["spearman"])
                     ratio = f["rms_sigma"] / f["rms_error"] if f["rms_error"] > 0 else float("nan")
                     lines.append(f"| {r['scene']} | {setting} | {kind} | {_fmt(f['cover1'], pct=True)} | "
-                                 f"{_fmt(f['cover2'], pct=True)} | {_fmt(f['k68'])} | {_fmt(f['spearman_answers'])} | "
+                                 f"{_fmt(f['cover2'], pct=True)} | {_fmt(f['k68'])} | {_fmt(f['spearman_sites'])} | "
+                                 f"{_fmt(f['spearman_answers'])} | "
                                  f"{_fmt(f['spearman_nodes'])} | {_fmt(ratio)} | {p['inflation']['mean']:.2f} | "
                                  f"{'yes' if ok else 'no'} |")
         lines.append("")

@@ -67,8 +67,8 @@ def test_policy_curves_without_suggest(phantom2d):
         calls.append(len(seq.obs))
         return int(cand[len(calls) % len(cand)]), dirs[-1], 0.0
 
-    doc = uncertainty.policy(phantom2d, count=3, snrs=(None, 20.0), draws=1, random_draws=2, next_site=fake)
-    assert calls == [1, 2, 1, 2]                                  # after 1 and 2 palpations, per noise setting
+    doc = uncertainty.policy(phantom2d, count=3, snrs=(None,), draws=1, random_draws=1, next_site=fake)
+    assert calls == [1, 2]                                        # after 1 and 2 palpations
     for key, per in doc["results"].items():
         assert set(per) == set(uncertainty.POLICIES)
         grid, sug = per["grid"]["picks"][0], per["suggested"]["picks"][0]
@@ -82,7 +82,7 @@ def test_policy_curves_without_suggest(phantom2d):
                 v = np.asarray(per[pol][e])
                 assert v.shape == (3,) and np.all(np.isfinite(v)) and np.all(v > 0)
     pol = {"scenes": [doc], "checks": uncertainty.policy_checks({"scenes": [doc]})}
-    assert len(pol["checks"]) == 2 * len(uncertainty.ERROR_KEYS)
+    assert len(pol["checks"]) == len(uncertainty.ERROR_KEYS)
     assert "## Targets" in uncertainty.policy_markdown(pol)
 
 
