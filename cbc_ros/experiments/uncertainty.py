@@ -296,7 +296,8 @@ def calibration_plot(doc: dict, path) -> None:
         ax.set_ylim(0, 1)
         ax.set_ylabel("1 sigma coverage")
         ax.set_title(f"{kind}: 1 sigma coverage (band: target)", fontsize=9)
-    axes[0][0].legend(fontsize=6)
+    if axes[0][0].get_legend_handles_labels()[0]:
+        axes[0][0].legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -501,7 +502,8 @@ def policy_plot(doc: dict, path) -> None:
             ax.set_title(f"{r['scene']}: {k.replace('_pct', '').replace('_', ' ')}", fontsize=9)
             ax.set_xlabel("palpations")
             ax.set_ylabel("error (%)")
-    axes[0][0].legend(fontsize=6)
+    if axes[0][0].get_legend_handles_labels()[0]:
+        axes[0][0].legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

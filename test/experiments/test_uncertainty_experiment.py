@@ -21,14 +21,13 @@ def phantom2d():
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("uncertainty")
-    part = "all" if HAVE_SUGGEST else "calibration"
     assert main(["uncertainty", "--out", str(out), "--scenes", "2D", "--trials", "2", "--snrs", "20",
-                 "--palpations", "3", "--policy-draws", "1", "--jobs", "1", "--part", part]) == 0
-    return out, part
+                 "--jobs", "1", "--part", "calibration"]) == 0
+    return out
 
 
 def test_calibration_documents(run):
-    out, _ = run
+    out = run
     for ext in ("md", "json", "png"):
         assert (out / f"uncertainty.{ext}").stat().st_size > 0
     text = (out / "uncertainty.md").read_text() + (out / "uncertainty.json").read_text()
@@ -87,13 +86,16 @@ def test_policy_curves_without_suggest(phantom2d):
 
 
 @pytest.mark.skipif(not HAVE_SUGGEST, reason="cbc_ros.core.cbc.suggest not merged yet")
-def test_policy_documents(run):
-    out, _ = run
-    for ext in ("md", "json", "png"):
-        assert (out / f"uncertainty_policy.{ext}").stat().st_size > 0
-    doc = json.loads((out / "uncertainty_policy.json").read_text())
-    (res,) = doc["scenes"]
-    assert set(res["results"]) == {"noise-free", "SNR 20"}
-    for per in res["results"].values():
-        assert set(per) == set(uncertainty.POLICIES)
-        assert all(len(per[p]["palpation_pct"]) == 3 for p in per)
+def test_suggested_policy_and_its_documents(phantom2d, tmp_path):
+    doc = uncertainty.policy(phantom2d, count=2, snrs=(None,), policies=("grid", "suggested"))
+    per = doc["results"]["noise-free"]
+    (grid,), (sug,) = per["grid"]["picks"], per["suggested"]["picks"]
+    assert sug[0] == grid[0]                                      # the first palpation is the grid's
+    T = forces.truth(phantom2d)
+    assert sug[1][0] in set(uncertainty.candidates(phantom2d, T).tolist())
+    assert np.linalg.norm(sug[1][1]) == pytest.approx(1.0)
+    assert per["suggested"]["suggest_s"] > 0 and per["suggested"]["fallback"] == [[]]
+    assert all(np.isfinite(per["suggested"][k]).all() for k in uncertainty.ERROR_KEYS)
+    pol = {"scenes": [doc], "checks": uncertainty.policy_checks({"scenes": [doc]})}
+    uncertainty.policy_plot(pol, tmp_path / "policy.png")
+    assert (tmp_path / "policy.png").stat().st_size > 0
