@@ -1,4 +1,4 @@
-"""How sure the default model's answers are, and where to palpate next (issue 22).
+"""How sure the default model's answers are, and where to palpate next.
 
 ``python -m cbc_ros.experiments uncertainty --out DIR [--part calibration|policy|all]`` writes
 ``uncertainty.json/.md/.png`` (calibration) and ``uncertainty_policy.json/.md/.png`` (policy).
