@@ -499,6 +499,7 @@ def policy_plot(doc: dict, path) -> None:
                         ax.plot(x, curves[k], color=colors.get(pol, "k"), ls="-" if key == "noise-free" else "--",
                                 marker=".", lw=1.1, label=f"{pol} {key}")
             ax.set_yscale("log")
+            ax.set_xticks(np.arange(1, r["count"] + 1))
             ax.set_title(f"{r['scene']}: {k.replace('_pct', '').replace('_', ' ')}", fontsize=9)
             ax.set_xlabel("palpations")
             ax.set_ylabel("error (%)")
