@@ -512,3 +512,23 @@ def policy_plot(doc: dict, path) -> None:
 
 def log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
+
+
+def merge(docs: list, order=("2D", "3D", "pelvis", "slender", "stalk")) -> dict:
+    """One calibration document from runs split over processes (by scene or by SNR, same seed and trials):
+    per scene and setting the union of the SNR groups (a later document's group replaces an earlier one's)."""
+    scenes, keys = {}, set()
+    for doc in docs:
+        keys |= set(doc["snr_keys"])
+        for res in doc["scenes"]:
+            mine = scenes.setdefault(res["scene"], {**res, "settings": {}})
+            for setting, per in res["settings"].items():
+                mine["settings"].setdefault(setting, {}).update(per)
+    snr_keys = ["noise-free"] + sorted((k for k in keys if k != "noise-free"), key=lambda k: float(k.split()[1]))
+    for res in scenes.values():
+        for setting, per in res["settings"].items():
+            res["settings"][setting] = {k: per[k] for k in snr_keys if k in per}
+    names = [n for n in order if n in scenes] + [n for n in scenes if n not in order]
+    first = docs[0]
+    return {"k_grid": first["k_grid"], "snr_keys": snr_keys, "trials": first["trials"], "seed": first["seed"],
+            "scenes": [scenes[n] for n in names]}
