@@ -19,6 +19,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -64,6 +65,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--snrs", type=_floats, default=(10.0, 20.0, 50.0), help="uncertainty calibration: SNRs")
     p.add_argument("--part", choices=("calibration", "policy", "all"), default="all", help="uncertainty: which part")
     p.add_argument("--palpations", type=int, default=12, help="uncertainty policy: palpations per sequence")
+    p.add_argument("--merge", type=Path, nargs="+", default=None,
+                   help="uncertainty calibration: merge these uncertainty.json files of runs split by scene or "
+                        "SNR (same seed and trials) into --out, computing nothing")
     p.add_argument("--policy-draws", type=int, default=3,
                    help="uncertainty policy: noise draws at SNR 20")
     p.add_argument("--random-draws", type=int, default=3, help="uncertainty policy: site draws of the random policy")
@@ -180,6 +184,10 @@ def run_forces(a, est) -> dict:
 def run_uncertainty(a, est) -> dict:
     """Calibration of the predictive uncertainty and the probe policies on the chosen scenes
     (:mod:`.uncertainty`); the JSON documents (written after every scene)."""
+    if a.merge:
+        cal = uncertainty.merge([json.loads(f.read_text(encoding="utf-8")) for f in a.merge])
+        write_outputs(a.out, "uncertainty", uncertainty.calibration_markdown(cal), cal, uncertainty.calibration_plot)
+        return {"calibration": cal}
     factories = dict(zip(SHIPPED, forces_scenes(a)))
     unknown = sorted(set(a.scenes) - set(factories))
     if unknown:

@@ -1,7 +1,7 @@
 """The uncertainty experiment on a tiny configuration (the 2D phantom, 2 noise draws, 3 palpations): the
 structure of its documents and their invariants, not its numbers (those: ``python -m cbc_ros.experiments
 uncertainty``, docs/results/uncertainty.md)."""
-import importlib.util
+import copy
 import json
 
 import numpy as np
@@ -9,9 +9,6 @@ import pytest
 
 from cbc_ros.experiments import forces, scenes, uncertainty
 from cbc_ros.experiments.__main__ import main
-
-HAVE_SUGGEST = importlib.util.find_spec("cbc_ros.core.cbc.suggest") is not None
-
 
 @pytest.fixture(scope="module")
 def phantom2d():
@@ -57,6 +54,24 @@ def test_calibration_documents(run):
     assert "## SNR 20" in (out / "uncertainty.md").read_text()
 
 
+def test_runs_split_by_snr_merge_into_the_whole(run, tmp_path):
+    doc = json.loads((run / "uncertainty.json").read_text())
+    parts = []
+    for key in doc["snr_keys"]:
+        part = copy.deepcopy(doc)
+        part["snr_keys"] = [key]
+        for res in part["scenes"]:
+            res["settings"] = {s: {key: per[key]} for s, per in res["settings"].items()}
+        parts.append(part)
+        (tmp_path / f"{len(parts)}.json").write_text(json.dumps(part))
+    assert uncertainty.merge(parts[::-1]) == doc                  # any order: the SNR groups sorted back
+    out = tmp_path / "merged"
+    out.mkdir()
+    assert main(["uncertainty", "--out", str(out), "--merge", str(tmp_path / "1.json"), str(tmp_path / "2.json")]) == 0
+    assert json.loads((out / "uncertainty.json").read_text()) == doc
+    assert (out / "uncertainty.md").read_text() == (run / "uncertainty.md").read_text()
+
+
 def test_policy_curves_without_suggest(phantom2d):
     """Grid and random, and the suggested loop with a stand-in for ``suggest`` (its first palpation is
     the grid's; every later one what the stand-in returns)."""
@@ -85,7 +100,6 @@ def test_policy_curves_without_suggest(phantom2d):
     assert "## Targets" in uncertainty.policy_markdown(pol)
 
 
-@pytest.mark.skipif(not HAVE_SUGGEST, reason="cbc_ros.core.cbc.suggest not merged yet")
 def test_suggested_policy_and_its_documents(phantom2d, tmp_path):
     doc = uncertainty.policy(phantom2d, count=2, snrs=(None,), policies=("grid", "suggested"))
     per = doc["results"]["noise-free"]
