@@ -249,7 +249,8 @@ def main(argv=None) -> int:
             fn(a, est)
             timings[name] = time.perf_counter() - start
             print(f"{name}: done in {timings[name]:.1f} s", file=sys.stderr, flush=True)
-    report.write_json(a.out / "timings.json", {"seconds": timings, "jobs": a.jobs, "argv": sys.argv[1:]})
+    if not a.merge:                                     # a merge times nothing, and its argv names input files
+        report.write_json(a.out / "timings.json", {"seconds": timings, "jobs": a.jobs, "argv": sys.argv[1:]})
     return 0
 
 

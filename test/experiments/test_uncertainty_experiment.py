@@ -69,6 +69,7 @@ def test_runs_split_by_snr_merge_into_the_whole(run, tmp_path):
     out.mkdir()
     assert main(["uncertainty", "--out", str(out), "--merge", str(tmp_path / "1.json"), str(tmp_path / "2.json")]) == 0
     assert json.loads((out / "uncertainty.json").read_text()) == doc
+    assert not (out / "timings.json").exists()                    # nothing timed, and no input paths written
     assert (out / "uncertainty.md").read_text() == (run / "uncertainty.md").read_text()
 
 
