@@ -19,13 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
+from cbc_ros.bench.queries import _latency
 from cbc_ros.core.cbc.cases import LoadCases, answer, answer_with_std
-from cbc_ros.core.cbc.registry import DEFAULT, make_estimator
+from cbc_ros.core.cbc.registry import DEFAULT
 from cbc_ros.core.cbc.responses import Responses
 from cbc_ros.core.cbc.roi import RoiSolver
 from cbc_ros.core.cbc.uncertainty import PredictiveStd
 from cbc_ros.experiments import scenes
-from cbc_ros.experiments.evaluation import palpation_rows
+from cbc_ros.experiments.evaluation import fed, palpation_rows
 from cbc_ros.experiments.probes import OBS_DIRECTIONS
 
 SCENES = ("phantom2d", "phantom3d", "pelvis", "slender")
@@ -33,22 +34,15 @@ BATCH = 10
 
 
 def _ms(fn, args) -> dict:
-    fn(args[0])                                         # warm-up
-    t = []
-    for a in args:
-        t0 = time.perf_counter()
-        fn(a)
-        t.append(time.perf_counter() - t0)
-    return {"median_ms": 1e3 * float(np.median(t)), "p99_ms": 1e3 * float(np.percentile(t, 99))}
+    """:func:`~cbc_ros.bench.queries._latency` in ms."""
+    lat = _latency(fn, args)
+    return {"median_ms": 1e3 * lat["median_s"], "p99_ms": 1e3 * lat["p99_s"]}
 
 
 def fitted(exp):
     """The default estimate of the ``diff2`` palpations, the estimator, and its report's seconds."""
     obs = palpation_rows(exp, OBS_DIRECTIONS[exp.dim], OBS_DIRECTIONS[exp.dim], ("diff2",))["diff2"]["obs"]
-    est = make_estimator(DEFAULT, exp.roi)
-    for node, _, U in obs:
-        for u in U:
-            est.update(u, [node])
+    est = fed(exp, DEFAULT, obs)
     comp = est.estimate()
     t0 = time.perf_counter()
     est.quality(comp, lopo=True)
