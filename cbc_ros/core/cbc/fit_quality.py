@@ -65,12 +65,12 @@ def fit_quality(est, comp, lopo: bool = True) -> dict:
     prior = prior_variances(est, x)
     s2 = max(loss, RESOLUTION ** 2) / max(n_inf, 1)
     cov = covariance_of(J, s2, prior)
-    sens, P = _sensitivity(est, comp, x), est._P
-    spread = _force_spread(est, comp, sens, P, physical_jacobian(est, x), cov)
+    sens, T = _sensitivity(est, x), physical_jacobian(est, x)
+    solver = RoiSolver(est.roi, comp)                   # one factorisation: the spread, and rho below
+    spread = _force_spread(est, solver, sens, T @ cov @ T.T)
     out.update(force_spread=spread.tolist(), force_spread_max=float(spread.max(initial=0.0)),
                weak_force=bool(spread.max(initial=0.0) > WEAK_FORCE))
     gamma, folds = 1.0, []
-    T = physical_jacobian(est, x)
     s2_u = max(loss, RESOLUTION ** 2) / max(n_inf - x.size, 1)
     cov_u = covariance_of(J, s2_u, prior)
     if lopo:
@@ -81,9 +81,9 @@ def fit_quality(est, comp, lopo: bool = True) -> dict:
     cov_phys = T @ cov_u @ T.T
     rho = 1.0
     if gamma > 1.0:                                 # the model error, measured at the folds' spread, kept there
-        solver = RoiSolver(est.roi, comp)
         sp = np.concatenate([f["calibration"][1] for f in folds])
-        sf = np.concatenate([_fold_calibration(est, x, cov_phys, f["probe"], 0.0, solver)[1] for f in folds])
+        sf = np.concatenate([_fold_calibration(est, x, cov_phys, f["probe"], 0.0, solver, sens)[1]
+                             for f in folds])
         rho = float(np.sum(sp ** 2) / max(np.sum(sf ** 2), 1e-300))
     scale = 1.0 + (gamma ** 2 - 1.0) * rho
     cov_phys = scale * cov_phys
@@ -132,21 +132,20 @@ def inflation(folds: list) -> float:
     return float(10.0 ** hi)
 
 
-def _fold_calibration(est, xp, cov_phys, probe, s0: float, solver=None):
-    """The held probe's palpations under the model ``xp`` (a fold's; ``solver`` its RoiSolver, or None: made
-    here): per weighted observed component, the prediction error of the mean observed response ``|w^1/2 (O U
-    G^1/2 - H G^-1/2)|``, its predicted spread under the physical covariance ``cov_phys`` and its noise
-    ``sqrt(s0 norm)`` (module docstring)."""
+def _fold_calibration(est, xp, cov_phys, probe, s0: float, solver=None, sens=None):
+    """The held probe's palpations under the model ``xp`` (a fold's; ``solver`` its RoiSolver and ``sens`` its
+    :func:`_sensitivity`, or None: made here): per weighted observed component, the prediction error of the
+    mean observed response ``|w^1/2 (O U G^1/2 - H G^-1/2)|``, its predicted spread under the physical
+    covariance ``cov_phys`` and its noise ``sqrt(s0 norm)`` (module docstring)."""
     roi, d = est.roi, est.roi.dim
-    C, _, _ = est._model(xp)
-    basis = est.basis
     if solver is None:
-        solver = RoiSolver(roi, CoupledCompliance(basis.nodes, C, d, {}, basis.restriction))
+        basis = est.basis
+        solver = RoiSolver(roi, CoupledCompliance(basis.nodes, est._model(xp)[0], d, {}, basis.restriction))
     held = np.asarray(probe, np.int64)
     unit = np.eye(held.size * d).reshape(-1, held.size, d)
     U = solver.solve(nodes=held, values=unit)                           # (p d, n, d) per unit probe component
-    comp = CoupledCompliance(basis.nodes, C, d, {}, basis.restriction)
-    dU = PredictiveStd(solver, _sensitivity(est, comp, xp), cov_phys, est._P).sensitivities(U, held)  # (r, p d, n, d)
+    sens = _sensitivity(est, xp) if sens is None else sens
+    dU = PredictiveStd(solver, sens, cov_phys, est._P).sensitivities(U, held)     # (r, p d, n, d)
     n = roi.mesh.n_nodes
     out = ([], [], [])
     for g in est._stats.by_probe()[tuple(probe)]:
@@ -165,24 +164,24 @@ def _fold_calibration(est, xp, cov_phys, probe, s0: float, solver=None):
     return tuple(np.concatenate(o) for o in out)
 
 
-def _sensitivity(est, comp, x) -> SeriesSensitivity:
+def _sensitivity(est, x) -> SeriesSensitivity:
     """dC along the estimate's physical parameters (:class:`~.uncertainty.SeriesSensitivity`)."""
     k = len(est._mats)
     Kb = est._base.stiffness(x[k:])[1] if x.size > k else None
     return SeriesSensitivity(est._mats, est._E * x[:k], est._base.R if Kb is not None else None, Kb)
 
 
-def _force_spread(est, comp, sens, P, T, cov) -> np.ndarray:
-    """Per unit force at an observed probe node: the 1-sigma spread of the predicted field (module docstring)."""
+def _force_spread(est, solver, sens, cov_phys) -> np.ndarray:
+    """Per unit force at an observed probe node: the 1-sigma spread of the predicted field (module docstring)
+    answered by ``solver`` (a RoiSolver on the estimate) under the physical covariance ``cov_phys``."""
     roi, d = est.roi, est.roi.dim
     nodes = sorted({int(n) for key in est._stats.by_probe() for n in key})
     n = roi.mesh.n_nodes
     F = np.zeros((len(nodes) * d, n, d))
     for i, node in enumerate(nodes):
         F[i * d:(i + 1) * d, node] = est._frame.T
-    solver = RoiSolver(roi, comp)
     U = solver.solve(forces=F)                                         # (q, n, d)
-    sd = PredictiveStd(solver, sens, T @ cov @ T.T, P).std(U)
+    sd = PredictiveStd(solver, sens, cov_phys, est._P).std(U)
     return np.sqrt((sd ** 2).sum(axis=2).mean(axis=1)) / np.linalg.norm(U, axis=2).max(axis=1)
 
 
