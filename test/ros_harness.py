@@ -11,6 +11,7 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from std_srvs.srv import Trigger
 
 # 60 mm cube at 10 mm, bottom fixed; ROI the upper half of a central 40 x 40 mm column: 100 nodes.
 SMALL = {"scene.box_lengths": [0.06, 0.06, 0.06], "scene.box_divisions": [6, 6, 6],
@@ -88,6 +89,16 @@ class Harness:
                 return future.result()
             client.remove_pending_request(future)
         raise TimeoutError(f"service {client.srv_name} did not answer")
+
+    def scan_and_swap(self, scan_client, observed: list, server, timeout: float = 60.0) -> None:
+        """One palpation through the scanner's ``scan_client``; waits until the observation arrived in
+        ``observed`` and ``server`` runs on the estimate that holds it (its model's stamp is the
+        observation's)."""
+        n = len(observed)
+        assert self.call(scan_client, Trigger.Request()).success
+        assert self.spin_until(lambda: len(observed) > n)
+        want = (observed[-1].header.stamp.sec, observed[-1].header.stamp.nanosec)
+        assert self.spin_until(lambda: server.model is not None and server.model.stamp == want, timeout)
 
     def close(self) -> None:
         """Destroy every node, the executor and the context."""

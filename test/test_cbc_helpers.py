@@ -220,3 +220,20 @@ def test_paper_rows_reproduce_the_block_product():
 def dim(request):
     """Spatial dimension."""
     return request.param
+
+
+def palpated_default(scene, probe: int, values):
+    """The default estimator fed full-model palpations of full-mesh node ``probe`` by each row of ``values``
+    (m), estimated, with its quality report made without leave-one-probe-out (the covariance of
+    :mod:`cbc_ros.core.cbc.uncertainty`): ``(est, comp)``."""
+    from cbc_ros.core.cbc.registry import make_estimator
+    from cbc_ros.core.linalg.solve import LinearSolver, node_dofs
+    d = scene.dim
+    solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, d))
+    est = make_estimator("oe_padding", scene.roi)
+    for v in np.atleast_2d(values):
+        u = solver.solve(extra_dofs=node_dofs([probe], d), extra_values=v)[0].reshape(-1, d)
+        est.update(u[scene.sub.node_map], [int(scene.sub.full_to_sub[probe])])
+    comp = est.estimate()
+    est.quality(comp, lopo=False)
+    return est, comp

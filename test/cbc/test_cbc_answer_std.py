@@ -5,12 +5,11 @@ import numpy as np
 import pytest
 
 from cbc_ros.core.cbc.cases import LoadCases, answer, answer_std, answer_with_std
-from cbc_ros.core.cbc.registry import make_estimator
 from cbc_ros.core.cbc.responses import Responses
 from cbc_ros.core.cbc.roi import RoiSolver
 from cbc_ros.core.cbc.uncertainty import PredictiveStd
-from cbc_ros.core.linalg.solve import LinearSolver, node_dofs
 from cbc_ros.core.scene.config import scene_from_config
+from test_cbc_helpers import palpated_default
 
 # 40 mm cube at 10 mm; ROI a 20 mm cube at the top centre (27 nodes), palpated at its top centre
 CONFIG = {"box_lengths": [0.04, 0.04, 0.04], "box_divisions": [4, 4, 4],
@@ -20,14 +19,8 @@ CONFIG = {"box_lengths": [0.04, 0.04, 0.04], "box_divisions": [4, 4, 4],
 @pytest.fixture(scope="module")
 def model():
     scene = scene_from_config(CONFIG)
-    solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, 3))
     probe = int(np.linalg.norm(scene.full.points - [0.02, 0.02, 0.04], axis=1).argmin())
-    est = make_estimator("oe_padding", scene.roi)
-    for v in np.eye(3)[:2] * 4e-4:
-        u = solver.solve(extra_dofs=node_dofs([probe], 3), extra_values=v)[0].reshape(-1, 3)
-        est.update(u[scene.sub.node_map], [int(scene.sub.full_to_sub[probe])])
-    comp = est.estimate()
-    est.quality(comp, lopo=False)
+    est, comp = palpated_default(scene, probe, np.eye(3)[:2] * 4e-4)
     roi_solver = RoiSolver(scene.roi, comp)
     return scene.roi, roi_solver, PredictiveStd.of(roi_solver, est.basis, comp)
 

@@ -59,12 +59,7 @@ class Rig:
 
     def scan(self):
         """One palpation; waits until the estimator took it in and the server swapped the model."""
-        n = len(self.observed)
-        assert self.h.call(self.scan_client, Trigger.Request()).success
-        stamp = lambda m: (m.header.stamp.sec, m.header.stamp.nanosec)  # noqa: E731
-        assert self.h.spin_until(lambda: len(self.observed) > n)
-        want = stamp(self.observed[-1])
-        assert self.h.spin_until(lambda: self.server.model is not None and self.server.model.stamp == want, 30)
+        self.h.scan_and_swap(self.scan_client, self.observed, self.server, 30)
 
     def observations(self, roi):
         tree = cKDTree(roi.mesh.points)

@@ -235,11 +235,7 @@ class Rig:
 
     def scan(self):
         """One palpation; waits until the server runs on the estimate that holds it."""
-        n = len(self.observed)
-        assert self.h.call(self.scan_client, Trigger.Request()).success
-        assert self.h.spin_until(lambda: len(self.observed) > n)
-        want = (self.observed[-1].header.stamp.sec, self.observed[-1].header.stamp.nanosec)
-        assert self.h.spin_until(lambda: self.server.model is not None and self.server.model.stamp == want, 60)
+        self.h.scan_and_swap(self.scan_client, self.observed, self.server)
 
     def core_estimate(self):
         """The in-process estimator fed the observations the node got (one fit per scan, as the node)."""

@@ -16,7 +16,6 @@ from cbc_ros.core.cbc.cases import LoadCases
 from cbc_ros.core.cbc.registry import make_estimator
 from cbc_ros.core.cbc.roi import RoiSolver
 from cbc_ros.core.cbc.uncertainty import PredictiveStd
-from cbc_ros.core.linalg.solve import LinearSolver, node_dofs
 from cbc_ros.core.scene.config import scene_from_config
 from cbc_ros.ros.client import DeformationClient
 from cbc_ros.ros.msgs.cases import batch_deformation_to_cloud, contact_to_cloud
@@ -31,6 +30,7 @@ from cbc_ros.ros.nodes.server_node import DeformationServer
 from cbc_ros.ros.runtime.params import ParameterError
 from cbc_ros.ros.runtime.plumbing import LATCHED, RELIABLE
 from ros_harness import TINY, Harness
+from test_cbc_helpers import palpated_default
 
 CONFIG = {k[len("scene."):]: v for k, v in TINY.items() if k.startswith("scene.")}
 FIELDS = {"thickness": "float", "group": "uint", "weight": "float", "entry": "uint", "column": "uint"}
@@ -45,14 +45,7 @@ def _probe(scene):
 def fitted():
     """(scene, the default estimator fed two full-model palpations, its estimate with a covariance, the cloud)."""
     scene = scene_from_config(CONFIG)
-    solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, 3))
-    probe = _probe(scene)
-    est = make_estimator("oe_padding", scene.roi)
-    for v in np.eye(3)[:2] * 4e-4:
-        u = solver.solve(extra_dofs=node_dofs([probe], 3), extra_values=v)[0].reshape(-1, 3)
-        est.update(u[scene.sub.node_map], [int(scene.sub.full_to_sub[probe])])
-    comp = est.estimate()
-    est.quality(comp, lopo=False)
+    est, comp = palpated_default(scene, _probe(scene), np.eye(3)[:2] * 4e-4)
     return scene, est, comp, padding_to_cloud(Header(frame_id="roi"), comp, est.basis.labels)
 
 
@@ -221,11 +214,7 @@ class Rig:
 
     def scan(self):
         """One palpation; waits until the server runs on the estimate that holds it."""
-        n = len(self.observed)
-        assert self.h.call(self.scan_client, Trigger.Request()).success
-        assert self.h.spin_until(lambda: len(self.observed) > n)
-        want = (self.observed[-1].header.stamp.sec, self.observed[-1].header.stamp.nanosec)
-        assert self.h.spin_until(lambda: self.server.model is not None and self.server.model.stamp == want, 60)
+        self.h.scan_and_swap(self.scan_client, self.observed, self.server)
 
     def spread(self):
         """The estimate of the observations the node got, fitted and assessed in-process, and its spread."""
