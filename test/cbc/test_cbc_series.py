@@ -204,6 +204,29 @@ def test_weak_force_answers_are_flagged_on_a_noisy_slender_fit_and_not_on_a_comp
     assert comp_b.meta["selected"] == "padding" and not q_b["weak_force"] and not q_b["model_off"]
 
 
+def test_selection_compares_the_misfit_above_the_noise_floor(slender):
+    """Under heavy noise both losses hold the noise, so a bare ratio of losses would keep the padding; the
+    selection compares what the noise does not explain.  The floor is the noise the observations declare (sigma
+    given: one per weighted component), and the base it keeps answers forces better than the padding alone."""
+    sc, probes, sites = slender
+    est, comp, _ = noisy_fit(sc, probes, 1e-3, 10)
+    m = comp.meta
+    n_u = sum(info[3] for row, info in zip(est._rows, est._row_info) if row[0] == "u")
+    assert m["noise_floor"] == pytest.approx(n_u / est._norm, rel=0.05)
+    assert m["selected"] == "series" and m["loss_series"] > 0.3 * m["loss_padding"]
+    assert m["loss_series"] - m["noise_floor"] <= 0.3 * (m["loss_padding"] - m["noise_floor"])
+    plain = make_estimator("oe_padding_plain", sc.roi)
+    rng, D = np.random.default_rng(0), 1e-3 * palpation_directions(3, (3, 3))
+    truth = RoiSolver(sc.roi, exact_compliance_matrix(sc))
+    for node in probes:                                     # the same draws as noisy_fit's
+        for u in truth.solve(nodes=[node], values=D[:, None, :]):
+            s = np.linalg.norm(u, axis=1).max() / 10
+            noisy = u + s * rng.standard_normal(u.shape)
+            noisy[node] = u[node]
+            plain.update(noisy, [node], sigma=np.full(len(u), s))
+    assert force_error(sc, truth, comp, sites) < 0.9 * force_error(sc, truth, plain.estimate(), sites)
+
+
 def test_jacobian_with_probe_force_rows_matches_finite_differences(slender):
     sc, probes, _ = slender
     est = make_estimator("oe_padding", sc.roi)

@@ -14,8 +14,13 @@ once, and its force answers err by tens of percent.  :class:`SeriesPaddingEstima
 4. else fits moduli and base jointly from the best scan point (Gauss-Newton with geodesic acceleration once
    the base is worth keeping: :func:`~cbc_ros.core.linalg.gauss_newton.geodesic_gauss_newton`), giving up
    early when the run cannot reach the selection threshold;
-5. keeps the base only if its loss is at most :data:`SELECT` times the padding's (both losses hold the noise
-   floor, so under noise the base must explain a misfit that is large against the noise).
+5. keeps the base only if its loss above the noise floor is at most :data:`SELECT` times the padding's, and
+   the base lowers the loss by at least :data:`MIN_GAIN` times the noise per parameter of the base (a
+   significance test: fitting noise alone lowers it by about one noise per parameter).  The noise floor is
+   what the displacement rows' noise alone leaves (:func:`~.fit_quality.noise_variance`: the part of the
+   observed fields no compliance can explain, times their components); noise-free it is 0, and under noise
+   the padding and the base are compared by the misfit the noise does not explain, as they are noise-free.
+   The gate of step 3 and the give-up target of step 4 are taken above the same floor.
 
 Probe reaction forces (``Group.GF``, ``HF``, ``ff``: :mod:`cbc_ros.core.observations.stats`), when observed,
 add rows ``Phi Gh - H_f Gi`` per probe set, ``Phi = F0 - Psi (V0_a - V_a)`` the probe's reaction to unit
@@ -34,7 +39,7 @@ from ..linalg.gauss_newton import bounded_gauss_newton, geodesic_gauss_newton
 from ..linalg.solve import SolveError
 from ..scene.surface import interface_surface
 from .compliance import CoupledCompliance
-from .fit_quality import fit_quality
+from .fit_quality import fit_quality, noise_variance
 from .padding import label_key
 from .padding_fit import _CEIL, _FLOOR, _RTOL, PaddingEstimator
 from .probe_force import DEFAULT_FORCE_WEIGHT, force_factor, force_sums
@@ -44,7 +49,8 @@ log = logging.getLogger(__name__)
 
 SCAN = (1.5, 3.0, 10.0, 30.0, 100.0)   # local stiffening factors tried at the padding's rigid-mode stiffness
 SCAN_GATE = 1.02     # keep the padding when every scan point's loss is above this times the padding's
-SELECT = 0.3         # keep the base only if its loss is at most this times the padding's
+SELECT = 0.3         # keep the base only if its loss above the noise floor is at most this times the padding's
+MIN_GAIN = 4.0       # ... and it lowers the loss by at least this many times the noise per parameter of the base
 GIVE_UP = 5.0        # end the joint run when the gap to SELECT x the padding's loss exceeds this many last decreases
 RTOL, ATOL = 1e-5, 1e-10   # the joint run's stopping rule (relative; absolute, in units of the normalised loss)
 BASE_BOUND = 40.0    # |log| of the base's diagonal factors
@@ -199,6 +205,14 @@ class SeriesPaddingEstimator(PaddingEstimator):
         return float(r @ r) + self._offset
 
     # -- fitting -------------------------------------------------------------------------------------
+    def _noise_floor(self) -> float:
+        """The loss (normalised units) the displacement rows' noise alone leaves: the noise per weighted
+        component (:func:`~.fit_quality.noise_variance`) times their informative components; 0 noise-free.
+        Also keeps that noise per component in ``_floor_unit`` (the significance test of step 5)."""
+        self._floor_unit = noise_variance(self)
+        n = sum(info[3] for row, info in zip(self._rows, self._row_info) if row[0] == "u")
+        return self._floor_unit * n
+
     def _bounds(self, k: int, ceil: float):
         nb = self._base.size if self._with_base else 0
         diag = self._base.diagonal[:nb] if nb else np.zeros(0, bool)
@@ -242,8 +256,10 @@ class SeriesPaddingEstimator(PaddingEstimator):
         (the scan from a padding fitted to forces too can be flat: its moduli go stiff to match the probe),
         when that passes the gate on the displacements."""
         self._extra_iterations = 0
-        scan = self._scan(theta, SCAN_GATE * loss_pad)
-        starts = [scan[0][2]] if scan and scan[0][0] <= SCAN_GATE * loss_pad else []
+        floor = self._floor
+        gate = floor + SCAN_GATE * (loss_pad - floor)
+        scan = self._scan(theta, gate)
+        starts = [scan[0][2]] if scan and scan[0][0] <= gate else []
         if any(r[0] == "f" for r in self._rows):
             rows, info, offset = self._rows, self._row_info, self._offset
             keep = [i for i, r in enumerate(rows) if r[0] == "u"]
@@ -251,12 +267,13 @@ class SeriesPaddingEstimator(PaddingEstimator):
             self._offset = sum(info[i][1] for i in keep)
             try:
                 th_u, loss_u, it, _ = self._fit_padding()
-                scan_u = self._scan(th_u, SCAN_GATE * loss_u)
-                if scan_u and scan_u[0][0] <= SCAN_GATE * loss_u:
+                gate_u = floor + SCAN_GATE * (loss_u - floor)
+                scan_u = self._scan(th_u, gate_u)
+                if scan_u and scan_u[0][0] <= gate_u:
                     lower, upper = self._bounds(self._k(), SERIES_CEIL)
                     xu, it_u, _ = geodesic_gauss_newton(self._evaluate, scan_u[0][2], lower, upper, RTOL,
                                                         self.max_iter, self._offset, ATOL,
-                                                        geodesic_below=SELECT * loss_u)
+                                                        geodesic_below=floor + SELECT * (loss_u - floor))
                     starts.append(xu)
                     it += it_u
                 self._extra_iterations = it
@@ -271,10 +288,13 @@ class SeriesPaddingEstimator(PaddingEstimator):
         basis = self._prepare()
         k = self._k()
         theta, loss_pad, iterations, converged = self._fit_padding()
+        self._floor = self._noise_floor()
         starts, gate_closed = self._series_starts(theta, loss_pad) if self.base else ([], True)
         x, loss, selected = theta, loss_pad, "padding"
+        loss_s = None
         if starts:
-            target = SELECT * loss_pad
+            floor = self._floor
+            target = floor + SELECT * (loss_pad - floor)
             self._with_base, self._last = True, None
             start = min(starts, key=self._loss)
             lower, upper = self._bounds(k, SERIES_CEIL)
@@ -284,13 +304,14 @@ class SeriesPaddingEstimator(PaddingEstimator):
                 geodesic_below=target)
             iterations += it + self._extra_iterations
             loss_s = self._loss(xs)
-            if loss_s <= target:
+            if loss_s <= target and loss_pad - loss_s >= MIN_GAIN * self._base.size * self._floor_unit:
                 x, loss, selected, converged = xs, loss_s, "series", ok
         self._with_base, self._last = selected == "series", None
         self.x, self.selected = x, selected
         weights = self._E * x[:k]
         meta = {"estimator": "padding", "selected": selected, "n_observations": self.n_observations,
                 "iterations": iterations, "converged": converged, "loss": loss, "loss_padding": loss_pad,
+                "loss_series": loss_s, "noise_floor": self._floor,
                 "scan_gate_closed": gate_closed,
                 "weights_Pa": {label_key(lb): float(w) for lb, w in zip(basis.labels, weights)},
                 "force_rows": sum(1 for r in self._rows if r[0] == "f"), "rank_deficient_nodes": []}
