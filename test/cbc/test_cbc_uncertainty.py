@@ -139,8 +139,8 @@ def test_spread_vanishes_where_prescribed_and_grows_with_noise(column_fit):
         e, c = fitted(sc, probes, snr)
         sv = RoiSolver(roi, c)
         spreads.append(np.linalg.norm(PredictiveStd.of(sv, e.basis, c).std(sv.solve(nodes=[site], values=1e-3 * np.array(
-            [[0.0, 0.0, -1.0]])), held=[site]), axis=1).mean())
-    assert spreads[1] > 2 * spreads[0]
+            [[0.0, 0.0, -1.0]])), held=[site]), axis=1).mean() / c.meta["uncertainty"]["inflation"])
+    assert spreads[1] > 2 * spreads[0]          # the noise's part (the model-error factor taken out) grows with it
 
 
 def test_spread_is_the_same_in_any_pose():
