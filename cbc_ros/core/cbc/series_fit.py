@@ -53,6 +53,7 @@ SELECT = 0.3         # keep the base only if its loss above the noise floor is a
 MIN_GAIN = 4.0       # ... and it lowers the loss by at least this many times the noise per parameter of the base
 GIVE_UP = 5.0        # end the joint run when the gap to SELECT x the padding's loss exceeds this many last decreases
 RTOL, ATOL = 1e-5, 1e-10   # the joint run's stopping rule (relative; absolute, in units of the normalised loss)
+BASE_PRIOR = True    # the joint fit's weak prior on the base (:meth:`SeriesPaddingEstimator._anchored`)
 BASE_BOUND = 40.0    # |log| of the base's diagonal factors
 SERIES_CEIL = 1e2    # largest modulus with the base, in units of the ROI's mean E: a base makes bone-stiff paddings
                      # unnecessary, and the padding's ceiling (1e6) holds a local minimum with moduli at it
@@ -213,6 +214,26 @@ class SeriesPaddingEstimator(PaddingEstimator):
         n = sum(info[3] for row, info in zip(self._rows, self._row_info) if row[0] == "u")
         return self._floor_unit * n
 
+    def _anchored(self, anchor, k: int):
+        """The joint fit's residual with the base's weak prior (the fit-quality covariance's, +-1 per
+        log-parameter: :func:`~.uncertainty.prior_variances`) centred on its start: rows ``sqrt(s0) (x_b -
+        anchor_b)`` at the noise per weighted component s0, so that base directions the data do not determine
+        stay where the start put them (the padding's own rigid-mode stiffness) instead of wandering with the
+        noise; noise-free (s0 = 0) the residual itself."""
+        w = np.sqrt(self._floor_unit) if BASE_PRIOR else 0.0
+        if w == 0.0:
+            return self._evaluate
+        a = np.asarray(anchor[k:], float)
+        eye = w * np.eye(a.size)
+
+        def evaluate(x, jacobian: bool):
+            r, J = self._evaluate(x, jacobian)
+            r = np.concatenate([r, w * (x[k:] - a)])
+            if J is not None:
+                J = np.vstack([J, np.hstack([np.zeros((a.size, k)), eye])])
+            return r, J
+        return evaluate
+
     def _bounds(self, k: int, ceil: float):
         nb = self._base.size if self._with_base else 0
         diag = self._base.diagonal[:nb] if nb else np.zeros(0, bool)
@@ -299,7 +320,7 @@ class SeriesPaddingEstimator(PaddingEstimator):
             start = min(starts, key=self._loss)
             lower, upper = self._bounds(k, SERIES_CEIL)
             xs, it, ok = geodesic_gauss_newton(
-                self._evaluate, start, lower, upper, RTOL, self.max_iter, self._offset, ATOL,
+                self._anchored(start, k), start, lower, upper, RTOL, self.max_iter, self._offset, ATOL,
                 give_up=lambda i, f, fp: i >= 3 and f > target and f - target > GIVE_UP * (fp - f),
                 geodesic_below=target)
             iterations += it + self._extra_iterations
