@@ -14,7 +14,7 @@ from cbc_ros.core.cbc.series import SeriesBase, rigid_basis, series_matrix
 from cbc_ros.core.fem.materials import Material
 from cbc_ros.core.fem.mesh import box_mesh
 from cbc_ros.core.fem.submodel import cells_in_box
-from cbc_ros.core.scene.interactions import palpation_directions
+from cbc_ros.core.scene.interactions import add_noise, palpation_directions
 from cbc_ros.core.scene.model import Scene
 
 
@@ -225,6 +225,30 @@ def test_selection_compares_the_misfit_above_the_noise_floor(slender):
             noisy[node] = u[node]
             plain.update(noisy, [node], sigma=np.full(len(u), s))
     assert force_error(sc, truth, comp, sites) < 0.9 * force_error(sc, truth, plain.estimate(), sites)
+
+
+def test_the_base_prior_bounds_what_few_noisy_palpations_leave_open(slender, monkeypatch):
+    """A scanner's first few single-direction palpations (SNR 20) leave some of the base's directions open;
+    the joint fit's weak prior keeps them at the padding's rigid-mode stiffness, so the worst force answer
+    over such sequences is much better than the unanchored fit's."""
+    import cbc_ros.core.cbc.series_fit as series_fit
+    sc, probes, sites = slender
+    truth = RoiSolver(sc.roi, exact_compliance_matrix(sc))
+    dirs = palpation_directions(3, (3, 3))
+    worst = {}
+    for prior in (True, False):
+        monkeypatch.setattr(series_fit, "BASE_PRIOR", prior)
+        errors = []
+        for count in (5, 6, 8):
+            for seed in (0, 1):
+                rng, est = np.random.default_rng(seed), make_estimator("oe_padding", sc.roi)
+                for k in range(count):
+                    node = probes[k % 3]
+                    u = truth.solve(nodes=[node], values=1e-3 * dirs[k % len(dirs)][None, None, :])[0]
+                    est.update(add_noise(u, np.append(sc.roi.fixed, node), 20, rng), [node])
+                errors.append(force_error(sc, truth, est.estimate(), sites))
+        worst[prior] = max(errors)
+    assert worst[True] < 0.7 * worst[False]
 
 
 def test_jacobian_with_probe_force_rows_matches_finite_differences(slender):

@@ -13,7 +13,9 @@ once, and its force answers err by tens of percent.  :class:`SeriesPaddingEstima
    local response at the same global one only makes a compact body's fit worse);
 4. else fits moduli and base jointly from the best scan point (Gauss-Newton with geodesic acceleration once
    the base is worth keeping: :func:`~cbc_ros.core.linalg.gauss_newton.geodesic_gauss_newton`), giving up
-   early when the run cannot reach the selection threshold;
+   early when the run cannot reach the selection threshold; under noise the run carries the base's weak
+   prior centred on that start (:meth:`SeriesPaddingEstimator._anchored`), so that the base directions a
+   few palpations leave open stay at the padding's rigid-mode stiffness;
 5. keeps the base only if its loss above the noise floor is at most :data:`SELECT` times the padding's, and
    the base lowers the loss by at least :data:`MIN_GAIN` times the noise per parameter of the base (a
    significance test: fitting noise alone lowers it by about one noise per parameter).  The noise floor is
