@@ -191,6 +191,7 @@ def _leave_one_probe_out(est, x, prior, s0: float, calibrate: bool = True) -> li
     rows, infos, offset = est._rows, est._row_info, est._offset
     k = len(est._mats)
     lower, upper = est._bounds(k, est.ceiling())
+    fold_residual = est._anchored(x, k) if x.size > k else est._evaluate     # the fit's own prior on the base
     folds = []
     try:
         for probe in sorted({info[0] for info in infos}):
@@ -199,7 +200,7 @@ def _leave_one_probe_out(est, x, prior, s0: float, calibrate: bool = True) -> li
             if not keep or not held:
                 continue
             est._rows, est._offset, est._last = [rows[i] for i in keep], sum(infos[i][1] for i in keep), None
-            xp, _, _ = bounded_gauss_newton(est._evaluate, x.copy(), lower, upper, 1e-5, est.max_iter, est._offset)
+            xp, _, _ = bounded_gauss_newton(fold_residual, x.copy(), lower, upper, 1e-5, est.max_iter, est._offset)
             fold = {"n_keep": sum(infos[i][3] for i in keep)}
             if calibrate:
                 rk, Jk = est._evaluate(xp, True)
