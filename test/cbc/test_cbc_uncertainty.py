@@ -174,6 +174,19 @@ def test_inflation_matches_the_coverage_of_a_known_spread():
     assert inflation([]) == 1.0
 
 
+def test_uniform_noise_alone_is_not_read_as_model_error():
+    """Uniform noise puts only 1/sqrt(3) = 58 % of the components within one sigma: a coverage rule alone would
+    inflate; the errors' mean square says the noise explains them.  A model error on top still inflates."""
+    rng = np.random.default_rng(4)
+    sigma = 2.0
+    e = np.abs(rng.uniform(-np.sqrt(3.0) * sigma, np.sqrt(3.0) * sigma, 5000))
+    sp, sn = np.full_like(e, 0.1), np.full_like(e, sigma)
+    assert np.mean(e <= np.sqrt(sp ** 2 + sn ** 2)) < 0.6
+    assert inflation([{"calibration": (e, sp, sn)}]) == 1.0
+    biased = np.abs(e + 3.0 * rng.standard_normal(e.size))      # a model error 30 x the predicted spread
+    assert inflation([{"calibration": (biased, sp, sn)}]) > 10.0
+
+
 def test_suggest_ranks_and_the_force_never_hurts(column_fit):
     sc, probes, (est, comp) = column_fit
     out = suggest(est, comp, max_candidates=6)

@@ -109,15 +109,19 @@ def noise_variance(est) -> float:
 
 
 def inflation(folds: list) -> float:
-    """``gamma`` of :mod:`.uncertainty`: the smallest factor >= 1 on the folds' predicted spread for which
-    :data:`COVERAGE` of the held palpations' weighted components lie within one predicted standard
-    deviation, ``|e| <= sqrt(gamma^2 sigma_pred^2 + sigma_noise^2)``."""
+    """``gamma`` of :mod:`.uncertainty`: 1 when the held palpations' errors are no larger in mean square than
+    the predicted spread and the noise together, to within two standard errors of a Gaussian mean square
+    (``2 sqrt(2 / n)`` of it; the noise need not be Gaussian: uniform noise puts only 58 %
+    of the components within one sigma, and a quantile rule would read that as model error); else the
+    smallest factor >= 1 on the folds' predicted spread for which :data:`COVERAGE` of the weighted
+    components lie within one predicted standard deviation, ``|e| <= sqrt(gamma^2 sigma_pred^2 +
+    sigma_noise^2)``."""
     parts = [f["calibration"] for f in folds if f.get("calibration") is not None]
     if not parts:
         return 1.0
     e, sp, sn = (np.concatenate([p[i] for p in parts]) for i in range(3))
-    if e.size == 0:
-        return 1.0
+    if e.size == 0 or np.mean(e * e) <= np.mean(sp * sp + sn * sn) * (1.0 + 2.0 * np.sqrt(2.0 / e.size)):
+        return 1.0          # the noise and the predicted spread explain the errors' mean square: no model error
 
     def covered(g):
         return np.mean(e <= np.sqrt((g * sp) ** 2 + sn ** 2))
