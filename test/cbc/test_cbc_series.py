@@ -276,16 +276,16 @@ def probe_reaction(scene, truth, node, u):
 
 
 def test_the_probe_force_pins_the_soft_global_modes_when_displacements_are_noisy(slender):
-    """At SNR 20 the displacements leave the force answers weakly determined; a measured probe force
-    (SNR 20 too) brings the force error down."""
+    """At SNR 20 the displacements leave the force answers weakly determined; the probe's measured reaction
+    (a force sensor at SNR 200, its own noise) brings the force error down.  The displacements carry the
+    same noise with and without the force."""
     sc, probes, sites = slender
     truth = RoiSolver(sc.roi, exact_compliance_matrix(sc))
-    rng = np.random.default_rng(7)
     D = 1e-3 * palpation_directions(3, (3, 3))
     errs = {}
     for with_force in (False, True):
         est = make_estimator("oe_padding", sc.roi)
-        draws = np.random.default_rng(7)
+        draws, force_draws = np.random.default_rng(7), np.random.default_rng(8)
         for node in probes:
             for u in truth.solve(nodes=[node], values=D[:, None, :]):
                 s = np.linalg.norm(u, axis=1).max() / 20
@@ -294,11 +294,11 @@ def test_the_probe_force_pins_the_soft_global_modes_when_displacements_are_noisy
                 kw = {}
                 if with_force:
                     f = probe_reaction(sc, truth, node, u)
-                    sf = np.abs(f).max() / 20
-                    kw = {"force": f + sf * draws.standard_normal(f.shape), "sigma_f": sf}
+                    sf = np.abs(f).max() / 200
+                    kw = {"force": f + sf * force_draws.standard_normal(f.shape), "sigma_f": sf}
                 est.update(noisy, [node], sigma=np.full(len(u), s), **kw)
         errs[with_force] = force_error(sc, truth, est.estimate(), sites)
-    assert rng is not None and errs[True] < errs[False]
+    assert errs[True] < 0.7 * errs[False]
 
 
 def test_weak_force_answers_are_flagged_noise_free_where_clustered_probes_leave_them_open():
