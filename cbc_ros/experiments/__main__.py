@@ -71,6 +71,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--policy-draws", type=int, default=3,
                    help="uncertainty policy: noise draws at SNR 20")
     p.add_argument("--random-draws", type=int, default=3, help="uncertainty policy: site draws of the random policy")
+    p.add_argument("--directions", choices=("grid", "ring"), default="grid",
+                   help="forces: observed palpation directions, the paper's grid or a ring round the up "
+                        "axis and a push (writes forces_ring.*)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     p.add_argument("--nu", type=float, default=0.49, help="Poisson's ratio (all scenes)")
@@ -175,9 +178,12 @@ def run_forces(a, est) -> dict:
     for factory in forces_scenes(a):
         exp = factory()
         print(f"forces: {exp.name} ...", file=sys.stderr, flush=True)
-        results.append(forces.run(exp, names, a.snr, min(a.trials, 3), a.seed))
+        results.append(forces.run(exp, names, a.snr, min(a.trials, 3), a.seed, directions=a.directions))
     text = forces.markdown(results)
-    write_outputs(a.out, "forces", text, results, forces.plot)
+    if a.directions != "grid":
+        text = text.replace("three observed probes.", f"three observed probes, `--directions {a.directions}`.", 1)
+    write_outputs(a.out, "forces" if a.directions == "grid" else f"forces_{a.directions}", text, results,
+                  forces.plot)
     return results
 
 

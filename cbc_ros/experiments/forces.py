@@ -1,6 +1,8 @@
 """What the server serves, on every shipped scene: force queries at sites no observation touched.
 
-``python -m cbc_ros.experiments forces --out DIR`` writes ``forces.json/.md/.png``.  Per scene, the same
+``python -m cbc_ros.experiments forces --out DIR`` writes ``forces.json/.md/.png`` (with ``--directions ring``,
+``forces_ring.*``: the observed palpations go round the up axis and push, :func:`ring_directions`, instead of
+the paper's grid).  Per scene, the same
 protocol: six probe sites spread over the probe surface by farthest-point sampling (from the node nearest
 its centroid); palpations at the first three (3 directions in 2D, 9 in 3D, magnitude d0) are observed, noise-free
 and at SNR 20 (NOTES item 8, ``--trials`` draws), by displacements only and, for :data:`FORCE_ESTIMATORS`,
@@ -57,11 +59,29 @@ def interior_sites(roi) -> list:
     return out
 
 
-def truth(exp) -> dict:
-    """Observed palpations, held-out palpations and force queries with their full-model answers."""
+def ring_directions(up, dim: int, count: int = 8) -> np.ndarray:
+    """``count`` unit directions evenly round the plane normal to ``up`` (2D: the two along it), then the
+    push ``-up``: palpations that move the probe sideways as well as into the body (``--directions ring``)."""
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    if dim == 2:
+        a = np.array([up[1], -up[0]])
+        return np.stack([a, -a, -up])
+    a = np.cross(up, np.eye(3)[int(np.argmin(np.abs(up)))])
+    a /= np.linalg.norm(a)
+    b = np.cross(up, a)
+    t = 2.0 * np.pi * np.arange(count) / count
+    return np.vstack([np.cos(t)[:, None] * a + np.sin(t)[:, None] * b, -up[None]])
+
+
+def truth(exp, directions: str = "grid") -> dict:
+    """Observed palpations, held-out palpations and force queries with their full-model answers; directions
+    'grid' (the paper's grid, as Table I) or 'ring' (:func:`ring_directions`)."""
     roi, d = exp.roi, exp.dim
     sites = spread_sites(roi.mesh.points, exp.probe_surface, 6)
-    D = exp.d0 * palpation_directions(d, ia.OBS_DIRECTIONS[d])
+    if directions not in ("grid", "ring"):
+        raise ValueError(f"directions must be 'grid' or 'ring', got {directions!r}")
+    D = exp.d0 * (palpation_directions(d, ia.OBS_DIRECTIONS[d]) if directions == "grid" else
+                  ring_directions(roi.up, d))
     obs = [(n, D, *exp.palpate([n], D[:, None, :], reactions=True)) for n in sites[:3]]
     held = [(n, D, exp.palpate([n], D[:, None, :])) for n in sites[3:]]
     axes = np.eye(d)
@@ -91,10 +111,12 @@ def errors(exp, T, solver: RoiSolver) -> dict:
     return out
 
 
-def run(exp, estimators, snr: float = 20.0, trials: int = 3, seed: int = 0, with_force=FORCE_ESTIMATORS) -> dict:
+def run(exp, estimators, snr: float = 20.0, trials: int = 3, seed: int = 0, with_force=FORCE_ESTIMATORS,
+        directions: str = "grid") -> dict:
     """Rows per model: noise-free and SNR ``snr`` (mean over ``trials`` draws) errors; the estimators in
-    ``with_force`` also with force-sensed palpations (the probe's reaction, at the same SNR)."""
-    T = truth(exp)
+    ``with_force`` also with force-sensed palpations (the probe's reaction, at the same SNR); ``directions``
+    of :func:`truth`."""
+    T = truth(exp, directions)
     rows = {"exact C": {"noise-free": errors(exp, T, RoiSolver(exp.roi, exact_compliance_matrix(exp.scene)))}}
     for name, kw in exp.baselines.items():
         rows[name] = {"noise-free": errors(exp, T, RoiSolver(exp.roi, **kw))}

@@ -169,3 +169,16 @@ def test_coverage_full_layout_is_table1s_fit_and_partial_layouts_beat_the_baseli
     assert main(["coverage", "--scenes", "2D", "--trials", "1", "--estimators", DEFAULT, "--layouts",
                  "full,markers10", "--jobs", "1", "--out", str(tmp_path)]) == 0
     assert {p.name for p in tmp_path.iterdir()} >= {"coverage.json", "coverage.md", "coverage.png"}
+
+
+def test_ring_directions_go_round_the_up_axis_and_then_push():
+    from cbc_ros.experiments.forces import ring_directions
+    up = np.array([0.3, -0.2, 0.9])
+    D = ring_directions(up, 3, 8)
+    u = up / np.linalg.norm(up)
+    assert D.shape == (9, 3) and np.allclose(np.linalg.norm(D, axis=1), 1.0)
+    assert np.allclose(D[:8] @ u, 0.0, atol=1e-12) and np.allclose(D[8], -u)
+    cos = D[:8] @ D[:8].T
+    assert np.allclose(np.diag(cos, 1), np.cos(np.pi / 4)) and (cos - 2 * np.eye(8)).max() < 1 - 1e-9  # distinct
+    D2 = ring_directions([0.0, 2.0], 2)
+    assert np.allclose(D2, [[1.0, 0.0], [-1.0, 0.0], [0.0, -1.0]])
