@@ -92,3 +92,27 @@ def test_the_slender_scenes_are_as_documented(name):
         lo, hi = pts[roi.interface].min(axis=0), pts[roi.interface].max(axis=0)
         np.testing.assert_allclose((lo[:2], hi[:2]), ([0.02, 0.02], [0.04, 0.04]), atol=1e-12)
         assert np.isclose(pts[:, 2], z0).sum() > 2 * roi.interface.size, "most of the bottom face is free skin"
+
+
+@pytest.mark.parametrize("directions, count", [("grid", 5), ("ring", 27)])
+def test_a_degenerate_padding_fit_does_not_trap_the_base(directions, count):
+    """The shipped slender column, noise-free: the scanner's first five single-direction palpations, and the
+    three probes' ring palpations (``forces --directions ring``).  In both the padding fit puts most moduli
+    at the floor; a joint fit started only from it stops at a base that answers forces by orders of
+    magnitude wrong, so the padding was kept (21-22 % palpation, 56-62 % force error).  Started also from
+    the padding fit's own start, the default keeps a base that answers them to a few percent."""
+    from cbc_ros.core.cbc.roi import RoiSolver
+    from cbc_ros.core.scene.interactions import palpation_directions
+    from cbc_ros.experiments import forces
+    from cbc_ros.experiments.evaluation import fed
+    exp = scene("slender")
+    T = forces.truth(exp, directions)
+    obs = [(n, D, U) for n, D, U, _ in T["obs"]]
+    if directions == "grid":
+        dirs = palpation_directions(3, (3, 3))
+        obs = [(obs[k % 3][0], exp.d0 * dirs[k % 9][None], exp.palpate([obs[k % 3][0]], exp.d0 * dirs[k % 9][None, None]))
+               for k in range(count)]
+    comp = fed(exp, "oe_padding", obs).estimate()
+    err = forces.errors(exp, T, RoiSolver(exp.roi, comp))
+    assert comp.meta["selected"] == "series"
+    assert err["palpation_pct"] < 2.0 and err["skin_force_pct"] < 5.0 and err["interior_force_pct"] < 5.0

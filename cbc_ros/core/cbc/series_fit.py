@@ -283,6 +283,11 @@ class SeriesPaddingEstimator(PaddingEstimator):
         gate = floor + SCAN_GATE * (loss_pad - floor)
         scan = self._scan(theta, gate)
         starts = [scan[0][2]] if scan and scan[0][0] <= gate else []
+        if starts:                          # also from the padding fit's own start (the fitted padding can be
+            self._with_base, self._last = False, None       # degenerate: most moduli at the floor)
+            fresh = self._scan(self._start(self._k()), np.inf)
+            if fresh:
+                starts.append(fresh[0][2])
         if any(r[0] == "f" for r in self._rows):
             rows, info, offset = self._rows, self._row_info, self._offset
             keep = [i for i, r in enumerate(rows) if r[0] == "u"]
@@ -319,14 +324,18 @@ class SeriesPaddingEstimator(PaddingEstimator):
             floor = self._floor
             target = floor + SELECT * (loss_pad - floor)
             self._with_base, self._last = True, None
-            start = min(starts, key=self._loss)
             lower, upper = self._bounds(k, SERIES_CEIL)
-            xs, it, ok = geodesic_gauss_newton(
-                self._anchored(start, k), start, lower, upper, RTOL, self.max_iter, self._offset, ATOL,
-                give_up=lambda i, f, fp: i >= 3 and f > target and f - target > GIVE_UP * (fp - f),
-                geodesic_below=target)
-            iterations += it + self._extra_iterations
-            loss_s = self._loss(xs)
+            runs = []
+            for start in starts:
+                self._with_base, self._last = True, None
+                xs, it, ok = geodesic_gauss_newton(
+                    self._anchored(start, k), start, lower, upper, RTOL, self.max_iter, self._offset, ATOL,
+                    give_up=lambda i, f, fp: i >= 3 and f > target and f - target > GIVE_UP * (fp - f),
+                    geodesic_below=target)
+                iterations += it
+                runs.append((self._loss(xs), ok, xs))
+            loss_s, ok, xs = min(runs, key=lambda c: c[0])
+            iterations += self._extra_iterations
             if loss_s <= target and loss_pad - loss_s >= MIN_GAIN * self._base.size * self._floor_unit:
                 x, loss, selected, converged = xs, loss_s, "series", ok
         self._with_base, self._last = selected == "series", None
