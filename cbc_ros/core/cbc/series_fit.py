@@ -11,7 +11,10 @@ once, and its force answers err by tens of percent.  :class:`SeriesPaddingEstima
    (one residual each; the scan stops when the loss rises before any point passes the gate);
 3. keeps the padding when every scan point's loss exceeds :data:`SCAN_GATE` times the padding's (a stiffer
    local response at the same global one only makes a compact body's fit worse);
-4. else fits moduli and base jointly from the best scan point (Gauss-Newton with geodesic acceleration once
+4. else fits moduli and base jointly from the best scan point, and from the best point of the same scan
+   at the padding fit's own start (equal moduli: the fitted padding can be degenerate, most moduli at the
+   floor, and a joint fit from it alone can stop at a base orders of magnitude off), keeping the lower loss
+   (Gauss-Newton with geodesic acceleration once
    the base is worth keeping: :func:`~cbc_ros.core.linalg.gauss_newton.geodesic_gauss_newton`), giving up
    early when the run cannot reach the selection threshold; under noise the run carries the base's weak
    prior centred on that start (:meth:`SeriesPaddingEstimator._anchored`), so that the base directions a
