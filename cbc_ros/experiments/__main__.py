@@ -179,9 +179,7 @@ def run_forces(a, est) -> dict:
         exp = factory()
         print(f"forces: {exp.name} ...", file=sys.stderr, flush=True)
         results.append(forces.run(exp, names, a.snr, min(a.trials, 3), a.seed, directions=a.directions))
-    text = forces.markdown(results)
-    if a.directions != "grid":
-        text = text.replace("three observed probes.", f"three observed probes, `--directions {a.directions}`.", 1)
+    text = forces.markdown(results, a.directions)
     write_outputs(a.out, "forces" if a.directions == "grid" else f"forces_{a.directions}", text, results,
                   forces.plot)
     return results

@@ -137,11 +137,13 @@ def run(exp, estimators, snr: float = 20.0, trials: int = 3, seed: int = 0, with
     return {"scene": exp.name, "meta": meta, "rows": rows}
 
 
-def markdown(results: list) -> str:
-    """One table per scene: palpation / skin force / interior force, noise-free and at SNR 20."""
+def markdown(results: list, directions: str = "grid") -> str:
+    """One table per scene: palpation / skin force / interior force, noise-free and at SNR 20; ``directions``
+    those :func:`run` observed."""
+    option = "" if directions == "grid" else f" --directions {directions}"
     lines = ["# Force queries at unobserved sites, every shipped scene", "",
-             "`python -m cbc_ros.experiments forces --out DIR` (:mod:`cbc_ros.experiments.forces`): palpation "
-             "% of d0; force: mean nodal error / max of the true field, %; three observed probes.", ""]
+             f"`python -m cbc_ros.experiments forces{option} --out DIR` (:mod:`cbc_ros.experiments.forces`): "
+             "palpation % of d0; force: mean nodal error / max of the true field, %; three observed probes.", ""]
     for res in results:
         lines += [f"## {res['scene']}", "", "| model | palpation | skin force | interior force | SNR 20: palpation "
                   "| skin force | interior force |", "|---|---|---|---|---|---|---|"]

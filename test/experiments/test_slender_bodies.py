@@ -102,16 +102,14 @@ def test_a_degenerate_padding_fit_does_not_trap_the_base(directions, count):
     magnitude wrong, so the padding was kept (21-22 % palpation, 56-62 % force error).  Started also from
     the padding fit's own start, the default keeps a base that answers them to a few percent."""
     from cbc_ros.core.cbc.roi import RoiSolver
-    from cbc_ros.core.scene.interactions import palpation_directions
     from cbc_ros.experiments import forces
     from cbc_ros.experiments.evaluation import fed
+    from cbc_ros.experiments.uncertainty import grid_palpations
     exp = scene("slender")
     T = forces.truth(exp, directions)
     obs = [(n, D, U) for n, D, U, _ in T["obs"]]
-    if directions == "grid":
-        dirs = palpation_directions(3, (3, 3))
-        obs = [(obs[k % 3][0], exp.d0 * dirs[k % 9][None], exp.palpate([obs[k % 3][0]], exp.d0 * dirs[k % 9][None, None]))
-               for k in range(count)]
+    if directions == "grid":                    # the scanner's first palpations, one direction each
+        obs = [(n, exp.d0 * d[None], exp.palpate([n], exp.d0 * d[None, None])) for n, d in grid_palpations(exp, T, count)]
     comp = fed(exp, "oe_padding", obs).estimate()
     err = forces.errors(exp, T, RoiSolver(exp.roi, comp))
     assert comp.meta["selected"] == "series"

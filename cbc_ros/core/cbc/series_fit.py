@@ -211,13 +211,12 @@ class SeriesPaddingEstimator(PaddingEstimator):
         return float(r @ r) + self._offset
 
     # -- fitting -------------------------------------------------------------------------------------
-    def _noise_floor(self) -> float:
-        """The loss (normalised units) the displacement rows' noise alone leaves: the noise per weighted
-        component (:func:`~.fit_quality.noise_variance`) times their informative components; 0 noise-free.
-        Also keeps that noise per component in ``_floor_unit`` (the significance test of step 5)."""
-        self._floor_unit = noise_variance(self)
-        n = sum(info[3] for row, info in zip(self._rows, self._row_info) if row[0] == "u")
-        return self._floor_unit * n
+    def _noise_floor(self) -> tuple:
+        """``(s0, floor)``: the noise per weighted component (:func:`~.fit_quality.noise_variance`; the
+        significance test of step 5 and the base's prior weigh by it) and the loss (normalised units) the
+        displacement rows' noise alone leaves, s0 times their informative components; both 0 noise-free."""
+        s0 = noise_variance(self)
+        return s0, s0 * sum(info[3] for row, info in zip(self._rows, self._row_info) if row[0] == "u")
 
     def _anchored(self, anchor, k: int):
         """The joint fit's residual with the base's weak prior (the fit-quality covariance's, +-1 per
@@ -278,7 +277,8 @@ class SeriesPaddingEstimator(PaddingEstimator):
 
     def _series_starts(self, theta, loss_pad):
         """Starts of the joint fit and whether the gate closed: the best scan point when it passes the gate
-        (module docstring, step 3); with probe-force rows also the series fit of the displacements alone
+        (module docstring, step 3), and then the best point of the same scan at the padding fit's own start
+        (step 4); with probe-force rows also the series fit of the displacements alone
         (the scan from a padding fitted to forces too can be flat: its moduli go stiff to match the probe),
         when that passes the gate on the displacements."""
         self._extra_iterations = 0
@@ -319,7 +319,7 @@ class SeriesPaddingEstimator(PaddingEstimator):
         basis = self._prepare()
         k = self._k()
         theta, loss_pad, iterations, converged = self._fit_padding()
-        self._floor = self._noise_floor()
+        self._floor_unit, self._floor = self._noise_floor()
         starts, gate_closed = self._series_starts(theta, loss_pad) if self.base else ([], True)
         x, loss, selected = theta, loss_pad, "padding"
         loss_s = None
@@ -330,7 +330,6 @@ class SeriesPaddingEstimator(PaddingEstimator):
             lower, upper = self._bounds(k, SERIES_CEIL)
             runs = []
             for start in starts:
-                self._with_base, self._last = True, None
                 xs, it, ok = geodesic_gauss_newton(
                     self._anchored(start, k), start, lower, upper, RTOL, self.max_iter, self._offset, ATOL,
                     give_up=lambda i, f, fp: i >= 3 and f > target and f - target > GIVE_UP * (fp - f),
