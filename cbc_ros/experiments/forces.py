@@ -1,8 +1,8 @@
 """What the server serves, on every shipped scene: force queries at sites no observation touched.
 
 ``python -m cbc_ros.experiments forces --out DIR`` writes ``forces.json/.md/.png`` (with ``--directions ring``,
-``forces_ring.*``: the observed palpations go round the up axis and push, :func:`ring_directions`, instead of
-the paper's grid).  Per scene, the same
+``forces_ring.*``: the observed palpations go round the up axis and push instead of
+the paper's grid; :func:`~cbc_ros.core.scene.interactions.ring_directions`).  Per scene, the same
 protocol: six probe sites spread over the probe surface by farthest-point sampling (from the node nearest
 its centroid); palpations at the first three (3 directions in 2D, 9 in 3D, magnitude d0) are observed, noise-free
 and at SNR 20 (NOTES item 8, ``--trials`` draws), by displacements only and, for :data:`FORCE_ESTIMATORS`,
@@ -23,7 +23,7 @@ import numpy as np
 
 from cbc_ros.core.cbc.condensation import exact_compliance_matrix
 from cbc_ros.core.cbc.roi import RoiSolver, delta
-from cbc_ros.core.scene.interactions import palpation_directions
+from cbc_ros.core.scene.interactions import palpation_directions, ring_directions
 from . import probes as ia
 from .evaluation import fit, noise_rng
 
@@ -59,23 +59,9 @@ def interior_sites(roi) -> list:
     return out
 
 
-def ring_directions(up, dim: int, count: int = 8) -> np.ndarray:
-    """``count`` unit directions evenly round the plane normal to ``up`` (2D: the two along it), then the
-    push ``-up``: palpations that move the probe sideways as well as into the body (``--directions ring``)."""
-    up = np.asarray(up, float) / np.linalg.norm(up)
-    if dim == 2:
-        a = np.array([up[1], -up[0]])
-        return np.stack([a, -a, -up])
-    a = np.cross(up, np.eye(3)[int(np.argmin(np.abs(up)))])
-    a /= np.linalg.norm(a)
-    b = np.cross(up, a)
-    t = 2.0 * np.pi * np.arange(count) / count
-    return np.vstack([np.cos(t)[:, None] * a + np.sin(t)[:, None] * b, -up[None]])
-
-
 def truth(exp, directions: str = "grid") -> dict:
     """Observed palpations, held-out palpations and force queries with their full-model answers; directions
-    'grid' (the paper's grid, as Table I) or 'ring' (:func:`ring_directions`)."""
+    'grid' (the paper's grid, as Table I) or 'ring' (:func:`~cbc_ros.core.scene.interactions.ring_directions`)."""
     roi, d = exp.roi, exp.dim
     sites = spread_sites(roi.mesh.points, exp.probe_surface, 6)
     if directions not in ("grid", "ring"):

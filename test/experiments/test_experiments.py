@@ -172,7 +172,7 @@ def test_coverage_full_layout_is_table1s_fit_and_partial_layouts_beat_the_baseli
 
 
 def test_ring_directions_go_round_the_up_axis_and_then_push():
-    from cbc_ros.experiments.forces import ring_directions
+    from cbc_ros.core.scene.interactions import ring_directions
     up = np.array([0.3, -0.2, 0.9])
     D = ring_directions(up, 3, 8)
     u = up / np.linalg.norm(up)

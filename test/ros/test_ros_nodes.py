@@ -365,6 +365,24 @@ def test_the_scanner_scans_each_distinct_direction_once_and_says_how_many(capfd)
     assert "9 distinct directions (grid [3, 4]: 12, 3 repeated)" in capfd.readouterr().err
 
 
+def test_the_scanner_palpates_sideways_round_the_up_axis_with_the_ring(capfd):
+    """palpation_directions 'ring': eight directions normal to the ROI's up axis, evenly spaced, then the push
+    along -up, in turn; a value it does not know is refused by name."""
+    h = Harness()
+    try:
+        scanner = h.add(PhantomScanner, SMALL, palpation_directions="ring")
+        up = scanner.scene.roi.up
+        values = np.array([scanner.palpation(k)[1] for k in range(9)]) / scanner.d0
+        assert np.allclose(values[:8] @ up, 0.0, atol=1e-12) and np.allclose(values[8], -up)
+        assert np.allclose(np.linalg.norm(values, axis=1), 1.0)
+        assert np.allclose(np.sum(values[:7] * values[1:8], axis=1), np.cos(np.pi / 4))
+        with pytest.raises(ParameterError, match="palpation_directions"):
+            h.add(PhantomScanner, SMALL, palpation_directions="spiral")
+    finally:
+        h.close()
+    assert "9 distinct directions (a ring round the up axis and the push)" in capfd.readouterr().err
+
+
 def test_the_cores_warnings_are_logged_as_the_nodes_own(capfd):
     """Issue 24, item 13: a core warning (unused mesh nodes dropped) was a bare stderr line beside the node's log."""
     import logging

@@ -6,6 +6,10 @@ Palpation (paper III-B, NOTES item 6): unit directions ``(cos(pi i/M), sin(pi i/
 ``(sin t cos p, sin t sin p, cos t)`` with ``t = pi i/m``, ``p = pi j/n``, i = 1..m, j = 1..n (i-major), in
 3D.  A palpation of magnitude d0 prescribes ``d0 * direction`` at the probe node.  The 3D grid repeats the
 pole -z (``t = pi``) n times; :func:`distinct_directions` keeps each direction once (what the scanner scans).
+The ring (:func:`ring_directions`) instead moves the probe sideways, evenly round the ROI's up axis, then pushes
+it in along ``-up``: on a body whose ROI rests on a soft stalk or column, a sideways palpation's reaction is the
+bending one that a force sensor can resolve (every grid direction has a part along the axis, whose reaction
+dwarfs the bending one).
 
 Noise (NOTES item 8): every observed displacement component gets independent ``U(-a, a)`` noise with
 ``a = max_i |u_i| / SNR`` (largest nodal displacement magnitude of that observation); the probe's own
@@ -71,6 +75,20 @@ def distinct_directions(dim: int, grid, tol: float = 1e-9) -> np.ndarray:
         if not keep or np.linalg.norm(full[keep] - direction, axis=1).min() > tol:
             keep.append(k)
     return full[keep]
+
+
+def ring_directions(up, dim: int, count: int = 8) -> np.ndarray:
+    """``count`` unit directions evenly round the plane normal to ``up`` (2D: the two along it), then the
+    push ``-up`` (module docstring; the scanner's ``palpation_directions: ring``)."""
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    if dim == 2:
+        a = np.array([up[1], -up[0]])
+        return np.stack([a, -a, -up])
+    a = np.cross(up, np.eye(3)[int(np.argmin(np.abs(up)))])
+    a /= np.linalg.norm(a)
+    b = np.cross(up, a)
+    t = 2.0 * np.pi * np.arange(count) / count
+    return np.vstack([np.cos(t)[:, None] * a + np.sin(t)[:, None] * b, -up[None]])
 
 
 def add_noise(u: np.ndarray, known, snr: float, rng: np.random.Generator, mode: str = "max") -> np.ndarray:
