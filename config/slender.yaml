@@ -20,7 +20,8 @@
     snap_distance: 0.006
     # phantom_scanner: palpation at the centre of the ROI top, d0 = 0.3 % of 300 mm
     palpation_points: [0.02, 0.02, 0.30]
-    palpation_grid: [2, 2]
+    palpation_grid: [3, 3]               # its 7 distinct directions, then the ring's 8 it lacks:
+    palpation_directions: both           # sideways palpations pin the body's bending (docs/results.md)
     palpation_magnitude: 0.0009
     snr: 0.0
     seed: 0

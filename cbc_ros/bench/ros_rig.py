@@ -93,14 +93,15 @@ def load_scene(params_file: Path):
     from cbc_ros.core.scene.config import scene_from_config
     from cbc_ros.core.linalg.solve import LinearSolver, node_dofs
     from cbc_ros.ros.runtime.params import read_params_file, scene_config
-    from cbc_ros.ros.nodes.scanner_node import probe_nodes, scan_directions
+    from cbc_ros.core.scene.interactions import scan_directions
+    from cbc_ros.ros.nodes.scanner_node import probe_nodes
     p = read_params_file(params_file)
     scene = scene_from_config(scene_config(p))
     solver = LinearSolver(scene.K_full, node_dofs(scene.fixed, scene.dim), points=scene.full.points)
     fields = []
     for probe in probe_nodes(scene, p["palpation_points"]):
-        for direction in scan_directions(p.get("palpation_directions", "grid"), scene.roi,
-                                         p["palpation_grid"]):                   # as the scanner scans
+        for direction in scan_directions(p.get("palpation_directions", "grid"), scene.dim, p["palpation_grid"],
+                                         scene.roi.up):                           # as the scanner scans
             value = p["palpation_magnitude"] * direction
             u = solver.solve(extra_dofs=node_dofs([probe], scene.dim), extra_values=value)[0]
             fields.append((u.reshape(-1, scene.dim)[scene.sub.node_map], int(scene.sub.full_to_sub[probe])))

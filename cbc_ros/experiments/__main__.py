@@ -71,9 +71,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--policy-draws", type=int, default=3,
                    help="uncertainty policy: noise draws at SNR 20")
     p.add_argument("--random-draws", type=int, default=3, help="uncertainty policy: site draws of the random policy")
-    p.add_argument("--directions", choices=("grid", "ring"), default="grid",
-                   help="forces: observed palpation directions, the paper's grid or a ring round the up "
-                        "axis and a push (writes forces_ring.*)")
+    p.add_argument("--directions", choices=("grid", "ring", "both"), default="grid",
+                   help="forces: observed palpation directions, the paper's grid, a ring round the up "
+                        "axis and a push (writes forces_ring.*), or both (the grid's, then the ring's it lacks; "
+                        "forces_both.*)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     p.add_argument("--nu", type=float, default=0.49, help="Poisson's ratio (all scenes)")

@@ -2,7 +2,8 @@
 
 ``python -m cbc_ros.experiments forces --out DIR`` writes ``forces.json/.md/.png`` (with ``--directions ring``,
 ``forces_ring.*``: the observed palpations go round the up axis and push instead of
-the paper's grid; :func:`~cbc_ros.core.scene.interactions.ring_directions`).  Per scene, the same
+the paper's grid; with ``--directions both``, ``forces_both.*``: the grid's, then the ring's;
+:func:`~cbc_ros.core.scene.interactions.scan_directions`).  Per scene, the same
 protocol: six probe sites spread over the probe surface by farthest-point sampling (from the node nearest
 its centroid); palpations at the first three (3 directions in 2D, 9 in 3D, magnitude d0) are observed, noise-free
 and at SNR 20 (NOTES item 8, ``--trials`` draws), by displacements only and, for :data:`FORCE_ESTIMATORS`,
@@ -23,7 +24,7 @@ import numpy as np
 
 from cbc_ros.core.cbc.condensation import exact_compliance_matrix
 from cbc_ros.core.cbc.roi import RoiSolver, delta
-from cbc_ros.core.scene.interactions import palpation_directions, ring_directions
+from cbc_ros.core.scene.interactions import DIRECTION_KINDS, palpation_directions, scan_directions
 from . import probes as ia
 from .evaluation import fit, noise_rng
 
@@ -61,13 +62,14 @@ def interior_sites(roi) -> list:
 
 def truth(exp, directions: str = "grid") -> dict:
     """Observed palpations, held-out palpations and force queries with their full-model answers; directions
-    'grid' (the paper's grid, as Table I) or 'ring' (:func:`~cbc_ros.core.scene.interactions.ring_directions`)."""
+    'grid' (the paper's grid, as Table I), 'ring' or 'both' (:func:`~cbc_ros.core.scene.interactions.scan_directions`:
+    the grid's distinct directions, then the ring's it lacks)."""
     roi, d = exp.roi, exp.dim
     sites = spread_sites(roi.mesh.points, exp.probe_surface, 6)
-    if directions not in ("grid", "ring"):
-        raise ValueError(f"directions must be 'grid' or 'ring', got {directions!r}")
+    if directions not in DIRECTION_KINDS:
+        raise ValueError(f"directions must be one of {list(DIRECTION_KINDS)}, got {directions!r}")
     D = exp.d0 * (palpation_directions(d, ia.OBS_DIRECTIONS[d]) if directions == "grid" else
-                  ring_directions(roi.up, d))
+                  scan_directions(directions, d, ia.OBS_DIRECTIONS[d], roi.up))
     obs = [(n, D, *exp.palpate([n], D[:, None, :], reactions=True)) for n in sites[:3]]
     held = [(n, D, exp.palpate([n], D[:, None, :])) for n in sites[3:]]
     axes = np.eye(d)

@@ -20,6 +20,7 @@ from cbc_ros.core.cbc.output_error import OutputErrorEstimator
 from cbc_ros.core.cbc.roi import RoiSolver
 from cbc_ros.core.linalg.solve import LinearSolver, node_dofs
 from cbc_ros.core.scene.config import conventional_boundary
+from cbc_ros.core.scene.interactions import distinct_directions
 from cbc_ros.ros.client import GROUND_TRUTH, DeformationClient, QueryRejected, QueryTimeout, topics, wait
 from cbc_ros.ros.msgs.compliance_cloud import compliance_from_cloud, compliance_to_cloud
 from cbc_ros.ros.msgs.observation_cloud import observation_from_cloud
@@ -367,7 +368,7 @@ def test_the_scanner_scans_each_distinct_direction_once_and_says_how_many(capfd)
 
 def test_the_scanner_palpates_sideways_round_the_up_axis_with_the_ring(capfd):
     """palpation_directions 'ring': eight directions normal to the ROI's up axis, evenly spaced, then the push
-    along -up, in turn; a value it does not know is refused by name."""
+    along -up, in turn; 'both': the grid's, then the ring's it lacks; a value it does not know is refused by name."""
     h = Harness()
     try:
         scanner = h.add(PhantomScanner, SMALL, palpation_directions="ring")
@@ -376,6 +377,9 @@ def test_the_scanner_palpates_sideways_round_the_up_axis_with_the_ring(capfd):
         assert np.allclose(values[:8] @ up, 0.0, atol=1e-12) and np.allclose(values[8], -up)
         assert np.allclose(np.linalg.norm(values, axis=1), 1.0)
         assert np.allclose(np.sum(values[:7] * values[1:8], axis=1), np.cos(np.pi / 4))
+        both = h.add(PhantomScanner, SMALL, palpation_directions="both", palpation_grid=[2, 2])
+        assert np.allclose(both.directions[:3], distinct_directions(3, [2, 2]))      # the grid's, then the ring's
+        assert len(both.directions) == 3 + 9 - 3          # the grid's +y, -x and -z (= -up) are on the ring
         with pytest.raises(ParameterError, match="palpation_directions"):
             h.add(PhantomScanner, SMALL, palpation_directions="spiral")
     finally:

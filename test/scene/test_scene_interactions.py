@@ -45,6 +45,25 @@ def test_distinct_palpation_directions_drop_the_repeated_pole(grid, count):
 
 
 
+@pytest.mark.parametrize("up", [(0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (0.3, -0.2, 0.9)])
+def test_scan_protocols_are_distinct_unit_directions_and_both_joins_grid_and_ring(up):
+    from cbc_ros.core.scene.interactions import distinct_directions, ring_directions, scan_directions
+    up = np.asarray(up) / np.linalg.norm(up)
+    grid, ring = distinct_directions(3, [3, 3]), ring_directions(up, 3)
+    assert np.array_equal(scan_directions("grid", 3, [3, 3], up), grid)
+    assert np.array_equal(scan_directions("ring", 3, [3, 3], up), ring)
+    both = scan_directions("both", 3, [3, 3], up)
+    assert np.array_equal(both[:len(grid)], grid)                       # the grid's first, in its order
+    gaps = np.linalg.norm(both[:, None] - both[None], axis=2) + np.eye(len(both))
+    assert gaps.min() > 1e-9 and np.allclose(np.linalg.norm(both, axis=1), 1.0)
+    in_both = [np.linalg.norm(both - r, axis=1).min() < 1e-9 for r in ring]
+    assert all(in_both)                                                  # every ring direction, once
+    shared = sum(np.linalg.norm(grid - r, axis=1).min() < 1e-9 for r in ring)   # e.g. -up = the pole -z
+    assert len(both) == len(grid) + len(ring) - shared and (shared >= 1) == (abs(up[1]) > 0.99 or up[2] > 0.99)
+    with pytest.raises(ValueError, match="spiral"):
+        scan_directions("spiral", 3, [3, 3], up)
+
+
 def test_noise_is_bounded_by_max_displacement_over_snr_and_spares_known_nodes():
     rng = np.random.default_rng(1)
     u = rng.normal(size=(200, 3))

@@ -9,7 +9,8 @@ pole -z (``t = pi``) n times; :func:`distinct_directions` keeps each direction o
 The ring (:func:`ring_directions`) instead moves the probe sideways, evenly round the ROI's up axis, then pushes
 it in along ``-up``: on a body whose ROI rests on a soft stalk or column, a sideways palpation's reaction is the
 bending one that a force sensor can resolve (every grid direction has a part along the axis, whose reaction
-dwarfs the bending one).
+dwarfs the bending one).  :func:`scan_directions` names the protocols: the grid, the ring, or both (the
+grid's directions, then the ring's it lacks).
 
 Noise (NOTES item 8): every observed displacement component gets independent ``U(-a, a)`` noise with
 ``a = max_i |u_i| / SNR`` (largest nodal displacement magnitude of that observation); the probe's own
@@ -89,6 +90,25 @@ def ring_directions(up, dim: int, count: int = 8) -> np.ndarray:
     b = np.cross(up, a)
     t = 2.0 * np.pi * np.arange(count) / count
     return np.vstack([np.cos(t)[:, None] * a + np.sin(t)[:, None] * b, -up[None]])
+
+
+DIRECTION_KINDS = ("grid", "ring", "both")
+
+
+def scan_directions(kind: str, dim: int, grid, up) -> np.ndarray:
+    """The distinct unit directions a scan protocol palpates: ``grid`` (:func:`distinct_directions` of
+    ``grid``), ``ring`` (:func:`ring_directions` round ``up``) or ``both`` (the grid's, then the ring's that
+    the grid lacks); ValueError naming the kind otherwise."""
+    if kind not in DIRECTION_KINDS:
+        raise ValueError(f"palpation directions must be one of {list(DIRECTION_KINDS)}, got {kind!r}")
+    if kind == "ring":
+        return ring_directions(up, dim)
+    D = distinct_directions(dim, grid)
+    if kind == "both":
+        ring = ring_directions(up, dim)
+        new = [r for r in ring if np.linalg.norm(D - r, axis=1).min() > 1e-9]
+        D = np.vstack([D] + [np.asarray(new).reshape(-1, dim)])
+    return D
 
 
 def add_noise(u: np.ndarray, known, snr: float, rng: np.random.Generator, mode: str = "max") -> np.ndarray:

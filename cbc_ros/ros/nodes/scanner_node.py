@@ -34,7 +34,7 @@ from cbc_ros.core.linalg.solve import LinearSolver, SolveError, node_dofs
 from cbc_ros.core.observations.layout import tracker_layout
 from cbc_ros.core.scene.changes import scaled_exterior
 from cbc_ros.core.scene.config import scene_from_config
-from cbc_ros.core.scene.interactions import distinct_directions, ring_directions
+from cbc_ros.core.scene.interactions import DIRECTION_KINDS, distinct_directions, scan_directions
 from ..msgs.observation_cloud import observation_to_cloud
 from ..msgs.point_cloud import CloudError
 from ..msgs.queries import deformation_to_cloud, displacements_from_cloud, forces_from_cloud
@@ -52,9 +52,10 @@ PARAMS = [
          "nearest ROI node that is not held"),
     Spec("palpation_grid", [2, 2], "palpation directions: [M] in 2D, [m, n] in 3D (NOTES item 6); each distinct "
          "direction is scanned once (the 3D grid repeats the pole -z n times)"),
-    Spec("palpation_directions", "grid", "which palpation directions: 'grid' (palpation_grid's) or 'ring' (eight "
+    Spec("palpation_directions", "grid", "which palpation directions: 'grid' (palpation_grid's), 'ring' (eight "
          "sideways, evenly round the ROI's up axis, then the push along -up; with observe_force on a body whose ROI "
-         "rests on a soft stalk, the sideways reactions are the bending ones the force sensor resolves)"),
+         "rests on a soft stalk, the sideways reactions are the bending ones the force sensor resolves) or 'both' "
+         "(the grid's, then the ring's it lacks)"),
     Spec("palpation_magnitude", 4.8e-4, "probe displacement d0 (m)", 0.0, 1.0, read_only=False),
     Spec("snr", 0.0, "signal-to-noise ratio of uniform observation noise; 0: no noise", 0.0, 1e9, read_only=False),
     Spec("seed", 0, "noise seed", 0, 2**31 - 1),
@@ -72,19 +73,12 @@ PARAMS = [
 ]
 
 
-DIRECTIONS = ("grid", "ring")
-
-
-def scan_directions(kind: str, roi, grid) -> np.ndarray:
-    """The scanner's unit directions: the grid's distinct ones (its repeated pole once), or the ring round
-    ``roi.up`` and the push (:func:`~cbc_ros.core.scene.interactions.ring_directions`)."""
-    return distinct_directions(roi.dim, grid) if kind == "grid" else ring_directions(roi.up, roi.dim)
-
-
 def direction_source(p) -> str:
     """Where the directions come from, for the start-up line."""
     if p["palpation_directions"] == "ring":
         return "a ring round the up axis and the push"
+    if p["palpation_directions"] == "both":
+        return f"grid {list(p['palpation_grid'])}, then the ring round the up axis"
     n_grid, n = int(np.prod(p["palpation_grid"])), len(distinct_directions(len(p["palpation_grid"]) + 1,
                                                                           p["palpation_grid"]))
     return f"grid {list(p['palpation_grid'])}: {n_grid}, {n_grid - n} repeated"
@@ -121,8 +115,8 @@ class PhantomScanner(Node):
         self._row[self.layout.node[on]] = on
         fixed_rows = self._row[scene.roi.fixed]
         self._fixed_rows = fixed_rows[fixed_rows >= 0]                    # fixed nodes: known exactly
-        self.directions = scan_directions(choice(p, "palpation_directions", DIRECTIONS), scene.roi,
-                                          p["palpation_grid"])
+        self.directions = scan_directions(choice(p, "palpation_directions", DIRECTION_KINDS), d,
+                                          p["palpation_grid"], scene.roi.up)
         self.d0, self.snr, self.snap = p["palpation_magnitude"], p["snr"], p["snap_distance"]
         self.observe_force = p["observe_force"]
         follow(self, {"palpation_magnitude": "d0", "snr": "snr", "snap_distance": "snap",
