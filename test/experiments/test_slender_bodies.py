@@ -114,3 +114,34 @@ def test_a_degenerate_padding_fit_does_not_trap_the_base(directions, count):
     err = forces.errors(exp, T, RoiSolver(exp.roi, comp))
     assert comp.meta["selected"] == "series"
     assert err["palpation_pct"] < 2.0 and err["skin_force_pct"] < 5.0 and err["interior_force_pct"] < 5.0
+
+
+def test_sideways_palpations_let_the_force_sensor_pin_the_stalks_bending():
+    """Issue 20: the block on a stalk, three probes, force-sensed at SNR 20 (four draws).  The grid's
+    directions all push along the stalk, whose axial reaction buries the bending one under the sensor's
+    noise; the grid and the ring's sideways directions (``both``, the shipped stalk.yaml's) give the sensor
+    the bending reactions: the force answers at unobserved sites err <= 5 % on average (the issue's target)
+    and several times less than with the grid alone (measured over ten draws: 1.3 against 10.1 %).  From
+    displacements alone the same palpations answer within 10 % (six draws; ten: 5.7 %, the grid's 11.2 %)."""
+    from cbc_ros.core.cbc.roi import RoiSolver
+    from cbc_ros.experiments import forces
+    from cbc_ros.experiments.evaluation import fed, noise_rng
+    exp = scene("stalk")
+    mean = {}
+    for directions in ("grid", "both"):
+        T = forces.truth(exp, directions)
+        errs = []
+        for t in range(4):
+            comp = fed(exp, "oe_padding", T["obs"], 20.0, noise_rng(0, exp.name, t)).estimate()
+            e = forces.errors(exp, T, RoiSolver(exp.roi, comp))
+            errs.append([e["palpation_pct"], e["skin_force_pct"], e["interior_force_pct"]])
+        mean[directions] = np.mean(errs, axis=0)
+    pal, skin, interior = mean["both"]
+    assert pal < 2.0 and skin < 5.0 and interior < 5.0, mean
+    assert skin < 0.3 * mean["grid"][1] and interior < 0.3 * mean["grid"][2], mean
+    plain = [o[:3] for o in T["obs"]]                  # displacements alone, the same palpations (both)
+    errs = [forces.errors(exp, T, RoiSolver(exp.roi, fed(exp, "oe_padding", plain, 20.0,
+                                                         noise_rng(0, exp.name, t)).estimate()))
+            for t in range(6)]
+    assert np.mean([e["palpation_pct"] for e in errs]) < 3.0                     # the issue's targets
+    assert max(np.mean([e[k] for e in errs]) for k in ("skin_force_pct", "interior_force_pct")) < 10.0, errs
