@@ -10,7 +10,8 @@ once, and its force answers err by tens of percent.  :class:`SeriesPaddingEstima
    C_pad R``, which keeps the padding's rigid-mode stiffness and makes the local response s times stiffer
    (one residual each; the scan stops when the loss rises before any point passes the gate);
 3. keeps the padding when every scan point's loss exceeds :data:`SCAN_GATE` times the padding's (a stiffer
-   local response at the same global one only makes a compact body's fit worse);
+   local response at the same global one only makes a compact body's fit worse: on the 3D phantom and the
+   pelvis the first scan point's loss is 1.56-4.2 times the padding's);
 4. else fits moduli and base jointly from the best scan point, and from the best point of the same scan
    at the padding fit's own start (equal moduli: the fitted padding can be degenerate, most moduli at the
    floor, and a joint fit from it alone can stop at a base orders of magnitude off), keeping the lower loss
@@ -53,7 +54,9 @@ from .series import SeriesBase, compliance_map, rigid_basis, series_matrix
 log = logging.getLogger(__name__)
 
 SCAN = (1.5, 3.0, 10.0, 30.0, 100.0)   # local stiffening factors tried at the padding's rigid-mode stiffness
-SCAN_GATE = 1.02     # keep the padding when every scan point's loss is above this times the padding's
+SCAN_GATE = 1.2      # keep the padding when every scan point's loss is above this times the padding's: the compact
+                     # 3D scenes' first scan point is 1.56-4.2x their padding's loss, and a 2D phantom's 1.045x where
+                     # the joint fit then lowers the loss 60x (test_cbc_series: the gate opens where the base helps)
 SELECT = 0.3         # keep the base only if its loss above the noise floor is at most this times the padding's
 MIN_GAIN = 4.0       # ... and it lowers the loss by at least this many times the noise per parameter of the base
 GIVE_UP = 5.0        # end the joint run when the gap to SELECT x the padding's loss exceeds this many last decreases
