@@ -5,13 +5,21 @@ suggested policy chose).  The padding fit puts most moduli at the floor, and the
 1.045 times the padding's: a gate at 1.02 kept the padding (2 % palpation, 10-13 % force error) although
 the joint fit from that point lowers the loss 60-fold, and with one palpation fewer or more the base was
 kept (0.2-0.5 %, 0.5-1.6 %).  The compact 3D scenes' first scan point is 1.56-4.2x their padding's loss, so
-the gate (now 1.2) stays closed there (tests in test/cbc/test_cbc_series.py).
+the gate (now 1.2) stays closed there (tests in test/cbc/test_cbc_series.py).  Where the observed points
+leave no component to measure the noise on (the pelvis seen at its surface under noise), both losses hold
+the noise, the first scan point is only 1.1x the padding's, and the gate stays at 1.02 (SCAN_GATE_BLIND): a
+joint fit there would be refused and only double the fit's time.
 """
 import numpy as np
 
 from cbc_ros.core.cbc import series_fit
 from cbc_ros.core.cbc.roi import RoiSolver
+from cbc_ros.core.cbc.fit_quality import noise_components
+from cbc_ros.core.cbc.registry import make_estimator
+from cbc_ros.core.observations.layout import tracker_layout
+from cbc_ros.core.scene.interactions import add_noise
 from cbc_ros.experiments import forces, scenes
+from cbc_ros.experiments.evaluation import observations
 from cbc_ros.experiments.uncertainty import Sequence
 
 PICKS = [(32, (0.5, np.sqrt(3) / 2)), (32, (-1.0, 0.0)), (35, (-0.5, np.sqrt(3) / 2))]
@@ -42,3 +50,18 @@ def _padding(seq):
     est = seq.fed(0)
     est.base = False
     return est.estimate()
+
+
+def test_the_gate_stays_tight_where_the_noise_floor_cannot_be_measured():
+    exp = scenes.pelvis()
+    est = make_estimator("oe_padding", exp.roi)
+    rng = np.random.default_rng(3)
+    for node, _, U in observations(exp):
+        lay = tracker_layout(exp.roi, "surface", [node])
+        for u in U:
+            est.update(add_noise(lay.W @ u, np.flatnonzero(lay.node == node), 20.0, rng), [node], lay)
+    meta = est.estimate().meta
+    assert noise_components(est) == 0 and meta["noise_floor"] == 0.0
+    assert meta["scan_gate_closed"] and meta["selected"] == "padding"
+    first = min(c[0] for c in est._scan(est._fit_padding()[0], np.inf)) / meta["loss_padding"]
+    assert series_fit.SCAN_GATE_BLIND < first < series_fit.SCAN_GATE      # the tight gate is what closes it

@@ -96,15 +96,21 @@ def fit_quality(est, comp, lopo: bool = True) -> dict:
     return out
 
 
+def noise_components(est) -> float:
+    """How many weighted components of the displacement rows lie outside the range of the ROI's responses to
+    interface loads (what :func:`noise_variance` measures the noise on); 0 when the observed points are too
+    few to leave any (a sparse partial layout: the noise is then not measurable)."""
+    return float(sum(info[3] - row[4].size for row, info in zip(est._rows, est._row_info) if row[0] == "u"))
+
+
 def noise_variance(est) -> float:
     """The observations' noise per weighted component (units of the normalised loss) from what no compliance
     can explain: the displacement rows' constant part (the observed field outside the range of the ROI's
-    responses to interface loads) over its components.  A full-field observation of a linear body leaves
-    only noise there; a noise-free one leaves nothing, so that a misfit counts as model error."""
-    const = dims = 0.0
-    for row, info in zip(est._rows, est._row_info):
-        if row[0] == "u":
-            const, dims = const + info[1], dims + info[3] - row[4].size
+    responses to interface loads) over its components (:func:`noise_components`).  A full-field observation
+    of a linear body leaves only noise there; a noise-free one leaves nothing, so that a misfit counts as
+    model error."""
+    const = sum(info[1] for row, info in zip(est._rows, est._row_info) if row[0] == "u")
+    dims = noise_components(est)
     return max(const, 0.0) / dims if dims > 0 else 0.0
 
 

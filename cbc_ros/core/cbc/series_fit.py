@@ -11,7 +11,9 @@ once, and its force answers err by tens of percent.  :class:`SeriesPaddingEstima
    (one residual each; the scan stops when the loss rises before any point passes the gate);
 3. keeps the padding when every scan point's loss exceeds :data:`SCAN_GATE` times the padding's (a stiffer
    local response at the same global one only makes a compact body's fit worse: on the 3D phantom and the
-   pelvis the first scan point's loss is 1.56-4.2 times the padding's);
+   pelvis the first scan point's loss is 1.56-4.2 times the padding's), or :data:`SCAN_GATE_BLIND` times it
+   where the observations leave no component to measure the noise floor on
+   (:func:`~.fit_quality.noise_components` is 0);
 4. else fits moduli and base jointly from the best scan point, and from the best point of the same scan
    at the padding fit's own start (equal moduli: the fitted padding can be degenerate, most moduli at the
    floor, and a joint fit from it alone can stop at a base orders of magnitude off), keeping the lower loss
@@ -45,7 +47,7 @@ from ..linalg.gauss_newton import bounded_gauss_newton, geodesic_gauss_newton
 from ..linalg.solve import SolveError
 from ..scene.surface import interface_surface
 from .compliance import CoupledCompliance
-from .fit_quality import fit_quality, noise_variance
+from .fit_quality import fit_quality, noise_components, noise_variance
 from .padding import label_key
 from .padding_fit import _CEIL, _FLOOR, _RTOL, PaddingEstimator
 from .probe_force import DEFAULT_FORCE_WEIGHT, force_factor, force_sums
@@ -56,7 +58,10 @@ log = logging.getLogger(__name__)
 SCAN = (1.5, 3.0, 10.0, 30.0, 100.0)   # local stiffening factors tried at the padding's rigid-mode stiffness
 SCAN_GATE = 1.2      # keep the padding when every scan point's loss is above this times the padding's: the compact
                      # 3D scenes' first scan point is 1.56-4.2x their padding's loss, and a 2D phantom's 1.045x where
-                     # the joint fit then lowers the loss 60x (test_cbc_series: the gate opens where the base helps)
+                     # the joint fit then lowers the loss 60x (test_series_gate: the gate opens where the base helps)
+SCAN_GATE_BLIND = 1.02   # the gate where no component measures the noise floor (a sparse partial layout): both
+                     # losses then hold the noise, their ratio is pulled towards 1 (the pelvis seen at its surface or
+                     # 30 markers at SNR 20: 1.03-1.14x), and a looser gate would only spend a joint fit that is refused
 SELECT = 0.3         # keep the base only if its loss above the noise floor is at most this times the padding's
 MIN_GAIN = 4.0       # ... and it lowers the loss by at least this many times the noise per parameter of the base
 GIVE_UP = 5.0        # end the joint run when the gap to SELECT x the padding's loss exceeds this many last decreases
@@ -286,7 +291,8 @@ class SeriesPaddingEstimator(PaddingEstimator):
         when that passes the gate on the displacements."""
         self._extra_iterations = 0
         floor = self._floor
-        gate = floor + SCAN_GATE * (loss_pad - floor)
+        factor = SCAN_GATE if noise_components(self) > 0 else SCAN_GATE_BLIND
+        gate = floor + factor * (loss_pad - floor)
         scan = self._scan(theta, gate)
         starts = [scan[0][2]] if scan and scan[0][0] <= gate else []
         if starts:                          # also from the padding fit's own start (the fitted padding can be
@@ -301,7 +307,7 @@ class SeriesPaddingEstimator(PaddingEstimator):
             self._offset = sum(info[i][1] for i in keep)
             try:
                 th_u, loss_u, it, _ = self._fit_padding()
-                gate_u = floor + SCAN_GATE * (loss_u - floor)
+                gate_u = floor + factor * (loss_u - floor)
                 scan_u = self._scan(th_u, gate_u)
                 if scan_u and scan_u[0][0] <= gate_u:
                     lower, upper = self._bounds(self._k(), SERIES_CEIL)
