@@ -35,6 +35,7 @@ def test_the_gate_opens_where_the_joint_fit_lowers_the_loss_many_fold():
     est = seq.fed(0)
     comp = est.estimate()
     meta = comp.meta
+    assert noise_components(est) > 0                           # full fields: the floor is measurable (0 here)
     assert not meta["scan_gate_closed"] and meta["selected"] == "series"
     assert meta["loss_series"] < 0.05 * meta["loss_padding"]
     scan = est._scan(est._fit_padding()[0], np.inf)              # the gate's margin on this case
