@@ -24,7 +24,7 @@ import numpy as np
 
 from cbc_ros.core.cbc.condensation import exact_compliance_matrix
 from cbc_ros.core.cbc.roi import RoiSolver, delta
-from cbc_ros.core.scene.interactions import DIRECTION_KINDS, palpation_directions, scan_directions
+from cbc_ros.core.scene.interactions import palpation_directions, scan_directions
 from . import probes as ia
 from .evaluation import fit, noise_rng
 
@@ -63,11 +63,9 @@ def interior_sites(roi) -> list:
 def truth(exp, directions: str = "grid") -> dict:
     """Observed palpations, held-out palpations and force queries with their full-model answers; directions
     'grid' (the paper's grid, as Table I), 'ring' or 'both' (:func:`~cbc_ros.core.scene.interactions.scan_directions`:
-    the grid's distinct directions, then the ring's it lacks)."""
+    the grid's distinct directions, then the ring's it lacks; it refuses any other kind by name)."""
     roi, d = exp.roi, exp.dim
     sites = spread_sites(roi.mesh.points, exp.probe_surface, 6)
-    if directions not in DIRECTION_KINDS:
-        raise ValueError(f"directions must be one of {list(DIRECTION_KINDS)}, got {directions!r}")
     D = exp.d0 * (palpation_directions(d, ia.OBS_DIRECTIONS[d]) if directions == "grid" else
                   scan_directions(directions, d, ia.OBS_DIRECTIONS[d], roi.up))
     obs = [(n, D, *exp.palpate([n], D[:, None, :], reactions=True)) for n in sites[:3]]

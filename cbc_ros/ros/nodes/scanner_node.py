@@ -34,7 +34,7 @@ from cbc_ros.core.linalg.solve import LinearSolver, SolveError, node_dofs
 from cbc_ros.core.observations.layout import tracker_layout
 from cbc_ros.core.scene.changes import scaled_exterior
 from cbc_ros.core.scene.config import scene_from_config
-from cbc_ros.core.scene.interactions import DIRECTION_KINDS, distinct_directions, scan_directions
+from cbc_ros.core.scene.interactions import DIRECTION_KINDS, scan_directions
 from ..msgs.observation_cloud import observation_to_cloud
 from ..msgs.point_cloud import CloudError
 from ..msgs.queries import deformation_to_cloud, displacements_from_cloud, forces_from_cloud
@@ -73,14 +73,13 @@ PARAMS = [
 ]
 
 
-def direction_source(p) -> str:
-    """Where the directions come from, for the start-up line."""
+def direction_source(p, n: int) -> str:
+    """Where the ``n`` scanned directions come from, for the start-up line."""
     if p["palpation_directions"] == "ring":
         return "a ring round the up axis and the push"
     if p["palpation_directions"] == "both":
         return f"grid {list(p['palpation_grid'])}, then the ring round the up axis"
-    n_grid, n = int(np.prod(p["palpation_grid"])), len(distinct_directions(len(p["palpation_grid"]) + 1,
-                                                                          p["palpation_grid"]))
+    n_grid = int(np.prod(p["palpation_grid"]))
     return f"grid {list(p['palpation_grid'])}: {n_grid}, {n_grid - n} repeated"
 
 
@@ -137,7 +136,7 @@ class PhantomScanner(Node):
             self.create_subscription(PointCloud2, f"ground_truth/{kind}", self.meter.wrap(kind, callback), RELIABLE)
         diagnostics.attach(self, p["diagnostics_period"], diagnostics.scanner_status)
         self.get_logger().info(f"full model of {scene.full.n_nodes} nodes; {len(self.probes)} probe node(s), "
-                               f"{len(self.directions)} distinct directions ({direction_source(p)}); observing "
+                               f"{len(self.directions)} distinct directions ({direction_source(p, len(self.directions))}); observing "
                                f"{p['observe']} "
                                f"({self.layout.k} points, {int(np.sum(self.layout.node < 0))} off-node)")
 
