@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from cbc_ros.core.cbc.condensation import exact_compliance_matrix
-from cbc_ros.core.cbc.fit_quality import COVERAGE, inflation
+from cbc_ros.core.cbc.fit_quality import COVERAGE, inflation, palpation_model
 from cbc_ros.core.cbc.padding import label_key
 from cbc_ros.core.cbc.registry import make_estimator
 from cbc_ros.core.cbc.roi import RoiSolver
 from cbc_ros.core.cbc.series import rigid_basis, series_compliance, series_matrix
 from cbc_ros.core.cbc.suggest import suggest
-from cbc_ros.core.cbc.uncertainty import PredictiveStd, SeriesSensitivity
+from cbc_ros.core.cbc.uncertainty import PredictiveStd, SeriesSensitivity, interface_rms
 from cbc_ros.core.scene.interactions import add_noise, palpation_directions
 from test_cbc_series import column, top_skin
 
@@ -185,6 +185,49 @@ def test_uniform_noise_alone_is_not_read_as_model_error():
     assert inflation([{"calibration": (e, sp, sn)}]) == 1.0
     biased = np.abs(e + 3.0 * rng.standard_normal(e.size))      # a model error 30 x the predicted spread
     assert inflation([{"calibration": (biased, sp, sn)}]) > 10.0
+
+
+def test_palpation_model_recovers_known_variance_components():
+    """Errors drawn with variance a sp^2 + b m^2 + sn^2 (sp and m varying independently): the maximum
+    likelihood split gives a and b back; errors the spread alone explains give b near 0."""
+    rng = np.random.default_rng(5)
+    n = 40000
+    sp, m, sn = rng.uniform(0.2, 2.0, n), rng.uniform(0.1, 3.0, n), np.full(n, 0.3)
+    e = np.abs(np.sqrt(4.0 * sp ** 2 + 0.09 * m ** 2 + sn ** 2) * rng.standard_normal(n))
+    a, b = palpation_model([{"calibration": (e, sp, sn, m)}])
+    assert a == pytest.approx(4.0, rel=0.08) and b == pytest.approx(0.09, rel=0.08)
+    e1 = np.abs(np.sqrt(2.0 * sp ** 2 + sn ** 2) * rng.standard_normal(n))
+    a1, b1 = palpation_model([{"calibration": (e1, sp, sn, m)}])
+    assert a1 == pytest.approx(2.0, rel=0.08) and b1 * np.mean(m ** 2) < 0.02 * a1 * np.mean(sp ** 2)
+    assert palpation_model([]) == (1.0, 0.0)
+
+
+def test_palpation_terms_widen_palpations_only(column_fit):
+    """With palpation terms (s_a, b) a palpation's sigma is sqrt((s_a sigma)^2 + (b m)^2) off the held node and 0
+    on it (m its interface RMS motion); a force answer's sigma is the covariance's alone; bad terms are refused."""
+    sc, probes, (est, comp) = column_fit
+    roi = sc.roi
+    solver = RoiSolver(roi, comp)
+    plain = PredictiveStd.of(solver, est.basis, comp)
+    assert plain.palpation is None                       # this fit's folds found no model error
+    pred = PredictiveStd(solver, plain.sens, np.asarray(comp.meta["uncertainty"]["covariance"]), plain.P, (0.5, 0.03))
+    site = top_skin(roi, [(0.5, 0.5)])[0]
+    u = solver.solve(nodes=[site], values=1e-3 * np.array([[[0.0, 0.0, -1.0]], [[0.3, 0.0, -1.0]]]))
+    s0, s = plain.std(u, held=[site]), pred.std(u, held=[site])
+    m = 0.03 * interface_rms(u, roi)
+    assert m.min() > 0
+    live = np.ones(s.shape, bool)
+    live[:, np.append(roi.fixed, site)] = False
+    want = np.sqrt((0.5 * s0) ** 2 + m[:, None, None] ** 2)
+    np.testing.assert_allclose(s[live], want[live], rtol=1e-12)
+    assert (s[:, site] == 0).all()
+    F = np.zeros((1, roi.mesh.n_nodes, 3))
+    F[0, probes[0], 2] = -1e-3
+    f = solver.solve(forces=F)
+    np.testing.assert_array_equal(pred.std(f), plain.std(f))
+    for bad in ((0.5,), (0.5, np.nan), (-0.1, 0.02)):
+        with pytest.raises(ValueError, match="palpation terms must be two finite values >= 0"):
+            PredictiveStd(solver, plain.sens, np.asarray(comp.meta["uncertainty"]["covariance"]), plain.P, bad)
 
 
 def test_suggest_ranks_and_the_force_never_hurts(column_fit):

@@ -137,7 +137,9 @@ MALFORMED = {
     "NaN weight": (_set("weight", 2, np.nan), "point 2: field 'weight' = nan"),
     "infinite weight": (_set("weight", 0, np.inf), "point 0: field 'weight' = inf"),
     "group code 0": (_set("group", 1, 0), "point 1: field 'group' = 0: unknown group code"),
-    "group code 23": (_set("group", 4, 23), "point 4: field 'group' = 23: unknown group code"),
+    "group code 24": (_set("group", 4, 24), "point 4: field 'group' = 24: unknown group code"),
+    "palpation point without covariance": (_set("group", 4, 23), "point 4: group 23 .palpation. needs the "
+                                                                 "covariance's points"),
     "covariance point without entry field": (_set("group", 4, 22), "point 4: group 22 .covariance. needs the "
                                                                    "field 'entry'"),
     "base point without entry field": (_set("group", 4, 21), "point 4: group 21 .base. needs the field 'entry'"),

@@ -20,7 +20,7 @@ from cbc_ros.core.scene.config import scene_from_config
 from cbc_ros.ros.client import DeformationClient
 from cbc_ros.ros.msgs.cases import batch_deformation_to_cloud, contact_to_cloud
 from cbc_ros.ros.msgs.observation_cloud import observation_from_cloud
-from cbc_ros.ros.msgs.padding_cloud import COVARIANCE_CODE, padding_from_cloud, padding_to_cloud
+from cbc_ros.ros.msgs.padding_cloud import COVARIANCE_CODE, PALPATION_CODE, padding_from_cloud, padding_to_cloud
 from cbc_ros.ros.msgs.point_cloud import cloud_to_arrays, create_cloud
 from cbc_ros.ros.msgs.queries import deformation_to_cloud, sigma_from_cloud
 from cbc_ros.ros.msgs.rules import MessageError
@@ -96,6 +96,38 @@ def test_a_cloud_without_covariance_keeps_the_old_layout(fitted):
     with pytest.raises(ValueError, match=f"finite {len(est.basis.labels)} x {len(est.basis.labels)} matrix"):
         padding_to_cloud(Header(frame_id="roi"), type(comp)(comp.nodes, comp.coupled, comp.dim, bad,
                                                             comp.restriction), est.basis.labels)
+
+
+def test_palpation_terms_round_trip_and_a_malformed_pair_is_refused(fitted):
+    """The estimate's palpation model-error terms travel with the covariance (group 23, entries 0 and 1) and
+    reach the receiver's PredictiveStd; a repeated, negative or lone term is refused naming it."""
+    scene, est, comp, _ = fitted
+    unc = comp.meta["uncertainty"]
+    unc["palpation"] = [0.25, 0.03]
+    try:
+        msg = padding_to_cloud(Header(frame_id="roi"), comp, est.basis.labels)
+    finally:
+        del unc["palpation"]
+    f = cloud_to_arrays(msg, FIELDS)
+    on = np.flatnonzero(f["group"] == PALPATION_CODE)
+    assert f["entry"][on].tolist() == [0, 1] and f["weight"][on].tolist() == [0.25, 0.03]
+    back = padding_from_cloud(msg, scene.roi, "roi").compliance(scene.roi)
+    assert back.meta["uncertainty"]["palpation"] == [0.25, 0.03]
+    pred = PredictiveStd.of(RoiSolver(scene.roi, back), est.basis, back)
+    assert pred.palpation == (0.25, 0.03)
+
+    def refused(edit, words):
+        g = edit({k: v.copy() for k, v in f.items()})
+        cloud = create_cloud(Header(frame_id="roi"), g, dtypes={k: v for k, v in UINT8.items() if k in g})
+        with pytest.raises(MessageError, match=words):
+            padding_from_cloud(cloud, scene.roi, "roi")
+    refused(lambda g: {k: np.delete(v, on[1]) for k, v in g.items()}, r"entries 0 and 1 once each, got entries \[0\]")
+    refused(lambda g: {k: np.append(v, v[on[0]]) for k, v in g.items()}, r"got entries \[0, 0, 1\]")
+    refused(lambda g: {**g, "weight": np.where(np.arange(g["weight"].size) == on[1], -0.5, g["weight"])},
+            rf"point {on[1]}: field 'weight' = -0.5: a palpation term must be finite and >= 0")
+    cov = np.flatnonzero(f["group"] == COVARIANCE_CODE)
+    refused(lambda g: {k: np.delete(v, cov) for k, v in g.items()},
+            rf"point {on[0] - cov.size}: group 23 .palpation. needs the covariance's points")
 
 
 def _cov_points(f):

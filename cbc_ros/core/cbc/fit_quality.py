@@ -26,7 +26,9 @@ weighted component, within ``sqrt(gamma^2 sigma_pred^2 + sigma_noise^2)`` for :d
 (``sigma_noise`` from :func:`noise_variance`, what no compliance can explain).  ``rho``: the folds' spread on
 the held responses over the final estimate's spread on the same responses (squared, summed): a model error
 does not shrink as the data grow, the covariance does, so the error measured against a fold's spread is
-carried over at that spread.  Without LOPO (``lopo`` False, or one probe) ``gamma`` is 1.
+carried over at that spread.  Without LOPO (``lopo`` False, or one probe) ``gamma`` is 1.  With ``gamma > 1``
+the folds' errors also give palpation answers their own terms (:func:`palpation_model`,
+``meta['uncertainty']['palpation']``, :mod:`.uncertainty`).
 
 Cost: one Jacobian, one ROI factorisation and one batched solve (3 d columns per probe), plus per probe for
 LOPO one warm-started refit, one Jacobian and one ROI factorisation with a batched solve; it is not part of
@@ -41,7 +43,8 @@ import numpy as np
 from ..linalg.gauss_newton import bounded_gauss_newton
 from .compliance import CoupledCompliance
 from .roi import RoiSolver
-from .uncertainty import PredictiveStd, SeriesSensitivity, covariance_of, physical_jacobian, prior_variances
+from .uncertainty import (PredictiveStd, SeriesSensitivity, covariance_of, interface_rms, physical_jacobian,
+                          prior_variances)
 
 MODEL_OFF = 0.1      # excess relative residual above which the model is said not to explain the data
 WEAK_FORCE = 0.05    # relative 1-sigma spread of force answers above which they are said weakly determined
@@ -90,6 +93,9 @@ def fit_quality(est, comp, lopo: bool = True) -> dict:
     comp.meta["uncertainty"] = {"covariance": cov_phys.tolist(),
                                 "inflation": float(np.sqrt(scale)), "lopo_inflation": gamma,
                                 "residual_variance": s2_u, "lopo_folds": len(folds)}
+    if gamma > 1.0:                                 # palpation answers: the folds' own variance components
+        a, b = palpation_model(folds)
+        comp.meta["uncertainty"]["palpation"] = [float(np.sqrt(a / scale)), float(np.sqrt(b))]
     out["inflation"] = comp.meta["uncertainty"]["inflation"]
     est._last = None
     out["quality_s"] = time.perf_counter() - t0
@@ -142,11 +148,34 @@ def inflation(folds: list) -> float:
     return float(10.0 ** hi)
 
 
+def palpation_model(folds: list) -> tuple:
+    """``(a, b)``: the variance components of the held palpations' errors, ``e^2 ~ a sigma_pred^2 + b m^2 +
+    sigma_noise^2`` (m the weighted interface motion of the held answer, :func:`_fold_calibration`), by
+    maximum likelihood over the folds' weighted components (a Gaussian model of e), ``a > 1`` (never less
+    than the folds' predicted spread), ``b > 0``.  ``(1, 0)`` without folds."""
+    from scipy.optimize import minimize
+    parts = [f["calibration"] for f in folds if f.get("calibration") is not None]
+    if not parts:
+        return 1.0, 0.0
+    e, sp, sn, m = (np.concatenate([p[i] for p in parts]) ** 2 for i in range(4))
+    tiny = 1e-300 + 1e-30 * float(np.mean(e))
+
+    def nll(t):
+        v = (1.0 + np.exp(t[0])) * sp + np.exp(t[1]) * m + sn + tiny
+        return 0.5 * float(np.sum(np.log(v) + e / v))
+    la = np.log(max(np.mean(e) / max(np.mean(sp), 1e-300), 2.0) - 1.0)     # all of it parameter spread ...
+    lb = np.log(max(np.mean(e) / max(np.mean(m), 1e-300), 1e-300))           # ... or all of it interface error
+    best = min((minimize(nll, x0, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8, "maxiter": 2000})
+                for x0 in ([la, lb - 4.0], [la - 4.0, lb], [la - 2.0, lb - 2.0])), key=lambda r: r.fun)
+    return 1.0 + float(np.exp(best.x[0])), float(np.exp(best.x[1]))
+
+
 def _fold_calibration(est, xp, cov_phys, probe, s0: float, solver=None, sens=None):
     """The held probe's palpations under the model ``xp`` (a fold's; ``solver`` its RoiSolver and ``sens`` its
     :func:`_sensitivity`, or None: made here): per weighted observed component, the prediction error of the
     mean observed response ``|w^1/2 (O U G^1/2 - H G^-1/2)|``, its predicted spread under the physical
-    covariance ``cov_phys`` and its noise ``sqrt(s0 norm)`` (module docstring)."""
+    covariance ``cov_phys``, its noise ``sqrt(s0 norm)`` and the weighted interface motion of its answer
+    (:func:`~.uncertainty.interface_rms`; the palpation model-error term's shape) (module docstring)."""
     roi, d = est.roi, est.roi.dim
     if solver is None:
         basis = est.basis
@@ -157,7 +186,7 @@ def _fold_calibration(est, xp, cov_phys, probe, s0: float, solver=None, sens=Non
     sens = _sensitivity(est, xp) if sens is None else sens
     dU = PredictiveStd(solver, sens, cov_phys, est._P).sensitivities(U, held)     # (r, p d, n, d)
     n = roi.mesh.n_nodes
-    out = ([], [], [])
+    out = ([], [], [], [])
     for g in est._stats.by_probe()[tuple(probe)]:
         lam, V = np.linalg.eigh(g.G)
         keep = lam > 1e-12 * max(lam.max(), 1e-300)
@@ -171,6 +200,8 @@ def _fold_calibration(est, xp, cov_phys, probe, s0: float, solver=None, sens=Non
         out[0].append(np.abs(e).ravel())
         out[1].append((wh[:, None] * np.sqrt(np.sum(S * S, axis=0))).ravel())
         out[2].append(np.full(e.size, np.sqrt(s0 * est._norm)))
+        Uc = np.einsum("pnd,pg->gnd", U, Gh)                             # the fold's answer per column
+        out[3].append((wh[:, None] * interface_rms(Uc, roi)[None, :]).ravel())
     return tuple(np.concatenate(o) for o in out)
 
 

@@ -14,7 +14,15 @@ padding moduli and, with a series base, the base's log-Cholesky parameters).  Li
   unfloored residual variance).  One probe: no fold, ``gamma = 1``;
 - **an answer's spread**: ``u`` solved under a force or a palpation, ``du/dp = -(K + C)^-1 P^T (dC/dp) P u``
   (palpated nodes held), and per node and component ``sigma_i = sqrt(sum_j (du/dp L_j)_i^2)`` over the
-  columns of ``S_phys = L L^T``.
+  columns of ``S_phys = L L^T``;
+- **a palpation's own model error** (where the folds found model error, ``gamma > 1``): the folds predict
+  exactly this kind of answer, so their errors are split by maximum likelihood into a parameter part and a
+  part proportional to the answer's interface motion ``m`` (:func:`interface_rms`, the RMS displacement
+  over the interface nodes: what a wrong boundary acts on), :func:`~.fit_quality.palpation_model`.  Off
+  the held nodes a palpation's ``sigma_i = sqrt((s_a sigma_i)^2 + (b m)^2)``, ``meta['uncertainty']
+  ['palpation'] = [s_a, b]`` (``s_a`` on the stored covariance's spread).  Force answers keep the inflated
+  covariance: a palpation's answer is a force answer normalised at the probe, so the folds do not see the
+  compliance's scale error that a force answer carries, and a term fitted on them would be too small there.
 
 The standard deviation is per Cartesian component of the ROI's frame (m), the same units as the answer;
 ``|e_i| <= sigma_i`` holds for 68 % of components when the linearisation and the Gaussian model hold
@@ -75,7 +83,7 @@ class PredictiveStd:
     :class:`~.roi.RoiSolver` on the estimate) under the parameter covariance ``cov`` (q x q over the
     parameters of ``sens``, a :class:`SeriesSensitivity`; P the compliance's map from the ROI's DOFs)."""
 
-    def __init__(self, solver, sens: SeriesSensitivity, cov: np.ndarray, P):
+    def __init__(self, solver, sens: SeriesSensitivity, cov: np.ndarray, P, palpation=None):
         cov = np.asarray(cov, float)
         if cov.shape != (sens.size, sens.size) or not np.isfinite(cov).all():
             raise ValueError(f"covariance must be a finite {sens.size} x {sens.size} matrix, got {cov.shape}")
@@ -83,6 +91,7 @@ class PredictiveStd:
         keep = w > FLOOR * max(w.max(initial=0.0), 1e-300)
         self.L = V[:, keep] * np.sqrt(w[keep])
         self.solver, self.sens, self.P = solver, sens, P
+        self.palpation = None if palpation is None else _palpation_terms(palpation)
 
     @classmethod
     def of(cls, solver, basis, comp) -> "PredictiveStd":
@@ -97,7 +106,7 @@ class PredictiveStd:
         weights = [meta["weights_Pa"][label_key(lb)] for lb in basis.labels]
         Kb = base_of(meta, n_rigid(roi.dim))
         sens = SeriesSensitivity.of(basis, roi, weights, Kb, interface_surface(roi)[0].frame)
-        return cls(solver, sens, cov, compliance_map(basis, roi.mesh.n_dofs, roi.dim))
+        return cls(solver, sens, cov, compliance_map(basis, roi.mesh.n_dofs, roi.dim), meta["uncertainty"].get("palpation"))
 
     def sensitivities(self, U: np.ndarray, held=None) -> np.ndarray:
         """``(r, q, n, d)``: the answers' change along each covariance column (r of them), U (q, n, d)
@@ -117,11 +126,35 @@ class PredictiveStd:
         return dU.reshape(self.L.shape[1], q, n, d)
 
     def std(self, U: np.ndarray, held=None) -> np.ndarray:
-        """``(q, n, d)`` (or (n, d) for one answer U (n, d)): sigma per node and component (module docstring)."""
+        """``(q, n, d)`` (or (n, d) for one answer U (n, d)): sigma per node and component (module docstring);
+        with ``held`` (a palpation) and the estimate's palpation terms, ``sqrt((s_a sigma)^2 + (b m)^2)``."""
         one = np.ndim(U) == 2
-        dU = self.sensitivities(U[None] if one else U, held)
+        U = np.asarray(U, float)[None] if one else np.asarray(U, float)
+        dU = self.sensitivities(U, held)
         s = np.sqrt(np.sum(dU * dU, axis=0))
+        if self.palpation is not None and held is not None and len(np.ravel(held)):
+            scale, rel = self.palpation
+            roi = self.solver.roi
+            m = rel * interface_rms(U, roi)                                  # (q,)
+            s = np.sqrt((scale * s) ** 2 + m[:, None, None] ** 2)
+            s[:, np.union1d(np.asarray(held, np.int64).ravel(), roi.fixed)] = 0.0    # known exactly
         return s[0] if one else s
+
+
+def interface_rms(U: np.ndarray, roi) -> np.ndarray:
+    """``(q,)``: the RMS over the ROI's interface nodes of the displacement norm of every answer of U (q, n, d)."""
+    iface = roi.classes["interface"]
+    if iface.size == 0:
+        return np.zeros(len(U))
+    return np.sqrt(np.mean(np.sum(np.asarray(U)[:, iface] ** 2, axis=2), axis=1))
+
+
+def _palpation_terms(value) -> tuple:
+    v = np.asarray(value, float).ravel()
+    if v.size != 2 or not np.isfinite(v).all() or (v < 0).any():
+        raise ValueError(f"the palpation terms must be two finite values >= 0 (spread scale, interface "
+                         f"relative error), got {np.asarray(value).tolist()!r}")
+    return float(v[0]), float(v[1])
 
 
 def physical_jacobian(est, x: np.ndarray) -> np.ndarray:

@@ -32,7 +32,10 @@ incomplete, repeated, upper-triangle, non-finite or not positive semi-definite c
 matrix's smallest eigenvalue below ``-PSD_TOL``), or one without the fields, naming the point and the value,
 and puts it into ``meta['uncertainty']['covariance']`` in the order of its own basis' labels (the padding points
 matched to its labels, rows and columns permuted alike), the base entries after them.  A cloud without
-covariance points has no covariance.
+covariance points has no covariance.  With the covariance, the estimate's palpation model-error terms
+(``meta['uncertainty']['palpation']``, :mod:`cbc_ros.core.cbc.uncertainty`) when it has them: group 23
+(``palpation``), thickness 0, ``entry`` 0 the spread scale and 1 the interface relative error, ``column`` 0,
+weight the value (>= 0, no unit).  The receiver refuses them without a covariance, repeated or incomplete.
 
 Header: frame_id = the ROI frame (checked), stamp = the newest observation in the estimate.  The same
 fields with zero points: "no estimate" (the estimator was reset).  The receiver rebuilds the basis from
@@ -61,6 +64,7 @@ GROUPS = ("-x", "+x", "-y", "+y", "-z", "+z", "all", "free",
 GROUP_CODES = {g: k + 1 for k, g in enumerate(GROUPS)}
 BASE_CODE = len(GROUPS) + 1                  # the group code of the series base's entries
 COVARIANCE_CODE = BASE_CODE + 1              # the group code of the parameter covariance's entries
+PALPATION_CODE = COVARIANCE_CODE + 1         # the group code of a palpation answer's two model-error terms
 MAX_PARAMETERS = 256                         # rows of a covariance the uint8 fields entry and column can name
 PSD_TOL = 1e-9                               # a covariance's correlation matrix may go this far below 0
 RTOL = 1e-9                                  # thicknesses match the rebuilt basis' to this, relative
@@ -102,12 +106,20 @@ def padding_to_cloud(header, comp: CoupledCompliance | None, labels=(), covarian
         entry = np.concatenate([entry, np.arange(tril.size)])
     fields = {"thickness": thickness, "group": group, "weight": w, "entry": entry}
     S = covariance_of(comp, entry.size) if covariance and comp is not None else None
+    pal = (comp.meta.get("uncertainty") or {}).get("palpation") if S is not None else None
     if S is not None:
         row, col = np.tril_indices(len(S))
         fields = {"thickness": np.concatenate([thickness, np.zeros(row.size)]),
                   "group": np.concatenate([group, np.full(row.size, COVARIANCE_CODE)]),
                   "weight": np.concatenate([w, S[row, col]]), "entry": np.concatenate([entry, row]),
                   "column": np.concatenate([np.zeros(entry.size, np.int64), col])}
+        if pal is not None:
+            pal = np.asarray(pal, float)
+            fields = {"thickness": np.concatenate([fields["thickness"], np.zeros(2)]),
+                      "group": np.concatenate([fields["group"], np.full(2, PALPATION_CODE)]),
+                      "weight": np.concatenate([fields["weight"], pal]),
+                      "entry": np.concatenate([fields["entry"], [0, 1]]),
+                      "column": np.concatenate([fields["column"], [0, 0]])}
     return create_cloud(header, fields, dtypes={"group": np.uint8, "entry": np.uint8, "column": np.uint8}
                         if S is not None else {"group": np.uint8, "entry": np.uint8})
 
@@ -140,6 +152,7 @@ class PaddingEntries:
     stamp: list
     base: np.ndarray | None = None
     covariance: np.ndarray | None = None     # over the cloud's parameters, in its order (module docstring)
+    palpation: tuple | None = None           # a palpation answer's model-error terms (module docstring)
 
     def compliance(self, roi) -> CoupledCompliance:
         """The coupled compliance on ``roi``'s padding basis (built here if new, seconds in 3D: call it off
@@ -164,6 +177,8 @@ class PaddingEntries:
             S = np.empty_like(self.covariance)
             S[np.ix_(order, order)] = self.covariance
             meta["uncertainty"] = {"covariance": S.tolist()}
+            if self.palpation is not None:
+                meta["uncertainty"]["palpation"] = list(self.palpation)
         return series_compliance(basis, roi.mesh.points, w, self.base, roi.dim, meta,
                                  interface_surface(roi)[0].frame)
 
@@ -187,9 +202,10 @@ def padding_from_cloud(msg, roi, frame_id: str, allow_empty: bool = False) -> Pa
     h, code, w = cols["thickness"], cols["group"], cols["weight"]
     if h.size == 0:
         return None
-    on_base, on_cov = code == BASE_CODE, code == COVARIANCE_CODE
+    on_base, on_cov, on_pal = code == BASE_CODE, code == COVARIANCE_CODE, code == PALPATION_CODE
     base = _base(cols.get("entry"), on_base, h, w, n_rigid(roi.dim)) if on_base.any() else None
-    index = np.flatnonzero(~on_base & ~on_cov)
+    pal = _palpation(cols, on_pal, on_cov.any()) if on_pal.any() else None
+    index = np.flatnonzero(~on_base & ~on_cov & ~on_pal)
     h, code, w = h[index], code[index], w[index]
     extent = median_extent(roi)
     lo, hi = FRACTIONS
@@ -214,7 +230,8 @@ def padding_from_cloud(msg, roi, frame_id: str, allow_empty: bool = False) -> Pa
     if h.size == 0:
         raise MessageError("padding cloud has base or covariance points but no padding point")
     cov = _covariance(cols, on_cov, h.size + int(on_base.sum())) if on_cov.any() else None
-    return PaddingEntries(h, tuple(GROUPS[c - 1] for c in code), w, fractions, header_stamp(msg.header), base, cov)
+    return PaddingEntries(h, tuple(GROUPS[c - 1] for c in code), w, fractions, header_stamp(msg.header), base, cov,
+                          pal)
 
 
 def _base(entry, on_base, thickness, weight, nr: int) -> np.ndarray:
@@ -241,6 +258,27 @@ def _base(entry, on_base, thickness, weight, nr: int) -> np.ndarray:
         return base_of({"series_base_N_per_m": Kb}, nr)
     except ValueError as exc:
         raise MessageError(f"base: {exc}") from None
+
+
+def _palpation(cols, on_pal, with_covariance: bool) -> tuple:
+    """The two palpation terms of a cloud's palpation points (module docstring); MessageError naming what is wrong."""
+    points = np.flatnonzero(on_pal)
+    if not with_covariance:
+        raise MessageError(f"point {points[0]}: group {PALPATION_CODE} (palpation) needs the covariance's points")
+    if "entry" not in cols:
+        raise MessageError(f"point {points[0]}: group {PALPATION_CODE} (palpation) needs the field 'entry'")
+    e, v, t = cols["entry"][points], cols["weight"][points], cols["thickness"][points]
+    checks = (("entry", e, (e < 0) | (e > 1), "a palpation term's entry must be 0 (spread scale) or 1 (interface "
+                                              "relative error)"),
+              ("thickness", t, t != 0, "palpation points carry thickness 0"),
+              ("weight", v, ~np.isfinite(v) | (v < 0), "a palpation term must be finite and >= 0"))
+    for name, col, bad, rule in checks:
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise MessageError(f"point {points[i]}: field {name!r} = {col[i].item()!r}: {rule}")
+    if sorted(e.tolist()) != [0, 1]:
+        raise MessageError(f"the palpation terms need entries 0 and 1 once each, got entries {sorted(e.tolist())}")
+    return float(v[e == 0][0]), float(v[e == 1][0])
 
 
 def _covariance(cols, on_cov, p: int) -> np.ndarray:
