@@ -93,11 +93,13 @@ def loadable(roi, name: str):
 
 def status(model: Model | None, enabled: bool) -> dict:
     """``~/status`` ``uncertainty``: ``enabled``, ``sigma`` (the answers carry sigma fields), ``parameters``
-    (of the covariance) or ``reason``."""
+    (of the covariance), ``directions`` and ``palpation`` (a displacement query's model-error terms or None),
+    or ``reason``."""
     if model is None:
         return {"enabled": enabled, "sigma": False, "reason": "no model yet" if enabled else OFF}
     if model.spread is None:
         return {"enabled": enabled, "sigma": False, "reason": model.spread_note}
     return {"enabled": enabled, "sigma": True, "parameters": int(model.spread.sens.size),
-            "directions": int(model.spread.L.shape[1])}
+            "directions": int(model.spread.L.shape[1]),
+            "palpation": None if model.spread.palpation is None else list(model.spread.palpation)}
 

@@ -86,11 +86,11 @@ def padding_cloud(header, comp, labels, enabled: bool, log) -> tuple:
 def published(comp, enabled: bool) -> dict:
     """``~/status`` ``uncertainty`` of a published estimate ``comp`` (None: "no estimate"): ``covariance``
     (whether its cloud carries one), with it ``parameters``, ``inflation``, ``lopo_inflation``,
-    ``lopo_folds``, else ``reason``."""
+    ``lopo_folds``, ``palpation`` (a palpation's model-error terms ``[s_a, b]``, or None), else ``reason``."""
     u = (comp.meta.get("uncertainty") or {}) if comp is not None else {}
     if not enabled or comp is None or u.get("covariance") is None:
         reason = ("publish_uncertainty is false" if not enabled else "no estimate" if comp is None else
                   "the estimate has no fit-quality report (it failed, or an observation of its batch was dropped)")
         return {"covariance": False, "reason": reason}
     return {"covariance": True, "parameters": len(u["covariance"]),
-            **{k: u.get(k) for k in ("inflation", "lopo_inflation", "lopo_folds")}}
+            **{k: u.get(k) for k in ("inflation", "lopo_inflation", "lopo_folds", "palpation")}}
