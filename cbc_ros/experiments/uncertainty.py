@@ -9,7 +9,9 @@ estimator (:data:`~cbc_ros.core.cbc.registry.DEFAULT`) is fitted, its fit qualit
 computed, and :class:`~cbc_ros.core.cbc.uncertainty.PredictiveStd` gives per node and Cartesian component
 the standard deviation ``sigma`` of each answer:
 
-- ``palpation``: the palpations at the three held-out sites (the palpated node held: its sigma is 0);
+- ``palpation``: the palpations at the three held-out sites (the palpated node held: its sigma is 0; with
+  the estimate's palpation model-error terms, ``meta['uncertainty']['palpation']``, where the folds found
+  model error);
 - ``skin``: a force along each frame axis at each held-out site; ``interior``: the same at the two
   interior nodes of :func:`.forces.interior_sites`.
 

@@ -114,3 +114,37 @@ def test_suggested_policy_and_its_documents(phantom2d, tmp_path):
     pol = {"scenes": [doc], "checks": uncertainty.policy_checks({"scenes": [doc]})}
     uncertainty.policy_plot(pol, tmp_path / "policy.png")
     assert (tmp_path / "policy.png").stat().st_size > 0
+
+
+def test_palpation_terms_bring_held_out_palpations_nearer_nominal(phantom2d):
+    """Noise-free on the 2D phantom the folds find model error (gamma > 1): the estimate carries palpation
+    terms, and with them the held-out palpations' 1-sigma coverage is nearer 68 % than under the inflated
+    covariance alone (which the force answers keep)."""
+    from cbc_ros.core.cbc.registry import DEFAULT
+    from cbc_ros.core.cbc.roi import RoiSolver
+    from cbc_ros.core.cbc.uncertainty import PredictiveStd
+    from cbc_ros.experiments.evaluation import fed
+    exp = phantom2d
+    T = forces.truth(exp)
+    est = fed(exp, DEFAULT, [(n, D, U) for n, D, U, _ in T["obs"]], None, None)
+    comp = est.estimate()
+    est.quality(comp)
+    unc = comp.meta["uncertainty"]
+    assert unc["lopo_inflation"] > 1.0
+    s_a, b = unc["palpation"]
+    assert 0 < s_a and 0 < b
+    solver = RoiSolver(exp.roi, comp)
+    pred = PredictiveStd.of(solver, est.basis, comp)
+    plain = PredictiveStd(solver, pred.sens, np.asarray(unc["covariance"]), pred.P)
+    cover = []
+    for p in (pred, plain):
+        inside, count = 0, 0
+        for node, D, U in T["held"]:
+            u = solver.solve(nodes=[node], values=D[:, None, :])
+            s = p.std(u, held=[node])
+            m = s > 0
+            inside += int(np.sum(np.abs(u - U)[m] <= s[m]))
+            count += int(m.sum())
+        cover.append(inside / count)
+    assert abs(cover[0] - 0.683) < abs(cover[1] - 0.683)
+    assert 0.55 <= cover[0] <= 0.85
