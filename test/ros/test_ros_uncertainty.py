@@ -125,6 +125,12 @@ def test_palpation_terms_round_trip_and_a_malformed_pair_is_refused(fitted):
     refused(lambda g: {k: np.append(v, v[on[0]]) for k, v in g.items()}, r"got entries \[0, 0, 1\]")
     refused(lambda g: {**g, "weight": np.where(np.arange(g["weight"].size) == on[1], -0.5, g["weight"])},
             rf"point {on[1]}: field 'weight' = -0.5: a palpation term must be finite and >= 0")
+    unc["palpation"] = [0.25, np.nan]                  # the sender refuses it too (the estimate goes without)
+    try:
+        with pytest.raises(ValueError, match="palpation terms must be two finite values"):
+            padding_to_cloud(Header(frame_id="roi"), comp, est.basis.labels)
+    finally:
+        del unc["palpation"]
     cov = np.flatnonzero(f["group"] == COVARIANCE_CODE)
     refused(lambda g: {k: np.delete(v, cov) for k, v in g.items()},
             rf"point {on[0] - cov.size}: group 23 .palpation. needs the covariance's points")

@@ -91,7 +91,7 @@ class PredictiveStd:
         keep = w > FLOOR * max(w.max(initial=0.0), 1e-300)
         self.L = V[:, keep] * np.sqrt(w[keep])
         self.solver, self.sens, self.P = solver, sens, P
-        self.palpation = None if palpation is None else _palpation_terms(palpation)
+        self.palpation = None if palpation is None else palpation_terms(palpation)
 
     @classmethod
     def of(cls, solver, basis, comp) -> "PredictiveStd":
@@ -149,7 +149,8 @@ def interface_rms(U: np.ndarray, roi) -> np.ndarray:
     return np.sqrt(np.mean(np.sum(np.asarray(U)[:, iface] ** 2, axis=2), axis=1))
 
 
-def _palpation_terms(value) -> tuple:
+def palpation_terms(value) -> tuple:
+    """``(s_a, b)`` of ``meta['uncertainty']['palpation']`` as floats; ValueError unless two finite values >= 0."""
     v = np.asarray(value, float).ravel()
     if v.size != 2 or not np.isfinite(v).all() or (v < 0).any():
         raise ValueError(f"the palpation terms must be two finite values >= 0 (spread scale, interface "

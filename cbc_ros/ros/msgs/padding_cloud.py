@@ -54,6 +54,7 @@ import numpy as np
 from cbc_ros.core.cbc.compliance import CoupledCompliance
 from cbc_ros.core.cbc.padding import THICKNESSES, cached_basis, label_key, median_extent
 from cbc_ros.core.cbc.series import base_of, n_rigid, series_compliance
+from cbc_ros.core.cbc.uncertainty import palpation_terms
 from cbc_ros.core.scene.surface import interface_surface
 from .point_cloud import cloud_to_arrays, create_cloud
 from .rules import FLOAT, INT, MessageError, check_frame, header_stamp
@@ -114,7 +115,7 @@ def padding_to_cloud(header, comp: CoupledCompliance | None, labels=(), covarian
                   "weight": np.concatenate([w, S[row, col]]), "entry": np.concatenate([entry, row]),
                   "column": np.concatenate([np.zeros(entry.size, np.int64), col])}
         if pal is not None:
-            pal = np.asarray(pal, float)
+            pal = np.asarray(palpation_terms(pal), float)
             fields = {"thickness": np.concatenate([fields["thickness"], np.zeros(2)]),
                       "group": np.concatenate([fields["group"], np.full(2, PALPATION_CODE)]),
                       "weight": np.concatenate([fields["weight"], pal]),
