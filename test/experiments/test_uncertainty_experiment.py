@@ -7,7 +7,11 @@ import json
 import numpy as np
 import pytest
 
+from cbc_ros.core.cbc.registry import DEFAULT
+from cbc_ros.core.cbc.roi import RoiSolver
+from cbc_ros.core.cbc.uncertainty import PredictiveStd
 from cbc_ros.experiments import forces, scenes, uncertainty
+from cbc_ros.experiments.evaluation import fed
 from cbc_ros.experiments.__main__ import main
 
 @pytest.fixture(scope="module")
@@ -120,10 +124,6 @@ def test_palpation_terms_bring_held_out_palpations_nearer_nominal(phantom2d):
     """Noise-free on the 2D phantom the folds find model error (gamma > 1): the estimate carries palpation
     terms, and with them the held-out palpations' 1-sigma coverage is nearer 68 % than under the inflated
     covariance alone (which the force answers keep)."""
-    from cbc_ros.core.cbc.registry import DEFAULT
-    from cbc_ros.core.cbc.roi import RoiSolver
-    from cbc_ros.core.cbc.uncertainty import PredictiveStd
-    from cbc_ros.experiments.evaluation import fed
     exp = phantom2d
     T = forces.truth(exp)
     est = fed(exp, DEFAULT, [(n, D, U) for n, D, U, _ in T["obs"]], None, None)

@@ -106,7 +106,8 @@ class PredictiveStd:
         weights = [meta["weights_Pa"][label_key(lb)] for lb in basis.labels]
         Kb = base_of(meta, n_rigid(roi.dim))
         sens = SeriesSensitivity.of(basis, roi, weights, Kb, interface_surface(roi)[0].frame)
-        return cls(solver, sens, cov, compliance_map(basis, roi.mesh.n_dofs, roi.dim), meta["uncertainty"].get("palpation"))
+        return cls(solver, sens, cov, compliance_map(basis, roi.mesh.n_dofs, roi.dim),
+                   meta["uncertainty"].get("palpation"))
 
     def sensitivities(self, U: np.ndarray, held=None) -> np.ndarray:
         """``(r, q, n, d)``: the answers' change along each covariance column (r of them), U (q, n, d)

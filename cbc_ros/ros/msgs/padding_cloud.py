@@ -107,20 +107,17 @@ def padding_to_cloud(header, comp: CoupledCompliance | None, labels=(), covarian
         entry = np.concatenate([entry, np.arange(tril.size)])
     fields = {"thickness": thickness, "group": group, "weight": w, "entry": entry}
     S = covariance_of(comp, entry.size) if covariance and comp is not None else None
-    pal = (comp.meta.get("uncertainty") or {}).get("palpation") if S is not None else None
-    if S is not None:
+    if S is not None:                   # the covariance's lower triangle, then the palpation terms if any
         row, col = np.tril_indices(len(S))
-        fields = {"thickness": np.concatenate([thickness, np.zeros(row.size)]),
-                  "group": np.concatenate([group, np.full(row.size, COVARIANCE_CODE)]),
-                  "weight": np.concatenate([w, S[row, col]]), "entry": np.concatenate([entry, row]),
-                  "column": np.concatenate([np.zeros(entry.size, np.int64), col])}
+        code, value = np.full(row.size, COVARIANCE_CODE), S[row, col]
+        pal = (comp.meta.get("uncertainty") or {}).get("palpation")
         if pal is not None:
-            pal = np.asarray(palpation_terms(pal), float)
-            fields = {"thickness": np.concatenate([fields["thickness"], np.zeros(2)]),
-                      "group": np.concatenate([fields["group"], np.full(2, PALPATION_CODE)]),
-                      "weight": np.concatenate([fields["weight"], pal]),
-                      "entry": np.concatenate([fields["entry"], [0, 1]]),
-                      "column": np.concatenate([fields["column"], [0, 0]])}
+            row, col = np.append(row, [0, 1]), np.append(col, [0, 0])
+            code, value = np.append(code, [PALPATION_CODE] * 2), np.append(value, palpation_terms(pal))
+        fields = {"thickness": np.concatenate([thickness, np.zeros(row.size)]),
+                  "group": np.concatenate([group, code]),
+                  "weight": np.concatenate([w, value]), "entry": np.concatenate([entry, row]),
+                  "column": np.concatenate([np.zeros(entry.size, np.int64), col])}
     return create_cloud(header, fields, dtypes={"group": np.uint8, "entry": np.uint8, "column": np.uint8}
                         if S is not None else {"group": np.uint8, "entry": np.uint8})
 
@@ -214,10 +211,7 @@ def padding_from_cloud(msg, roi, frame_id: str, allow_empty: bool = False) -> Pa
               ("weight", w, ~np.isfinite(w) | (w < 0), "a modulus must be finite and >= 0 Pa"),
               ("thickness", h, ~(h >= lo * extent) | ~(h <= hi * extent),
                f"must be {lo:g} to {hi:g} times the ROI's median extent {extent:.6g} m"))
-    for name, col, bad, rule in checks:
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise MessageError(f"point {index[i]}: field {name!r} = {col[i].item()!r}: {rule}")
+    _refuse(checks, index)
     order = np.lexsort((h, code))
     same = (np.diff(code[order]) == 0) & (np.abs(np.diff(h[order])) <= RTOL * h[order][1:])
     if same.any():
@@ -233,6 +227,15 @@ def padding_from_cloud(msg, roi, frame_id: str, allow_empty: bool = False) -> Pa
     cov = _covariance(cols, on_cov, h.size + int(on_base.sum())) if on_cov.any() else None
     return PaddingEntries(h, tuple(GROUPS[c - 1] for c in code), w, fractions, header_stamp(msg.header), base, cov,
                           pal)
+
+
+def _refuse(checks, points) -> None:
+    """MessageError naming the first bad value of ``checks`` ``(field name, values, bad mask, rule)``, the
+    values those of the cloud's ``points``."""
+    for name, col, bad, rule in checks:
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise MessageError(f"point {points[i]}: field {name!r} = {col[i].item()!r}: {rule}")
 
 
 def _base(entry, on_base, thickness, weight, nr: int) -> np.ndarray:
@@ -273,10 +276,7 @@ def _palpation(cols, on_pal, with_covariance: bool) -> tuple:
                                               "relative error)"),
               ("thickness", t, t != 0, "palpation points carry thickness 0"),
               ("weight", v, ~np.isfinite(v) | (v < 0), "a palpation term must be finite and >= 0"))
-    for name, col, bad, rule in checks:
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise MessageError(f"point {points[i]}: field {name!r} = {col[i].item()!r}: {rule}")
+    _refuse(checks, points)
     if sorted(e.tolist()) != [0, 1]:
         raise MessageError(f"the palpation terms need entries 0 and 1 once each, got entries {sorted(e.tolist())}")
     return float(v[e == 0][0]), float(v[e == 1][0])
@@ -293,10 +293,7 @@ def _covariance(cols, on_cov, p: int) -> np.ndarray:
               ("column", c, (c < 0) | (c > r), "a covariance column must be 0 to the row's 'entry' (lower triangle)"),
               ("thickness", t, t != 0, "covariance points carry thickness 0"),
               ("weight", v, ~np.isfinite(v), "a covariance entry must be finite"))
-    for name, col, bad, rule in checks:
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise MessageError(f"point {points[i]}: field {name!r} = {col[i].item()!r}: {rule}")
+    _refuse(checks, points)
     S = np.full((p, p), np.nan)
     S[r, c] = v
     seen = np.zeros((p, p), np.int64)
