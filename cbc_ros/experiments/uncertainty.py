@@ -28,6 +28,9 @@ fit).  Figures per scene, setting, SNR and query kind, pooled over the draws:
   the nodes, components and draws against the RMS of the true error over the same: does the uncertainty
   rank the query sites by their (expected) error.  Few points: 9 / 6 / 4 queries per kind in 2D, 27 / 9 /
   6 in 3D;
+- ``ranking_ceiling``: what a perfect predictor of each query's expected error would reach in the sites'
+  figure, from how well two halves of the draws agree on the sites' order (:func:`ranking_ceiling`): a
+  sites' figure below the target where the ceiling is high is the uncertainty's shortfall, not the metric's;
 - ``spearman_answers``: the same over every answer of every draw (RMS over nodes and components only):
   each draw's realised error against its sigma, so it also asks sigma to follow the noise of one draw,
   which a standard deviation cannot (it is lower than the sites' figure even when sigma is exact);
@@ -154,6 +157,33 @@ def spearman(a, b) -> float | None:
     return float(spearmanr(a, b).statistic)
 
 
+def ranking_ceiling(E, splits: int = 200, seed: int = 0) -> float | None:
+    """How well any uncertainty could rank the queries of ``E`` (draws x queries, each answer's RMS error) by
+    the Spearman figure of :func:`pool`: the queries' RMS errors over two random halves of the draws are
+    rank-correlated (mean over ``splits`` splits), stepped up to the whole sample (Spearman-Brown, ``2 r /
+    (1 + r)``: the reliability of the sites' RMS error), and its square root is the correlation a perfect
+    predictor of the expected error reaches with the measured one (classical test theory).  Near 1: the
+    sites' errors repeat from draw to draw and a figure below the target is the uncertainty's; near 0: their
+    order is the draws' and no uncertainty can rank them.  0 when the halves do not agree; None below four
+    draws or three queries.  Few queries make it noisy: for sites alike (errors independent draws of one
+    law) its 95 % quantile is 0.81 / 0.70 / 0.54 at 6 / 9 / 27 queries of 20 draws."""
+    E = np.asarray(E, float)
+    if E.ndim != 2 or E.shape[0] < 4 or E.shape[1] < 3:
+        return None
+    rng = np.random.default_rng(seed)
+    n, r = E.shape[0], []
+    for _ in range(splits):
+        order = rng.permutation(n)
+        half = [np.sqrt(np.mean(E[order[i::2]] ** 2, axis=0)) for i in (0, 1)]
+        v = spearman(*half)
+        if v is not None:
+            r.append(v)
+    if not r:
+        return None
+    rel = 2.0 * float(np.mean(r)) / (1.0 + float(np.mean(r)))
+    return float(np.sqrt(rel)) if rel > 0 else 0.0
+
+
 def pool(results: list) -> dict:
     """The figures of the module docstring from the task results of one (scene, setting, SNR)."""
     out = {}
@@ -172,6 +202,7 @@ def pool(results: list) -> dict:
                      "spearman_answers": spearman(sum((p["ans_s"] for p in parts), []),
                                                   sum((p["ans_e"] for p in parts), [])),
                      "spearman_sites": spearman(np.sqrt(np.mean(S ** 2, axis=0)), np.sqrt(np.mean(E ** 2, axis=0))),
+                     "ranking_ceiling": ranking_ceiling(E),
                      "answer_rms_sigma": S.tolist(), "answer_rms_error": E.tolist(),
                      "spearman_nodes": spearman(np.concatenate([p["node_s"] for p in parts]),
                                                 np.concatenate([p["node_e"] for p in parts])),
@@ -228,13 +259,15 @@ def calibration_markdown(doc: dict) -> str:
              "node components whose true error is within k predicted standard deviations (Gaussian: 68 / 95); k68: the "
              "k that covers 68.3 %; Spearman: sites = RMS sigma against RMS true error per query (site and direction "
              "or force axis; RMS over nodes and draws; the target's figure), answers = the same per answer of every "
-             "draw, nodes = |sigma_i| against |e_i| over all nodes of all answers.  Targets at SNR 20: 1 sigma "
+             "draw, nodes = |sigma_i| against |e_i| over all nodes of all answers; ceiling: the sites' figure a perfect "
+             "predictor of the expected error would reach, from the split-half agreement of the draws' errors "
+             "(`ranking_ceiling`; near 0: the sites' order is the noise's).  Targets at SNR 20: 1 sigma "
              "60-76 %, 2 sigma 90-98 %, Spearman (sites) >= 0.6.", ""]
     snr20 = "SNR 20"
     for key in [k for k in doc["snr_keys"] if k == snr20] + [k for k in doc["snr_keys"] if k != snr20]:
-        lines += [f"## {key}", "", "| scene | palpations | query | 1 sigma % | 2 sigma % | k68 | Spearman sites | Spearman "
+        lines += [f"## {key}", "", "| scene | palpations | query | 1 sigma % | 2 sigma % | k68 | Spearman sites | ceiling | Spearman "
                   "answers | Spearman nodes | RMS sigma / RMS error | inflation | pass |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in res:
             for setting, per in r["settings"].items():
                 p = per.get(key)
@@ -247,7 +280,7 @@ def calibration_markdown(doc: dict) -> str:
                     ratio = f["rms_sigma"] / f["rms_error"] if f["rms_error"] > 0 else float("nan")
                     lines.append(f"| {r['scene']} | {setting} | {kind} | {_fmt(f['cover1'], pct=True)} | "
                                  f"{_fmt(f['cover2'], pct=True)} | {_fmt(f['k68'])} | {_fmt(f['spearman_sites'])} | "
-                                 f"{_fmt(f['spearman_answers'])} | "
+                                 f"{_fmt(ranking_ceiling(f['answer_rms_error']))} | {_fmt(f['spearman_answers'])} | "
                                  f"{_fmt(f['spearman_nodes'])} | {_fmt(ratio)} | {p['inflation']['mean']:.2f} | "
                                  f"{'yes' if ok else 'no'} |")
         lines.append("")
@@ -530,6 +563,9 @@ def merge(docs: list, order=("2D", "3D", "pelvis", "slender", "stalk")) -> dict:
     for res in scenes.values():
         for setting, per in res["settings"].items():
             res["settings"][setting] = {k: per[k] for k in snr_keys if k in per}
+            for p in per.values():                       # documents written before the ceiling was pooled
+                for f in p["kinds"].values():
+                    f.setdefault("ranking_ceiling", ranking_ceiling(f["answer_rms_error"]))
     names = [n for n in order if n in scenes] + [n for n in scenes if n not in order]
     first = docs[0]
     return {"k_grid": first["k_grid"], "snr_keys": snr_keys, "trials": first["trials"], "seed": first["seed"],

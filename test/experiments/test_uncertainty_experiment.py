@@ -148,3 +148,14 @@ def test_palpation_terms_bring_held_out_palpations_nearer_nominal(phantom2d):
         cover.append(inside / count)
     assert abs(cover[0] - 0.683) < abs(cover[1] - 0.683)
     assert 0.55 <= cover[0] <= 0.85
+
+
+def test_ranking_ceiling_tells_repeatable_site_errors_from_the_draws_order():
+    rng = np.random.default_rng(3)
+    sites = np.linspace(1.0, 2.0, 12)
+    repeatable = sites * (1.0 + 0.02 * rng.standard_normal((20, 12)))      # each site's error, a little noise
+    drawn = np.abs(rng.standard_normal((40, 60)))          # every site alike: the order is chance (95 % below 0.47)
+    assert uncertainty.ranking_ceiling(repeatable) > 0.95
+    assert uncertainty.ranking_ceiling(drawn) < 0.5
+    assert uncertainty.ranking_ceiling(repeatable[:3]) is None                # too few draws to split
+    assert uncertainty.ranking_ceiling(repeatable[:, :2]) is None             # too few queries to rank
