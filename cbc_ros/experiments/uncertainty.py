@@ -31,6 +31,8 @@ fit).  Figures per scene, setting, SNR and query kind, pooled over the draws:
 - ``ranking_ceiling``: what a perfect predictor of each query's expected error would reach in the sites'
   figure, from how well two halves of the draws agree on the sites' order (:func:`ranking_ceiling`): a
   sites' figure below the target where the ceiling is high is the uncertainty's shortfall, not the metric's;
+- ``target_scales`` (in the report): the factors on sigma for which the coverage targets would be met, or
+  none (the spread's shape is wrong, e.g. its tails);
 - ``spearman_answers``: the same over every answer of every draw (RMS over nodes and components only):
   each draw's realised error against its sigma, so it also asks sigma to follow the noise of one draw,
   which a standard deviation cannot (it is lower than the sites' figure even when sigma is exact);
@@ -184,6 +186,19 @@ def ranking_ceiling(E, splits: int = 200, seed: int = 0) -> float | None:
     return float(np.sqrt(rel)) if rel > 0 else 0.0
 
 
+def target_scales(within_k, k_grid=K_GRID) -> tuple | None:
+    """The factors f on sigma for which a row's coverage would meet :data:`TARGETS` (``(f_min, f_max)``, to
+    0.5 %), read from its reliability curve ``within_k`` on ``k_grid``: a sigma f times as wide covers
+    ``within_k`` at f k.  None when no f does: the spread's shape is wrong, not its scale (tails heavier
+    than a Gaussian's put 1 and 2 sigma out of reach together).  Ranking does not depend on f."""
+    k, w = np.asarray(k_grid, float), np.asarray(within_k, float)
+    f = np.exp(np.arange(np.log(0.05), np.log(k[-1] / 2.0), 0.005))
+    c1, c2 = np.interp(f, k, w), np.interp(2.0 * f, k, w)
+    ok = ((TARGETS["cover1"][0] <= c1) & (c1 <= TARGETS["cover1"][1])
+          & (TARGETS["cover2"][0] <= c2) & (c2 <= TARGETS["cover2"][1]))
+    return (float(f[ok].min()), float(f[ok].max())) if ok.any() else None
+
+
 def pool(results: list) -> dict:
     """The figures of the module docstring from the task results of one (scene, setting, SNR)."""
     out = {}
@@ -250,6 +265,11 @@ def _fmt(v, digits=2, pct=False):
     return f"{100 * v:.0f}" if pct else f"{v:.{digits}f}"
 
 
+def _scales(within_k, k_grid) -> str:
+    f = target_scales(within_k, k_grid)
+    return "none" if f is None else f"{f[0]:.2f}-{f[1]:.2f}"
+
+
 def calibration_markdown(doc: dict) -> str:
     """The SNR-20 table with the targets, then every SNR, inflation and cost."""
     res = doc["scenes"]
@@ -261,13 +281,15 @@ def calibration_markdown(doc: dict) -> str:
              "or force axis; RMS over nodes and draws; the target's figure), answers = the same per answer of every "
              "draw, nodes = |sigma_i| against |e_i| over all nodes of all answers; ceiling: the sites' figure a perfect "
              "predictor of the expected error would reach, from the split-half agreement of the draws' errors "
-             "(`ranking_ceiling`; near 0: the sites' order is the noise's).  Targets at SNR 20: 1 sigma "
+             "(`ranking_ceiling`; near 0: the sites' order is the noise's); sigma x: the factors on sigma that would "
+             "meet the coverage targets (`target_scales`; none: no scale does, the spread's shape is wrong).  "
+             "Targets at SNR 20: 1 sigma "
              "60-76 %, 2 sigma 90-98 %, Spearman (sites) >= 0.6.", ""]
     snr20 = "SNR 20"
     for key in [k for k in doc["snr_keys"] if k == snr20] + [k for k in doc["snr_keys"] if k != snr20]:
         lines += [f"## {key}", "", "| scene | palpations | query | 1 sigma % | 2 sigma % | k68 | Spearman sites | ceiling | Spearman "
-                  "answers | Spearman nodes | RMS sigma / RMS error | inflation | pass |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "answers | Spearman nodes | RMS sigma / RMS error | sigma x | inflation | pass |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in res:
             for setting, per in r["settings"].items():
                 p = per.get(key)
@@ -281,7 +303,8 @@ def calibration_markdown(doc: dict) -> str:
                     lines.append(f"| {r['scene']} | {setting} | {kind} | {_fmt(f['cover1'], pct=True)} | "
                                  f"{_fmt(f['cover2'], pct=True)} | {_fmt(f['k68'])} | {_fmt(f['spearman_sites'])} | "
                                  f"{_fmt(ranking_ceiling(f['answer_rms_error']))} | {_fmt(f['spearman_answers'])} | "
-                                 f"{_fmt(f['spearman_nodes'])} | {_fmt(ratio)} | {p['inflation']['mean']:.2f} | "
+                                 f"{_fmt(f['spearman_nodes'])} | {_fmt(ratio)} | {_scales(f['within_k'], doc['k_grid'])} | "
+                                 f"{p['inflation']['mean']:.2f} | "
                                  f"{'yes' if ok else 'no'} |")
         lines.append("")
     lines += ["## Cost", "", "| scene | palpations | fit s | quality s | std ms per answer | selected |",

@@ -159,3 +159,15 @@ def test_ranking_ceiling_tells_repeatable_site_errors_from_the_draws_order():
     assert uncertainty.ranking_ceiling(drawn) < 0.5
     assert uncertainty.ranking_ceiling(repeatable[:3]) is None                # too few draws to split
     assert uncertainty.ranking_ceiling(repeatable[:, :2]) is None             # too few queries to rank
+
+
+def test_target_scales_of_a_gaussian_a_wide_one_and_heavy_tails():
+    k = uncertainty.K_GRID
+    gauss = uncertainty.nominal(k)
+    lo, hi = uncertainty.target_scales(gauss)
+    assert lo < 1.0 < hi                                              # calibrated: sigma as it is
+    assert lo == pytest.approx(0.84, abs=0.01) and hi == pytest.approx(1.163, abs=0.01)    # 60 % and 98 % bind
+    lo2, hi2 = uncertainty.target_scales(uncertainty.nominal(k / 1.5))    # sigma 1.5 x too narrow
+    assert lo2 == pytest.approx(1.5 * lo, rel=0.01) and hi2 == pytest.approx(1.5 * hi, rel=0.01)
+    cauchy = 2.0 / np.pi * np.arctan(k)                               # no scale meets 1 and 2 sigma together
+    assert uncertainty.target_scales(cauchy) is None
