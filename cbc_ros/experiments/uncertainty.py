@@ -474,6 +474,8 @@ def policy(exp, count: int = 12, snrs=(None, 20.0), draws: int = 3, random_draws
             keys = [k for k in ERROR_KEYS if any(k in c for r in rs for c in r["curve"])]
             per[pol] = {k: [_finite_mean([r["curve"][m].get(k, np.nan) for r in rs]) for m in range(count)]
                         for k in keys}
+            per[pol]["per_draw"] = {k: [[r["curve"][m].get(k, np.nan) for m in range(count)] for r in rs]
+                                    for k in keys}
             per[pol]["draws"] = len(rs)
             per[pol]["unanswerable"] = [int(sum("error" in r["curve"][m] for r in rs)) for m in range(count)]
             per[pol]["fallback"] = [r["fallback"] for r in rs]
@@ -503,11 +505,30 @@ def policy_checks(doc: dict) -> list:
                 ratio = np.where(np.isfinite(g) & np.isfinite(s), s / np.maximum(g, 1e-12), np.nan)
                 if not np.isfinite(ratio).any():
                     ratio = np.array([np.nan])
+                worst = int(np.nanargmax(ratio)) if np.isfinite(ratio).any() else None
                 rows.append({"scene": r["scene"], "noise": key, "error": k, "grid_last": float(g[-1]),
                              "suggested_reaches_at": reach, "suggested_reaches_strictly_at": strict,
-                             "worst_ratio": float(np.nanmax(ratio)) if np.isfinite(ratio).any() else None,
-                             "worst_at": int(np.nanargmax(ratio)) + 1 if np.isfinite(ratio).any() else None})
+                             "worst_ratio": float(ratio[worst]) if worst is not None else None,
+                             "worst_at": worst + 1 if worst is not None else None,
+                             **_paired(per, k, worst)})
     return rows
+
+
+def _paired(per: dict, k: str, m) -> dict:
+    """At count index ``m``: the grid's spread over its noise draws (standard deviation over mean) and the mean
+    and standard error of the ratio suggested / grid of draw d of each (independent noise: each sequence has
+    its own generator), which tell a ratio of means from the draws' noise; None below two draws of each."""
+    gs, ss = (per[p].get("per_draw", {}).get(k) for p in ("grid", "suggested"))
+    if m is None or not gs or not ss or min(len(gs), len(ss)) < 2:
+        return {"grid_spread": None, "paired_ratio": None, "paired_se": None}
+    n = min(len(gs), len(ss))
+    g, s = np.array([gs[d][m] for d in range(n)], float), np.array([ss[d][m] for d in range(n)], float)
+    ok = np.isfinite(g) & np.isfinite(s) & (g > 0)
+    if ok.sum() < 2:
+        return {"grid_spread": None, "paired_ratio": None, "paired_se": None}
+    q = s[ok] / g[ok]
+    return {"grid_spread": float(np.std(g[ok], ddof=1) / np.mean(g[ok])), "paired_ratio": float(np.mean(q)),
+            "paired_se": float(np.std(q, ddof=1) / np.sqrt(q.size))}
 
 
 def policy_markdown(doc: dict) -> str:
@@ -529,12 +550,16 @@ def policy_markdown(doc: dict) -> str:
             lines.append("")
     lines += ["## Targets", "", "Suggested reaches the grid's 12-palpation error (within 5 %; strictly) with <= 4 "
               "palpations on >= 2 scenes; suggested / grid at equal count <= 1.10 everywhere.", "",
-              "| scene | noise | error | grid at 12 | suggested reaches it at (strictly) | worst suggested / grid (count) |",
-              "|---|---|---|---|---|---|"]
+              "Where the noise has several draws: at the worst count, the grid's spread over the draws (std / mean) "
+              "and the ratio suggested / grid of draw d of each, mean +- standard error.", "",
+              "| scene | noise | error | grid at 12 | suggested reaches it at (strictly) | worst suggested / grid (count) "
+              "| grid spread | paired ratio |",
+              "|---|---|---|---|---|---|---|---|"]
     for c in doc["checks"]:
+        paired = "-" if c.get("paired_ratio") is None else f"{c['paired_ratio']:.2f} +- {c['paired_se']:.2f}"
         lines.append(f"| {c['scene']} | {c['noise']} | {c['error']} | {c['grid_last']:.2f} | "
                      f"{c['suggested_reaches_at'] or '-'} ({c['suggested_reaches_strictly_at'] or '-'}) | "
-                     f"{_fmt(c['worst_ratio'])} ({c['worst_at']}) |")
+                     f"{_fmt(c['worst_ratio'])} ({c['worst_at']}) | {_fmt(c.get('grid_spread'))} | {paired} |")
     return "\n".join(lines) + "\n"
 
 

@@ -171,3 +171,22 @@ def test_target_scales_of_a_gaussian_a_wide_one_and_heavy_tails():
     assert lo2 == pytest.approx(1.5 * lo, rel=0.01) and hi2 == pytest.approx(1.5 * hi, rel=0.01)
     cauchy = 2.0 / np.pi * np.arctan(k)                               # no scale meets 1 and 2 sigma together
     assert uncertainty.target_scales(cauchy) is None
+
+
+def test_policy_checks_pair_the_draws_at_the_worst_count():
+    """The per-draw curves give the grid's spread over draws and the ratio of draw d of each policy."""
+    grid = [[4.0, 2.0, 1.0], [4.0, 4.0, 1.0]]
+    sug = [[4.0, 3.0, 1.0], [4.0, 4.0, 1.0]]
+
+    def curves(per_draw):
+        return {"palpation_pct": np.mean(per_draw, axis=0).tolist(), "per_draw": {"palpation_pct": per_draw}}
+    doc = {"scenes": [{"scene": "toy", "count": 3, "results": {"SNR 20": {"grid": curves(grid),
+                                                                         "suggested": curves(sug)}}}]}
+    (c,) = uncertainty.policy_checks(doc)
+    assert c["worst_at"] == 2 and c["worst_ratio"] == pytest.approx(7.0 / 6.0)
+    assert c["paired_ratio"] == pytest.approx(0.5 * (1.5 + 1.0))
+    assert c["paired_se"] == pytest.approx(np.std([1.5, 1.0], ddof=1) / np.sqrt(2))
+    assert c["grid_spread"] == pytest.approx(np.std([2.0, 4.0], ddof=1) / 3.0)
+    one = {"scenes": [{**doc["scenes"][0], "results": {"SNR 20": {"grid": curves(grid[:1]),
+                                                                  "suggested": curves(sug[:1])}}}]}
+    assert uncertainty.policy_checks(one)[0]["paired_ratio"] is None          # one draw: nothing to pair
