@@ -394,7 +394,7 @@ class Sequence:
 def _policy_task(state, task):
     policy, snr, draw = task
     exp, T, count, seed = state["exp"], state["T"], state["count"], state["seed"]
-    seq = Sequence(exp, snr, ("policy", exp.name, policy, draw))
+    seq = Sequence(exp, snr, ("policy", exp.name, draw))       # common noise: palpation j of draw d alike
     dirs = distinct_directions(exp.dim, ia.OBS_DIRECTIONS[exp.dim])
     cand = candidates(exp, T)
     rng = noise_rng(seed, "policy-sites", exp.name, draw)
@@ -516,8 +516,9 @@ def policy_checks(doc: dict) -> list:
 
 def _paired(per: dict, k: str, m) -> dict:
     """At count index ``m``: the grid's spread over its noise draws (standard deviation over mean) and the mean
-    and standard error of the ratio suggested / grid of draw d of each (independent noise: each sequence has
-    its own generator), which tell a ratio of means from the draws' noise; None below two draws of each."""
+    and standard error of the ratio suggested / grid of draw d of each (common noise: palpation j of draw d
+    carries the same noise in every policy), which tell a ratio of means from the draws' noise; None below
+    two draws of each."""
     gs, ss = (per[p].get("per_draw", {}).get(k) for p in ("grid", "suggested"))
     if m is None or not gs or not ss or min(len(gs), len(ss)) < 2:
         return {"grid_spread": None, "paired_ratio": None, "paired_se": None}
@@ -551,7 +552,8 @@ def policy_markdown(doc: dict) -> str:
     lines += ["## Targets", "", "Suggested reaches the grid's 12-palpation error (within 5 %; strictly) with <= 4 "
               "palpations on >= 2 scenes; suggested / grid at equal count <= 1.10 everywhere.", "",
               "Where the noise has several draws: at the worst count, the grid's spread over the draws (std / mean) "
-              "and the ratio suggested / grid of draw d of each, mean +- standard error.", "",
+              "and the ratio suggested / grid of draw d of each (the same noise on palpation j of draw d in every "
+              "policy), mean +- standard error.", "",
               "| scene | noise | error | grid at 12 | suggested reaches it at (strictly) | worst suggested / grid (count) "
               "| grid spread | paired ratio |",
               "|---|---|---|---|---|---|---|---|"]

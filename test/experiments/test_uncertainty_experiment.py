@@ -190,3 +190,15 @@ def test_policy_checks_pair_the_draws_at_the_worst_count():
     one = {"scenes": [{**doc["scenes"][0], "results": {"SNR 20": {"grid": curves(grid[:1]),
                                                                   "suggested": curves(sug[:1])}}}]}
     assert uncertainty.policy_checks(one)[0]["paired_ratio"] is None          # one draw: nothing to pair
+
+
+def test_policies_share_the_noise_so_their_common_first_palpation_errs_alike(phantom2d):
+    def fake(exp, seq, seed, cand, dirs):
+        return int(cand[0]), dirs[0], 0.0
+    doc = uncertainty.policy(phantom2d, count=2, snrs=(20.0,), draws=2, random_draws=1,
+                             policies=("grid", "suggested"), next_site=fake)
+    per = doc["results"]["SNR 20"]
+    for k in uncertainty.ERROR_KEYS:
+        g, s = np.asarray(per["grid"]["per_draw"][k]), np.asarray(per["suggested"]["per_draw"][k])
+        assert np.array_equal(g[:, 0], s[:, 0])                   # the grid's palpation, the same noise
+        assert g[0, 0] != g[1, 0]                                  # two draws, two noises
