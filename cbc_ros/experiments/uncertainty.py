@@ -51,7 +51,9 @@ one direction, magnitude d0, the full field observed) for
 
 The random and suggested candidates are the probe surface without the held-out sites (which the errors
 are measured at).  Error: :func:`.forces.errors` (palpation at the held-out sites, % of d0; skin and
-interior force queries, %), noise-free and at SNR 20 (mean over draws).
+interior force queries, %), noise-free and at SNR 20 (mean over draws; palpation j of draw d carries the
+same noise in every policy, so the policies' ratios are paired, and :func:`policy_checks` gives the ratio
+of draw d of each with its standard error).
 """
 from __future__ import annotations
 
