@@ -281,16 +281,16 @@ def calibration_markdown(doc: dict) -> str:
              "node components whose true error is within k predicted standard deviations (Gaussian: 68 / 95); k68: the "
              "k that covers 68.3 %; Spearman: sites = RMS sigma against RMS true error per query (site and direction "
              "or force axis; RMS over nodes and draws; the target's figure), answers = the same per answer of every "
-             "draw, nodes = |sigma_i| against |e_i| over all nodes of all answers; ceiling: the sites' figure a perfect "
-             "predictor of the expected error would reach, from the split-half agreement of the draws' errors "
+             "draw, nodes = |sigma_i| against |e_i| over all nodes of all answers; ceiling: the sites' figure a "
+             "perfect predictor of the expected error would reach, from the split-half agreement of the draws' errors "
              "(`ranking_ceiling`; near 0: the sites' order is the noise's); sigma x: the factors on sigma that would "
              "meet the coverage targets (`target_scales`; none: no scale does, the spread's shape is wrong).  "
              "Targets at SNR 20: 1 sigma "
              "60-76 %, 2 sigma 90-98 %, Spearman (sites) >= 0.6.", ""]
     snr20 = "SNR 20"
     for key in [k for k in doc["snr_keys"] if k == snr20] + [k for k in doc["snr_keys"] if k != snr20]:
-        lines += [f"## {key}", "", "| scene | palpations | query | 1 sigma % | 2 sigma % | k68 | Spearman sites | ceiling | Spearman "
-                  "answers | Spearman nodes | RMS sigma / RMS error | sigma x | inflation | pass |",
+        lines += [f"## {key}", "", "| scene | palpations | query | 1 sigma % | 2 sigma % | k68 | Spearman sites | "
+                  "ceiling | Spearman answers | Spearman nodes | RMS sigma / RMS error | sigma x | inflation | pass |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in res:
             for setting, per in r["settings"].items():
@@ -304,9 +304,9 @@ def calibration_markdown(doc: dict) -> str:
                     ratio = f["rms_sigma"] / f["rms_error"] if f["rms_error"] > 0 else float("nan")
                     lines.append(f"| {r['scene']} | {setting} | {kind} | {_fmt(f['cover1'], pct=True)} | "
                                  f"{_fmt(f['cover2'], pct=True)} | {_fmt(f['k68'])} | {_fmt(f['spearman_sites'])} | "
-                                 f"{_fmt(ranking_ceiling(f['answer_rms_error']))} | {_fmt(f['spearman_answers'])} | "
-                                 f"{_fmt(f['spearman_nodes'])} | {_fmt(ratio)} | {_scales(f['within_k'], doc['k_grid'])} | "
-                                 f"{p['inflation']['mean']:.2f} | "
+                                 f"{_fmt(f['ranking_ceiling'])} | {_fmt(f['spearman_answers'])} | "
+                                 f"{_fmt(f['spearman_nodes'])} | {_fmt(ratio)} | "
+                                 f"{_scales(f['within_k'], doc['k_grid'])} | {p['inflation']['mean']:.2f} | "
                                  f"{'yes' if ok else 'no'} |")
         lines.append("")
     lines += ["## Cost", "", "| scene | palpations | fit s | quality s | std ms per answer | selected |",
@@ -505,8 +505,6 @@ def policy_checks(doc: dict) -> list:
                 reach = next((m + 1 for m in range(len(s)) if s[m] <= REACH * g[-1]), None)
                 strict = next((m + 1 for m in range(len(s)) if s[m] <= g[-1]), None)
                 ratio = np.where(np.isfinite(g) & np.isfinite(s), s / np.maximum(g, 1e-12), np.nan)
-                if not np.isfinite(ratio).any():
-                    ratio = np.array([np.nan])
                 worst = int(np.nanargmax(ratio)) if np.isfinite(ratio).any() else None
                 rows.append({"scene": r["scene"], "noise": key, "error": k, "grid_last": float(g[-1]),
                              "suggested_reaches_at": reach, "suggested_reaches_strictly_at": strict,
@@ -556,8 +554,8 @@ def policy_markdown(doc: dict) -> str:
               "Where the noise has several draws: at the worst count, the grid's spread over the draws (std / mean) "
               "and the ratio suggested / grid of draw d of each (the same noise on palpation j of draw d in every "
               "policy), mean +- standard error.", "",
-              "| scene | noise | error | grid at 12 | suggested reaches it at (strictly) | worst suggested / grid (count) "
-              "| grid spread | paired ratio |",
+              "| scene | noise | error | grid at 12 | suggested reaches it at (strictly) | worst suggested / grid "
+              "(count) | grid spread | paired ratio |",
               "|---|---|---|---|---|---|---|---|"]
     for c in doc["checks"]:
         paired = "-" if c.get("paired_ratio") is None else f"{c['paired_ratio']:.2f} +- {c['paired_se']:.2f}"

@@ -136,7 +136,8 @@ class PhantomScanner(Node):
             self.create_subscription(PointCloud2, f"ground_truth/{kind}", self.meter.wrap(kind, callback), RELIABLE)
         diagnostics.attach(self, p["diagnostics_period"], diagnostics.scanner_status)
         self.get_logger().info(f"full model of {scene.full.n_nodes} nodes; {len(self.probes)} probe node(s), "
-                               f"{len(self.directions)} distinct directions ({direction_source(p, len(self.directions))}); observing "
+                               f"{len(self.directions)} distinct directions "
+                               f"({direction_source(p, len(self.directions))}); observing "
                                f"{p['observe']} "
                                f"({self.layout.k} points, {int(np.sum(self.layout.node < 0))} off-node)")
 
