@@ -7,7 +7,8 @@ Prints markdown tables (the paper's figures in brackets), writes ``table1.json/.
 changes mid-stream (:mod:`.tracking`); ``forces`` (not part of ``all``) writes ``forces.json/.md/.png``: force
 queries at unobserved sites on every shipped scene (:mod:`.forces`); ``uncertainty`` (not part of ``all``) writes
 ``uncertainty.json/.md/.png`` (calibration of the predictive uncertainty) and ``uncertainty_policy.json/.md/.png``
-(error against the number of palpations for the grid, random and suggested probe policies) (:mod:`.uncertainty`).
+(error against the number of palpations for the grid, random and suggested probe policies) (:mod:`.uncertainty`,
+:mod:`.probe_policy`).
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ from pathlib import Path  # noqa: E402
 
 from cbc_ros.core.cbc.registry import DEFAULT, ESTIMATORS  # noqa: E402
 from cbc_ros.core.scene.interactions import NOISE_MODES  # noqa: E402
-from . import coverage, forces, report, scenes, tracking, uncertainty  # noqa: E402
+from . import coverage, forces, probe_policy, report, scenes, tracking, uncertainty  # noqa: E402
 from .fig3 import DEFAULT_MS, fig3  # noqa: E402
 from .plots import plot_fig3, plot_table1  # noqa: E402
 from .table1 import pelvis_table, phantom_table  # noqa: E402
@@ -214,10 +215,10 @@ def run_uncertainty(a, est) -> dict:
             partial(uncertainty.calibration(exp, a.snrs, a.trials, a.seed, jobs=a.jobs, partial=partial))
         if a.part in ("policy", "all"):
             uncertainty.log(f"uncertainty policy: {exp.name} ...")
-            pol["scenes"].append(uncertainty.policy(exp, a.palpations, (None, 20.0), a.policy_draws,
+            pol["scenes"].append(probe_policy.policy(exp, a.palpations, (None, 20.0), a.policy_draws,
                                                     a.random_draws, a.seed, a.jobs))
-            pol["checks"] = uncertainty.policy_checks(pol)
-            write_outputs(a.out, "uncertainty_policy", uncertainty.policy_markdown(pol), pol, uncertainty.policy_plot)
+            pol["checks"] = probe_policy.policy_checks(pol)
+            write_outputs(a.out, "uncertainty_policy", probe_policy.policy_markdown(pol), pol, probe_policy.policy_plot)
     return {"calibration": cal, "policy": pol}
 
 

@@ -20,7 +20,7 @@ from cbc_ros.core.observations.layout import tracker_layout
 from cbc_ros.core.scene.interactions import add_noise
 from cbc_ros.experiments import forces, scenes
 from cbc_ros.experiments.evaluation import observations
-from cbc_ros.experiments.uncertainty import Sequence
+from cbc_ros.experiments.probe_policy import Sequence
 
 PICKS = [(32, (0.5, np.sqrt(3) / 2)), (32, (-1.0, 0.0)), (35, (-0.5, np.sqrt(3) / 2))]
 

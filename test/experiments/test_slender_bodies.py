@@ -104,7 +104,7 @@ def test_a_degenerate_padding_fit_does_not_trap_the_base(directions, count):
     from cbc_ros.core.cbc.roi import RoiSolver
     from cbc_ros.experiments import forces
     from cbc_ros.experiments.evaluation import fed
-    from cbc_ros.experiments.uncertainty import grid_palpations
+    from cbc_ros.experiments.probe_policy import grid_palpations
     exp = scene("slender")
     T = forces.truth(exp, directions)
     obs = [(n, D, U) for n, D, U, _ in T["obs"]]

@@ -10,7 +10,7 @@ import pytest
 from cbc_ros.core.cbc.registry import DEFAULT
 from cbc_ros.core.cbc.roi import RoiSolver
 from cbc_ros.core.cbc.uncertainty import PredictiveStd
-from cbc_ros.experiments import forces, scenes, uncertainty
+from cbc_ros.experiments import forces, probe_policy, scenes, uncertainty
 from cbc_ros.experiments.evaluation import fed
 from cbc_ros.experiments.__main__ import main
 
@@ -86,37 +86,37 @@ def test_policy_curves_without_suggest(phantom2d):
         calls.append(len(seq.obs))
         return int(cand[len(calls) % len(cand)]), dirs[-1], 0.0
 
-    doc = uncertainty.policy(phantom2d, count=3, snrs=(None,), draws=1, random_draws=1, next_site=fake)
+    doc = probe_policy.policy(phantom2d, count=3, snrs=(None,), draws=1, random_draws=1, next_site=fake)
     assert calls == [1, 2]                                        # after 1 and 2 palpations
     for key, per in doc["results"].items():
-        assert set(per) == set(uncertainty.POLICIES)
+        assert set(per) == set(probe_policy.POLICIES)
         grid, sug = per["grid"]["picks"][0], per["suggested"]["picks"][0]
         assert grid[0] == sug[0]
         sites = [n for n, *_ in forces.truth(phantom2d)["obs"]]
         assert [p[0] for p in grid] == sites[:3]                  # the scanner's k % n_probes
         held = set(doc["sites"][3:])
         assert not held & {p[0] for p in per["random"]["picks"][0]}
-        for pol in uncertainty.POLICIES:
-            for e in uncertainty.ERROR_KEYS:
+        for pol in probe_policy.POLICIES:
+            for e in probe_policy.ERROR_KEYS:
                 v = np.asarray(per[pol][e])
                 assert v.shape == (3,) and np.all(np.isfinite(v)) and np.all(v > 0)
-    pol = {"scenes": [doc], "checks": uncertainty.policy_checks({"scenes": [doc]})}
-    assert len(pol["checks"]) == len(uncertainty.ERROR_KEYS)
-    assert "## Targets" in uncertainty.policy_markdown(pol)
+    pol = {"scenes": [doc], "checks": probe_policy.policy_checks({"scenes": [doc]})}
+    assert len(pol["checks"]) == len(probe_policy.ERROR_KEYS)
+    assert "## Targets" in probe_policy.policy_markdown(pol)
 
 
 def test_suggested_policy_and_its_documents(phantom2d, tmp_path):
-    doc = uncertainty.policy(phantom2d, count=2, snrs=(None,), policies=("grid", "suggested"))
+    doc = probe_policy.policy(phantom2d, count=2, snrs=(None,), policies=("grid", "suggested"))
     per = doc["results"]["noise-free"]
     (grid,), (sug,) = per["grid"]["picks"], per["suggested"]["picks"]
     assert sug[0] == grid[0]                                      # the first palpation is the grid's
     T = forces.truth(phantom2d)
-    assert sug[1][0] in set(uncertainty.candidates(phantom2d, T).tolist())
+    assert sug[1][0] in set(probe_policy.candidates(phantom2d, T).tolist())
     assert np.linalg.norm(sug[1][1]) == pytest.approx(1.0)
     assert per["suggested"]["suggest_s"] > 0 and per["suggested"]["fallback"] == [[]]
-    assert all(np.isfinite(per["suggested"][k]).all() for k in uncertainty.ERROR_KEYS)
-    pol = {"scenes": [doc], "checks": uncertainty.policy_checks({"scenes": [doc]})}
-    uncertainty.policy_plot(pol, tmp_path / "policy.png")
+    assert all(np.isfinite(per["suggested"][k]).all() for k in probe_policy.ERROR_KEYS)
+    pol = {"scenes": [doc], "checks": probe_policy.policy_checks({"scenes": [doc]})}
+    probe_policy.policy_plot(pol, tmp_path / "policy.png")
     assert (tmp_path / "policy.png").stat().st_size > 0
 
 
@@ -182,23 +182,23 @@ def test_policy_checks_pair_the_draws_at_the_worst_count():
         return {"palpation_pct": np.mean(per_draw, axis=0).tolist(), "per_draw": {"palpation_pct": per_draw}}
     doc = {"scenes": [{"scene": "toy", "count": 3, "results": {"SNR 20": {"grid": curves(grid),
                                                                          "suggested": curves(sug)}}}]}
-    (c,) = uncertainty.policy_checks(doc)
+    (c,) = probe_policy.policy_checks(doc)
     assert c["worst_at"] == 2 and c["worst_ratio"] == pytest.approx(7.0 / 6.0)
     assert c["paired_ratio"] == pytest.approx(0.5 * (1.5 + 1.0))
     assert c["paired_se"] == pytest.approx(np.std([1.5, 1.0], ddof=1) / np.sqrt(2))
     assert c["grid_spread"] == pytest.approx(np.std([2.0, 4.0], ddof=1) / 3.0)
     one = {"scenes": [{**doc["scenes"][0], "results": {"SNR 20": {"grid": curves(grid[:1]),
                                                                   "suggested": curves(sug[:1])}}}]}
-    assert uncertainty.policy_checks(one)[0]["paired_ratio"] is None          # one draw: nothing to pair
+    assert probe_policy.policy_checks(one)[0]["paired_ratio"] is None          # one draw: nothing to pair
 
 
 def test_policies_share_the_noise_so_their_common_first_palpation_errs_alike(phantom2d):
     def fake(exp, seq, seed, cand, dirs):
         return int(cand[0]), dirs[0], 0.0
-    doc = uncertainty.policy(phantom2d, count=2, snrs=(20.0,), draws=2, random_draws=1,
+    doc = probe_policy.policy(phantom2d, count=2, snrs=(20.0,), draws=2, random_draws=1,
                              policies=("grid", "suggested"), next_site=fake)
     per = doc["results"]["SNR 20"]
-    for k in uncertainty.ERROR_KEYS:
+    for k in probe_policy.ERROR_KEYS:
         g, s = np.asarray(per["grid"]["per_draw"][k]), np.asarray(per["suggested"]["per_draw"][k])
         assert np.array_equal(g[:, 0], s[:, 0])                   # the grid's palpation, the same noise
         assert g[0, 0] != g[1, 0]                                  # two draws, two noises
