@@ -247,6 +247,26 @@ def test_suggest_ranks_and_the_force_never_hurts(column_fit):
         suggest(est, comp, directions=np.zeros((2, 3)), max_candidates=2)
 
 
+def test_suggest_weighs_force_and_palpation_answers_alike(column_fit):
+    """The reduction is the mean of the two kinds' relative reductions; without reference palpations it is the
+    force queries' alone, and their ranking is unchanged by the palpations' (each kind its own variance)."""
+    sc, probes, (est, comp) = column_fit
+    both = suggest(est, comp, max_candidates=4)
+    forces_only = suggest(est, comp, max_candidates=4, max_palpations=0)
+    d = sc.roi.dim
+    assert both["palpation_queries"] == 8 * d and both["objective_palpations"] > 0
+    assert forces_only["palpation_queries"] == 0 and forces_only["objective_palpations"] is None
+    assert np.isclose(both["objective"], forces_only["objective"])
+    for e in both["ranking"]:
+        assert 0.0 <= e["reduction_palpations"] <= 1.0
+        assert np.isclose(e["reduction"], 0.5 * (e["reduction_forces"] + e["reduction_palpations"]))
+    key = lambda e: (e["node"], tuple(np.round(e["direction"], 9)))                  # noqa: E731
+    by_site = {key(e): e["reduction_forces"] for e in both["ranking"]}
+    for e in forces_only["ranking"]:
+        assert e["reduction_palpations"] is None and e["reduction"] == e["reduction_forces"]
+        assert np.isclose(by_site[key(e)], e["reduction_forces"])
+
+
 def test_the_suggested_palpation_lowers_the_objective(column_fit):
     """Taking the top suggestion (noise-free truth, the current noise level) lowers the predicted objective;
     targets restrict it to a node set."""

@@ -26,9 +26,11 @@ from cbc_ros.ros.runtime.probe_policy import SUGGESTIONS, SuggestionFollower
 from cbc_ros.ros.runtime.suggestions import SuggestConfig, Suggester
 from ros_harness import TINY, Harness, overrides
 
-ENTRY_KEYS = {"node", "point", "direction", "reduction", "reduction_with_force", "force_helps"}
-RANKING_KEYS = {"stamp", "frame_id", "n_observations", "trigger", "objective", "targets", "queries", "candidates",
-                "probe_m", "noise_m", "rank", "cost_s", "entries", "ranking"}
+ENTRY_KEYS = {"node", "point", "direction", "reduction", "reduction_forces", "reduction_palpations",
+              "reduction_with_force", "force_helps"}
+RANKING_KEYS = {"stamp", "frame_id", "n_observations", "trigger", "objective", "objective_palpations", "targets",
+                "queries", "palpation_queries", "candidates", "probe_m", "noise_m", "rank", "cost_s", "entries",
+                "ranking"}
 LOG = logging.getLogger("test_ros_suggest")
 
 

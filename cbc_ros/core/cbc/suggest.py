@@ -4,25 +4,30 @@ expected to reduce the predicted uncertainty of the answers over a target node s
 From the current default estimate and its parameter covariance ``S = L L^T`` (:mod:`.uncertainty`; the
 inflation for model error included), linearised:
 
-- **the objective**: reference force queries, a unit force along each frame axis at up to ``max_targets``
-  target nodes spread by farthest-point sampling; ``V = sum_queries sum_target_nodes |sigma_i|^2 / max |u|^2``
-  (the predicted variance of their answers over every target node, each query relative to its largest
-  displacement).  With ``B`` the answers' sensitivities along L's columns at the target nodes, ``V =
-  tr(B^T B)``;
+- **the objective**: reference answers of the two kinds the server gives, each relative to its largest
+  displacement: force queries, a unit force along each frame axis at up to ``max_targets`` target nodes spread
+  by farthest-point sampling, and palpations, a unit displacement along each frame axis at up to
+  ``max_palpations`` skin nodes spread alike (the probe held; 0: force queries only).  Per kind, ``V =
+  sum_queries sum_target_nodes |sigma_i|^2 / max |u|^2`` (the predicted variance of its answers over every
+  target node); with ``B`` the answers' sensitivities along L's columns at the target nodes, ``V = tr(B^T B)``;
 - **one more palpation** at candidate node c in direction g, of the observations' RMS magnitude ``a``,
   observed over the whole ROI with the current noise level ``sigma`` (the fit's residual variance: a
   noise-free fit gives the 1 % resolution floor of :mod:`.fit_quality`): ``A`` its observed field's
-  sensitivities along L's columns, ``M = A^T A / sigma^2``, and the expected objective after it ``V' =
-  tr(B^T B (I + M)^-1)``; the ranking is by ``reduction = 1 - V' / V``;
+  sensitivities along L's columns, ``M = A^T A / sigma^2``, and the expected variance after it ``V' =
+  tr(B^T B (I + M)^-1)`` per kind; the ranking is by ``reduction``, the mean over the kinds of ``1 - V' / V``
+  (``reduction_forces``, ``reduction_palpations``): each kind counts alike, whatever its answers' size (a
+  palpation's answer is normalised at the probe and errs far less than a force's, so a sum of variances would
+  be the force queries' alone, and force queries alone steer the first palpations to one site: on the slender
+  bodies the held-out palpations then erred up to 3 x the scanner's grid's);
 - **with the probe force measured**: ``M`` gains the reaction's sensitivities ``A_f^T A_f / sigma_f^2``,
   ``sigma_f = |f| sigma / a`` (the force sensor at the displacement's relative noise);
   ``reduction_with_force``.  ``force_helps`` when it adds more than 10 % of the reduction.
 
 The observed field of a palpation is linear in its direction, so each candidate node costs one palpation
 solve and one batched sensitivity solve (d and ``r d`` right-hand sides, r the covariance's rank, at most
-the number of parameters); every direction at that node is then a small r x r problem.  Candidates
-default to the ROI's skin nodes off the interface and not held, subsampled to ``max_candidates`` by
-farthest-point sampling.
+the number of parameters); every direction at that node is then a small r x r problem.  The reference
+palpations cost the same per site.  Candidates default to the ROI's skin nodes off the interface and not held,
+subsampled to ``max_candidates`` by farthest-point sampling.
 """
 from __future__ import annotations
 
@@ -35,6 +40,7 @@ from .roi import RoiSolver
 from .uncertainty import PredictiveStd
 
 FORCE_HELPS = 0.1      # the probe force "helps" when it adds this fraction of the displacement-only reduction
+REF_PALPATIONS = 8     # reference palpation sites of the objective
 DIRECTIONS = {2: [3], 3: [3, 3]}   # the default candidate directions' grid (distinct_directions)
 
 
@@ -72,14 +78,16 @@ def probe_scale(est, comp) -> tuple:
 
 
 def suggest(est, comp, candidates=None, targets=None, directions=None, max_candidates: int = 48,
-            max_targets: int = 16, solver: RoiSolver | None = None) -> dict:
+            max_targets: int = 16, max_palpations: int = REF_PALPATIONS, solver: RoiSolver | None = None) -> dict:
     """The ranking of the module docstring for ``comp``, the last estimate of ``est`` (a
     :class:`~.series_fit.SeriesPaddingEstimator` after :meth:`quality`, so that ``comp.meta['uncertainty']``
     holds the covariance).  candidates / targets: ROI node indices (None: the defaults); directions: (k, d)
     unit vectors (None: the distinct directions of a 3 / 3 x 3 grid).  Returns ``{"objective": sqrt(V / terms)
-    (the RMS relative sigma over the targets), "ranking": [{"node", "point" (m), "direction", "reduction",
-    "reduction_with_force", "force_helps"}, ...] best first, "targets", "queries", "cost_s"}``; ValueError
-    naming a node outside the ROI or a held one."""
+    of the force queries (their RMS relative sigma over the targets), "objective_palpations" (the same of the
+    reference palpations; None without them), "ranking": [{"node", "point" (m), "direction", "reduction",
+    "reduction_forces", "reduction_palpations", "reduction_with_force", "force_helps"}, ...] best first,
+    "targets", "queries", "palpation_queries", "cost_s"}``; ValueError naming a node outside the ROI or a held
+    one."""
     t0 = time.perf_counter()
     roi, d = est.roi, est.roi.dim
     n = roi.mesh.n_nodes
@@ -99,9 +107,12 @@ def suggest(est, comp, candidates=None, targets=None, directions=None, max_candi
         raise ValueError(f"directions must be nonzero finite (k, {d}) vectors, got shape {D.shape}")
     D = D / np.linalg.norm(D, axis=1, keepdims=True)
     tgt = np.intersect1d(tgt, free)
-    B, n_queries = _objective_rows(pred, solver, roi, tgt, max_targets)
-    W = B.T @ B
-    V0 = float(np.trace(W))
+    skin = np.intersect1d(allowed, roi.classes["surface"])
+    blocks = [_objective_rows(pred, solver, roi, tgt, max_targets)]
+    if max_palpations > 0 and skin.size:
+        blocks.append(_palpation_rows(pred, solver, roi, tgt, spread(roi.mesh.points, skin, int(max_palpations))))
+    Ws = [B.T @ B for B, _ in blocks]
+    V0 = [float(np.trace(W)) for W in Ws]
     a, sigma = probe_scale(est, comp)
     ranking = []
     r = pred.L.shape[1]
@@ -115,19 +126,27 @@ def suggest(est, comp, candidates=None, targets=None, directions=None, max_candi
         F = _probe_rows(solver, U, int(c))                                # (d, d): unit component k -> force
         for g in D:
             M = a * a * np.einsum("k,l,klij->ij", g, g, Q) / sigma ** 2
-            red = 1.0 - _after(W, M) / V0 if V0 > 0 else 0.0
             f = a * g @ F
             Af = a * np.einsum("k,kfr->fr", g, R)
             sf = max(np.linalg.norm(f) * sigma / a, 1e-300)
-            red_f = 1.0 - _after(W, M + Af.T @ Af / sf ** 2) / V0 if V0 > 0 else 0.0
+            red = _reductions(Ws, V0, M)
+            red_f = float(np.mean(_reductions(Ws, V0, M + Af.T @ Af / sf ** 2)))
+            mean = float(np.mean(red))
             ranking.append({"node": int(c), "point": roi.mesh.points[c].tolist(), "direction": g.tolist(),
-                            "reduction": float(red), "reduction_with_force": float(red_f),
-                            "force_helps": bool(red_f - red > FORCE_HELPS * max(red, 1e-300))})
+                            "reduction": mean, "reduction_forces": red[0],
+                            "reduction_palpations": red[1] if len(red) > 1 else None, "reduction_with_force": red_f,
+                            "force_helps": bool(red_f - mean > FORCE_HELPS * max(mean, 1e-300))})
     ranking.sort(key=lambda e: -e["reduction"])
-    terms = max(n_queries * tgt.size, 1)
-    return {"objective": float(np.sqrt(V0 / terms)), "ranking": ranking, "targets": int(tgt.size),
-            "queries": n_queries, "candidates": int(cand.size), "probe_m": a, "noise_m": sigma, "rank": r,
-            "cost_s": time.perf_counter() - t0}
+    objective = [float(np.sqrt(v / max(q * tgt.size, 1))) for v, (_, q) in zip(V0, blocks)]
+    return {"objective": objective[0], "objective_palpations": objective[1] if len(objective) > 1 else None,
+            "ranking": ranking, "targets": int(tgt.size), "queries": blocks[0][1],
+            "palpation_queries": blocks[1][1] if len(blocks) > 1 else 0, "candidates": int(cand.size),
+            "probe_m": a, "noise_m": sigma, "rank": r, "cost_s": time.perf_counter() - t0}
+
+
+def _reductions(Ws: list, V0: list, M: np.ndarray) -> list:
+    """Per kind of reference answer, ``1 - tr(W (I + M)^-1) / tr(W)`` (0 where the kind has no variance)."""
+    return [1.0 - _after(W, M) / v if v > 0 else 0.0 for W, v in zip(Ws, V0)]
 
 
 def _after(W: np.ndarray, M: np.ndarray) -> float:
@@ -136,19 +155,35 @@ def _after(W: np.ndarray, M: np.ndarray) -> float:
     return float(np.trace(np.linalg.solve(np.eye(r) + 0.5 * (M + M.T), W)))
 
 
-def _objective_rows(pred, solver, roi, targets, max_targets: int) -> np.ndarray:
-    """``B``: the reference queries' sensitivities at the target nodes (rows) along L's columns, each query
-    scaled by 1 / its largest displacement."""
+def _objective_rows(pred, solver, roi, targets, max_targets: int) -> tuple:
+    """``(B, queries)``: the reference force queries' sensitivities at the target nodes (rows) along L's
+    columns, each query scaled by 1 / its largest displacement."""
     d, n = roi.dim, roi.mesh.n_nodes
     sites = spread(roi.mesh.points, targets, max_targets)
     F = np.zeros((sites.size * d, n, d))
     for i, node in enumerate(sites):
         F[i * d:(i + 1) * d, node] = np.eye(d)
     U = solver.solve(forces=F)
-    S = pred.sensitivities(U)                                             # (r, q, n, d)
+    return _relative_rows(pred.sensitivities(U), U, targets), len(F)
+
+
+def _palpation_rows(pred, solver, roi, targets, sites) -> tuple:
+    """``(B, queries)``: the same for a unit palpation along each frame axis at every one of ``sites``."""
+    d = roi.dim
+    unit = np.eye(d).reshape(d, 1, d)
+    rows = []
+    for c in sites:
+        U = solver.solve(nodes=[int(c)], values=unit)
+        rows.append(_relative_rows(pred.sensitivities(U, held=[int(c)]), U, targets))
+    return np.concatenate(rows), len(sites) * d
+
+
+def _relative_rows(S: np.ndarray, U: np.ndarray, targets) -> np.ndarray:
+    """Sensitivities S (r, q, n, d) of answers U (q, n, d) at the target nodes, each answer relative to its
+    largest displacement: (q * targets * d, r)."""
     scale = 1.0 / np.maximum(np.linalg.norm(U, axis=2).max(axis=1), 1e-300)
     S = S[:, :, targets] * scale[None, :, None, None]
-    return S.reshape(S.shape[0], -1).T, len(F)
+    return S.reshape(S.shape[0], -1).T
 
 
 def _probe_rows(solver, U: np.ndarray, node: int) -> np.ndarray:

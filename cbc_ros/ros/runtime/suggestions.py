@@ -46,7 +46,8 @@ PARAMS = [
     Spec("suggest_top", 20, "entries of the ranking sent (best first)", 1, 1_000_000),
 ]
 #: The ranking's keys besides ``ranking`` that come from :func:`~cbc_ros.core.cbc.suggest.suggest`.
-CORE_KEYS = ("objective", "targets", "queries", "candidates", "probe_m", "noise_m", "rank", "cost_s")
+CORE_KEYS = ("objective", "objective_palpations", "targets", "queries", "palpation_queries", "candidates", "probe_m",
+             "noise_m", "rank", "cost_s")
 
 
 @dataclass(frozen=True)
@@ -96,10 +97,11 @@ def suggest_config(values: dict, roi, model: str, fit_quality: str) -> SuggestCo
 def ranking_json(out: dict, stamp, frame_id: str, n_observations: int, top: int, trigger: str) -> dict:
     """The message of a ranking ``out`` (:func:`~cbc_ros.core.cbc.suggest.suggest`) of the estimate stamped
     ``stamp``: ``stamp``, ``frame_id``, ``n_observations``, ``trigger`` ('fit' or 'request'), the core's
-    ``objective`` (RMS relative predicted sigma over the targets), ``targets``, ``queries``, ``candidates``,
-    ``probe_m``, ``noise_m``, ``rank``, ``cost_s``, ``entries`` (how many were ranked) and ``ranking``: the
-    ``top`` best ``{"node", "point" (m, the ROI frame), "direction" (unit), "reduction",
-    "reduction_with_force", "force_helps"}``, by ``reduction`` from the largest."""
+    ``objective`` and ``objective_palpations`` (RMS relative predicted sigma over the targets of the reference
+    force queries and palpations), ``targets``, ``queries``, ``palpation_queries``, ``candidates``, ``probe_m``,
+    ``noise_m``, ``rank``, ``cost_s``, ``entries`` (how many were ranked) and ``ranking``: the ``top`` best
+    ``{"node", "point" (m, the ROI frame), "direction" (unit), "reduction", "reduction_forces",
+    "reduction_palpations", "reduction_with_force", "force_helps"}``, by ``reduction`` from the largest."""
     return {"stamp": [int(stamp[0]), int(stamp[1])], "frame_id": frame_id, "n_observations": int(n_observations),
             "trigger": trigger, **{k: out[k] for k in CORE_KEYS}, "entries": len(out["ranking"]),
             "ranking": out["ranking"][:top]}
