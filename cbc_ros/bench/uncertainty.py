@@ -8,7 +8,10 @@ leave-one-probe-out that ``publish_uncertainty`` runs before each estimate is pu
 query (``--queries`` at random skin nodes, median and p99 in ms) the answer the server gives today (a force
 or a palpation at one skin node from the response columns, a batch of 10 force cases, a one-node contact
 force) against the same answer with its sigma (:meth:`PredictiveStd.std`,
-:func:`~cbc_ros.core.cbc.cases.answer_with_std`).  Single-threaded BLAS (the dispatcher sets it).
+:func:`~cbc_ros.core.cbc.cases.answer_with_std`); and the ranking of where to palpate next
+(:func:`~cbc_ros.core.cbc.suggest.suggest`, the estimator's ``~/suggest``, defaults; median of 3) with its
+reference palpations and by force queries alone (``max_palpations=0``).  Single-threaded BLAS (the dispatcher
+sets it).
 """
 from __future__ import annotations
 
@@ -24,6 +27,7 @@ from cbc_ros.core.cbc.cases import LoadCases, answer, answer_with_std
 from cbc_ros.core.cbc.registry import DEFAULT
 from cbc_ros.core.cbc.responses import Responses
 from cbc_ros.core.cbc.roi import RoiSolver
+from cbc_ros.core.cbc.suggest import REF_PALPATIONS, suggest
 from cbc_ros.core.cbc.uncertainty import PredictiveStd
 from cbc_ros.experiments import scenes
 from cbc_ros.experiments.evaluation import fed, palpation_rows
@@ -31,6 +35,7 @@ from cbc_ros.experiments.probes import OBS_DIRECTIONS
 
 SCENES = ("phantom2d", "phantom3d", "pelvis", "slender")
 BATCH = 10
+RANKINGS = 3           # rankings timed per setting (median)
 
 
 def _ms(fn, args) -> dict:
@@ -96,7 +101,21 @@ def run_scene(name: str, n_queries: int, seed: int = 0) -> dict:
     return {"scene": name, "nodes": n, "dim": d, "selected": comp.meta.get("selected"),
             "parameters": int(spread.sens.size), "directions": int(spread.L.shape[1]),
             "quality_s": quality_s, "model_build_s": build_s, "spread_build_s": spread_s,
-            "paths": {k: {"plain": a, "sigma": b} for k, (a, b) in paths.items()}}
+            "paths": {k: {"plain": a, "sigma": b} for k, (a, b) in paths.items()},
+            "suggest": ranking_cost(est, comp, solver)}
+
+
+def ranking_cost(est, comp, solver) -> dict:
+    """Seconds of one :func:`suggest` (median of :data:`RANKINGS`), with the default reference palpations and
+    without, interleaved so that both see the machine alike."""
+    times, out = {REF_PALPATIONS: [], 0: []}, None
+    for _ in range(RANKINGS):
+        for m in times:
+            t0 = time.perf_counter()
+            out = suggest(est, comp, max_palpations=m, solver=solver)
+            times[m].append(time.perf_counter() - t0)
+    return {"candidates": out["candidates"], "reference_palpations": REF_PALPATIONS,
+            "with_palpations_s": float(np.median(times[REF_PALPATIONS])), "forces_only_s": float(np.median(times[0]))}
 
 
 def report(rows, command: str) -> str:
@@ -111,6 +130,14 @@ def report(rows, command: str) -> str:
             a, b = t["plain"], t["sigma"]
             lines.append(f"{head} {path} | {a['median_ms']:.3f} / {a['p99_ms']:.3f} | {b['median_ms']:.3f} / "
                          f"{b['p99_ms']:.3f} | {b['median_ms'] - a['median_ms']:.3f} |")
+    lines += ["", f"Where to palpate next (`suggest`, median of {RANKINGS}):", "",
+              "| scene | candidates | reference palpations | ranking (s) | by forces alone (s) | ratio |",
+              "|---|---|---|---|---|---|"]
+    for r in rows:
+        c = r["suggest"]
+        lines.append(f"| {r['scene']} | {c['candidates']} | {c['reference_palpations']} | "
+                     f"{c['with_palpations_s']:.2f} | {c['forces_only_s']:.2f} | "
+                     f"{c['with_palpations_s'] / c['forces_only_s']:.2f} |")
     return "\n".join(lines) + "\n"
 
 
