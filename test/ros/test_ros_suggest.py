@@ -15,6 +15,7 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from cbc_ros.core.cbc.compliance import CoupledCompliance
+from cbc_ros.core.cbc.suggest import REF_PALPATIONS
 from cbc_ros.core.scene.config import scene_from_config
 from cbc_ros.demo_loop import site
 from cbc_ros.ros.msgs.observation_cloud import observation_from_cloud
@@ -31,6 +32,7 @@ ENTRY_KEYS = {"node", "point", "direction", "reduction", "reduction_forces", "re
 RANKING_KEYS = {"stamp", "frame_id", "n_observations", "trigger", "objective", "objective_palpations", "targets",
                 "queries", "palpation_queries", "candidates", "probe_m", "noise_m", "rank", "cost_s", "entries",
                 "ranking"}
+PALPATIONS = 2          # suggest_palpations of the loop (the default is 8): the parameter reaches the ranking
 LOG = logging.getLogger("test_ros_suggest")
 
 
@@ -92,7 +94,9 @@ class Loop:
         return self.h.call(self.suggest_client, Trigger.Request(), attempts=3)
 
 
-def check_ranking(msg: dict, roi, top: int) -> None:
+def check_ranking(msg: dict, roi, top: int, palpations: int = REF_PALPATIONS) -> None:
+    """A ranking message's keys and invariants; ``palpations`` the reference palpation sites asked for (fewer
+    where the ROI's free skin has fewer nodes)."""
     assert set(msg) == RANKING_KEYS and msg["frame_id"] == "roi"
     ranking = msg["ranking"]
     assert 0 < len(ranking) == min(top, msg["entries"])
@@ -103,12 +107,15 @@ def check_ranking(msg: dict, roi, top: int) -> None:
         np.testing.assert_allclose(e["point"], roi.mesh.points[e["node"]], atol=1e-12)     # metres, ROI frame
         assert np.linalg.norm(e["direction"]) == pytest.approx(1.0)
         assert 0.0 <= e["reduction"] <= e["reduction_with_force"] + 1e-9 <= 1.0 + 1e-9
+        assert e["reduction"] == pytest.approx(0.5 * (e["reduction_forces"] + e["reduction_palpations"]))
     assert msg["objective"] > 0 and msg["candidates"] >= 1
+    assert msg["palpation_queries"] % roi.dim == 0 and 0 < msg["palpation_queries"] <= palpations * roi.dim
+    assert msg["objective_palpations"] > 0
 
 
 def test_the_scanner_follows_the_ranking_and_the_service_answers_it(h):
     loop = Loop(h, scanner={"probe_policy": "suggested", "observe_force": True},
-                estimator={"suggest": True, "fit_quality": "quick", "suggest_top": 4})
+                estimator={"suggest": True, "fit_quality": "quick", "suggest_top": 4, "suggest_palpations": PALPATIONS})
     refused = loop.suggest()
     assert not refused.success and "no estimate yet" in refused.message
 
@@ -118,7 +125,8 @@ def test_the_scanner_follows_the_ranking_and_the_service_answers_it(h):
     loop.estimated()
     msg = loop.ranking_of_last_scan()
     roi = loop.estimator.roi
-    check_ranking(msg, roi, 4)
+    check_ranking(msg, roi, 4, PALPATIONS)
+    assert msg["palpation_queries"] == PALPATIONS * roi.dim
     assert msg["trigger"] == "fit" and msg["n_observations"] == 1
     answer = loop.suggest()                                          # the newest ranking, as published
     assert answer.success and json.loads(answer.message) == msg
@@ -179,6 +187,7 @@ def test_bad_parameters_are_refused_at_start_up_naming_them(h):
         ({"suggest_candidates": [-1]}, r"'suggest_candidates' entry 0 \(value -1\) is not a node"),
         ({"suggest_candidates": [iface]}, rf"'suggest_candidates' entry 0 \(value {iface}\) is on the interface"),
         ({"suggest_max_candidates": 0}, r"'suggest_max_candidates'"),
+        ({"suggest_palpations": -1}, r"'suggest_palpations'"),
     ]
     for extra, match in cases:
         with pytest.raises(ParameterError, match=match):

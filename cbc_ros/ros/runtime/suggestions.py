@@ -19,8 +19,9 @@ when done and the next call answers it).  Every ranking computed is published on
 (std_msgs/String, the same JSON; reliable, transient local, depth 1); after a reset an empty one (``stamp``
 null, ``ranking`` []) replaces it, so that a late joiner never takes a ranking of a forgotten estimate.
 
-Cost: seconds on the worker (0.1-0.3 s per candidate node at 10 mm, ``suggest_max_candidates`` of them),
-during which new observations wait, as they wait for a fit.
+Cost: seconds on the worker (0.1-0.3 s per candidate node at 10 mm, ``suggest_max_candidates`` of them, and
+as much per reference palpation of the objective, ``suggest_palpations``), during which new observations wait,
+as they wait for a fit.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from rclpy.parameter import Parameter
 
-from cbc_ros.core.cbc.suggest import suggest
+from cbc_ros.core.cbc.suggest import REF_PALPATIONS, suggest
 from .params import ParameterError, Spec
 
 PARAMS = [
@@ -44,6 +45,9 @@ PARAMS = [
     Spec("suggest_max_candidates", 48, "most candidate nodes ranked (spread by farthest-point sampling); each costs "
          "about 0.1-0.3 s at 10 mm", 1, 1_000_000),
     Spec("suggest_top", 20, "entries of the ranking sent (best first)", 1, 1_000_000),
+    Spec("suggest_palpations", REF_PALPATIONS, "reference palpations of the objective (skin nodes spread by "
+         "farthest-point sampling, a unit displacement along each axis), whose answers count as much as the force "
+         "queries'; each costs as much as a candidate node; 0: force queries alone", 0, 1_000_000),
 ]
 #: The ranking's keys besides ``ranking`` that come from :func:`~cbc_ros.core.cbc.suggest.suggest`.
 CORE_KEYS = ("objective", "objective_palpations", "targets", "queries", "palpation_queries", "candidates", "probe_m",
@@ -59,6 +63,7 @@ class SuggestConfig:
     candidates: np.ndarray | None
     max_candidates: int
     top: int
+    palpations: int = REF_PALPATIONS
 
 
 def _node_list(values: dict, name: str, roi, probe: bool) -> np.ndarray | None:
@@ -91,7 +96,7 @@ def suggest_config(values: dict, roi, model: str, fit_quality: str) -> SuggestCo
                              "parameter covariance of the fit-quality report), got fit_quality 'off'")
     return SuggestConfig(on, _node_list(values, "suggest_targets", roi, False),
                          _node_list(values, "suggest_candidates", roi, True), int(values["suggest_max_candidates"]),
-                         int(values["suggest_top"]))
+                         int(values["suggest_top"]), int(values["suggest_palpations"]))
 
 
 def ranking_json(out: dict, stamp, frame_id: str, n_observations: int, top: int, trigger: str) -> dict:
@@ -187,7 +192,7 @@ class Suggester:
         c = self.cfg
         try:
             out = suggest(self._inner, comp, candidates=c.candidates, targets=c.targets,
-                          max_candidates=c.max_candidates)
+                          max_candidates=c.max_candidates, max_palpations=c.palpations)
         except Exception as exc:  # noqa: BLE001  (a ranking that fails must not stop the estimator)
             return self._failed(comp, f"no ranking for the estimate of stamp {list(stamp)}: {type(exc).__name__}: "
                                       f"{exc}")
