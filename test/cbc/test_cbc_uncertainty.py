@@ -267,6 +267,16 @@ def test_suggest_weighs_force_and_palpation_answers_alike(column_fit):
         assert np.isclose(by_site[key(e)], e["reduction_forces"])
 
 
+def test_a_kind_with_nothing_to_reduce_is_left_out_of_the_reduction():
+    """A kind of reference answer without variance at the targets (None) does not halve the other's."""
+    from cbc_ros.core.cbc.suggest import _mean, _reductions
+    W = np.diag([2.0, 1.0])
+    M = np.diag([1.0, 3.0])
+    red = _reductions([W, np.zeros((2, 2))], [3.0, 0.0], M)
+    assert red[1] is None and red[0] == pytest.approx(1.0 - (2.0 / 2.0 + 1.0 / 4.0) / 3.0)
+    assert _mean(red) == red[0] and _mean([None, None]) == 0.0
+
+
 def test_the_suggested_palpation_lowers_the_objective(column_fit):
     """Taking the top suggestion (noise-free truth, the current noise level) lowers the predicted objective;
     targets restrict it to a node set."""

@@ -15,7 +15,8 @@ inflation for model error included), linearised:
   noise-free fit gives the 1 % resolution floor of :mod:`.fit_quality`): ``A`` its observed field's
   sensitivities along L's columns, ``M = A^T A / sigma^2``, and the expected variance after it ``V' =
   tr(B^T B (I + M)^-1)`` per kind; the ranking is by ``reduction``, the mean over the kinds of ``1 - V' / V``
-  (``reduction_forces``, ``reduction_palpations``): each kind counts alike, whatever its answers' size (a
+  (``reduction_forces``, ``reduction_palpations``; a kind with no variance at the targets, None, is left
+  out): each kind counts alike, whatever its answers' size (a
   palpation's answer is normalised at the probe and errs far less than a force's, so a sum of variances would
   be the force queries' alone, and force queries alone steer the first palpations to one site: on the slender
   bodies the held-out palpations then erred up to 3 x the scanner's grid's);
@@ -130,8 +131,8 @@ def suggest(est, comp, candidates=None, targets=None, directions=None, max_candi
             Af = a * np.einsum("k,kfr->fr", g, R)
             sf = max(np.linalg.norm(f) * sigma / a, 1e-300)
             red = _reductions(Ws, V0, M)
-            red_f = float(np.mean(_reductions(Ws, V0, M + Af.T @ Af / sf ** 2)))
-            mean = float(np.mean(red))
+            red_f = _mean(_reductions(Ws, V0, M + Af.T @ Af / sf ** 2))
+            mean = _mean(red)
             ranking.append({"node": int(c), "point": roi.mesh.points[c].tolist(), "direction": g.tolist(),
                             "reduction": mean, "reduction_forces": red[0],
                             "reduction_palpations": red[1] if len(red) > 1 else None, "reduction_with_force": red_f,
@@ -145,8 +146,15 @@ def suggest(est, comp, candidates=None, targets=None, directions=None, max_candi
 
 
 def _reductions(Ws: list, V0: list, M: np.ndarray) -> list:
-    """Per kind of reference answer, ``1 - tr(W (I + M)^-1) / tr(W)`` (0 where the kind has no variance)."""
-    return [1.0 - _after(W, M) / v if v > 0 else 0.0 for W, v in zip(Ws, V0)]
+    """Per kind of reference answer, ``1 - tr(W (I + M)^-1) / tr(W)`` (None where the kind has no variance at
+    the targets: nothing to reduce)."""
+    return [1.0 - _after(W, M) / v if v > 0 else None for W, v in zip(Ws, V0)]
+
+
+def _mean(reductions: list) -> float:
+    """The mean of the kinds that have variance to reduce (0 when none has)."""
+    live = [r for r in reductions if r is not None]
+    return float(np.mean(live)) if live else 0.0
 
 
 def _after(W: np.ndarray, M: np.ndarray) -> float:
