@@ -16,10 +16,10 @@ inflation for model error included), linearised:
   sensitivities along L's columns, ``M = A^T A / sigma^2``, and the expected variance after it ``V' =
   tr(B^T B (I + M)^-1)`` per kind; the ranking is by ``reduction``, the mean over the kinds of ``1 - V' / V``
   (``reduction_forces``, ``reduction_palpations``; a kind with no variance at the targets, None, is left
-  out): each kind counts alike, whatever its answers' size (a
-  palpation's answer is normalised at the probe and errs far less than a force's, so a sum of variances would
-  be the force queries' alone, and force queries alone steer the first palpations to one site: on the slender
-  bodies the held-out palpations then erred up to 3 x the scanner's grid's);
+  out): each kind counts alike, whatever its answers' size (a palpation's answer is normalised at the probe and
+  errs less than a force's, 0.03-0.36 x its variance after one palpation on the shipped scenes, so in a plain
+  sum of variances the force queries would outweigh them 3-30 x, and force queries alone steer the first
+  palpations to one site: on the slender column the held-out palpations then erred up to 3 x the grid's);
 - **with the probe force measured**: ``M`` gains the reaction's sensitivities ``A_f^T A_f / sigma_f^2``,
   ``sigma_f = |f| sigma / a`` (the force sensor at the displacement's relative noise);
   ``reduction_with_force``.  ``force_helps`` when it adds more than 10 % of the reduction.
