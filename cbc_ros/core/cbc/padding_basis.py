@@ -39,5 +39,10 @@ class PaddingBasis:
 
     @property
     def mats(self) -> np.ndarray:
-        """Every basis matrix in full, (k, size, size): twice the memory of the basis."""
-        return np.stack([self._unpack(c) for c in self.packed])
+        """Every basis matrix in full, (k, size, size): twice the memory of the basis (filled in place: no
+        second copy)."""
+        out = np.empty((len(self.packed), self.size, self.size))
+        for M, c in zip(out, self.packed):
+            M[self._iu] = c
+            M.T[self._iu] = c
+        return out

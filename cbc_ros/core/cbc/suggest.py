@@ -27,7 +27,9 @@ inflation for model error included), linearised:
 The observed field of a palpation is linear in its direction, so each candidate node costs one palpation
 solve and one batched sensitivity solve (d and ``r d`` right-hand sides, r the covariance's rank, at most
 the number of parameters); every direction at that node is then a small r x r problem.  The reference
-palpations cost the same per site.  Candidates default to the ROI's skin nodes off the interface and not held,
+palpations cost the same per site, and a reference force site one solve with d and one with ``r d`` right-hand
+sides.  Memory beside the solver: one site's sensitivities at a time (``r d^2 n`` values; the objective keeps
+only its r x r Gram matrices) and the estimator's padding dictionary, shared, not copied.  Candidates default to the ROI's skin nodes off the interface and not held,
 subsampled to ``max_candidates`` by farthest-point sampling.
 """
 from __future__ import annotations
@@ -93,7 +95,7 @@ def suggest(est, comp, candidates=None, targets=None, directions=None, max_candi
     roi, d = est.roi, est.roi.dim
     n = roi.mesh.n_nodes
     solver = solver or RoiSolver(roi, comp)
-    pred = PredictiveStd.of(solver, est.basis, comp)
+    pred = PredictiveStd.of(solver, est.basis, comp, est._mats)         # the estimator's dictionary, not a copy
     allowed = default_candidates(roi, pred.P, skin=False)
     cand = np.intersect1d(allowed, roi.classes["surface"]) if candidates is None else _nodes(candidates, n, "candidate")
     bad = np.setdiff1d(cand, allowed)
@@ -109,10 +111,10 @@ def suggest(est, comp, candidates=None, targets=None, directions=None, max_candi
     D = D / np.linalg.norm(D, axis=1, keepdims=True)
     tgt = np.intersect1d(tgt, free)
     skin = np.intersect1d(allowed, roi.classes["surface"])
-    blocks = [_objective_rows(pred, solver, roi, tgt, max_targets)]
+    blocks = [_force_gram(pred, solver, roi, tgt, max_targets)]
     if max_palpations > 0 and skin.size:
-        blocks.append(_palpation_rows(pred, solver, roi, tgt, spread(roi.mesh.points, skin, int(max_palpations))))
-    Ws = [B.T @ B for B, _ in blocks]
+        blocks.append(_palpation_gram(pred, solver, roi, tgt, spread(roi.mesh.points, skin, int(max_palpations))))
+    Ws = [W for W, _ in blocks]
     V0 = [float(np.trace(W)) for W in Ws]
     a, sigma = probe_scale(est, comp)
     ranking = []
@@ -163,27 +165,32 @@ def _after(W: np.ndarray, M: np.ndarray) -> float:
     return float(np.trace(np.linalg.solve(np.eye(r) + 0.5 * (M + M.T), W)))
 
 
-def _objective_rows(pred, solver, roi, targets, max_targets: int) -> tuple:
-    """``(B, queries)``: the reference force queries' sensitivities at the target nodes (rows) along L's
-    columns, each query scaled by 1 / its largest displacement."""
+def _force_gram(pred, solver, roi, targets, max_targets: int) -> tuple:
+    """``(B^T B, queries)`` of the reference force queries: B their sensitivities at the target nodes (rows)
+    along L's columns, each query scaled by 1 / its largest displacement; summed one site (d queries) at a
+    time, so that at most one site's sensitivities (r d n d values) are held."""
     d, n = roi.dim, roi.mesh.n_nodes
     sites = spread(roi.mesh.points, targets, max_targets)
-    F = np.zeros((sites.size * d, n, d))
-    for i, node in enumerate(sites):
-        F[i * d:(i + 1) * d, node] = np.eye(d)
-    U = solver.solve(forces=F)
-    return _relative_rows(pred.sensitivities(U), U, targets), len(F)
+    W = np.zeros((pred.L.shape[1],) * 2)
+    for node in sites:
+        F = np.zeros((d, n, d))
+        F[:, node] = np.eye(d)
+        U = solver.solve(forces=F)
+        B = _relative_rows(pred.sensitivities(U), U, targets)
+        W += B.T @ B
+    return W, sites.size * d
 
 
-def _palpation_rows(pred, solver, roi, targets, sites) -> tuple:
-    """``(B, queries)``: the same for a unit palpation along each frame axis at every one of ``sites``."""
+def _palpation_gram(pred, solver, roi, targets, sites) -> tuple:
+    """The same for a unit palpation along each frame axis at every one of ``sites`` (the probe held)."""
     d = roi.dim
     unit = np.eye(d).reshape(d, 1, d)
-    rows = []
+    W = np.zeros((pred.L.shape[1],) * 2)
     for c in sites:
         U = solver.solve(nodes=[int(c)], values=unit)
-        rows.append(_relative_rows(pred.sensitivities(U, held=[int(c)]), U, targets))
-    return np.concatenate(rows), len(sites) * d
+        B = _relative_rows(pred.sensitivities(U, held=[int(c)]), U, targets)
+        W += B.T @ B
+    return W, len(sites) * d
 
 
 def _relative_rows(S: np.ndarray, U: np.ndarray, targets) -> np.ndarray:
