@@ -21,6 +21,7 @@ class PaddingBasis:
         self.nodes, self.packed, self.labels, self.size = nodes, packed, labels, size
         self.restriction = restriction
         self._iu = np.triu_indices(size)
+        self._full = None
 
     def _unpack(self, c: np.ndarray) -> np.ndarray:
         """The symmetric matrix whose upper triangle is ``c`` (exactly symmetric)."""
@@ -39,10 +40,14 @@ class PaddingBasis:
 
     @property
     def mats(self) -> np.ndarray:
-        """Every basis matrix in full, (k, size, size): twice the memory of the basis (filled in place: no
-        second copy)."""
-        out = np.empty((len(self.packed), self.size, self.size))
-        for M, c in zip(out, self.packed):
-            M[self._iu] = c
-            M.T[self._iu] = c
-        return out
+        """Every basis matrix in full, (k, size, size), read-only: twice the memory of the basis, unpacked on the
+        first call and shared by every caller after it (the estimator's fit, each predictive spread, each
+        ranking of where to palpate next)."""
+        if self._full is None:
+            out = np.empty((len(self.packed), self.size, self.size))
+            for M, c in zip(out, self.packed):
+                M[self._iu] = c
+                M.T[self._iu] = c
+            out.setflags(write=False)
+            self._full = out
+        return self._full

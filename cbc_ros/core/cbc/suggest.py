@@ -28,9 +28,9 @@ The observed field of a palpation is linear in its direction, so each candidate 
 solve and one batched sensitivity solve (d and ``r d`` right-hand sides, r the covariance's rank, at most
 the number of parameters); every direction at that node is then a small r x r problem.  The reference
 palpations cost the same per site, and a reference force site one solve with d and one with ``r d`` right-hand
-sides.  Memory beside the solver: one site's sensitivities at a time (``r d^2 n`` values; the objective keeps
-only its r x r Gram matrices) and the estimator's padding dictionary, shared, not copied.  Candidates default to the ROI's skin nodes off the interface and not held,
-subsampled to ``max_candidates`` by farthest-point sampling.
+sides.  Memory beside the solver and the padding dictionary: one site's sensitivities at a time (``r d^2 n``
+values; the objective keeps only its r x r Gram matrices).  Candidates default to the ROI's skin nodes off the
+interface and not held, subsampled to ``max_candidates`` by farthest-point sampling.
 """
 from __future__ import annotations
 
@@ -95,9 +95,10 @@ def suggest(est, comp, candidates=None, targets=None, directions=None, max_candi
     roi, d = est.roi, est.roi.dim
     n = roi.mesh.n_nodes
     solver = solver or RoiSolver(roi, comp)
-    pred = PredictiveStd.of(solver, est.basis, comp, est._mats)         # the estimator's dictionary, not a copy
+    pred = PredictiveStd.of(solver, est.basis, comp)
     allowed = default_candidates(roi, pred.P, skin=False)
-    cand = np.intersect1d(allowed, roi.classes["surface"]) if candidates is None else _nodes(candidates, n, "candidate")
+    skin = np.intersect1d(allowed, roi.classes["surface"])
+    cand = skin if candidates is None else _nodes(candidates, n, "candidate")
     bad = np.setdiff1d(cand, allowed)
     if bad.size:
         raise ValueError(f"candidate node(s) {bad[:5].tolist()} are held or on the compliance (the ROI's border "
@@ -110,19 +111,16 @@ def suggest(est, comp, candidates=None, targets=None, directions=None, max_candi
         raise ValueError(f"directions must be nonzero finite (k, {d}) vectors, got shape {D.shape}")
     D = D / np.linalg.norm(D, axis=1, keepdims=True)
     tgt = np.intersect1d(tgt, free)
-    skin = np.intersect1d(allowed, roi.classes["surface"])
-    blocks = [_force_gram(pred, solver, roi, tgt, max_targets)]
+    blocks = [_gram(pred, solver, tgt, spread(roi.mesh.points, tgt, max_targets), palpate=False)]
     if max_palpations > 0 and skin.size:
-        blocks.append(_palpation_gram(pred, solver, roi, tgt, spread(roi.mesh.points, skin, int(max_palpations))))
+        blocks.append(_gram(pred, solver, tgt, spread(roi.mesh.points, skin, int(max_palpations)), palpate=True))
     Ws = [W for W, _ in blocks]
     V0 = [float(np.trace(W)) for W in Ws]
     a, sigma = probe_scale(est, comp)
     ranking = []
     r = pred.L.shape[1]
     for c in cand:
-        unit = np.eye(d).reshape(d, 1, d)
-        U = solver.solve(nodes=[int(c)], values=unit)                     # (d, n, d) per unit probe component
-        S = pred.sensitivities(U, held=[int(c)])                          # (r, d, n, d)
+        U, S = _unit_answers(pred, solver, int(c), palpate=True)          # (d, n, d), (r, d, n, d)
         A = S.transpose(1, 2, 3, 0).reshape(d, -1, r)                     # per probe component: (n d, r)
         Q = np.einsum("kmi,lmj->klij", A, A)                              # (d, d, r, r)
         R = _probe_rows(solver, S.reshape(-1, n, d), int(c)).reshape(r, d, d).transpose(1, 2, 0)  # (k, f, r)
@@ -165,32 +163,29 @@ def _after(W: np.ndarray, M: np.ndarray) -> float:
     return float(np.trace(np.linalg.solve(np.eye(r) + 0.5 * (M + M.T), W)))
 
 
-def _force_gram(pred, solver, roi, targets, max_targets: int) -> tuple:
-    """``(B^T B, queries)`` of the reference force queries: B their sensitivities at the target nodes (rows)
-    along L's columns, each query scaled by 1 / its largest displacement; summed one site (d queries) at a
-    time, so that at most one site's sensitivities (r d n d values) are held."""
-    d, n = roi.dim, roi.mesh.n_nodes
-    sites = spread(roi.mesh.points, targets, max_targets)
+def _unit_answers(pred, solver, node: int, palpate: bool) -> tuple:
+    """``(U, S)``: the answers to a unit palpation (the node held) or a unit force at ``node`` along each frame
+    axis, (d, n, d), and their sensitivities along L's columns, (r, d, n, d)."""
+    d, n = solver.roi.dim, solver.roi.mesh.n_nodes
+    if palpate:
+        U = solver.solve(nodes=[node], values=np.eye(d).reshape(d, 1, d))
+        return U, pred.sensitivities(U, held=[node])
+    F = np.zeros((d, n, d))
+    F[:, node] = np.eye(d)
+    U = solver.solve(forces=F)
+    return U, pred.sensitivities(U)
+
+
+def _gram(pred, solver, targets, sites, palpate: bool) -> tuple:
+    """``(B^T B, queries)`` of the reference answers at ``sites`` (:func:`_unit_answers`): B their sensitivities
+    at the target nodes (rows) along L's columns, each answer scaled by 1 / its largest displacement; summed one
+    site (d answers) at a time, so that at most one site's sensitivities (r d n d values) are held."""
     W = np.zeros((pred.L.shape[1],) * 2)
     for node in sites:
-        F = np.zeros((d, n, d))
-        F[:, node] = np.eye(d)
-        U = solver.solve(forces=F)
-        B = _relative_rows(pred.sensitivities(U), U, targets)
+        U, S = _unit_answers(pred, solver, int(node), palpate)
+        B = _relative_rows(S, U, targets)
         W += B.T @ B
-    return W, sites.size * d
-
-
-def _palpation_gram(pred, solver, roi, targets, sites) -> tuple:
-    """The same for a unit palpation along each frame axis at every one of ``sites`` (the probe held)."""
-    d = roi.dim
-    unit = np.eye(d).reshape(d, 1, d)
-    W = np.zeros((pred.L.shape[1],) * 2)
-    for c in sites:
-        U = solver.solve(nodes=[int(c)], values=unit)
-        B = _relative_rows(pred.sensitivities(U, held=[int(c)]), U, targets)
-        W += B.T @ B
-    return W, len(sites) * d
+    return W, len(sites) * solver.roi.dim
 
 
 def _relative_rows(S: np.ndarray, U: np.ndarray, targets) -> np.ndarray:

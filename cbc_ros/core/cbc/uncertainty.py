@@ -56,13 +56,12 @@ class SeriesSensitivity:
         self.size = self.k + (len(self.tril[0]) if self.N is not None else 0)
 
     @classmethod
-    def of(cls, basis, roi, weights, Kb, frame=None, mats=None) -> "SeriesSensitivity":
-        """The sensitivity of the compliance :func:`~.series.series_compliance` builds on ``roi``; ``mats`` the
-        basis' full matrices when the caller holds them (None: unpacked here)."""
+    def of(cls, basis, roi, weights, Kb, frame=None) -> "SeriesSensitivity":
+        """The sensitivity of the compliance :func:`~.series.series_compliance` builds on ``roi``."""
         R = None
         if Kb is not None:
             R = rigid_basis(roi.mesh.points, compliance_map(basis, roi.mesh.n_dofs, roi.dim), frame)
-        return cls(basis.mats if mats is None else mats, weights, R, Kb)
+        return cls(basis.mats, weights, R, Kb)
 
     def times(self, Y: np.ndarray) -> np.ndarray:
         """``(size, c, r)``: ``dC/dq_j @ Y`` for every parameter j, Y (c, r)."""
@@ -95,11 +94,10 @@ class PredictiveStd:
         self.palpation = None if palpation is None else palpation_terms(palpation)
 
     @classmethod
-    def of(cls, solver, basis, comp, mats=None) -> "PredictiveStd":
+    def of(cls, solver, basis, comp) -> "PredictiveStd":
         """The predictive spread of ``comp``, a default estimate on ``basis`` (its padding dictionary) that
         carries ``meta['uncertainty']['covariance']`` (:func:`~.fit_quality.fit_quality`, or a received
-        compliance cloud), answered by ``solver`` (a RoiSolver on ``comp``); ValueError without it.  ``mats``:
-        the basis' full matrices when the caller holds them (an estimator does), else unpacked here."""
+        compliance cloud), answered by ``solver`` (a RoiSolver on ``comp``); ValueError without it."""
         roi, meta = solver.roi, comp.meta
         cov = (meta.get("uncertainty") or {}).get("covariance")
         if cov is None:
@@ -107,7 +105,7 @@ class PredictiveStd:
                              "quality first")
         weights = [meta["weights_Pa"][label_key(lb)] for lb in basis.labels]
         Kb = base_of(meta, n_rigid(roi.dim))
-        sens = SeriesSensitivity.of(basis, roi, weights, Kb, interface_surface(roi)[0].frame, mats)
+        sens = SeriesSensitivity.of(basis, roi, weights, Kb, interface_surface(roi)[0].frame)
         return cls(solver, sens, cov, compliance_map(basis, roi.mesh.n_dofs, roi.dim),
                    meta["uncertainty"].get("palpation"))
 
