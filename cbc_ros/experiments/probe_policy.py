@@ -119,6 +119,9 @@ def suggest_next(exp, seq, seed, cand, dirs):
 
 POLICIES = ("grid", "random", "suggested")
 REACH = 1.05           # "reaches the grid's 12-palpation error": within 5 % of it (noise-free errors plateau)
+RULE = 1.10            # "never worse than the grid at equal count by more than 10 %"
+BOOTSTRAP = 2000       # resamples of the draws for the interval of a ratio of mean errors
+LEVEL = 0.95           # that interval's level
 ERROR_KEYS = ("palpation_pct", "skin_force_pct", "interior_force_pct")
 
 
@@ -174,12 +177,34 @@ def policy_checks(doc: dict) -> list:
                 strict = next((m + 1 for m in range(len(s)) if s[m] <= g[-1]), None)
                 ratio = np.where(np.isfinite(g) & np.isfinite(s), s / np.maximum(g, 1e-12), np.nan)
                 worst = int(np.nanargmax(ratio)) if np.isfinite(ratio).any() else None
+                lo, hi = ratio_interval(per, k)
                 rows.append({"scene": r["scene"], "noise": key, "error": k, "grid_last": float(g[-1]),
                              "suggested_reaches_at": reach, "suggested_reaches_strictly_at": strict,
                              "worst_ratio": float(ratio[worst]) if worst is not None else None,
                              "worst_at": worst + 1 if worst is not None else None,
-                             **_paired(per, k, worst)})
+                             **_paired(per, k, worst),
+                             "ratio_low": lo, "ratio_high": hi,
+                             "worse_beyond_noise": None if lo is None else
+                             [m + 1 for m in range(len(lo)) if np.isfinite(lo[m]) and lo[m] > RULE]})
     return rows
+
+
+def ratio_interval(per: dict, k: str, boots: int = BOOTSTRAP, level: float = LEVEL, seed: int = 0) -> tuple:
+    """Per count, the bootstrap interval (``level``, percentile) of the ratio of mean errors suggested / grid,
+    the draws resampled in pairs (draw d of each policy carries the same noise); ``(None, None)`` below five
+    draws of each.  A count whose lower bound exceeds :data:`RULE` is worse than the rule allows beyond what the
+    draws' noise explains."""
+    gs, ss = (per[p].get("per_draw", {}).get(k) for p in ("grid", "suggested"))
+    if not gs or not ss or min(len(gs), len(ss)) < 5:
+        return None, None
+    n = min(len(gs), len(ss))
+    g, s = np.asarray(gs[:n], float), np.asarray(ss[:n], float)
+    idx = np.random.default_rng(seed).integers(0, n, (boots, n))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.nanmean(s[idx], axis=1) / np.nanmean(g[idx], axis=1)          # (boots, counts)
+    q = (1.0 - level) / 2.0
+    lo, hi = np.nanquantile(ratio, [q, 1.0 - q], axis=0)
+    return [float(v) for v in lo], [float(v) for v in hi]
 
 
 def _paired(per: dict, k: str, m) -> dict:
@@ -221,15 +246,22 @@ def policy_markdown(doc: dict) -> str:
               "palpations on >= 2 scenes; suggested / grid at equal count <= 1.10 everywhere.", "",
               "Where the noise has several draws: at the worst count, the grid's spread over the draws (std / mean) "
               "and the ratio suggested / grid of draw d of each (the same noise on palpation j of draw d in every "
-              "policy), mean +- standard error.", "",
+              "policy), mean +- standard error; from five draws, the bootstrap interval (95 %, the draws resampled in "
+              "pairs) of the ratio of mean errors at that count, and the counts whose interval lies above 1.10 (worse "
+              "than the rule allows beyond the draws' noise).", "",
               "| scene | noise | error | grid at 12 | suggested reaches it at (strictly) | worst suggested / grid "
-              "(count) | grid spread | paired ratio |",
-              "|---|---|---|---|---|---|---|---|"]
+              "(count) | grid spread | paired ratio | interval | above 1.10 at |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for c in doc["checks"]:
         paired = "-" if c.get("paired_ratio") is None else f"{c['paired_ratio']:.2f} +- {c['paired_se']:.2f}"
+        lo, hi, m = c.get("ratio_low"), c.get("ratio_high"), c.get("worst_at")
+        band = "-" if lo is None or m is None else f"{fmt(lo[m - 1])}-{fmt(hi[m - 1])}"
+        worse = c.get("worse_beyond_noise")
+        above = "-" if worse is None else (", ".join(map(str, worse)) or "none")
         lines.append(f"| {c['scene']} | {c['noise']} | {c['error']} | {c['grid_last']:.2f} | "
                      f"{c['suggested_reaches_at'] or '-'} ({c['suggested_reaches_strictly_at'] or '-'}) | "
-                     f"{fmt(c['worst_ratio'])} ({c['worst_at']}) | {fmt(c.get('grid_spread'))} | {paired} |")
+                     f"{fmt(c['worst_ratio'])} ({c['worst_at']}) | {fmt(c.get('grid_spread'))} | {paired} | "
+                     f"{band} | {above} |")
     return "\n".join(lines) + "\n"
 
 

@@ -192,6 +192,29 @@ def test_policy_checks_pair_the_draws_at_the_worst_count():
     assert probe_policy.policy_checks(one)[0]["paired_ratio"] is None          # one draw: nothing to pair
 
 
+def test_policy_checks_tell_a_miss_from_the_draws_noise():
+    """With five or more draws the ratio of mean errors gets a bootstrap interval: a suggested policy erring
+    twice the grid in every draw is worse than the rule beyond the noise; one erring as much as the grid on
+    average, the draws scattered, is not, though its point ratio may exceed 1.10."""
+    rng = np.random.default_rng(3)
+    grid = rng.uniform(1.0, 3.0, (8, 2))
+    twice = np.column_stack([grid[:, 0], 2.0 * grid[:, 1]])
+    scattered = grid * rng.choice([0.5, 1.5], grid.shape)
+
+    def checks(sug):
+        per = {p: {"palpation_pct": np.mean(v, axis=0).tolist(), "per_draw": {"palpation_pct": v.tolist()}}
+               for p, v in (("grid", grid), ("suggested", sug))}
+        return probe_policy.policy_checks({"scenes": [{"scene": "toy", "count": 2, "results": {"SNR 20": per}}]})[0]
+    c = checks(twice)
+    assert c["worse_beyond_noise"] == [2] and c["ratio_low"][1] == pytest.approx(2.0)
+    assert c["ratio_low"][0] == pytest.approx(1.0) and c["ratio_high"][0] == pytest.approx(1.0)
+    c = checks(scattered)
+    assert c["worse_beyond_noise"] == [] and all(lo <= 1.0 <= hi for lo, hi in zip(c["ratio_low"], c["ratio_high"]))
+    few = {p: {"palpation_pct": [1.0, 1.0], "per_draw": {"palpation_pct": [[1.0, 1.0]] * 4}} for p in ("grid", "suggested")}
+    c = probe_policy.policy_checks({"scenes": [{"scene": "toy", "count": 2, "results": {"SNR 20": few}}]})[0]
+    assert c["ratio_low"] is None and c["worse_beyond_noise"] is None        # four draws: no interval
+
+
 def test_policies_share_the_noise_so_their_common_first_palpation_errs_alike(phantom2d):
     def fake(exp, seq, seed, cand, dirs):
         return int(cand[0]), dirs[0], 0.0
