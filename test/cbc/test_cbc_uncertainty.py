@@ -293,25 +293,3 @@ def test_the_suggested_palpation_lowers_the_objective(column_fit):
     est.quality(comp2)
     after = suggest(est, comp2, targets=targets, max_candidates=8)
     assert after["targets"] == len(targets) and after["objective"] < before["objective"]
-
-
-def test_model_error_counts_on_a_new_palpation_as_on_the_fitted_ones(column_fit):
-    """The covariance's inflation (model error the folds found) scales the noise a new palpation is counted at:
-    an estimate whose covariance and inflation are both scaled by gamma gets the same reductions and a noise
-    gamma times larger."""
-    import copy
-    sc, probes, (est, comp) = column_fit
-    base = suggest(est, comp, max_candidates=4)
-    worse = copy.copy(comp)
-    unc = dict(comp.meta["uncertainty"])
-    gamma = 3.0
-    unc["covariance"] = (gamma ** 2 * np.asarray(unc["covariance"])).tolist()
-    unc["inflation"] = gamma * unc.get("inflation", 1.0)
-    worse.meta = {**comp.meta, "uncertainty": unc}
-    out = suggest(est, worse, max_candidates=4)
-    assert out["noise_m"] == pytest.approx(gamma * base["noise_m"])
-    assert out["objective"] == pytest.approx(gamma * base["objective"])
-    for a, b in zip(base["ranking"], out["ranking"]):
-        assert (a["node"], a["direction"]) == (b["node"], b["direction"])
-        for k in ("reduction", "reduction_forces", "reduction_palpations", "reduction_with_force"):
-            assert b[k] == pytest.approx(a[k], rel=1e-6, abs=1e-12)

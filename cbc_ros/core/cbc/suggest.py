@@ -11,11 +11,8 @@ inflation for model error included), linearised:
   sum_queries sum_target_nodes |sigma_i|^2 / max |u|^2`` (the predicted variance of its answers over every
   target node); with ``B`` the answers' sensitivities along L's columns at the target nodes, ``V = tr(B^T B)``;
 - **one more palpation** at candidate node c in direction g, of the observations' RMS magnitude ``a``,
-  observed over the whole ROI with the current effective noise ``sigma`` (the fit's residual variance: a
-  noise-free fit gives the 1 % resolution floor of :mod:`.fit_quality`; times the covariance's inflation
-  squared, so that the model error the folds found counts on the new palpation as on the fitted ones, whose
-  covariance it inflates; without it a model-error inflation gamma would make each new palpation gamma^2
-  times as informative as the fitted ones): ``A`` its observed field's
+  observed over the whole ROI with the current noise level ``sigma`` (the fit's residual variance: a
+  noise-free fit gives the 1 % resolution floor of :mod:`.fit_quality`): ``A`` its observed field's
   sensitivities along L's columns, ``M = A^T A / sigma^2``, and the expected variance after it ``V' =
   tr(B^T B (I + M)^-1)`` per kind; the ranking is by ``reduction``, the mean over the kinds of ``1 - V' / V``
   (``reduction_forces``, ``reduction_palpations``; a kind with no variance at the targets, None, is left
@@ -73,15 +70,12 @@ def default_candidates(roi, P, skin: bool = True) -> np.ndarray:
 
 
 def probe_scale(est, comp) -> tuple:
-    """``(a, sigma)``: the observations' RMS probe displacement (m) and the effective noise of one observed
-    component (m): the fit's residual variance times the covariance's inflation squared (the model error the
-    folds found counts on a new palpation as on the fitted ones; weighted observations: scaled by their median
-    sigma)."""
+    """``(a, sigma)``: the observations' RMS probe displacement (m) and the noise of one observed component
+    (m) the fit's residual variance implies (weighted observations: scaled by their median sigma)."""
     groups = list(est._stats.groups.values())
     count = sum(g.count for g in groups)
     a = float(np.sqrt(sum(np.trace(g.G) for g in groups) / max(count, 1)))
-    unc = comp.meta["uncertainty"]
-    s2 = unc["residual_variance"] * est._stats.norm() * unc.get("inflation", 1.0) ** 2
+    s2 = comp.meta["uncertainty"]["residual_variance"] * est._stats.norm()
     sig = [np.median(g.sigma[g.rows]) for g in groups if g.sigma is not None]
     return a, float(np.sqrt(s2) * (np.median(sig) if sig else 1.0))
 
