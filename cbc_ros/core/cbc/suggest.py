@@ -12,7 +12,11 @@ inflation for model error included), linearised:
   target node); with ``B`` the answers' sensitivities along L's columns at the target nodes, ``V = tr(B^T B)``;
 - **one more palpation** at candidate node c in direction g, of the observations' RMS magnitude ``a``,
   observed over the whole ROI with the current noise level ``sigma`` (the fit's residual variance: a
-  noise-free fit gives the 1 % resolution floor of :mod:`.fit_quality`): ``A`` its observed field's
+  noise-free fit gives the 1 % resolution floor of :mod:`.fit_quality`; not times the covariance's model-error
+  inflation, although a model error that stays would make a new palpation that much less informative: counted
+  at the inflated noise the policy's worst error against the grid's at equal count rose from 1.00 to 1.37 x
+  on the 2D phantom noise-free, from 1.06 to 1.13 x on the 3D phantom and from 1.08 to 1.16 x on the pelvis,
+  ``docs/results.md``): ``A`` its observed field's
   sensitivities along L's columns, ``M = A^T A / sigma^2``, and the expected variance after it ``V' =
   tr(B^T B (I + M)^-1)`` per kind; the ranking is by ``reduction``, the mean over the kinds of ``1 - V' / V``
   (``reduction_forces``, ``reduction_palpations``; a kind with no variance at the targets, None, is left
