@@ -67,8 +67,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--part", choices=("calibration", "policy", "all"), default="all", help="uncertainty: which part")
     p.add_argument("--palpations", type=int, default=12, help="uncertainty policy: palpations per sequence")
     p.add_argument("--merge", type=Path, nargs="+", default=None,
-                   help="uncertainty calibration: merge these uncertainty.json files of runs split by scene or "
-                        "SNR (same seed and trials) into --out, computing nothing")
+                   help="uncertainty: merge these uncertainty.json files of calibration runs split by scene or "
+                        "SNR (same seed and trials), or these uncertainty_policy.json files of policy runs split by "
+                        "scene (a later file's scene replaces an earlier one's), into --out, computing nothing")
     p.add_argument("--policy-draws", type=int, default=3,
                    help="uncertainty policy: noise draws at SNR 20")
     p.add_argument("--random-draws", type=int, default=3, help="uncertainty policy: site draws of the random policy")
@@ -191,7 +192,14 @@ def run_uncertainty(a, est) -> dict:
     """Calibration of the predictive uncertainty and the probe policies on the chosen scenes
     (:mod:`.uncertainty`); the JSON documents (written after every scene)."""
     if a.merge:
-        cal = uncertainty.merge([json.loads(f.read_text(encoding="utf-8")) for f in a.merge])
+        docs = [json.loads(f.read_text(encoding="utf-8")) for f in a.merge]
+        if all("checks" in d for d in docs):                 # probe-policy documents
+            pol = probe_policy.merge(docs)
+            write_outputs(a.out, "uncertainty_policy", probe_policy.policy_markdown(pol), pol, probe_policy.policy_plot)
+            return {"policy": pol}
+        if any("checks" in d for d in docs):
+            raise SystemExit("--merge takes calibration documents or policy documents, not both")
+        cal = uncertainty.merge(docs)
         write_outputs(a.out, "uncertainty", uncertainty.calibration_markdown(cal), cal, uncertainty.calibration_plot)
         return {"calibration": cal}
     factories = dict(zip(SHIPPED, forces_scenes(a)))

@@ -122,6 +122,8 @@ REACH = 1.05           # "reaches the grid's 12-palpation error": within 5 % of 
 RULE = 1.10            # "never worse than the grid at equal count by more than 10 %"
 BOOTSTRAP = 2000       # resamples of the draws for the interval of a ratio of mean errors
 LEVEL = 0.95           # that interval's level
+MIN_DRAWS = 10         # fewest draws for that interval: over six, the slender column's counts 9-10 lay above 1.10
+                       # where forty draws put their ratio at 0.94-0.98 (a bootstrap over few draws is too narrow)
 ERROR_KEYS = ("palpation_pct", "skin_force_pct", "interior_force_pct")
 
 
@@ -191,11 +193,11 @@ def policy_checks(doc: dict) -> list:
 
 def ratio_interval(per: dict, k: str, boots: int = BOOTSTRAP, level: float = LEVEL, seed: int = 0) -> tuple:
     """Per count, the bootstrap interval (``level``, percentile) of the ratio of mean errors suggested / grid,
-    the draws resampled in pairs (draw d of each policy carries the same noise); ``(None, None)`` below five
-    draws of each.  A count whose lower bound exceeds :data:`RULE` is worse than the rule allows beyond what the
-    draws' noise explains."""
+    the draws resampled in pairs (draw d of each policy carries the same noise); ``(None, None)`` below
+    :data:`MIN_DRAWS` draws of each.  A count whose lower bound exceeds :data:`RULE` is worse than the rule
+    allows beyond what the draws' noise explains."""
     gs, ss = (per[p].get("per_draw", {}).get(k) for p in ("grid", "suggested"))
-    if not gs or not ss or min(len(gs), len(ss)) < 5:
+    if not gs or not ss or min(len(gs), len(ss)) < MIN_DRAWS:
         return None, None
     n = min(len(gs), len(ss))
     g, s = np.asarray(gs[:n], float), np.asarray(ss[:n], float)
@@ -225,6 +227,18 @@ def _paired(per: dict, k: str, m) -> dict:
             "paired_se": float(np.std(q, ddof=1) / np.sqrt(q.size))}
 
 
+def merge(docs: list, order=("2D", "3D", "pelvis", "slender", "stalk")) -> dict:
+    """One policy document from runs split by scene (e.g. more noise draws where the errors scatter most): a
+    later document's scene replaces an earlier one's; the checks recomputed."""
+    scenes = {}
+    for doc in docs:
+        scenes.update({res["scene"]: res for res in doc["scenes"]})
+    names = [n for n in order if n in scenes] + [n for n in scenes if n not in order]
+    out = {**docs[0], "scenes": [scenes[n] for n in names]}
+    out["checks"] = policy_checks(out)
+    return out
+
+
 def policy_markdown(doc: dict) -> str:
     """Per scene and noise: the three policies' errors at every count, then the targets' figures."""
     lines = ["# Where to palpate next: error against the number of palpations", "",
@@ -234,7 +248,9 @@ def policy_markdown(doc: dict) -> str:
     for r in doc["scenes"]:
         for key, per in r["results"].items():
             pols = list(per)
-            lines += [f"## {r['scene']}, {key}", "", "| palpations | " + " | ".join(
+            draws = "" if key == "noise-free" else " (noise draws: " + ", ".join(
+                f"{p} {per[p].get('draws', 1)}" for p in pols) + ")"
+            lines += [f"## {r['scene']}, {key}{draws}", "", "| palpations | " + " | ".join(
                 f"{p} pal / skin / int" for p in pols) + " |", "|---|" + "---|" * len(pols)]
             for m in range(r["count"]):
                 cells = [" / ".join(fmt(per[p][k][m]) for k in ERROR_KEYS if k in per[p])
@@ -246,7 +262,7 @@ def policy_markdown(doc: dict) -> str:
               "palpations on >= 2 scenes; suggested / grid at equal count <= 1.10 everywhere.", "",
               "Where the noise has several draws: at the worst count, the grid's spread over the draws (std / mean) "
               "and the ratio suggested / grid of draw d of each (the same noise on palpation j of draw d in every "
-              "policy), mean +- standard error; from five draws, the bootstrap interval (95 %, the draws resampled in "
+              "policy), mean +- standard error; from ten draws, the bootstrap interval (95 %, the draws resampled in "
               "pairs) of the ratio of mean errors at that count, and the counts whose interval lies above 1.10 (worse "
               "than the rule allows beyond the draws' noise).", "",
               "| scene | noise | error | grid at 12 | suggested reaches it at (strictly) | worst suggested / grid "

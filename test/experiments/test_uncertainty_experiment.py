@@ -193,11 +193,11 @@ def test_policy_checks_pair_the_draws_at_the_worst_count():
 
 
 def test_policy_checks_tell_a_miss_from_the_draws_noise():
-    """With five or more draws the ratio of mean errors gets a bootstrap interval: a suggested policy erring
+    """With ten or more draws the ratio of mean errors gets a bootstrap interval: a suggested policy erring
     twice the grid in every draw is worse than the rule beyond the noise; one erring as much as the grid on
     average, the draws scattered, is not, though its point ratio may exceed 1.10."""
     rng = np.random.default_rng(3)
-    grid = rng.uniform(1.0, 3.0, (8, 2))
+    grid = rng.uniform(1.0, 3.0, (12, 2))
     twice = np.column_stack([grid[:, 0], 2.0 * grid[:, 1]])
     scattered = grid * rng.choice([0.5, 1.5], grid.shape)
 
@@ -210,9 +210,29 @@ def test_policy_checks_tell_a_miss_from_the_draws_noise():
     assert c["ratio_low"][0] == pytest.approx(1.0) and c["ratio_high"][0] == pytest.approx(1.0)
     c = checks(scattered)
     assert c["worse_beyond_noise"] == [] and all(lo <= 1.0 <= hi for lo, hi in zip(c["ratio_low"], c["ratio_high"]))
-    few = {p: {"palpation_pct": [1.0, 1.0], "per_draw": {"palpation_pct": [[1.0, 1.0]] * 4}} for p in ("grid", "suggested")}
+    few = {p: {"palpation_pct": [1.0, 1.0], "per_draw": {"palpation_pct": [[1.0, 1.0]] * 9}}
+           for p in ("grid", "suggested")}
     c = probe_policy.policy_checks({"scenes": [{"scene": "toy", "count": 2, "results": {"SNR 20": few}}]})[0]
-    assert c["ratio_low"] is None and c["worse_beyond_noise"] is None        # four draws: no interval
+    assert c["ratio_low"] is None and c["worse_beyond_noise"] is None        # nine draws: no interval
+
+
+def test_policy_merge_takes_a_later_run_of_a_scene():
+    """Runs split by scene merge into one document: a later run's scene replaces an earlier one's, in the shipped
+    order, and the checks are those of the merged scenes."""
+    def run(scene, err, draws):
+        per = {p: {"palpation_pct": [err, err], "per_draw": {"palpation_pct": [[err, err]] * draws}, "draws": draws,
+                   "unanswerable": [0, 0]}
+               for p in ("grid", "suggested")}
+        res = {"scene": scene, "count": 2, "results": {"SNR 20": per}}
+        return {"count": 2, "draws": draws, "scenes": [res], "checks": probe_policy.policy_checks({"scenes": [res]})}
+    a, b = run("stalk", 2.0, 3), run("2D", 1.0, 3)
+    a["scenes"] += b["scenes"]
+    merged = probe_policy.merge([a, run("stalk", 5.0, 12)])
+    assert [r["scene"] for r in merged["scenes"]] == ["2D", "stalk"]
+    assert merged["scenes"][1]["results"]["SNR 20"]["grid"]["draws"] == 12
+    assert [c["grid_last"] for c in merged["checks"]] == [1.0, 5.0]
+    assert merged["checks"][1]["ratio_low"] is not None and merged["checks"][0]["ratio_low"] is None
+    assert "(noise draws: grid 12, suggested 12)" in probe_policy.policy_markdown(merged)
 
 
 def test_policies_share_the_noise_so_their_common_first_palpation_errs_alike(phantom2d):
