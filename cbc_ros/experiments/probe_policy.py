@@ -229,12 +229,18 @@ def _paired(per: dict, k: str, m) -> dict:
 
 def merge(docs: list, order=("2D", "3D", "pelvis", "slender", "stalk")) -> dict:
     """One policy document from runs split by scene (e.g. more noise draws where the errors scatter most): a
-    later document's scene replaces an earlier one's; the checks recomputed."""
-    scenes = {}
+    later document's scene replaces an earlier one's; the checks recomputed; ``draws`` and ``random_draws``
+    per scene where the runs differ."""
+    scenes, runs = {}, {}
     for doc in docs:
         scenes.update({res["scene"]: res for res in doc["scenes"]})
+        runs.update({res["scene"]: doc for res in doc["scenes"]})
     names = [n for n in order if n in scenes] + [n for n in scenes if n not in order]
     out = {**docs[0], "scenes": [scenes[n] for n in names]}
+    for key in ("draws", "random_draws"):
+        values = {n: runs[n].get(key) for n in names}
+        if len(set(values.values())) > 1:
+            out[key] = values
     out["checks"] = policy_checks(out)
     return out
 

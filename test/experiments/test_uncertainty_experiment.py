@@ -233,6 +233,7 @@ def test_policy_merge_takes_a_later_run_of_a_scene():
     assert [c["grid_last"] for c in merged["checks"]] == [1.0, 5.0]
     assert merged["checks"][1]["ratio_low"] is not None and merged["checks"][0]["ratio_low"] is None
     assert "(noise draws: grid 12, suggested 12)" in probe_policy.policy_markdown(merged)
+    assert merged["draws"] == {"2D": 3, "stalk": 12}
 
 
 def test_policies_share_the_noise_so_their_common_first_palpation_errs_alike(phantom2d):
