@@ -123,7 +123,7 @@ RULE = 1.10            # "never worse than the grid at equal count by more than 
 BOOTSTRAP = 2000       # resamples of the draws for the interval of a ratio of mean errors
 LEVEL = 0.95           # that interval's level
 MIN_DRAWS = 10         # fewest draws for that interval: over six, the slender column's counts 9-10 lay above 1.10
-                       # where forty draws put their ratio at 0.94-0.98 (a bootstrap over few draws is too narrow)
+                       # where forty draws put their ratio at 0.95-0.99 (a bootstrap over few draws is too narrow)
 ERROR_KEYS = ("palpation_pct", "skin_force_pct", "interior_force_pct")
 
 
