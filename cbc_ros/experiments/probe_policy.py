@@ -14,7 +14,9 @@ The random and suggested candidates are the probe surface without the held-out s
 are measured at).  Error: :func:`.forces.errors` (palpation at the held-out sites, % of d0; skin and
 interior force queries, %), noise-free and at SNR 20 (mean over draws; palpation j of draw d carries the
 same noise in every policy, so the policies' ratios are paired, and :func:`policy_checks` gives the ratio
-of draw d of each with its standard error).
+of draw d of each with its standard error, and from :data:`MIN_DRAWS` draws a bootstrap interval of the ratio
+of mean errors per count).  :func:`merge` joins runs split by scene (``--merge``: e.g. more draws where the
+errors scatter most).
 """
 from __future__ import annotations
 
