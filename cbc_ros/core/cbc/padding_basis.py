@@ -23,9 +23,9 @@ class PaddingBasis:
         self._iu = np.triu_indices(size)
         self._full = None
 
-    def _unpack(self, c: np.ndarray) -> np.ndarray:
-        """The symmetric matrix whose upper triangle is ``c`` (exactly symmetric)."""
-        C = np.empty((self.size, self.size))
+    def _unpack(self, c: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The symmetric matrix whose upper triangle is ``c`` (exactly symmetric), in ``out`` if given."""
+        C = np.empty((self.size, self.size)) if out is None else out
         C[self._iu] = c
         C.T[self._iu] = c
         return C
@@ -46,8 +46,7 @@ class PaddingBasis:
         if self._full is None:
             out = np.empty((len(self.packed), self.size, self.size))
             for M, c in zip(out, self.packed):
-                M[self._iu] = c
-                M.T[self._iu] = c
+                self._unpack(c, M)
             out.setflags(write=False)
             self._full = out
         return self._full
