@@ -30,10 +30,12 @@ inflation for model error included), linearised:
 
 The observed field of a palpation is linear in its direction, so each candidate node costs one palpation
 solve and one batched sensitivity solve (d and ``r d`` right-hand sides, r the covariance's rank, at most
-the number of parameters); every direction at that node is then a small r x r problem.  The reference
-palpations cost the same per site, and a reference force site one solve with d and one with ``r d`` right-hand
-sides.  Memory beside the solver and the padding dictionary: one site's sensitivities at a time (``r d^2 n``
-values; the objective keeps only its r x r Gram matrices).  Candidates default to the ROI's skin nodes off the
+the number of parameters); every direction at that node is then a small r x r problem.  A reference
+palpation site costs the same, once: where it is also a candidate (by default the first ``max_palpations`` of
+the candidates' farthest-point order are the reference sites) its solves serve both.  A reference force site
+costs one solve with d and one with ``r d`` right-hand sides.  Memory beside the solver and the padding
+dictionary: one site's sensitivities at a time (``r d^2 n`` values), the objective's r x r Gram matrices and
+each candidate's ``d^2 r^2`` Gram.  Candidates default to the ROI's skin nodes off the
 interface and not held, subsampled to ``max_candidates`` by farthest-point sampling.
 """
 from __future__ import annotations
@@ -115,20 +117,28 @@ def suggest(est, comp, candidates=None, targets=None, directions=None, max_candi
         raise ValueError(f"directions must be nonzero finite (k, {d}) vectors, got shape {D.shape}")
     D = D / np.linalg.norm(D, axis=1, keepdims=True)
     tgt = np.intersect1d(tgt, free)
-    blocks = [_gram(pred, solver, tgt, spread(roi.mesh.points, tgt, max_targets), palpate=False)]
-    if max_palpations > 0 and skin.size:
-        blocks.append(_gram(pred, solver, tgt, spread(roi.mesh.points, skin, int(max_palpations)), palpate=True))
+    r = pred.L.shape[1]
+    blocks = [_force_gram(pred, solver, tgt, spread(roi.mesh.points, tgt, max_targets))]
+    palp = spread(roi.mesh.points, skin, int(max_palpations)) if max_palpations > 0 else skin[:0]
+    W_palp, per_site = np.zeros((r, r)), []
+    is_cand, is_palp = set(cand.tolist()), set(palp.tolist())
+    for c in list(cand) + [p for p in palp if p not in is_cand]:          # one unit palpation per site serves both
+        U, S = _unit_answers(pred, solver, int(c), palpate=True)          # (d, n, d), (r, d, n, d)
+        if c in is_palp:
+            B = _relative_rows(S, U, tgt)
+            W_palp += B.T @ B
+        if c in is_cand:
+            A = S.transpose(1, 2, 3, 0).reshape(d, -1, r)                 # per probe component: (n d, r)
+            Q = np.einsum("kmi,lmj->klij", A, A)                          # (d, d, r, r)
+            R = _probe_rows(solver, S.reshape(-1, n, d), int(c)).reshape(r, d, d).transpose(1, 2, 0)  # (k, f, r)
+            per_site.append((int(c), Q, R, _probe_rows(solver, U, int(c))))  # F (d, d): unit component -> force
+    if palp.size:
+        blocks.append((W_palp, palp.size * d))
     Ws = [W for W, _ in blocks]
     V0 = [float(np.trace(W)) for W in Ws]
     a, sigma = probe_scale(est, comp)
     ranking = []
-    r = pred.L.shape[1]
-    for c in cand:
-        U, S = _unit_answers(pred, solver, int(c), palpate=True)          # (d, n, d), (r, d, n, d)
-        A = S.transpose(1, 2, 3, 0).reshape(d, -1, r)                     # per probe component: (n d, r)
-        Q = np.einsum("kmi,lmj->klij", A, A)                              # (d, d, r, r)
-        R = _probe_rows(solver, S.reshape(-1, n, d), int(c)).reshape(r, d, d).transpose(1, 2, 0)  # (k, f, r)
-        F = _probe_rows(solver, U, int(c))                                # (d, d): unit component k -> force
+    for c, Q, R, F in per_site:
         for g in D:
             M = a * a * np.einsum("k,l,klij->ij", g, g, Q) / sigma ** 2
             f = a * g @ F
@@ -180,13 +190,14 @@ def _unit_answers(pred, solver, node: int, palpate: bool) -> tuple:
     return U, pred.sensitivities(U)
 
 
-def _gram(pred, solver, targets, sites, palpate: bool) -> tuple:
-    """``(B^T B, queries)`` of the reference answers at ``sites`` (:func:`_unit_answers`): B their sensitivities
-    at the target nodes (rows) along L's columns, each answer scaled by 1 / its largest displacement; summed one
-    site (d answers) at a time, so that at most one site's sensitivities (r d n d values) are held."""
+def _force_gram(pred, solver, targets, sites) -> tuple:
+    """``(B^T B, queries)`` of the reference force queries at ``sites`` (:func:`_unit_answers`): B their
+    sensitivities at the target nodes (rows) along L's columns, each answer scaled by 1 / its largest
+    displacement; summed one site (d answers) at a time, so that at most one site's sensitivities (r d n d
+    values) are held."""
     W = np.zeros((pred.L.shape[1],) * 2)
     for node in sites:
-        U, S = _unit_answers(pred, solver, int(node), palpate)
+        U, S = _unit_answers(pred, solver, int(node), palpate=False)
         B = _relative_rows(S, U, targets)
         W += B.T @ B
     return W, len(sites) * solver.roi.dim

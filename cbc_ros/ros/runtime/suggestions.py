@@ -20,8 +20,8 @@ when done and the next call answers it).  Every ranking computed is published on
 null, ``ranking`` []) replaces it, so that a late joiner never takes a ranking of a forgotten estimate.
 
 Cost: seconds on the worker (0.1-0.3 s per candidate node at 10 mm, ``suggest_max_candidates`` of them, and
-as much per reference palpation of the objective, ``suggest_palpations``), during which new observations wait,
-as they wait for a fit.
+as much per reference palpation site of the objective, ``suggest_palpations``, that is not also a candidate: by
+default each is one), during which new observations wait, as they wait for a fit.
 """
 from __future__ import annotations
 
@@ -47,7 +47,8 @@ PARAMS = [
     Spec("suggest_top", 20, "entries of the ranking sent (best first)", 1, 1_000_000),
     Spec("suggest_palpations", REF_PALPATIONS, "reference palpations of the objective (skin nodes spread by "
          "farthest-point sampling, a unit displacement along each axis), whose answers count as much as the force "
-         "queries'; each costs as much as a candidate node; 0: force queries alone", 0, 1_000_000),
+         "queries'; one that is not also a candidate (by default each is one) costs as much as a candidate "
+         "node; 0: force queries alone", 0, 1_000_000),
 ]
 #: The ranking's keys besides ``ranking`` that come from :func:`~cbc_ros.core.cbc.suggest.suggest`.
 CORE_KEYS = ("objective", "objective_palpations", "targets", "queries", "palpation_queries", "candidates", "probe_m",
