@@ -198,11 +198,10 @@ def ratio_interval(per: dict, k: str, boots: int = BOOTSTRAP, level: float = LEV
     the draws resampled in pairs (draw d of each policy carries the same noise); ``(None, None)`` below
     :data:`MIN_DRAWS` draws of each.  A count whose lower bound exceeds :data:`RULE` is worse than the rule
     allows beyond what the draws' noise explains."""
-    gs, ss = (per[p].get("per_draw", {}).get(k) for p in ("grid", "suggested"))
-    if not gs or not ss or min(len(gs), len(ss)) < MIN_DRAWS:
+    g, s = _paired_draws(per, k, MIN_DRAWS)
+    if g is None:
         return None, None
-    n = min(len(gs), len(ss))
-    g, s = np.asarray(gs[:n], float), np.asarray(ss[:n], float)
+    n = len(g)
     idx = np.random.default_rng(seed).integers(0, n, (boots, n))
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = np.nanmean(s[idx], axis=1) / np.nanmean(g[idx], axis=1)          # (boots, counts)
@@ -211,16 +210,25 @@ def ratio_interval(per: dict, k: str, boots: int = BOOTSTRAP, level: float = LEV
     return [float(v) for v in lo], [float(v) for v in hi]
 
 
+def _paired_draws(per: dict, k: str, fewest: int) -> tuple:
+    """``(grid, suggested)``: the per-draw curves of error ``k`` of the draws both policies have, (draws, counts)
+    each; ``(None, None)`` below ``fewest`` of them."""
+    gs, ss = (per[p].get("per_draw", {}).get(k) for p in ("grid", "suggested"))
+    if not gs or not ss or min(len(gs), len(ss)) < fewest:
+        return None, None
+    n = min(len(gs), len(ss))
+    return np.asarray(gs[:n], float), np.asarray(ss[:n], float)
+
+
 def _paired(per: dict, k: str, m) -> dict:
     """At count index ``m``: the grid's spread over its noise draws (standard deviation over mean) and the mean
     and standard error of the ratio suggested / grid of draw d of each (common noise: palpation j of draw d
     carries the same noise in every policy), which tell a ratio of means from the draws' noise; None below
     two draws of each."""
-    gs, ss = (per[p].get("per_draw", {}).get(k) for p in ("grid", "suggested"))
-    if m is None or not gs or not ss or min(len(gs), len(ss)) < 2:
+    g, s = _paired_draws(per, k, 2)
+    if m is None or g is None:
         return {"grid_spread": None, "paired_ratio": None, "paired_se": None}
-    n = min(len(gs), len(ss))
-    g, s = np.array([gs[d][m] for d in range(n)], float), np.array([ss[d][m] for d in range(n)], float)
+    g, s = g[:, m], s[:, m]
     ok = np.isfinite(g) & np.isfinite(s) & (g > 0)
     if ok.sum() < 2:
         return {"grid_spread": None, "paired_ratio": None, "paired_se": None}
