@@ -248,11 +248,16 @@ def merge(docs: list, order=("2D", "3D", "pelvis", "slender", "stalk")) -> dict:
     names = [n for n in order if n in scenes] + [n for n in scenes if n not in order]
     out = {**docs[0], "scenes": [scenes[n] for n in names]}
     for key in ("draws", "random_draws"):
-        values = {n: runs[n].get(key) for n in names}
+        values = {n: _of_scene(runs[n].get(key), n) for n in names}
         if len(set(values.values())) > 1:
             out[key] = values
     out["checks"] = policy_checks(out)
     return out
+
+
+def _of_scene(value, scene: str):
+    """A document's ``draws`` / ``random_draws`` for one scene (a merged document keeps them per scene)."""
+    return value.get(scene) if isinstance(value, dict) else value
 
 
 def policy_markdown(doc: dict) -> str:

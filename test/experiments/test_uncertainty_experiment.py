@@ -234,6 +234,8 @@ def test_policy_merge_takes_a_later_run_of_a_scene():
     assert merged["checks"][1]["ratio_low"] is not None and merged["checks"][0]["ratio_low"] is None
     assert "(noise draws: grid 12, suggested 12)" in probe_policy.policy_markdown(merged)
     assert merged["draws"] == {"2D": 3, "stalk": 12}
+    again = probe_policy.merge([merged])                                   # a merged document merges again
+    assert again["draws"] == merged["draws"] and again["checks"] == merged["checks"]
 
 
 def test_policies_share_the_noise_so_their_common_first_palpation_errs_alike(phantom2d):
