@@ -96,6 +96,38 @@ def test_a_compliance_from_another_node_is_not_adopted(h):
     assert server.model.stamp == (11, 0)
 
 
+def test_a_writer_the_graph_has_not_named_yet_is_waited_for_not_dropped(h, monkeypatch):
+    """Discovery can tell a writer before its node (``_NODE_NAME_UNKNOWN_``): the compliance is held, and adopted
+    once the graph names the estimator; a writer still unnamed after RESOLVE_S counts as foreign."""
+    from cbc_ros.ros.runtime import provenance
+    server = h.add(DeformationServer, SMALL, estimator_node="compliance_estimator")
+    pub = h.plain_node("compliance_estimator").create_publisher(PointCloud2, "compliance", LATCHED)
+    h.wait_matched(pub)
+    real = server.get_publishers_info_by_topic
+    unnamed = {"on": True}
+
+    def graph(topic):
+        infos = real(topic)
+        if unnamed["on"]:
+            for i in infos:
+                i.node_name, i.node_namespace = provenance.UNKNOWN_NAME, "_NODE_NAMESPACE_UNKNOWN_"
+        return infos
+    monkeypatch.setattr(server, "get_publishers_info_by_topic", graph)
+    pub.publish(_cloud(server.roi, 0))
+    assert h.spin_until(lambda: server.n_received == 1)
+    h.spin_until(lambda: False, 0.3)
+    assert server.model is None and server._held is not None and _status(server)["foreign"] == 0
+    unnamed["on"] = False                                                  # the graph names the writer
+    assert h.spin_until(lambda: server.model is not None and server.wait_idle(0), 20)
+    assert server.model.stamp == (10, 0) and _status(server)["foreign"] == 0
+    unnamed["on"] = True
+    monkeypatch.setattr(provenance, "RESOLVE_S", 0.2)
+    monkeypatch.setattr("cbc_ros.ros.nodes.server_node.RESOLVE_S", 0.2)
+    pub.publish(_cloud(server.roi, 1))
+    assert h.spin_until(lambda: _status(server)["foreign"] == 1, 10)       # never named: dropped, counted
+    assert server._held is None and server.wait_idle(0) and server.model.stamp == (10, 0)
+
+
 def test_a_flood_of_compliance_is_rebuilt_at_most_max_rebuild_rate_and_counted(h):
     """40 compliances, each published once the last arrived (the topic keeps the newest only), at
     max_rebuild_rate 1 Hz: at most one build per started second, the rest deferred (all but the newest

@@ -79,7 +79,7 @@ from ..runtime.overload import LossMeter
 from ..runtime.params import (FLOAT_TYPE, MODELS, SCENE, SNAP, ParameterError, Spec, choice, declare, float_type,
                               follow, scene_config)
 from ..runtime.plumbing import EXECUTORS, LATCHED, RELIABLE, BatchWorker, wall_timer
-from ..runtime.provenance import foreign_publishers
+from ..runtime.provenance import RESOLVE_S, UNKNOWN_NAME, foreign_publishers
 from ..runtime.model import UNCERTAINTY, Model, loadable, spread_of, status
 from ..runtime.rebuild import RebuildGate
 from ..runtime.publishers import MARKER, MARKER_PERIOD, MarkerPublisher, publish_roi
@@ -149,7 +149,9 @@ class DeformationServer(Node):
         if self.boundary == "cbc":
             if self._model_name == "padding":
                 self._worker.put(_WARM)           # the padding basis (seconds in 3D), before the first estimate
+            self._held, self._held_since = None, 0.0          # a compliance waiting for the graph to name its writer
             self._comp_sub = self.create_subscription(PointCloud2, "compliance", self._on_compliance, LATCHED)
+            wall_timer(self, 0.05, self._check_held)
             if self._gate.interval:
                 wall_timer(self, min(self._gate.interval, 0.1), self._on_rebuild_due)
         else:
@@ -169,7 +171,21 @@ class DeformationServer(Node):
 
     def _on_compliance(self, msg):
         self.n_received += 1
-        foreign = foreign_publishers(self, self._comp_sub.topic_name, self._estimator)
+        self._held, self._held_since = msg, time.monotonic()     # a newer one replaces one still held
+        self._check_held()
+
+    def _check_held(self):
+        """Adopt or drop the held compliance once every writer on the topic is named (:mod:`.provenance`): a
+        writer still unnamed after ``RESOLVE_S`` counts as foreign."""
+        msg = self._held
+        if msg is None:
+            return
+        foreign, unresolved = foreign_publishers(self, self._comp_sub.topic_name, self._estimator)
+        if unresolved and not foreign and time.monotonic() - self._held_since < RESOLVE_S:
+            return                                     # discovery has not named a writer yet: wait for the graph
+        self._held = None
+        if unresolved:
+            foreign = foreign + [f"{UNKNOWN_NAME} (unnamed after {RESOLVE_S:g} s)"]
         if foreign:
             self.n_foreign += 1
             self.get_logger().warning(f"compliance dropped, model unchanged: {', '.join(foreign)} publish(es) on "

@@ -9,6 +9,12 @@ its ``estimator_node``; while another node publishes there, each compliance is d
 (``foreign``), since it may be that node's.  Node names are not authenticated: a third party can name its
 node ``compliance_estimator``, and a writer seen by the data path before the graph (discovery) is not
 caught.  Where the DDS supports it, SROS2 closes both (docs/robustness.md, SROS2).
+
+Discovery tells a writer before its node: until the participant's node information arrives, the graph names
+the writer ``_NODE_NAMESPACE_UNKNOWN_/_NODE_NAME_UNKNOWN_`` (seen for the estimator's first compliance in the
+demo: the server dropped every estimate of the run and never adopted one).  Such a writer is *unresolved*, not
+foreign: the server holds the newest compliance until the graph names it, for at most :data:`RESOLVE_S`, and
+only then, still unnamed, counts it foreign.
 """
 from __future__ import annotations
 
@@ -20,11 +26,18 @@ def qualified(namespace: str, name: str) -> str:
     return namespace.rstrip("/") + "/" + name
 
 
-def foreign_publishers(node, topic: str, estimator: str) -> list:
-    """The fully qualified names of the nodes publishing on ``topic`` other than ``estimator`` (a node name
-    in ``node``'s namespace, or ``/ns/name``); empty when ``estimator`` is '' (any publisher is trusted)."""
+UNKNOWN_NAME = "_NODE_NAME_UNKNOWN_"   # the graph's name for a writer whose node discovery has not told yet
+RESOLVE_S = 2.0                        # how long a compliance waits for the graph to name its topic's writers
+
+
+def foreign_publishers(node, topic: str, estimator: str) -> tuple:
+    """``(foreign, unresolved)``: the fully qualified names of the nodes publishing on ``topic`` other than
+    ``estimator`` (a node name in ``node``'s namespace, or ``/ns/name``), and whether a writer there is not named
+    yet (:data:`UNKNOWN_NAME`, left out of ``foreign``); ``([], False)`` when ``estimator`` is '' (any publisher
+    is trusted)."""
     if not estimator:
-        return []
+        return [], False
     wanted = qualified(node.get_namespace(), estimator)
-    names = {qualified(i.node_namespace, i.node_name) for i in node.get_publishers_info_by_topic(topic)}
-    return sorted(names - {wanted})
+    infos = node.get_publishers_info_by_topic(topic)
+    names = {qualified(i.node_namespace, i.node_name) for i in infos if i.node_name != UNKNOWN_NAME}
+    return sorted(names - {wanted}), any(i.node_name == UNKNOWN_NAME for i in infos)
