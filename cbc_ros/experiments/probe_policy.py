@@ -240,7 +240,7 @@ def _paired(per: dict, k: str, m) -> dict:
 def merge(docs: list, order=("2D", "3D", "pelvis", "slender", "stalk")) -> dict:
     """One policy document from runs split by scene (e.g. more noise draws where the errors scatter most): a
     later document's scene replaces an earlier one's; the checks recomputed; ``draws`` and ``random_draws``
-    per scene where the runs differ."""
+    those of the scenes kept, per scene where the runs differ."""
     scenes, runs = {}, {}
     for doc in docs:
         scenes.update({res["scene"]: res for res in doc["scenes"]})
@@ -249,8 +249,7 @@ def merge(docs: list, order=("2D", "3D", "pelvis", "slender", "stalk")) -> dict:
     out = {**docs[0], "scenes": [scenes[n] for n in names]}
     for key in ("draws", "random_draws"):
         values = {n: _of_scene(runs[n].get(key), n) for n in names}
-        if len(set(values.values())) > 1:
-            out[key] = values
+        out[key] = values if len(set(values.values())) > 1 else next(iter(values.values()), None)
     out["checks"] = policy_checks(out)
     return out
 

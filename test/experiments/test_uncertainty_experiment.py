@@ -236,6 +236,8 @@ def test_policy_merge_takes_a_later_run_of_a_scene():
     assert merged["draws"] == {"2D": 3, "stalk": 12}
     again = probe_policy.merge([merged])                                   # a merged document merges again
     assert again["draws"] == merged["draws"] and again["checks"] == merged["checks"]
+    replaced = probe_policy.merge([run("stalk", 2.0, 3), run("stalk", 5.0, 12)])   # every earlier scene replaced
+    assert replaced["draws"] == 12
 
 
 def test_policies_share_the_noise_so_their_common_first_palpation_errs_alike(phantom2d):
